@@ -1,0 +1,1 @@
+"""The ARMM navigation daemon: composes drivers and planner, owns the tasks, the state and the API."""

@@ -1,0 +1,1 @@
+"""The public REST + WebSocket interface of API.md, one module per resource."""

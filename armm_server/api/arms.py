@@ -1,0 +1,83 @@
+"""/api/v1/arms: list, get, target, standby, resume."""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import APIRouter, Depends, HTTPException
+
+from planner.se3 import quat_wxyz_to_matrix, rotvec_to_matrix
+
+from ..arm import CommandRefused
+from ..system import System
+from .deps import get_arm, get_system, unprocessable
+from .models import TargetBody
+
+router = APIRouter(prefix="/api/v1/arms", tags=["arms"])
+
+
+@router.get("")
+def list_arms(system: System = Depends(get_system)) -> list[dict]:
+    return [arm.as_dict() for arm in system.arms.values()]
+
+
+@router.get("/{name}")
+def get_arm_state(name: str, system: System = Depends(get_system)) -> dict:
+    return get_arm(system, name).as_dict()
+
+
+def check_workspace(system: System, position_mm: tuple[float, float, float]) -> None:
+    ws = system.config.workspace
+    p = np.asarray(position_mm)
+    distance = float(np.linalg.norm(p - np.asarray(ws.center_mm)))
+    if distance > ws.radius_mm:
+        raise unprocessable("position_mm", f"{list(position_mm)} is {distance:.1f} mm from the workspace centre "
+                                           f"{list(ws.center_mm)}, beyond the workspace radius {ws.radius_mm:g} mm")
+    if p[2] < ws.floor_z_mm:
+        raise unprocessable("position_mm", f"z = {p[2]:g} mm is below the workspace floor {ws.floor_z_mm:g} mm")
+
+
+@router.post("/{name}/target", status_code=202)
+async def post_target(name: str, body: TargetBody, system: System = Depends(get_system)) -> dict:
+    arm = get_arm(system, name)
+    limit = system.config.planner.max_tcp_speed_mm_s
+    if body.max_speed_mm_s is not None and body.max_speed_mm_s > limit:
+        raise unprocessable("max_speed_mm_s", f"{body.max_speed_mm_s:g} exceeds the TCP speed limit {limit:g} mm/s")
+    check_workspace(system, body.position_mm)
+    try:
+        arm.check_target_allowed()
+    except CommandRefused as refused:
+        raise HTTPException(409, str(refused)) from None
+    R_g = quat_wxyz_to_matrix(np.array(body.quat_wxyz)) if body.quat_wxyz is not None \
+        else rotvec_to_matrix(np.array(body.rotvec_rad))
+    p_g = np.asarray(body.position_mm) * 1e-3
+    if await arm.solve_reachability(p_g, R_g) is None:
+        raise unprocessable("position_mm", f"pose not reachable by {name} ({arm.config.model}, reach "
+                                           f"{arm.kin.params.reach * 1e3:.0f} mm) within its joint limits")
+    max_speed = None if body.max_speed_mm_s is None else body.max_speed_mm_s * 1e-3
+    try:
+        arm.set_target(p_g, R_g, max_speed)  # re-checks the state: it may have changed during IK
+    except CommandRefused as refused:
+        raise HTTPException(409, str(refused)) from None
+    return {"arm": name, "state": str(arm.state), "target": arm.target_request.as_dict()}  # type: ignore[union-attr]
+
+
+@router.post("/{name}/standby", status_code=202)
+def post_standby(name: str, system: System = Depends(get_system)) -> dict:
+    arm = get_arm(system, name)
+    try:
+        arm.standby()
+    except CommandRefused as refused:
+        raise HTTPException(409, str(refused)) from None
+    return arm.as_dict()
+
+
+@router.post("/{name}/resume", status_code=202)
+def post_resume(name: str, system: System = Depends(get_system)) -> dict:
+    arm = get_arm(system, name)
+    if system.estop_latched:
+        raise HTTPException(409, "estop is latched: reset it first")
+    try:
+        arm.resume()
+    except CommandRefused as refused:
+        raise HTTPException(409, str(refused)) from None
+    return arm.as_dict()

@@ -1,0 +1,57 @@
+"""Request bodies of the API, validated before a handler runs: finite numbers, shapes, ranges."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, model_validator
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Vec3 = tuple[Finite, Finite, Finite]
+Quat = tuple[Finite, Finite, Finite, Finite]
+
+
+class Body(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class TargetBody(Body):
+    position_mm: Vec3
+    rotvec_rad: Vec3 | None = None
+    quat_wxyz: Quat | None = None
+    max_speed_mm_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+
+    @model_validator(mode="after")
+    def _one_orientation(self) -> TargetBody:
+        if (self.rotvec_rad is None) == (self.quat_wxyz is None):
+            raise ValueError("give exactly one of rotvec_rad or quat_wxyz")
+        if self.quat_wxyz is not None:
+            norm = sum(c * c for c in self.quat_wxyz) ** 0.5
+            if abs(norm - 1.0) > 1e-3:
+                raise ValueError(f"quat_wxyz must be a unit quaternion (norm {norm:.6f}, allowed 1 ± 0.001)")
+        return self
+
+
+class MotionBody(Body):
+    kind: Literal["static", "sine", "path"] = "static"
+    axis: Vec3 = (0.0, 0.0, 1.0)
+    amplitude_mm: Annotated[float, Field(ge=0, le=500, allow_inf_nan=False)] = 0.0
+    period_s: Annotated[float, Field(gt=0.05, le=3600, allow_inf_nan=False)] = 4.0
+    waypoints_mm: list[Vec3] | None = Field(None, max_length=100)
+    speed_mm_s: Annotated[float, Field(ge=0, le=2000, allow_inf_nan=False)] = 0.0
+
+    @model_validator(mode="after")
+    def _consistent(self) -> MotionBody:
+        if self.kind == "sine" and sum(c * c for c in self.axis) < 1e-12:
+            raise ValueError("axis must be a non-zero vector for a sine motion")
+        if self.kind == "path" and not self.waypoints_mm:
+            raise ValueError("waypoints_mm needs at least one point for a path motion")
+        return self
+
+
+class SimBodyBody(Body):
+    name: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
+    position_mm: Vec3
+    rotvec_rad: Vec3 = (0.0, 0.0, 0.0)
+    markers_mm: list[Vec3] | None = Field(None, max_length=32)
+    motion: MotionBody | None = None

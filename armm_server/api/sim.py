@@ -1,0 +1,65 @@
+"""/api/v1/sim/bodies: put tracked rigid bodies into the simulated room (embedded simulators only)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+from fastapi import APIRouter, Depends, HTTPException
+
+from ..system import System
+from .deps import get_system
+from .models import SimBodyBody
+
+router = APIRouter(prefix="/api/v1/sim", tags=["simulation"])
+
+
+def _simulation(system: System) -> Any:
+    if system.sim is None:
+        raise HTTPException(404, "the daemon is not running its embedded simulators")
+    return system.sim
+
+
+def _body_dict(body: Any) -> dict:
+    m = body.motion
+    return {
+        "name": body.name,
+        "position_mm": (body.position * 1e3).round(3).tolist(),
+        "markers_mm": (body.markers * 1e3).round(3).tolist(),
+        "motion": {"kind": m.kind, "axis": list(m.axis), "amplitude_mm": m.amplitude * 1e3, "period_s": m.period,
+                   "waypoints_mm": [list(np.asarray(w) * 1e3) for w in m.waypoints], "speed_mm_s": m.speed * 1e3},
+    }
+
+
+@router.post("/bodies", status_code=201)
+def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> dict:
+    sim = _simulation(system)
+    if body.name in sim.reserved_body_names():
+        raise HTTPException(409, f"body {body.name!r} is an arm's tool body")
+    if any(b.name == body.name for b in sim.bodies()):
+        raise HTTPException(409, f"body {body.name!r} already exists; DELETE it first")
+    m = body.motion
+    motion = None if m is None else dict(
+        kind=m.kind, axis=tuple(m.axis), amplitude=m.amplitude_mm * 1e-3, period=m.period_s,
+        waypoints=tuple(tuple(c * 1e-3 for c in w) for w in (m.waypoints_mm or [])), speed=m.speed_mm_s * 1e-3)
+    markers = None if body.markers_mm is None else np.asarray(body.markers_mm) * 1e-3
+    created = sim.add_body(body.name, np.asarray(body.position_mm) * 1e-3, np.asarray(body.rotvec_rad),
+                           markers, motion)
+    system.events.emit("sim", "sim", f"simulated body {body.name} added", body=body.name)
+    return _body_dict(created)
+
+
+@router.get("/bodies")
+def list_bodies(system: System = Depends(get_system)) -> list[dict]:
+    return [_body_dict(b) for b in _simulation(system).bodies()]
+
+
+@router.delete("/bodies/{name}")
+def delete_body(name: str, system: System = Depends(get_system)) -> dict:
+    sim = _simulation(system)
+    try:
+        removed = sim.remove_body(name)
+    except KeyError:
+        raise HTTPException(404, f"unknown simulated body {name!r}") from None
+    system.events.emit("sim", "sim", f"simulated body {name} removed", body=name)
+    return _body_dict(removed)

@@ -1,0 +1,20 @@
+"""/api/v1/world (the tracked bodies in {G}) and /api/v1/catheter (coil and CID status)."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends
+
+from ..system import System
+from .deps import get_system
+
+router = APIRouter(prefix="/api/v1", tags=["world"])
+
+
+@router.get("/world")
+def get_world(system: System = Depends(get_system)) -> dict:
+    return system.world_dict()
+
+
+@router.get("/catheter")
+def get_catheter(system: System = Depends(get_system)) -> dict:
+    return system.catheter_dict()

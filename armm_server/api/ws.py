@@ -1,0 +1,35 @@
+"""WS /ws/telemetry: one snapshot on connect, then the newest frame at the telemetry rate."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+
+from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+
+from ..telemetry import Telemetry
+
+router = APIRouter()
+
+
+@router.websocket("/ws/telemetry")
+async def telemetry_socket(websocket: WebSocket) -> None:
+    system = websocket.app.state.system
+    telemetry: Telemetry = system.telemetry
+    await websocket.accept()
+    telemetry.clients += 1
+    try:
+        seq = system.events.last_seq
+        await websocket.send_text(json.dumps(telemetry.snapshot(), separators=(",", ":")))
+        version = telemetry.frames.version
+        while True:
+            version, prefix = await telemetry.frames.wait_newer(version)
+            events, missed = system.events.since(seq)
+            seq = system.events.last_seq
+            await websocket.send_text(Telemetry.with_events(prefix, [e.as_dict() for e in events], missed))
+    except (WebSocketDisconnect, RuntimeError):
+        pass
+    finally:
+        telemetry.clients -= 1
+        with contextlib.suppress(Exception):
+            await websocket.close()

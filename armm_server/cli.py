@@ -1,0 +1,64 @@
+"""``armm-server``: load and validate the configuration, then serve the app with uvicorn."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+
+import uvicorn
+
+from .config import ConfigError, json_schema, load_config
+
+
+class JsonFormatter(logging.Formatter):
+    """One JSON object per line: time, level, logger, message, and the event when there is one."""
+
+    def format(self, record: logging.LogRecord) -> str:
+        out = {"time": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created)) + f".{int(record.msecs):03d}Z",
+               "level": record.levelname.lower(), "logger": record.name, "message": record.getMessage()}
+        event = getattr(record, "event", None)
+        if event is not None:
+            out["event"] = event
+        if record.exc_info:
+            out["exception"] = self.formatException(record.exc_info)
+        return json.dumps(out, default=str)
+
+
+def configure_logging(level: str) -> None:
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(JsonFormatter())
+    root = logging.getLogger("armm")
+    root.handlers[:] = [handler]
+    root.setLevel(level.upper())
+    root.propagate = False
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="armm-server", description="The ARMM navigation daemon.")
+    parser.add_argument("--config", default="config.yaml", help="configuration file (default: config.yaml)")
+    parser.add_argument("--host", default="127.0.0.1")
+    parser.add_argument("--port", type=int, default=8000)
+    parser.add_argument("--log-level", default="info")
+    parser.add_argument("--print-config-schema", action="store_true", help="print the JSON schema and exit")
+    args = parser.parse_args(argv)
+    if args.print_config_schema:
+        print(json_schema())
+        return 0
+    configure_logging(args.log_level)
+    try:
+        config = load_config(args.config)
+    except ConfigError as error:
+        print(f"armm-server: {error}", file=sys.stderr)
+        return 2
+    from .app import create_app
+
+    uvicorn.run(create_app(config), host=args.host, port=args.port, log_level=args.log_level,
+                ws_ping_interval=20.0, ws_ping_timeout=20.0)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,243 @@
+"""config.yaml as pydantic models, one discriminated union per device kind (DESIGN.md).
+
+Values come from, in order of precedence: keyword arguments, ``ARMM_*`` environment variables
+(nested keys joined by ``__``, e.g. ``ARMM_TELEMETRY__RATE_HZ=10``), then the YAML file.
+A bad file fails at start with :class:`ConfigError`, whose message names every offending key.
+Units are in the key names wherever they are not SI.
+"""
+
+from __future__ import annotations
+
+import contextvars
+import json
+import re
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+from pydantic_settings import (
+    BaseSettings,
+    PydanticBaseSettingsSource,
+    SettingsConfigDict,
+    YamlConfigSettingsSource,
+)
+
+from drivers.config import (
+    MockDriverConfig,
+    SimAmplifierDriverConfig,
+    SimArmDriverConfig,
+    SimCIDDriverConfig,
+    SimTrackerDriverConfig,
+)
+from planner.kinematics import UR_MODELS
+
+Finite = Annotated[float, Field(allow_inf_nan=False)]
+Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+Vec3 = tuple[Finite, Finite, Finite]
+Vec6 = tuple[Finite, Finite, Finite, Finite, Finite, Finite]
+PositiveVec6 = tuple[Positive, Positive, Positive, Positive, Positive, Positive]
+
+ArmDriverConfig = Annotated[MockDriverConfig | SimArmDriverConfig, Field(discriminator="kind")]
+TrackerDriverConfig = Annotated[MockDriverConfig | SimTrackerDriverConfig, Field(discriminator="kind")]
+AmplifierDriverConfig = Annotated[MockDriverConfig | SimAmplifierDriverConfig, Field(discriminator="kind")]
+CIDDriverConfig = Annotated[MockDriverConfig | SimCIDDriverConfig, Field(discriminator="kind")]
+
+# SPEC §7: ±1.05 rad/s on joints 1–3, ±1.57 rad/s on joints 4–6.
+SPEC_JOINT_VELOCITY_LIMITS = (1.05, 1.05, 1.05, 1.57, 1.57, 1.57)
+
+
+class ConfigError(Exception):
+    """A configuration that cannot run; the message names each offending key."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True)
+
+
+class PoseConfig(_Section):
+    position_mm: Vec3 = (0.0, 0.0, 0.0)
+    rotvec_rad: Vec3 = (0.0, 0.0, 0.0)
+
+
+class ToolConfig(_Section):
+    """The TCP in the flange frame: the coil's face centre, or the transducer's contact point."""
+
+    kind: Literal["coil", "us_probe", "calibration", "none"] = "none"
+    offset_mm: Vec3 = (0.0, 0.0, 0.0)
+    rotvec_rad: Vec3 = (0.0, 0.0, 0.0)
+    body: str | None = Field(None, description="name of the tracked rigid body on the tool")
+
+
+class ArmConfig(_Section):
+    model: Literal["ur5", "ur10"]
+    base: PoseConfig = PoseConfig()
+    control_rate_hz: Literal[125, 500] = Field(500, description="125 for CB3, 500 for e-Series")
+    joint_velocity_limits_rad_s: PositiveVec6 = SPEC_JOINT_VELOCITY_LIMITS
+    joint_acceleration_limits_rad_s2: PositiveVec6 = (3.0,) * 6
+    stop_acceleration_rad_s2: Positive = Field(4.0, description="deceleration of standby and estop")
+    joint_lower_limits_rad: Vec6 = (-2 * np.pi,) * 6
+    joint_upper_limits_rad: Vec6 = (2 * np.pi,) * 6
+    initial_q_rad: Vec6 = (0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0)
+    tool: ToolConfig = ToolConfig()
+    driver: ArmDriverConfig
+
+    @model_validator(mode="after")
+    def _within_hardware(self) -> ArmConfig:
+        hardware = UR_MODELS[self.model].max_joint_speed
+        for i, (limit, top) in enumerate(zip(self.joint_velocity_limits_rad_s, hardware, strict=True)):
+            if limit > top + 1e-9:
+                raise ValueError(f"joint_velocity_limits_rad_s[{i}] = {limit} exceeds the {self.model}'s "
+                                 f"hardware limit {top:.3f} rad/s")
+        for i, (lo, hi) in enumerate(zip(self.joint_lower_limits_rad, self.joint_upper_limits_rad, strict=True)):
+            if not -2 * np.pi - 1e-9 <= lo < hi <= 2 * np.pi + 1e-9:
+                raise ValueError(f"joint limits of joint {i + 1} must satisfy −2π ≤ lower < upper ≤ 2π")
+            if not lo <= self.initial_q_rad[i] <= hi:
+                raise ValueError(f"initial_q_rad[{i}] is outside the joint limits [{lo}, {hi}]")
+        return self
+
+
+class PlannerConfig(_Section):
+    """Free-space control (SPEC §6–§7). Symbols of eq. 5 in parentheses."""
+
+    attraction_speed_mm_s: Positive = Field(250.0, description="K_a of eq. 5b")
+    goal_radius_mm: Positive = Field(50.0, description="r_g of eq. 5b")
+    orientation_gain_1_s: Positive = Field(2.0, description="K_ω")
+    max_tcp_speed_mm_s: Positive = Field(250.0, description="TCP linear speed limit")
+    max_angular_speed_rad_s: Positive = 1.0
+    reached_tolerance_mm: Positive = 1.0
+    reached_tolerance_deg: Positive = 0.5
+    leave_reached_mm: Positive = Field(5.0, description="a reached arm pushed this far off its target moves again")
+    stall_time_s: Positive = Field(3.0, description="no progress for this long reports 'stalled'")
+    stall_progress_mm: Positive = 1.0
+    singular_value_threshold: Positive = Field(0.04, description="σ₀: damping starts below it")
+    max_damping: Positive = Field(0.04, description="λ_max of the damped least squares")
+
+
+class WorkspaceConfig(_Section):
+    """The arms' shared workspace: a hemisphere of radius 1300 mm on the floor of {G} (SPEC §4)."""
+
+    center_mm: Vec3 = (0.0, 0.0, 0.0)
+    radius_mm: Positive = 1300.0
+    floor_z_mm: Finite = Field(0.0, description="targets below this height are refused")
+
+
+class TrackingConfig(_Section):
+    driver: TrackerDriverConfig
+    lost_after_s: Positive = Field(0.05, description="a body unseen this long is 'lost' (6 frames at 120 Hz)")
+    velocity_window: int = Field(5, ge=2, le=60, description="frames in the constant-velocity fit")
+    tracker_to_global: list[list[Finite]] = Field(
+        default_factory=lambda: np.eye(4).tolist(), description="T_O^G, until a registration replaces it"
+    )
+
+    @field_validator("tracker_to_global")
+    @classmethod
+    def _rigid(cls, value: list[list[float]]) -> list[list[float]]:
+        T = np.asarray(value, dtype=float)
+        if T.shape != (4, 4):
+            raise ValueError("must be a 4×4 matrix")
+        R = T[:3, :3]
+        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 or not np.allclose(
+            T[3], [0, 0, 0, 1]
+        ):
+            raise ValueError("must be a rigid transform (orthonormal rotation, det +1, last row 0 0 0 1)")
+        return value
+
+
+class CoilConfig(_Section):
+    driver: AmplifierDriverConfig
+    current_limit_a: Positive = Field(6.0, description="software limit (SPEC §9)")
+    hard_limit_a: Positive = Field(15.0, le=15.0, description="never above 15 A")
+
+    @model_validator(mode="after")
+    def _ordered(self) -> CoilConfig:
+        if self.current_limit_a > self.hard_limit_a:
+            raise ValueError(f"current_limit_a {self.current_limit_a} exceeds hard_limit_a {self.hard_limit_a}")
+        return self
+
+
+class CIDConfig(_Section):
+    driver: CIDDriverConfig
+    max_speed_mm_s: Positive = 10.0
+    max_length_mm: Positive = 500.0
+
+
+class TelemetryConfig(_Section):
+    rate_hz: float = Field(30.0, gt=0, le=120, allow_inf_nan=False)
+    event_history: int = Field(500, ge=10, le=100_000)
+
+
+class HealthConfig(_Section):
+    max_silence_s: Positive = Field(0.5, description="a task silent this long fails /health")
+
+
+_yaml_path: contextvars.ContextVar[Path | None] = contextvars.ContextVar("armm_yaml_path", default=None)
+
+
+class ArmmConfig(BaseSettings):
+    """The whole daemon configuration (config.yaml)."""
+
+    model_config = SettingsConfigDict(extra="forbid", frozen=True, env_prefix="ARMM_",
+                                      env_nested_delimiter="__")
+
+    arms: dict[str, ArmConfig]
+    planner: PlannerConfig = PlannerConfig()
+    workspace: WorkspaceConfig = WorkspaceConfig()
+    tracking: TrackingConfig
+    coil: CoilConfig
+    cid: CIDConfig
+    telemetry: TelemetryConfig = TelemetryConfig()
+    health: HealthConfig = HealthConfig()
+    hand_label: str = Field("HAND", description="the object label whose sphere triggers emergency standby")
+
+    @field_validator("arms")
+    @classmethod
+    def _arm_names(cls, arms: dict[str, ArmConfig]) -> dict[str, ArmConfig]:
+        if not arms:
+            raise ValueError("at least one arm is needed")
+        for name in arms:
+            if not re.fullmatch(r"[a-z][a-z0-9_]{0,31}", name):
+                raise ValueError(f"arm name {name!r} must be lower-case letters, digits and _")
+        return arms
+
+    @classmethod
+    def settings_customise_sources(
+        cls,
+        settings_cls: type[BaseSettings],
+        init_settings: PydanticBaseSettingsSource,
+        env_settings: PydanticBaseSettingsSource,
+        dotenv_settings: PydanticBaseSettingsSource,
+        file_secret_settings: PydanticBaseSettingsSource,
+    ) -> tuple[PydanticBaseSettingsSource, ...]:
+        path = _yaml_path.get()
+        sources: list[PydanticBaseSettingsSource] = [init_settings, env_settings]
+        if path is not None:
+            sources.append(YamlConfigSettingsSource(settings_cls, yaml_file=path))
+        return tuple(sources)
+
+
+def _describe(error: ValidationError) -> str:
+    lines = []
+    for item in error.errors():
+        key = ".".join(str(part) for part in item["loc"]) or "(top level)"
+        lines.append(f"  {key}: {item['msg']}")
+    return "\n".join(lines)
+
+
+def load_config(path: str | Path | None = None, **overrides: Any) -> ArmmConfig:
+    """Read and validate ``path`` (YAML). Raises :class:`ConfigError` naming each bad key."""
+    file = None if path is None else Path(path)
+    if file is not None and not file.is_file():
+        raise ConfigError(f"configuration file {file} not found")
+    token = _yaml_path.set(file)
+    try:
+        return ArmmConfig(**overrides)
+    except ValidationError as error:
+        raise ConfigError(f"invalid configuration {file or ''}:\n{_describe(error)}") from None
+    finally:
+        _yaml_path.reset(token)
+
+
+def json_schema() -> str:
+    """The JSON schema of config.yaml (published as config.schema.json and at /api/v1/config/schema)."""
+    return json.dumps(ArmmConfig.model_json_schema(), indent=2)

@@ -1,0 +1,58 @@
+"""Events: every state transition, fault and refused or dropped command, in telemetry and the log.
+
+An event is logged once, as one structured JSON line, and kept in a bounded history that the
+telemetry frames and new WebSocket clients read by sequence number, so a client that skips frames
+still receives every event (unless it falls more than the history behind, which it is told).
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+log = logging.getLogger("armm.events")
+
+
+@dataclass(frozen=True)
+class Event:
+    seq: int
+    stamp_ns: int  # time.monotonic_ns()
+    wall_time_s: float  # time.time(), for the audit log
+    source: str  # "arm:ur10", "tracking", "system", ...
+    kind: str  # "transition", "fault", "estop", "link", "tracking", ...
+    message: str
+    data: dict[str, Any] = field(default_factory=dict)
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+class EventLog:
+    def __init__(self, history: int = 500) -> None:
+        self._events: deque[Event] = deque(maxlen=history)
+        self._seq = 0
+
+    @property
+    def last_seq(self) -> int:
+        return self._seq
+
+    def emit(self, source: str, kind: str, message: str, level: int = logging.INFO, **data: Any) -> Event:
+        self._seq += 1
+        event = Event(self._seq, time.monotonic_ns(), time.time(), source, kind, message, data)
+        self._events.append(event)
+        log.log(level, message, extra={"event": event.as_dict()})
+        return event
+
+    def since(self, seq: int) -> tuple[list[Event], int]:
+        """Events with a sequence number above ``seq``, and how many of those were already evicted."""
+        if not self._events or seq >= self._seq:
+            return [], 0
+        first = self._events[0].seq
+        missed = max(0, first - seq - 1)
+        return [e for e in self._events if e.seq > seq], missed
+
+    def recent(self, count: int = 50) -> list[Event]:
+        return list(self._events)[-count:]

@@ -1,0 +1,226 @@
+"""The System: drivers built from the configuration, the tasks that run them, and their supervision.
+
+It lives inside FastAPI's lifespan (app.py): ``async with system.running():`` connects every
+device, starts the named tasks in one TaskGroup (embedded simulation, tracking, one control task
+per arm, telemetry) and, on the way out, stops the arms *first*, then the tasks, then closes the
+drivers. A task that raises is caught by its supervisor: its component turns ``fault`` (so
+/health fails), the event is logged, and every arm is put in a safe state (zero velocity, coil
+current ramped to zero, CID stopped). The other tasks keep running, so the arms keep being
+commanded to stand still and telemetry keeps reporting what happened.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable
+
+import numpy as np
+
+from drivers.base import (
+    ArmDriver,
+    ArmSpec,
+    CoilAmplifierDriver,
+    DriverContext,
+    InsertionDeviceDriver,
+    LinkState,
+    TrackerDriver,
+)
+from drivers.registry import SIMULATION, driver_class, load
+
+from .arm import Arm, ArmState, pose_transform
+from .config import ArmmConfig
+from .events import EventLog
+from .health import Health
+from .telemetry import Telemetry
+from .tracking import TrackingTask
+
+log = logging.getLogger("armm.system")
+
+
+class System:
+    def __init__(self, config: ArmmConfig) -> None:
+        self.config = config
+        self.events = EventLog(config.telemetry.event_history)
+        self.health = Health(config.health.max_silence_s)
+        self.estop_latched = False
+        self.estop_reason: str | None = None
+        self.context = DriverContext()
+        if self._uses_simulation():
+            self.context.sim = load(SIMULATION)(tracker_to_global=np.array(config.tracking.tracker_to_global))
+        self.arms: dict[str, Arm] = {}
+        for name, arm_config in config.arms.items():
+            driver: ArmDriver = driver_class("arm", arm_config.driver.kind)(
+                self._arm_spec(name), arm_config.driver, self.context)
+            self.arms[name] = Arm(name, arm_config, config.planner, driver, self.events, self.health)
+        self.tracker: TrackerDriver = driver_class("tracker", config.tracking.driver.kind)(
+            config.tracking.driver, self.context)
+        self.tracking = TrackingTask(self.tracker, np.array(config.tracking.tracker_to_global),
+                                     config.tracking.lost_after_s, config.tracking.velocity_window,
+                                     self.events, self.health)
+        self.amplifier: CoilAmplifierDriver = driver_class("amplifier", config.coil.driver.kind)(
+            config.coil.driver, self.context)
+        self.cid: InsertionDeviceDriver = driver_class("cid", config.cid.driver.kind)(
+            config.cid.driver, self.context)
+        self.telemetry = Telemetry(self, config.telemetry.rate_hz)
+        self.started_ns = time.monotonic_ns()
+        self._tasks: list[asyncio.Task] = []
+
+    def _uses_simulation(self) -> bool:
+        kinds = [a.driver.kind for a in self.config.arms.values()]
+        kinds += [self.config.tracking.driver.kind, self.config.coil.driver.kind, self.config.cid.driver.kind]
+        return "sim" in kinds
+
+    def _arm_spec(self, name: str) -> ArmSpec:
+        c = self.config.arms[name]
+        return ArmSpec(
+            name=name, model=c.model, control_rate_hz=float(c.control_rate_hz),
+            initial_q=tuple(c.initial_q_rad),
+            base=tuple(map(tuple, pose_transform(c.base.position_mm, c.base.rotvec_rad).tolist())),
+            tool=tuple(map(tuple, pose_transform(c.tool.offset_mm, c.tool.rotvec_rad).tolist())),
+            acceleration_limits=tuple(c.joint_acceleration_limits_rad_s2),
+            tool_body=c.tool.body,
+        )
+
+    @property
+    def sim(self) -> object | None:
+        return self.context.sim
+
+    # ---- devices ------------------------------------------------------------------------------
+
+    def devices(self) -> dict[str, object]:
+        out: dict[str, object] = {f"arm:{n}": a.driver for n, a in self.arms.items()}
+        out["tracker"] = self.tracker
+        out["amplifier"] = self.amplifier
+        out["cid"] = self.cid
+        return out
+
+    def readiness(self) -> tuple[bool, dict[str, dict]]:
+        links = {name: d.link.as_dict() for name, d in self.devices().items()}  # type: ignore[attr-defined]
+        ready = all(link["state"] == LinkState.CONNECTED for link in links.values())
+        return ready, links
+
+    # ---- safety -------------------------------------------------------------------------------
+
+    def estop(self, reason: str = "estop requested") -> None:
+        """Every arm stops now, the coil current ramps to zero, the CID stops; latched."""
+        self.estop_latched = True
+        self.estop_reason = reason
+        for arm in self.arms.values():
+            arm.estop(reason)
+        self.amplifier.ramp_to_zero()
+        self.cid.stop()
+        self.events.emit("system", "estop", f"estop latched: {reason}", logging.WARNING, reason=reason)
+
+    def reset_estop(self) -> None:
+        self.estop_latched = False
+        self.estop_reason = None
+        for arm in self.arms.values():
+            arm.reset_estop()
+        self.events.emit("system", "estop", "estop reset")
+
+    def safe_state(self, reason: str) -> None:
+        for arm in self.arms.values():
+            arm.fault(reason)
+        with contextlib.suppress(Exception):
+            self.amplifier.ramp_to_zero()
+        with contextlib.suppress(Exception):
+            self.cid.stop()
+
+    # ---- tasks --------------------------------------------------------------------------------
+
+    def _spawn(self, group: asyncio.TaskGroup, name: str, component: str | None,
+               run: Callable[[], Awaitable[None]]) -> None:
+        async def supervised() -> None:
+            try:
+                await run()
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                error = f"{type(exc).__name__}: {exc}"
+                log.exception("task %s crashed", name)
+                if component is not None:
+                    self.health.fault(component, error)
+                self.events.emit("system", "fault", f"task {name} crashed: {error}", logging.ERROR, task=name)
+                self.safe_state(f"task {name} crashed")
+
+        self._tasks.append(group.create_task(supervised(), name=name))
+
+    @contextlib.asynccontextmanager
+    async def running(self) -> AsyncIterator[System]:
+        for device in self.devices().values():
+            await device.connect()  # type: ignore[attr-defined]
+        self.events.emit("system", "lifecycle", "daemon started")
+        try:
+            async with asyncio.TaskGroup() as group:
+                if self.sim is not None:
+                    self.health.register("sim")
+                    self._spawn(group, "sim", "sim", self._run_sim)
+                self._spawn(group, "tracking", "tracking", self.tracking.run)
+                for name, arm in self.arms.items():
+                    self._spawn(group, f"arm:{name}:control", arm.component, arm.run)
+                self._spawn(group, "telemetry", "telemetry", self.telemetry.run)
+                try:
+                    yield self
+                finally:
+                    await self._stop_arms()
+                    for task in self._tasks:
+                        task.cancel()
+        finally:
+            for name, device in self.devices().items():
+                try:
+                    await device.close()  # type: ignore[attr-defined]
+                except Exception:
+                    log.exception("closing %s failed", name)
+            self.events.emit("system", "lifecycle", "daemon stopped")
+
+    async def _run_sim(self) -> None:
+        sim = self.sim
+        assert sim is not None
+
+        async def beat() -> None:
+            while True:
+                self.health.beat("sim")
+                await asyncio.sleep(0.1)
+
+        async with asyncio.TaskGroup() as group:
+            group.create_task(sim.run(), name="sim:devices")  # type: ignore[attr-defined]
+            group.create_task(beat(), name="sim:heartbeat")
+
+    async def _stop_arms(self, timeout_s: float = 2.0) -> None:
+        """Shutdown step 1: decelerate every arm and wait (bounded) until they stand still."""
+        for arm in self.arms.values():
+            if arm.state in (ArmState.MOVING, ArmState.REACHED):
+                arm.standby("daemon shutting down")
+            else:
+                arm.driver.stop(arm.stop_acceleration)
+        self.amplifier.ramp_to_zero()
+        self.cid.stop()
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            moving = [a for a in self.arms.values()
+                      if a.sample is not None and float(np.max(np.abs(a.sample.qd))) > 1e-4]
+            if not moving:
+                return
+            await asyncio.sleep(0.01)
+        log.warning("arms still moving %.1f s after the shutdown stop", timeout_s)
+
+    # ---- views --------------------------------------------------------------------------------
+
+    def world_dict(self) -> dict:
+        world = self.tracking.world.value
+        assert world is not None
+        return {"stamp_ns": world.stamp_ns, "frame_number": world.frame_number,
+                "bodies": [b.as_dict() for b in world.bodies.values()], "objects": []}
+
+    def catheter_dict(self) -> dict:
+        amp = self.amplifier.status()
+        cid = self.cid.status()
+        return {"coil_current_a": round(amp.current_a, 4), "target_current_a": round(amp.target_current_a, 4),
+                "field_mt": None, "predicted_angle_deg": None,
+                "insertion_length_mm": round(cid.length_m * 1e3, 3),
+                "commanded_length_mm": round(cid.target_length_m * 1e3, 3),
+                "state": "fault" if (amp.fault or cid.fault) else ("moving" if cid.moving else "idle"),
+                "fault": amp.fault or cid.fault}

@@ -1,0 +1,167 @@
+"""The 120 Hz tracking task: tracker frames in {O} → the WorldModel in {G} (SPEC §4).
+
+For every body: pose in {G} through ``T_O^G``, validity, the time it was last seen, ``lost`` once
+unseen for ``lost_after_s`` (default 50 ms, 6 frames), and a velocity from a constant-velocity
+least-squares fit over the last few valid frames (stamped with the tracker's own clock), which
+the planner's moving-obstacle feed-forward uses. The model is immutable and published whole, so
+a reader always sees one consistent frame.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.base import LinkState, TrackerDriver, TrackerFrame
+from drivers.latest import Latest
+from planner.se3 import matrix_to_rotvec
+
+from .events import EventLog
+from .health import Health
+
+COMPONENT = "tracking"
+
+
+@dataclass(frozen=True, slots=True)
+class BodyState:
+    name: str
+    position: np.ndarray  # m, {G}
+    rotation: np.ndarray  # 3×3, {G}
+    valid: bool  # seen in the latest frame with a valid solution
+    lost: bool  # unseen for longer than lost_after_s
+    velocity: np.ndarray  # m/s, {G}
+    last_seen_ns: int  # monotonic arrival time of the last valid sample
+    mean_error: float  # m
+
+    def as_dict(self) -> dict:
+        return {
+            "name": self.name,
+            "position_mm": (self.position * 1e3).round(3).tolist(),
+            "rotvec_rad": matrix_to_rotvec(self.rotation).round(6).tolist(),
+            "valid": self.valid,
+            "lost": self.lost,
+            "velocity_mm_s": (self.velocity * 1e3).round(2).tolist(),
+            "mean_error_mm": round(self.mean_error * 1e3, 4),
+        }
+
+
+@dataclass(frozen=True)
+class WorldModel:
+    stamp_ns: int  # monotonic arrival of the frame it was built from
+    frame_number: int
+    device_time_s: float
+    bodies: dict[str, BodyState] = field(default_factory=dict)
+
+
+class ConstantVelocityFilter:
+    """Least-squares slope of position over the last ``window`` samples (device time)."""
+
+    def __init__(self, window: int) -> None:
+        self._t: deque[float] = deque(maxlen=window)
+        self._p: deque[np.ndarray] = deque(maxlen=window)
+
+    def add(self, t: float, p: np.ndarray) -> np.ndarray:
+        if self._t and t <= self._t[-1]:
+            return self.velocity()
+        self._t.append(t)
+        self._p.append(p)
+        return self.velocity()
+
+    def velocity(self) -> np.ndarray:
+        if len(self._t) < 2:
+            return np.zeros(3)
+        t = np.fromiter(self._t, float)
+        t -= t.mean()
+        P = np.array(self._p)
+        return (t @ (P - P.mean(axis=0))) / float(t @ t)
+
+    def clear(self) -> None:
+        self._t.clear()
+        self._p.clear()
+
+
+class TrackingTask:
+    def __init__(self, driver: TrackerDriver, T_O_G: np.ndarray, lost_after_s: float, velocity_window: int,
+                 events: EventLog, health: Health) -> None:
+        self.driver = driver
+        self.T_O_G = np.asarray(T_O_G, dtype=float)
+        self.lost_after_s = lost_after_s
+        self.velocity_window = velocity_window
+        self.events = events
+        self.health = health
+        self.world: Latest[WorldModel] = Latest(WorldModel(time.monotonic_ns(), 0, 0.0))
+        self._filters: dict[str, ConstantVelocityFilter] = {}
+        self._silent = False
+        health.register(COMPONENT)
+
+    def set_registration(self, T_O_G: np.ndarray) -> None:
+        self.T_O_G = np.asarray(T_O_G, dtype=float)
+        for f in self._filters.values():
+            f.clear()
+
+    async def run(self) -> None:
+        while True:
+            try:
+                async with asyncio.timeout(self.lost_after_s):
+                    frame = await self.driver.next_frame()
+            except TimeoutError:
+                self.health.beat(COMPONENT)
+                self._on_silence()
+                continue
+            self.health.beat(COMPONENT)
+            if self._silent:
+                self._silent = False
+                self.driver.link.set(LinkState.CONNECTED)
+                self.events.emit(COMPONENT, "link", "tracker frames resumed")
+            self.world.publish(self.ingest(frame))
+
+    def _on_silence(self) -> None:
+        if not self._silent:
+            self._silent = True
+            self.driver.link.set(LinkState.LOST, f"no frame for {self.lost_after_s * 1e3:.0f} ms")
+            self.events.emit(COMPONENT, "link", "tracker silent: every body is lost", logging.WARNING)
+        previous = self.world.value
+        if previous is not None:
+            self.world.publish(self._age(previous, time.monotonic_ns()))
+
+    def _age(self, world: WorldModel, now_ns: int) -> WorldModel:
+        bodies = {}
+        for name, body in world.bodies.items():
+            lost = (now_ns - body.last_seen_ns) / 1e9 > self.lost_after_s
+            if lost and not body.lost:
+                self.events.emit(COMPONENT, "tracking", f"body {name} lost", logging.WARNING, body=name)
+            bodies[name] = BodyState(name, body.position, body.rotation, False, lost,
+                                     np.zeros(3) if lost else body.velocity, body.last_seen_ns, body.mean_error)
+        return WorldModel(now_ns, world.frame_number, world.device_time_s, bodies)
+
+    def ingest(self, frame: TrackerFrame) -> WorldModel:
+        """Fold one tracker frame into a new WorldModel (pure apart from the filters and events)."""
+        previous = self.world.value
+        seen: dict[str, BodyState] = {}
+        R_OG, p_OG = self.T_O_G[:3, :3], self.T_O_G[:3, 3]
+        for sample in frame.bodies:
+            if not sample.valid:
+                continue
+            position = R_OG @ sample.position + p_OG
+            rotation = R_OG @ sample.rotation
+            filt = self._filters.setdefault(sample.name, ConstantVelocityFilter(self.velocity_window))
+            before = previous.bodies.get(sample.name) if previous else None
+            if before is None or before.lost:
+                filt.clear()
+                if before is not None:
+                    self.events.emit(COMPONENT, "tracking", f"body {sample.name} recovered", body=sample.name)
+            velocity = filt.add(frame.device_time_s, position)
+            seen[sample.name] = BodyState(sample.name, position, rotation, True, False, velocity,
+                                          frame.arrival_ns, sample.mean_error)
+        bodies = dict(seen)
+        if previous is not None:
+            aged = self._age(WorldModel(frame.arrival_ns, 0, 0.0,
+                                        {n: b for n, b in previous.bodies.items() if n not in seen}),
+                             frame.arrival_ns)
+            bodies.update(aged.bodies)
+        return WorldModel(frame.arrival_ns, frame.frame_number, frame.device_time_s, bodies)

@@ -1,0 +1,56 @@
+# ARMM daemon configuration: the embedded simulated hardware, as `armm-server` runs by default.
+# Schema: config.schema.json (regenerate with `armm-server --print-config-schema`).
+# Units are in the key names where they are not SI. Frames: {G} global workspace, z up.
+
+arms:
+  ur10:                       # carries the electromagnet (coil)
+    model: ur10
+    base: {position_mm: [-650.0, 0.0, 0.0], rotvec_rad: [0.0, 0.0, 0.0]}
+    control_rate_hz: 500
+    joint_velocity_limits_rad_s: [1.05, 1.05, 1.05, 1.57, 1.57, 1.57]
+    joint_acceleration_limits_rad_s2: [3.0, 3.0, 3.0, 3.0, 3.0, 3.0]
+    stop_acceleration_rad_s2: 4.0
+    initial_q_rad: [3.1416, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]
+    tool: {kind: coil, offset_mm: [0.0, 0.0, 180.0], body: UR10}
+    driver: {kind: sim}
+  ur5:                        # carries the ultrasound transducer
+    model: ur5
+    base: {position_mm: [650.0, 0.0, 0.0], rotvec_rad: [0.0, 0.0, 0.0]}
+    control_rate_hz: 500
+    joint_velocity_limits_rad_s: [1.05, 1.05, 1.05, 1.57, 1.57, 1.57]
+    joint_acceleration_limits_rad_s2: [3.0, 3.0, 3.0, 3.0, 3.0, 3.0]
+    stop_acceleration_rad_s2: 4.0
+    initial_q_rad: [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]
+    tool: {kind: us_probe, offset_mm: [0.0, 0.0, 120.0], body: UR5}
+    driver: {kind: sim}
+
+planner:
+  attraction_speed_mm_s: 250.0   # K_a (eq. 5b)
+  goal_radius_mm: 50.0           # r_g (eq. 5b)
+  orientation_gain_1_s: 2.0
+  max_tcp_speed_mm_s: 250.0
+  max_angular_speed_rad_s: 1.0
+  reached_tolerance_mm: 1.0
+  reached_tolerance_deg: 0.5
+  stall_time_s: 3.0
+
+workspace:
+  center_mm: [0.0, 0.0, 0.0]
+  radius_mm: 1300.0
+  floor_z_mm: 0.0
+
+tracking:
+  driver: {kind: sim, rate_hz: 120.0, noise_mm: 0.1, noise_deg: 0.05}
+  lost_after_s: 0.05
+
+coil:
+  driver: {kind: sim, resistance_ohm: 3.4, inductance_h: 0.15, slew_a_s: 10.0}
+  current_limit_a: 6.0
+  hard_limit_a: 15.0
+
+cid:
+  driver: {kind: sim}
+  max_speed_mm_s: 10.0
+
+telemetry:
+  rate_hz: 30.0

@@ -1,0 +1,1 @@
+"""Hardware behind one interface per device kind (base.py); never imports the daemon or the simulators."""

@@ -1,0 +1,40 @@
+"""A latest-value holder with a version number: how tasks hand each other data (DESIGN.md).
+
+A reader that falls behind gets the newest value and skips what it missed; nothing ever queues
+without bound. Single event loop only (no locks): publish from the loop's thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+from typing import Generic, TypeVar
+
+T = TypeVar("T")
+
+
+class Latest(Generic[T]):
+    def __init__(self, value: T | None = None) -> None:
+        self._value = value
+        self._version = 0 if value is None else 1
+        self._changed = asyncio.Event()
+
+    @property
+    def version(self) -> int:
+        return self._version
+
+    @property
+    def value(self) -> T | None:
+        return self._value
+
+    def publish(self, value: T) -> int:
+        self._value = value
+        self._version += 1
+        changed, self._changed = self._changed, asyncio.Event()
+        changed.set()
+        return self._version
+
+    async def wait_newer(self, version: int) -> tuple[int, T]:
+        """The first value with a version above ``version`` (returns at once if there is one)."""
+        while self._version <= version:
+            await self._changed.wait()
+        return self._version, self._value  # type: ignore[return-value]

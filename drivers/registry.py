@@ -1,0 +1,35 @@
+"""From a device and the config's ``kind`` to a driver class, imported only when asked for.
+
+Like python-can's interface registry: the daemon names no backend module in its imports, so a
+lab machine without (say) pysoem still starts a configuration that does not use it. The simulated
+drivers are named here by import string only; this is the one place allowed to name a simulator.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+DRIVERS: dict[str, dict[str, str]] = {
+    "arm": {"mock": "drivers.mock:MockArm", "sim": "simulators.embedded:SimArmDriver"},
+    "tracker": {"mock": "drivers.mock:MockTracker", "sim": "simulators.embedded:SimTrackerDriver"},
+    "amplifier": {"mock": "drivers.mock:MockAmplifier", "sim": "simulators.embedded:SimAmplifierDriver"},
+    "cid": {"mock": "drivers.mock:MockInsertionDevice", "sim": "simulators.embedded:SimInsertionDevice"},
+}
+
+SIMULATION = "simulators.embedded:EmbeddedSimulation"
+
+
+def load(target: str) -> Any:
+    """Import ``package.module:Name`` and return the attribute."""
+    module_name, _, attribute = target.partition(":")
+    return getattr(importlib.import_module(module_name), attribute)
+
+
+def driver_class(device: str, kind: str) -> type:
+    try:
+        target = DRIVERS[device][kind]
+    except KeyError:
+        known = ", ".join(sorted(DRIVERS.get(device, {})))
+        raise LookupError(f"no {device} driver of kind {kind!r} (known: {known})") from None
+    return load(target)

@@ -1,0 +1,67 @@
+"""Joint-velocity bounds for one control cycle (SPEC §7): velocity, acceleration and position limits.
+
+The bounds are a box ``l_b ≤ q̇ ≤ u_b`` that the free-space step and the QP both honour:
+- velocity: ``|q̇_i| ≤ v_max,i`` (±1.05 rad/s joints 1–3, ±1.57 rad/s joints 4–6 by default);
+- acceleration: ``|q̇_i − q̇_prev,i| ≤ a_max,i · dt``;
+- position: the joint can still stop before its limit at ``a_max``: ``q̇_i ≤ √(2 a_max (q_max − q))``
+  and ``q̇_i ≤ (q_max − q)/dt`` (and the mirror image at ``q_min``).
+When the position bound asks for more braking than the acceleration limit allows, braking at the
+acceleration limit wins: the box never becomes empty.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    velocity: np.ndarray  # rad/s, per joint, > 0
+    acceleration: np.ndarray  # rad/s², per joint, > 0
+    lower: np.ndarray  # rad
+    upper: np.ndarray  # rad
+
+
+def velocity_bounds(
+    q: np.ndarray, qd_prev: np.ndarray, dt: float, limits: JointLimits
+) -> tuple[np.ndarray, np.ndarray]:
+    """The box (l_b, u_b) of joint velocities allowed this cycle."""
+    a_dt = limits.acceleration * dt
+    room_up = np.maximum(limits.upper - q, 0.0)
+    room_down = np.maximum(q - limits.lower, 0.0)
+    upper = np.minimum.reduce(
+        [limits.velocity, qd_prev + a_dt, np.sqrt(2.0 * limits.acceleration * room_up), room_up / dt]
+    )
+    lower = np.maximum.reduce(
+        [-limits.velocity, qd_prev - a_dt, -np.sqrt(2.0 * limits.acceleration * room_down), -room_down / dt]
+    )
+    # A joint already too fast towards its limit: brake as hard as allowed, never an empty box.
+    empty = lower > upper
+    if np.any(empty):
+        braking = np.clip(0.0, qd_prev - a_dt, qd_prev + a_dt)
+        lower = np.where(empty, braking, lower)
+        upper = np.where(empty, braking, upper)
+    return lower, upper
+
+
+def scale_into_box(
+    qd_wanted: np.ndarray, qd_prev: np.ndarray, lower: np.ndarray, upper: np.ndarray
+) -> np.ndarray:
+    """The point on the segment qd_prev → qd_wanted farthest along it that lies inside the box.
+
+    Moving along the segment keeps the direction of the change (MoveIt Servo and Drake scale the
+    same way), so the TCP path bends less than per-joint clipping would bend it. If qd_prev itself
+    lies outside the box (a limit just tightened), the result is clipped into it.
+    """
+    step = qd_wanted - qd_prev
+    alpha = 1.0
+    for i in range(step.shape[0]):
+        s = step[i]
+        if s > 1e-15:
+            alpha = min(alpha, (upper[i] - qd_prev[i]) / s)
+        elif s < -1e-15:
+            alpha = min(alpha, (lower[i] - qd_prev[i]) / s)
+    alpha = max(alpha, 0.0)
+    return np.clip(qd_prev + alpha * step, lower, upper)

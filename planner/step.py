@@ -1,0 +1,146 @@
+"""One control step of one arm in free space (SPEC §6–§7): twist from the potential field, joint
+velocities by damped least squares, then the joint velocity/acceleration/position box.
+
+The obstacle-aware QP of eqs. 6–10 replaces the damped-least-squares solve when an obstacle is
+within the outer margin r2; everything around it (twist, limits, reached) stays as here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import pinocchio as pin
+
+from planner.kinematics import ArmKinematics
+from planner.limits import JointLimits, scale_into_box, velocity_bounds
+from planner.potential import attraction, clip_norm, orientation_rate
+
+
+@dataclass(frozen=True)
+class FreeSpaceGains:
+    """Gains and limits of the free-space step (SI units)."""
+
+    K_a: float = 0.25  # attraction speed far from the goal, m/s (eq. 5b)
+    r_g: float = 0.05  # goal radius, m (eq. 5b): inside it the speed falls off linearly
+    K_omega: float = 2.0  # orientation gain, 1/s
+    omega_max: float = 1.0  # TCP angular speed limit, rad/s
+    v_tcp_max: float = 0.25  # TCP linear speed limit, m/s
+    sigma_0: float = 0.04  # damping starts when the smallest singular value of J falls below this
+    lambda_max: float = 0.04  # damping at a singularity (Chiaverini's singular-region DLS)
+    reached_position: float = 1e-3  # m (1 mm)
+    reached_angle: float = np.deg2rad(0.5)  # rad (0.5°)
+
+
+@dataclass(frozen=True)
+class Target:
+    """A TCP goal pose in {G} with an optional per-target speed limit (m/s)."""
+
+    p_g: np.ndarray
+    R_g: np.ndarray
+    max_speed: float | None = None
+
+
+@dataclass(frozen=True)
+class StepResult:
+    qd: np.ndarray  # joint velocity command, rad/s
+    v_a: np.ndarray  # attraction (eq. 5b) after the TCP speed limit, m/s
+    v_e: np.ndarray  # resulting TCP linear velocity asked of the arm, m/s
+    omega: np.ndarray  # TCP angular velocity asked of the arm, rad/s
+    position_error: float  # ‖p_e − p_g‖, m
+    angle_error: float  # angle of R_g R_eᵀ, rad
+    sigma_min: float  # smallest singular value of the TCP Jacobian
+    damping: float  # λ used by the damped least squares
+    reached: bool
+
+
+def damped_least_squares(J: np.ndarray, twist: np.ndarray, sigma_0: float, lambda_max: float
+                         ) -> tuple[np.ndarray, float, float]:
+    """``q̇ = V diag(σ/(σ²+λ²)) Uᵀ x`` with ``λ² = λ_max²(1 − (σ_min/σ_0)²)`` below σ_0, else 0.
+
+    Returns (q̇, σ_min, λ). Exactly J⁻¹x away from singularities; bounded near them.
+    """
+    U, S, Vt = np.linalg.svd(J)
+    sigma_min = float(S[-1])
+    lam2 = lambda_max**2 * (1.0 - (sigma_min / sigma_0) ** 2) if sigma_min < sigma_0 else 0.0
+    qd = Vt.T @ ((S / (S * S + lam2)) * (U.T @ twist))
+    return qd, sigma_min, float(np.sqrt(lam2))
+
+
+def task_twist(kin: ArmKinematics, target: Target, gains: FreeSpaceGains
+               ) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """(v_a, ω, position error, angle error) for the TCP at the kinematics' current state."""
+    pose = kin.data.oMf[kin.tcp_frame]
+    p_e = pose.translation
+    R_e = pose.rotation
+    v_max = gains.v_tcp_max if target.max_speed is None else min(gains.v_tcp_max, target.max_speed)
+    v_a = clip_norm(attraction(p_e, target.p_g, gains.K_a, gains.r_g), v_max)
+    omega = orientation_rate(R_e, target.R_g, gains.K_omega, gains.omega_max)
+    position_error = float(np.linalg.norm(p_e - target.p_g))
+    angle_error = float(np.linalg.norm(pin.log3(target.R_g @ R_e.T)))
+    return v_a, omega, position_error, angle_error
+
+
+def free_space_step(
+    kin: ArmKinematics,
+    target: Target,
+    qd_prev: np.ndarray,
+    dt: float,
+    limits: JointLimits,
+    gains: FreeSpaceGains,
+) -> StepResult:
+    """One free-space step at the configuration last passed to ``kin.update``."""
+    v_a, omega, position_error, angle_error = task_twist(kin, target, gains)
+    twist = np.concatenate([v_a, omega])
+    qd_wanted, sigma_min, damping = damped_least_squares(
+        kin.tcp_jacobian(), twist, gains.sigma_0, gains.lambda_max
+    )
+    # Velocity limits first, direction-preserving (so the TCP keeps its path), then the
+    # acceleration/position box along the segment from the previous command.
+    ratio = np.max(np.abs(qd_wanted) / limits.velocity)
+    if ratio > 1.0:
+        qd_wanted = qd_wanted / ratio
+    lower, upper = velocity_bounds(kin.q, qd_prev, dt, limits)
+    qd = scale_into_box(qd_wanted, qd_prev, lower, upper)
+    reached = position_error <= gains.reached_position and angle_error <= gains.reached_angle
+    return StepResult(
+        qd=qd,
+        v_a=v_a,
+        v_e=v_a,
+        omega=omega,
+        position_error=position_error,
+        angle_error=angle_error,
+        sigma_min=sigma_min,
+        damping=damping,
+        reached=reached,
+    )
+
+
+class ProgressMonitor:
+    """Declares a motion ``stalled`` when neither error has improved by a margin for ``stall_time``.
+
+    Pure bookkeeping over (time, errors): the caller passes its clock, so tests need no sleeping.
+    """
+
+    def __init__(self, stall_time: float, min_progress: float = 1e-3,
+                 min_angle_progress: float = np.deg2rad(0.5)) -> None:
+        self.stall_time = stall_time
+        self.min_progress = min_progress
+        self.min_angle_progress = min_angle_progress
+        self.reset(0.0)
+
+    def reset(self, now: float) -> None:
+        self._mark_time = now
+        self._mark_position = np.inf
+        self._mark_angle = np.inf
+
+    def update(self, now: float, position_error: float, angle_error: float) -> bool:
+        """Record one sample; True once no progress has been made for ``stall_time`` seconds."""
+        improved = (position_error <= self._mark_position - self.min_progress
+                    or angle_error <= self._mark_angle - self.min_angle_progress)
+        if improved:
+            self._mark_time = now
+            self._mark_position = position_error
+            self._mark_angle = angle_error
+            return False
+        return now - self._mark_time >= self.stall_time

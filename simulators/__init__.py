@@ -1,0 +1,1 @@
+"""Living stand-ins for the hardware; never import the daemon."""

@@ -1,0 +1,343 @@
+"""The embedded simulation: the simulated room plus in-process drivers that talk to it directly.
+
+The daemon builds one :class:`EmbeddedSimulation` (by import string) when its configuration asks
+for ``kind: sim`` devices; each simulated driver registers its device with it. ``run()`` then ticks
+every arm's controller model at its control rate and the tracker at its frame rate, on absolute
+schedules so that late ticks do not accumulate drift (overruns are counted, not hidden).
+
+What it does not model: any wire protocol (the protocol simulators do), communication delays,
+and everything each device model lists in its own docstring.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from drivers.base import (
+    AmplifierStatus,
+    ArmDriver,
+    ArmSample,
+    ArmSpec,
+    CoilAmplifierDriver,
+    DriverContext,
+    InsertionDeviceDriver,
+    InsertionStatus,
+    LinkHealth,
+    LinkState,
+    TrackerDriver,
+    TrackerFrame,
+)
+from drivers.config import (
+    SimAmplifierDriverConfig,
+    SimArmDriverConfig,
+    SimCIDDriverConfig,
+    SimTrackerDriverConfig,
+)
+from drivers.latest import Latest
+from planner.kinematics import ArmKinematics
+from planner.se3 import rotvec_to_matrix
+from simulators.noisy_tracker import NoisyTracker
+from simulators.ur_controller import URControllerModel
+from simulators.world import Motion, SimArm, SimBody, SimWorld
+
+
+@dataclass
+class LoopStats:
+    """Pacing of one simulated loop: ticks and how many started later than one period."""
+
+    ticks: int = 0
+    overruns: int = 0
+    worst_lateness_s: float = 0.0
+
+
+@dataclass
+class _ArmHandle:
+    arm: SimArm
+    samples: Latest[ArmSample] = field(default_factory=Latest)
+    stats: LoopStats = field(default_factory=LoopStats)
+
+
+@dataclass
+class _TrackerHandle:
+    tracker: NoisyTracker
+    rate_hz: float
+    frames: Latest[TrackerFrame] = field(default_factory=Latest)
+    stats: LoopStats = field(default_factory=LoopStats)
+
+
+class EmbeddedSimulation:
+    def __init__(self, tracker_to_global: np.ndarray | None = None) -> None:
+        self.world = SimWorld()
+        self.arms: dict[str, _ArmHandle] = {}
+        self.tracker: _TrackerHandle | None = None
+        self.tracker_to_global = tracker_to_global
+        self._t0 = time.monotonic()
+        self.running = False
+
+    def now(self) -> float:
+        """Simulation time, s since the simulation was built."""
+        return time.monotonic() - self._t0
+
+    # ---- devices -------------------------------------------------------------------------------
+
+    def add_arm(self, spec: ArmSpec, config: SimArmDriverConfig) -> _ArmHandle:
+        kinematics = ArmKinematics(spec.model, np.array(spec.base), np.array(spec.tool))
+        controller = URControllerModel(
+            spec.model, np.array(spec.initial_q), spec.control_rate_hz,
+            kinematics.q_lower, kinematics.q_upper, watchdog_s=config.watchdog_s,
+        )
+        handle = _ArmHandle(SimArm(spec.name, controller, kinematics, tool_body=spec.tool_body))
+        self.world.arms[spec.name] = handle.arm
+        self.arms[spec.name] = handle
+        return handle
+
+    def add_tracker(self, config: SimTrackerDriverConfig) -> _TrackerHandle:
+        tracker = NoisyTracker(self.world, config.noise_mm * 1e-3, math.radians(config.noise_deg), config.seed,
+                               self.tracker_to_global)
+        self.tracker = _TrackerHandle(tracker, config.rate_hz)
+        return self.tracker
+
+    # ---- the simulated room, for /api/v1/sim/bodies -------------------------------------------
+
+    def add_body(self, name: str, position_m: np.ndarray, rotvec: np.ndarray,
+                 markers_m: np.ndarray | None = None, motion: dict | None = None) -> SimBody:
+        """Place a body; ``motion`` holds the fields of :class:`simulators.world.Motion` (SI units)."""
+        if name in self.world.bodies or name in self.world.reserved_names():
+            raise KeyError(name)
+        body = SimBody(name, np.asarray(position_m, dtype=float), rotvec_to_matrix(rotvec),
+                       np.zeros((0, 3)) if markers_m is None else np.asarray(markers_m, dtype=float),
+                       Motion(**motion) if motion else Motion(), t0=self.now())
+        self.world.add_body(body)
+        return body
+
+    def remove_body(self, name: str) -> SimBody:
+        return self.world.remove_body(name)
+
+    def bodies(self) -> list[SimBody]:
+        return list(self.world.bodies.values())
+
+    def reserved_body_names(self) -> set[str]:
+        return self.world.reserved_names()
+
+    # ---- time ----------------------------------------------------------------------------------
+
+    async def run(self) -> None:
+        """Tick every device until cancelled."""
+        self.running = True
+        try:
+            async with asyncio.TaskGroup() as group:
+                for name, handle in self.arms.items():
+                    group.create_task(self._run_arm(handle), name=f"sim:arm:{name}")
+                if self.tracker is not None:
+                    group.create_task(self._run_tracker(self.tracker), name="sim:tracker")
+        finally:
+            self.running = False
+
+    @staticmethod
+    async def _paced(period: float, stats: LoopStats, tick) -> None:
+        loop = asyncio.get_running_loop()
+        deadline = loop.time()
+        while True:
+            deadline += period
+            delay = deadline - loop.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            else:
+                lateness = -delay
+                stats.worst_lateness_s = max(stats.worst_lateness_s, lateness)
+                if lateness > period:
+                    stats.overruns += 1
+                    deadline = loop.time()  # drop the missed ticks rather than bunching them
+                await asyncio.sleep(0)
+            stats.ticks += 1
+            tick()
+
+    async def _run_arm(self, handle: _ArmHandle) -> None:
+        controller = handle.arm.controller
+
+        def tick() -> None:
+            s = controller.tick()
+            handle.samples.publish(ArmSample(s.q, s.qd, s.time_s, time.monotonic_ns(), s.protective_stop,
+                                             s.speed_scaling))
+
+        await self._paced(controller.dt, handle.stats, tick)
+
+    async def _run_tracker(self, handle: _TrackerHandle) -> None:
+        frame_number = 0
+
+        def tick() -> None:
+            nonlocal frame_number
+            frame_number += 1
+            t = self.now()
+            handle.frames.publish(TrackerFrame(frame_number, t, time.monotonic_ns(), handle.tracker.measure(t)))
+
+        await self._paced(1.0 / handle.rate_hz, handle.stats, tick)
+
+
+def _simulation(context: DriverContext) -> EmbeddedSimulation:
+    if not isinstance(context.sim, EmbeddedSimulation):
+        raise RuntimeError("simulated drivers need the embedded simulation in their DriverContext")
+    return context.sim
+
+
+class SimArmDriver(ArmDriver):
+    """An arm of the embedded simulation: speedj straight into its controller model."""
+
+    def __init__(self, spec: ArmSpec, config: SimArmDriverConfig, context: DriverContext) -> None:
+        self.spec = spec
+        self.link = LinkHealth()
+        self._sim = _simulation(context)
+        self._handle = self._sim.add_arm(spec, config)
+        self._read_version = 0
+
+    @property
+    def controller(self) -> URControllerModel:
+        return self._handle.arm.controller
+
+    async def connect(self) -> None:
+        self.link.set(LinkState.CONNECTED)
+
+    async def close(self) -> None:
+        self.controller.stopj()
+        self.link.set(LinkState.DISCONNECTED)
+
+    async def next_sample(self) -> ArmSample:
+        version, sample = await self._handle.samples.wait_newer(self._read_version)
+        self.link.skipped += version - self._read_version - 1 if self._read_version else 0
+        self._read_version = version
+        self.link.received += 1
+        return sample
+
+    def command_velocity(self, qd: np.ndarray, acceleration: float) -> None:
+        self.controller.speedj(qd, acceleration)
+        self.link.sent += 1
+
+    def stop(self, acceleration: float) -> None:
+        self.controller.stopj(acceleration)
+        self.link.sent += 1
+
+
+class SimTrackerDriver(TrackerDriver):
+    def __init__(self, config: SimTrackerDriverConfig, context: DriverContext) -> None:
+        self.link = LinkHealth()
+        self.rate_hz = config.rate_hz
+        self._handle = _simulation(context).add_tracker(config)
+        self._read_version = 0
+
+    async def connect(self) -> None:
+        self.link.set(LinkState.CONNECTED)
+
+    async def close(self) -> None:
+        self.link.set(LinkState.DISCONNECTED)
+
+    async def next_frame(self) -> TrackerFrame:
+        version, frame = await self._handle.frames.wait_newer(self._read_version)
+        self.link.skipped += version - self._read_version - 1 if self._read_version else 0
+        self._read_version = version
+        self.link.received += 1
+        return frame
+
+
+class SimAmplifierDriver(CoilAmplifierDriver):
+    """A current-mode amplifier on an R-L coil, integrated lazily whenever it is read.
+
+    The setpoint ramps towards the target at ``slew_a_s``; a proportional-integral current loop
+    drives the coil voltage (±``supply_v``) so that ``L dI/dt = V − R I``. Not modelled: I²t,
+    temperature, faults, the CiA 402 state machine (the amplifier simulator adds them).
+    """
+
+    supply_v = 90.0
+    loop_bandwidth_hz = 500.0
+
+    def __init__(self, config: SimAmplifierDriverConfig, context: DriverContext | None = None) -> None:
+        self.link = LinkHealth()
+        self.R = config.resistance_ohm
+        self.L = config.inductance_h
+        self.slew = config.slew_a_s
+        self._target = 0.0
+        self._setpoint = 0.0
+        self._current = 0.0
+        self._integral = 0.0
+        self._t = time.monotonic()
+
+    async def connect(self) -> None:
+        self._t = time.monotonic()
+        self.link.set(LinkState.CONNECTED)
+
+    async def close(self) -> None:
+        self.ramp_to_zero()
+        self.link.set(LinkState.DISCONNECTED)
+
+    def _advance(self) -> None:
+        now = time.monotonic()
+        elapsed, self._t = now - self._t, now
+        h = 1e-4
+        kp = 2 * math.pi * self.loop_bandwidth_hz * self.L
+        ki = kp * self.R / self.L
+        for _ in range(min(int(elapsed / h) + 1, 20_000)):
+            delta = self._target - self._setpoint
+            self._setpoint += max(-self.slew * h, min(self.slew * h, delta))
+            error = self._setpoint - self._current
+            voltage = max(-self.supply_v, min(self.supply_v, kp * error + ki * self._integral))
+            if abs(voltage) < self.supply_v:
+                self._integral += error * h
+            self._current += h * (voltage - self.R * self._current) / self.L
+
+    def set_current(self, amps: float) -> None:
+        self._advance()
+        self._target = float(amps)
+
+    def ramp_to_zero(self) -> None:
+        self.set_current(0.0)
+
+    def status(self) -> AmplifierStatus:
+        self._advance()
+        return AmplifierStatus(current_a=self._current, target_current_a=self._target, enabled=True)
+
+
+class SimInsertionDevice(InsertionDeviceDriver):
+    """The CID as a servo that moves towards its target length at the commanded speed.
+
+    Not modelled: the servo's own position loop, backlash, slip of the catheter in the rollers.
+    """
+
+    def __init__(self, config: SimCIDDriverConfig, context: DriverContext | None = None) -> None:
+        self.link = LinkHealth()
+        self.max_speed = config.max_speed_mm_s * 1e-3
+        self._length = 0.0
+        self._target = 0.0
+        self._speed = 0.0
+        self._t = time.monotonic()
+
+    async def connect(self) -> None:
+        self._t = time.monotonic()
+        self.link.set(LinkState.CONNECTED)
+
+    async def close(self) -> None:
+        self.stop()
+        self.link.set(LinkState.DISCONNECTED)
+
+    def _advance(self) -> None:
+        now = time.monotonic()
+        step = self._speed * (now - self._t)
+        self._t = now
+        delta = self._target - self._length
+        self._length += max(-step, min(step, delta))
+
+    def move_to(self, length_m: float, speed_m_s: float) -> None:
+        self._advance()
+        self._target = float(length_m)
+        self._speed = min(abs(float(speed_m_s)), self.max_speed)
+
+    def stop(self) -> None:
+        self._advance()
+        self._target = self._length
+
+    def status(self) -> InsertionStatus:
+        self._advance()
+        return InsertionStatus(self._length, self._target, abs(self._target - self._length) > 1e-9)

@@ -1,0 +1,115 @@
+"""A kinematic model of a UR controller: what speedj does to the joints, tick by tick.
+
+Protocol-free on purpose: the in-process simulated arm drives it directly, and the RTDE simulator
+wraps the very same core. Each :meth:`URControllerModel.tick` is one controller cycle
+(2 ms on e-Series, 8 ms on CB3):
+
+- speedj ramps every joint's velocity towards its target at the commanded acceleration, then the
+  hardware joint speed limit and the speed slider (speed scaling) apply, then q integrates;
+- a joint leaving its position limits raises a protective stop: velocities drop to zero and
+  commands are ignored until :meth:`unlock_protective_stop`;
+- a watchdog stops the arm (at the stop deceleration) when no command came for ``watchdog_s``.
+
+Not modelled: dynamics and payload, tracking error of the joint servos, singularity protection,
+the safety system's TCP/elbow limits, brakes and power states (a later simulator adds those).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.kinematics import UR_MODELS
+
+
+@dataclass(frozen=True, slots=True)
+class ControllerState:
+    q: np.ndarray
+    qd: np.ndarray
+    qd_target: np.ndarray
+    time_s: float  # controller time since start
+    protective_stop: bool
+    speed_scaling: float
+
+
+class URControllerModel:
+    def __init__(
+        self,
+        model: str,
+        q0: np.ndarray,
+        rate_hz: float,
+        q_lower: np.ndarray | None = None,
+        q_upper: np.ndarray | None = None,
+        watchdog_s: float = 0.1,
+        stop_acceleration: float = 4.0,
+    ) -> None:
+        params = UR_MODELS[model]
+        self.model = model
+        self.dt = 1.0 / rate_hz
+        self.max_speed = np.array(params.max_joint_speed)
+        self.q = np.array(q0, dtype=float)
+        self.qd = np.zeros(6)
+        self.qd_target = np.zeros(6)
+        self.acceleration = stop_acceleration
+        self.q_lower = np.full(6, -2 * np.pi) if q_lower is None else np.asarray(q_lower, dtype=float)
+        self.q_upper = np.full(6, 2 * np.pi) if q_upper is None else np.asarray(q_upper, dtype=float)
+        self.watchdog_s = watchdog_s
+        self.stop_acceleration = stop_acceleration
+        self.speed_scaling = 1.0
+        self.protective_stop = False
+        self.protective_stop_reason: str | None = None
+        self.time_s = 0.0
+        self._last_command_s = 0.0
+        self.ticks = 0
+
+    def speedj(self, qd: np.ndarray, acceleration: float) -> None:
+        """Ramp to ``qd`` at ``acceleration``: the URScript speedj, re-issued every cycle."""
+        if self.protective_stop:
+            return
+        qd = np.asarray(qd, dtype=float)
+        if qd.shape != (6,) or not np.all(np.isfinite(qd)) or not np.isfinite(acceleration) or acceleration <= 0:
+            self.trigger_protective_stop("invalid speedj arguments")
+            return
+        self.qd_target = qd.copy()
+        self.acceleration = float(acceleration)
+        self._last_command_s = self.time_s
+
+    def stopj(self, acceleration: float | None = None) -> None:
+        self.qd_target = np.zeros(6)
+        self.acceleration = self.stop_acceleration if acceleration is None else float(acceleration)
+        self._last_command_s = self.time_s
+
+    def trigger_protective_stop(self, reason: str) -> None:
+        self.protective_stop = True
+        self.protective_stop_reason = reason
+        self.qd = np.zeros(6)
+        self.qd_target = np.zeros(6)
+
+    def unlock_protective_stop(self) -> None:
+        self.protective_stop = False
+        self.protective_stop_reason = None
+
+    def tick(self) -> ControllerState:
+        """Advance one controller cycle."""
+        self.time_s += self.dt
+        self.ticks += 1
+        if self.time_s - self._last_command_s > self.watchdog_s and np.any(self.qd_target != 0.0):
+            self.qd_target = np.zeros(6)
+            self.acceleration = self.stop_acceleration
+        if not self.protective_stop:
+            step = self.acceleration * self.dt
+            wanted = np.clip(self.qd_target * self.speed_scaling, -self.max_speed, self.max_speed)
+            self.qd = self.qd + np.clip(wanted - self.qd, -step, step)
+            q_next = self.q + self.qd * self.dt
+            outside = (q_next < self.q_lower) | (q_next > self.q_upper)
+            if np.any(outside):
+                joint = int(np.argmax(outside)) + 1
+                self.trigger_protective_stop(f"joint {joint} position limit")
+            else:
+                self.q = q_next
+        return self.state()
+
+    def state(self) -> ControllerState:
+        return ControllerState(self.q.copy(), self.qd.copy(), self.qd_target.copy(), self.time_s,
+                               self.protective_stop, self.speed_scaling)

@@ -1,0 +1,160 @@
+// ARMM dashboard: follows WS /ws/telemetry and draws the workspace from above.
+"use strict";
+
+const state = { frame: null, workspace: { center_mm: [0, 0, 0], radius_mm: 1300 }, socket: null, frames: 0 };
+window.armm = state;  // for the browser tests and for poking around in the console
+
+const colours = { ur10: "#ff9f43", ur5: "#54a0ff" };
+const canvas = document.getElementById("topview");
+const ctx = canvas.getContext("2d");
+
+function setConnection(text) {
+  const el = document.getElementById("conn");
+  el.textContent = text;
+  el.className = "conn " + text;
+}
+
+function connect() {
+  setConnection("connecting");
+  const proto = location.protocol === "https:" ? "wss" : "ws";
+  const socket = new WebSocket(`${proto}://${location.host}/ws/telemetry`);
+  state.socket = socket;
+  socket.onmessage = (message) => {
+    const frame = JSON.parse(message.data);
+    if (frame.type === "snapshot" && frame.workspace) state.workspace = frame.workspace;
+    state.frame = frame;
+    state.frames += 1;
+    setConnection("live");
+    render(frame);
+  };
+  socket.onclose = () => { setConnection("offline"); setTimeout(connect, 1000); };
+  socket.onerror = () => socket.close();
+}
+
+function fmt(v, digits = 1) { return v.map((x) => x.toFixed(digits)).join(", "); }
+
+function renderArms(arms) {
+  const box = document.getElementById("arms");
+  const select = document.getElementById("target-arm");
+  for (const arm of arms) {
+    let card = document.getElementById(`arm-${arm.name}`);
+    if (!card) {
+      card = document.createElement("div");
+      card.id = `arm-${arm.name}`;
+      card.className = "arm";
+      card.innerHTML = `<span class="name"></span> <span class="state"></span> <span class="reason"></span>
+        <div class="mono">TCP <span class="tcp"></span> mm</div>
+        <div class="mono">target <span class="target"></span></div>
+        <div class="mono">error <span class="error"></span></div>`;
+      box.appendChild(card);
+      const option = document.createElement("option");
+      option.value = arm.name;
+      option.textContent = arm.name;
+      select.appendChild(option);
+    }
+    card.querySelector(".name").textContent = `${arm.name} (${arm.model}, ${arm.tool})`;
+    const st = card.querySelector(".state");
+    st.textContent = arm.state;
+    st.className = `state ${arm.state}`;
+    card.querySelector(".reason").textContent = arm.reason;
+    card.querySelector(".tcp").textContent = fmt(arm.tcp.position_mm);
+    card.querySelector(".target").textContent = arm.target ? fmt(arm.target.position_mm) + " mm" : "none";
+    const p = arm.planner;
+    card.querySelector(".error").textContent = p ? `${p.position_error_mm.toFixed(2)} mm, ${p.angle_error_deg.toFixed(2)}°` : "-";
+  }
+}
+
+function renderEvents(events) {
+  const list = document.getElementById("events");
+  for (const e of events || []) {
+    const item = document.createElement("li");
+    item.textContent = `${new Date(e.wall_time_s * 1000).toLocaleTimeString()} ${e.message}`;
+    list.insertBefore(item, list.firstChild);
+  }
+  while (list.children.length > 100) list.removeChild(list.lastChild);
+}
+
+function toCanvas(p) {
+  const half = (state.workspace.radius_mm + 150);
+  const s = canvas.width / (2 * half);
+  const c = state.workspace.center_mm;
+  return [(p[0] - c[0] + half) * s, canvas.height - (p[1] - c[1] + half) * s];
+}
+
+function drawWorkspace() {
+  ctx.clearRect(0, 0, canvas.width, canvas.height);
+  const [cx, cy] = toCanvas(state.workspace.center_mm);
+  const r = toCanvas([state.workspace.center_mm[0] + state.workspace.radius_mm, 0, 0])[0] - cx;
+  ctx.strokeStyle = "#2c3440";
+  ctx.setLineDash([6, 6]);
+  ctx.beginPath(); ctx.arc(cx, cy, r, 0, 2 * Math.PI); ctx.stroke();
+  ctx.setLineDash([]);
+  ctx.beginPath(); ctx.moveTo(cx - 8, cy); ctx.lineTo(cx + 8, cy); ctx.moveTo(cx, cy - 8); ctx.lineTo(cx, cy + 8); ctx.stroke();
+}
+
+function drawArm(arm) {
+  const colour = colours[arm.name] || "#c8d6e5";
+  const points = arm.links_mm.map(toCanvas);
+  const [bx, by] = toCanvas(arm.base_mm);
+  ctx.fillStyle = "#3a3f47";
+  ctx.fillRect(bx - 10, by - 10, 20, 20);
+  ctx.strokeStyle = colour;
+  ctx.lineWidth = 4;
+  ctx.beginPath();
+  points.forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y)));
+  ctx.stroke();
+  ctx.lineWidth = 1;
+  const [tx, ty] = toCanvas(arm.tcp.position_mm);
+  ctx.fillStyle = colour;
+  ctx.beginPath(); ctx.arc(tx, ty, 6, 0, 2 * Math.PI); ctx.fill();
+  ctx.fillText(arm.name, tx + 8, ty - 8);
+  if (arm.target) {
+    const [gx, gy] = toCanvas(arm.target.position_mm);
+    ctx.strokeStyle = colour;
+    ctx.lineWidth = 2;
+    ctx.beginPath(); ctx.moveTo(gx - 7, gy - 7); ctx.lineTo(gx + 7, gy + 7); ctx.moveTo(gx + 7, gy - 7); ctx.lineTo(gx - 7, gy + 7); ctx.stroke();
+    ctx.lineWidth = 1;
+  }
+}
+
+function drawBodies(world) {
+  ctx.fillStyle = "#c8d6e5";
+  for (const body of world.bodies) {
+    const [x, y] = toCanvas(body.position_mm);
+    ctx.globalAlpha = body.valid ? 1.0 : 0.35;
+    ctx.fillRect(x - 3, y - 3, 6, 6);
+    ctx.fillText(body.name, x + 5, y + 12);
+  }
+  ctx.globalAlpha = 1.0;
+}
+
+function render(frame) {
+  renderArms(frame.arms);
+  renderEvents(frame.events);
+  document.getElementById("estop-state").textContent = frame.estop ? "ESTOP LATCHED" : "";
+  drawWorkspace();
+  if (frame.world) drawBodies(frame.world);
+  for (const arm of frame.arms) drawArm(arm);
+}
+
+async function post(path, body) {
+  const response = await fetch(path, { method: "POST", headers: { "Content-Type": "application/json" },
+    body: body === undefined ? undefined : JSON.stringify(body) });
+  const data = await response.json().catch(() => ({}));
+  return { ok: response.ok, status: response.status, data };
+}
+
+document.getElementById("estop").onclick = () => post("/api/v1/estop");
+document.getElementById("estop-reset").onclick = () => post("/api/v1/estop/reset");
+document.getElementById("target-form").onsubmit = async (event) => {
+  event.preventDefault();
+  const name = document.getElementById("target-arm").value;
+  const arm = state.frame && state.frame.arms.find((a) => a.name === name);
+  if (!arm) return;
+  const position_mm = ["x", "y", "z"].map((k) => Number(document.getElementById(`target-${k}`).value));
+  const result = await post(`/api/v1/arms/${name}/target`, { position_mm, rotvec_rad: arm.tcp.rotvec_rad });
+  document.getElementById("target-result").textContent = result.ok ? `accepted (${result.status})`
+    : `refused (${result.status}): ${typeof result.data.detail === "string" ? result.data.detail : JSON.stringify(result.data.detail)}`;
+};
+
+connect();
