@@ -3,8 +3,10 @@
 The bounds are a box ``l_b ≤ q̇ ≤ u_b`` that the free-space step and the QP both honour:
 - velocity: ``|q̇_i| ≤ v_max,i`` (±1.05 rad/s joints 1–3, ±1.57 rad/s joints 4–6 by default);
 - acceleration: ``|q̇_i − q̇_prev,i| ≤ a_max,i · dt``;
-- position: the joint can still stop before its limit at ``a_max``: ``q̇_i ≤ √(2 a_max (q_max − q))``
-  and ``q̇_i ≤ (q_max − q)/dt`` (and the mirror image at ``q_min``).
+- position: the joint can still stop before its limit braking at ``a_max`` in steps of ``dt``:
+  ``q̇_i ≤ −a dt/2 + √((a dt/2)² + 2 a (q_max − q − a dt²/8))`` and ``q̇_i ≤ (q_max − q)/dt``;
+  mirrored at ``q_min``. The discrete braking distance from v, ``dt·Σ (v − k a dt)``, is at most
+  ``v²/2a + v dt/2 + a dt²/8``; the bound makes that fit in the room left.
 When the position bound asks for more braking than the acceleration limit allows, braking at the
 acceleration limit wins: the box never becomes empty.
 """
@@ -31,12 +33,13 @@ def velocity_bounds(
     a_dt = limits.acceleration * dt
     room_up = np.maximum(limits.upper - q, 0.0)
     room_down = np.maximum(q - limits.lower, 0.0)
-    upper = np.minimum.reduce(
-        [limits.velocity, qd_prev + a_dt, np.sqrt(2.0 * limits.acceleration * room_up), room_up / dt]
-    )
-    lower = np.maximum.reduce(
-        [-limits.velocity, qd_prev - a_dt, -np.sqrt(2.0 * limits.acceleration * room_down), -room_down / dt]
-    )
+    half = 0.5 * a_dt
+    two_a = 2.0 * limits.acceleration
+    slack = 0.125 * a_dt * dt
+    brake_up = np.sqrt(half * half + two_a * np.maximum(room_up - slack, 0.0)) - half
+    brake_down = np.sqrt(half * half + two_a * np.maximum(room_down - slack, 0.0)) - half
+    upper = np.minimum.reduce([limits.velocity, qd_prev + a_dt, brake_up, room_up / dt])
+    lower = np.maximum.reduce([-limits.velocity, qd_prev - a_dt, -brake_down, -room_down / dt])
     # A joint already too fast towards its limit: brake as hard as allowed, never an empty box.
     empty = lower > upper
     if np.any(empty):

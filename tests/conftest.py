@@ -1,0 +1,99 @@
+"""Shared fixtures: the task-leak check, configurations, and a daemon served on a real socket."""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import inspect
+import socket
+from collections.abc import AsyncIterator
+from pathlib import Path
+
+import httpx
+import pytest
+import uvicorn
+
+from armm_server.app import create_app
+from armm_server.config import ArmmConfig, load_config
+from armm_server.system import System
+
+ROOT = Path(__file__).resolve().parent.parent
+CONFIG = ROOT / "config.yaml"
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    # The leak check must run inside the test's event loop, so it is added to coroutine tests only.
+    for item in items:
+        function = getattr(item, "function", None)
+        if function is not None and inspect.iscoroutinefunction(function):
+            item.fixturenames.append("no_leaked_tasks")  # type: ignore[attr-defined]
+
+
+@pytest.fixture
+async def no_leaked_tasks() -> AsyncIterator[None]:
+    """Fail a test that leaves asyncio tasks running behind it (DESIGN.md)."""
+    yield
+    await asyncio.sleep(0)
+    current = asyncio.current_task()
+    leaked = [t for t in asyncio.all_tasks() if t is not current and not t.done()]
+    if leaked:
+        names = ", ".join(sorted(t.get_name() for t in leaked))
+        for task in leaked:
+            task.cancel()
+        await asyncio.gather(*leaked, return_exceptions=True)
+        pytest.fail(f"test left tasks running: {names}")
+
+
+@pytest.fixture
+def config() -> ArmmConfig:
+    return load_config(CONFIG)
+
+
+def config_with(**changes: object) -> ArmmConfig:
+    """config.yaml with top-level sections replaced (dicts are merged one level deep)."""
+    base = load_config(CONFIG).model_dump()
+    for key, value in changes.items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            base[key] = {**base[key], **value}
+        else:
+            base[key] = value
+    return ArmmConfig.model_validate(base)
+
+
+@contextlib.asynccontextmanager
+async def lifespan_client(config: ArmmConfig) -> AsyncIterator[tuple[httpx.AsyncClient, System]]:
+    """The app with its lifespan running, and an httpx client talking to it in process."""
+    app = create_app(config)
+    async with app.router.lifespan_context(app):
+        transport = httpx.ASGITransport(app=app)
+        async with httpx.AsyncClient(transport=transport, base_url="http://armm") as client:
+            yield client, app.state.system
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@contextlib.asynccontextmanager
+async def served(config: ArmmConfig) -> AsyncIterator[tuple[str, System]]:
+    """The daemon served by uvicorn on a real loopback socket, in this event loop."""
+    app = create_app(config)
+    port = free_port()
+    server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
+                                           lifespan="on", ws="websockets"))
+    task = asyncio.create_task(server.serve(), name="test:uvicorn")
+    try:
+        for _ in range(500):
+            if server.started:
+                break
+            if task.done():
+                task.result()
+            await asyncio.sleep(0.01)
+        else:
+            raise RuntimeError("uvicorn did not start")
+        yield f"127.0.0.1:{port}", app.state.system
+    finally:
+        server.should_exit = True
+        await asyncio.wait_for(task, 10)

@@ -1,0 +1,150 @@
+"""One arm's state machine and control step, driven through the inert mock driver."""
+
+from __future__ import annotations
+
+import asyncio
+import time
+
+import numpy as np
+import pytest
+
+from armm_server.arm import Arm, ArmState, CommandRefused
+from armm_server.config import ArmmConfig, PlannerConfig
+from armm_server.events import EventLog
+from armm_server.health import Health
+from drivers.base import ArmSample, ArmSpec, LinkState
+from drivers.mock import MockArm
+from tests.conftest import config_with
+
+
+def make_arm(config: ArmmConfig, name: str = "ur10", planner: PlannerConfig | None = None) -> tuple[Arm, MockArm]:
+    arm_config = config.arms[name]
+    spec = ArmSpec(name, arm_config.model, float(arm_config.control_rate_hz), tuple(arm_config.initial_q_rad),
+                   tuple(map(tuple, np.eye(4))), tuple(map(tuple, np.eye(4))),
+                   tuple(arm_config.joint_acceleration_limits_rad_s2))
+    driver = MockArm(spec)
+    arm = Arm(name, arm_config, planner or config.planner, driver, EventLog(), Health())
+    return arm, driver
+
+
+def reachable_target(arm: Arm, dx: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
+    T = arm.kin.forward(np.array(arm.config.initial_q_rad))
+    return T[:3, 3] + np.array([dx, 0.05, -0.05]), T[:3, :3]
+
+
+def run_closed_loop(arm: Arm, driver: MockArm, q: np.ndarray, cycles: int) -> np.ndarray:
+    """Feed the arm its own commands back as an ideal robot would."""
+    qd = np.zeros(6)
+    for _ in range(cycles):
+        driver.push_sample(q, qd)
+        arm.on_sample(driver._samples.value)  # type: ignore[arg-type]
+        last = driver.commands[-1]
+        qd = last.qd
+        q = q + qd * arm.dt
+        if arm.state == ArmState.REACHED:
+            break
+    return q
+
+
+def test_target_moves_the_arm_until_reached(config: ArmmConfig) -> None:
+    arm, driver = make_arm(config)
+    q = np.array(arm.config.initial_q_rad)
+    driver.push_sample(q)
+    arm.on_sample(driver._samples.value)  # type: ignore[arg-type]
+    assert arm.state == ArmState.IDLE and driver.commands[-1].stop
+    p_g, R_g = reachable_target(arm)
+    arm.set_target(p_g, R_g, None)
+    assert arm.state == ArmState.MOVING and arm.reason == "new target"
+    q = run_closed_loop(arm, driver, q, 5000)
+    assert arm.state == ArmState.REACHED
+    arm.kin.update(q)
+    assert np.linalg.norm(arm.kin.tcp_position() - p_g) < 1.1e-3
+    kinds = [e.data.get("state") for e in arm.events.recent() if e.kind == "transition"]
+    assert kinds == ["moving", "reached"]
+
+
+def test_standby_stops_at_once_and_resume_continues(config: ArmmConfig) -> None:
+    arm, driver = make_arm(config)
+    q = np.array(arm.config.initial_q_rad)
+    driver.push_sample(q)
+    arm.on_sample(driver._samples.value)  # type: ignore[arg-type]
+    arm.set_target(*reachable_target(arm), None)
+    run_closed_loop(arm, driver, q, 50)
+    assert arm.state == ArmState.MOVING
+    count = len(driver.commands)
+    arm.standby()
+    assert arm.state == ArmState.STANDBY
+    assert len(driver.commands) == count + 1 and driver.commands[-1].stop  # sent now, not next cycle
+    assert driver.commands[-1].acceleration == arm.stop_acceleration
+    driver.push_sample(q)
+    arm.on_sample(driver._samples.value)  # type: ignore[arg-type]
+    assert driver.commands[-1].stop
+    arm.resume()
+    assert arm.state == ArmState.MOVING and arm.reason == "resumed"
+
+
+def test_estop_latches_and_refuses_targets(config: ArmmConfig) -> None:
+    arm, driver = make_arm(config)
+    arm.set_target(*reachable_target(arm), None)
+    arm.estop("test")
+    assert arm.state == ArmState.ESTOP and driver.commands[-1].stop
+    with pytest.raises(CommandRefused, match="estop"):
+        arm.set_target(*reachable_target(arm), None)
+    with pytest.raises(CommandRefused):
+        arm.resume()
+    with pytest.raises(CommandRefused):
+        arm.standby()
+    arm.reset_estop()
+    assert arm.state == ArmState.STANDBY
+    arm.resume()
+    assert arm.state == ArmState.MOVING
+
+
+def test_resume_is_refused_when_there_is_nothing_to_resume(config: ArmmConfig) -> None:
+    arm, _ = make_arm(config)
+    with pytest.raises(CommandRefused, match="idle"):
+        arm.resume()
+
+
+def test_protective_stop_faults_the_arm(config: ArmmConfig) -> None:
+    arm, driver = make_arm(config)
+    arm.set_target(*reachable_target(arm), None)
+    arm.on_sample(ArmSample(np.array(arm.config.initial_q_rad), np.zeros(6), 0.0, 0, protective_stop=True))
+    assert arm.state == ArmState.FAULT and "protective stop" in arm.reason
+    assert driver.commands[-1].stop
+
+
+def test_an_arm_that_does_not_move_is_reported_stalled() -> None:
+    config = config_with(planner={"stall_time_s": 0.2})
+    arm, driver = make_arm(config)
+    q = np.array(arm.config.initial_q_rad)
+    arm.set_target(*reachable_target(arm), None)
+    for _ in range(300):  # 0.6 s of robot states that never change
+        driver.push_sample(q)
+        arm.on_sample(driver._samples.value)  # type: ignore[arg-type]
+        if arm.state == ArmState.STALLED:
+            break
+        time.sleep(0.002)
+    assert arm.state == ArmState.STALLED
+    assert driver.commands[-1].stop
+    arm.resume()
+    assert arm.state == ArmState.MOVING
+
+
+async def test_silent_state_stream_puts_a_moving_arm_in_standby(config: ArmmConfig) -> None:
+    arm, driver = make_arm(config)
+    await driver.connect()
+    arm.set_target(*reachable_target(arm), None)
+    task = asyncio.create_task(arm.run(), name="arm:test")
+    try:
+        await asyncio.sleep(arm.silence_s * 2.5)
+        assert arm.state == ArmState.STANDBY and arm.reason == "link lost"
+        assert driver.link.state == LinkState.LOST
+        assert driver.commands and driver.commands[-1].stop
+        driver.push_sample(np.array(arm.config.initial_q_rad))
+        await asyncio.sleep(0.01)
+        assert driver.link.state == LinkState.CONNECTED
+        assert arm.state == ArmState.STANDBY  # never resumes by itself
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)
