@@ -26,7 +26,7 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         function = getattr(item, "function", None)
         if function is not None and inspect.iscoroutinefunction(function):
-            item.fixturenames.append("no_leaked_tasks")  # type: ignore[attr-defined]
+            item.fixturenames.insert(0, "no_leaked_tasks")  # type: ignore[attr-defined]
 
 
 @pytest.fixture

@@ -16,12 +16,12 @@ router = APIRouter(prefix="/api/v1/arms", tags=["arms"])
 
 
 @router.get("")
-def list_arms(system: System = Depends(get_system)) -> list[dict]:
+async def list_arms(system: System = Depends(get_system)) -> list[dict]:
     return [arm.as_dict() for arm in system.arms.values()]
 
 
 @router.get("/{name}")
-def get_arm_state(name: str, system: System = Depends(get_system)) -> dict:
+async def get_arm_state(name: str, system: System = Depends(get_system)) -> dict:
     return get_arm(system, name).as_dict()
 
 
@@ -62,7 +62,7 @@ async def post_target(name: str, body: TargetBody, system: System = Depends(get_
 
 
 @router.post("/{name}/standby", status_code=202)
-def post_standby(name: str, system: System = Depends(get_system)) -> dict:
+async def post_standby(name: str, system: System = Depends(get_system)) -> dict:
     arm = get_arm(system, name)
     try:
         arm.standby()
@@ -72,7 +72,7 @@ def post_standby(name: str, system: System = Depends(get_system)) -> dict:
 
 
 @router.post("/{name}/resume", status_code=202)
-def post_resume(name: str, system: System = Depends(get_system)) -> dict:
+async def post_resume(name: str, system: System = Depends(get_system)) -> dict:
     arm = get_arm(system, name)
     if system.estop_latched:
         raise HTTPException(409, "estop is latched: reset it first")

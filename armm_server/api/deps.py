@@ -1,4 +1,9 @@
-"""Shared helpers of the API routers: the System of the running app, and the error shapes."""
+"""Shared helpers of the API routers: the System of the running app, and the error shapes.
+
+Every route is ``async def``: FastAPI runs plain ``def`` routes in a worker thread, and the System
+(arm state machines, drivers) belongs to the event loop's thread alone. A command handled in a
+thread could interleave with a control step and, say, follow a stop with a stale speedj.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +13,7 @@ from ..arm import Arm
 from ..system import System
 
 
-def get_system(request: Request) -> System:
+async def get_system(request: Request) -> System:
     return request.app.state.system
 
 

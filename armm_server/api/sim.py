@@ -32,7 +32,7 @@ def _body_dict(body: Any) -> dict:
 
 
 @router.post("/bodies", status_code=201)
-def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> dict:
+async def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> dict:
     sim = _simulation(system)
     if body.name in sim.reserved_body_names():
         raise HTTPException(409, f"body {body.name!r} is an arm's tool body")
@@ -50,12 +50,12 @@ def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> dict:
 
 
 @router.get("/bodies")
-def list_bodies(system: System = Depends(get_system)) -> list[dict]:
+async def list_bodies(system: System = Depends(get_system)) -> list[dict]:
     return [_body_dict(b) for b in _simulation(system).bodies()]
 
 
 @router.delete("/bodies/{name}")
-def delete_body(name: str, system: System = Depends(get_system)) -> dict:
+async def delete_body(name: str, system: System = Depends(get_system)) -> dict:
     sim = _simulation(system)
     try:
         removed = sim.remove_body(name)

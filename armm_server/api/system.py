@@ -15,13 +15,13 @@ router = APIRouter(tags=["system"])
 
 
 @router.get("/health")
-def health(system: System = Depends(get_system)) -> JSONResponse:
+async def health(system: System = Depends(get_system)) -> JSONResponse:
     healthy, components = system.health.report()
     return JSONResponse({"healthy": healthy, "components": components}, status_code=200 if healthy else 503)
 
 
 @router.get("/ready")
-def ready(system: System = Depends(get_system)) -> JSONResponse:
+async def ready(system: System = Depends(get_system)) -> JSONResponse:
     is_ready, devices = system.readiness()
     healthy, _ = system.health.report()
     ok = is_ready and healthy
@@ -29,13 +29,13 @@ def ready(system: System = Depends(get_system)) -> JSONResponse:
 
 
 @router.post("/api/v1/estop")
-def estop(system: System = Depends(get_system)) -> dict:
+async def estop(system: System = Depends(get_system)) -> dict:
     system.estop("estop requested over the API")
     return {"estop": True, "arms": {name: str(arm.state) for name, arm in system.arms.items()}}
 
 
 @router.post("/api/v1/estop/reset")
-def estop_reset(system: System = Depends(get_system)) -> dict:
+async def estop_reset(system: System = Depends(get_system)) -> dict:
     if not system.estop_latched:
         raise HTTPException(409, "estop is not latched")
     system.reset_estop()
@@ -43,11 +43,11 @@ def estop_reset(system: System = Depends(get_system)) -> dict:
 
 
 @router.get("/api/v1/config/schema")
-def config_schema() -> dict:
+async def config_schema() -> dict:
     return json.loads(json.dumps(ArmmConfig.model_json_schema()))
 
 
 @router.get("/api/v1/events")
-def events(since: int = Query(0, ge=0), system: System = Depends(get_system)) -> dict:
+async def events(since: int = Query(0, ge=0), system: System = Depends(get_system)) -> dict:
     items, missed = system.events.since(since)
     return {"events": [e.as_dict() for e in items], "missed": missed, "last_seq": system.events.last_seq}

@@ -11,10 +11,10 @@ router = APIRouter(prefix="/api/v1", tags=["world"])
 
 
 @router.get("/world")
-def get_world(system: System = Depends(get_system)) -> dict:
+async def get_world(system: System = Depends(get_system)) -> dict:
     return system.world_dict()
 
 
 @router.get("/catheter")
-def get_catheter(system: System = Depends(get_system)) -> dict:
+async def get_catheter(system: System = Depends(get_system)) -> dict:
     return system.catheter_dict()

@@ -1,0 +1,227 @@
+"""Every endpoint of API.md with httpx against the app with its lifespan running (embedded sim)."""
+
+from __future__ import annotations
+
+import asyncio
+
+import httpx
+import pytest
+
+from armm_server.config import ArmmConfig
+from tests.conftest import config_with, lifespan_client
+
+DOWN = [3.14159265, 0.0, 0.0]  # tool z pointing down
+
+
+async def wait_for(predicate, timeout: float = 5.0, interval: float = 0.02):
+    deadline = asyncio.get_running_loop().time() + timeout
+    while True:
+        value = await predicate()
+        if value:
+            return value
+        if asyncio.get_running_loop().time() > deadline:
+            raise AssertionError("condition not met in time")
+        await asyncio.sleep(interval)
+
+
+@pytest.fixture
+async def api(config: ArmmConfig):
+    async with lifespan_client(config) as (client, system):
+        yield client, system
+
+
+async def test_list_and_get_arms(api) -> None:
+    client, _ = api
+    arms = (await client.get("/api/v1/arms")).json()
+    assert [a["name"] for a in arms] == ["ur10", "ur5"]
+    for arm in arms:
+        assert set(arm) >= {"name", "model", "state", "reason", "q_rad", "qd_rad_s", "tcp", "target",
+                            "min_distance_mm"}
+        assert arm["state"] == "idle" and len(arm["q_rad"]) == 6 and len(arm["tcp"]["position_mm"]) == 3
+    one = (await client.get("/api/v1/arms/ur5")).json()
+    assert one["model"] == "ur5" and one["tool"] == "us_probe"
+    missing = await client.get("/api/v1/arms/ur3")
+    assert missing.status_code == 404 and "ur3" in missing.json()["detail"]
+
+
+async def test_target_is_accepted_and_followed(api) -> None:
+    client, system = api
+    response = await client.post("/api/v1/arms/ur10/target", json={"position_mm": [-300, 250, 400], "rotvec_rad": DOWN})
+    assert response.status_code == 202, response.text
+    body = response.json()
+    assert body["state"] == "moving" and body["target"]["position_mm"] == [-300.0, 250.0, 400.0]
+
+    async def reached():
+        arm = (await client.get("/api/v1/arms/ur10")).json()
+        return arm if arm["state"] == "reached" else None
+
+    arm = await wait_for(reached, timeout=15)
+    assert all(abs(a - b) <= 1.0 for a, b in zip(arm["tcp"]["position_mm"], [-300, 250, 400], strict=True))
+
+
+async def test_quaternion_target_and_speed_limit_accepted(api) -> None:
+    client, _ = api
+    response = await client.post("/api/v1/arms/ur5/target",
+                                 json={"position_mm": [300, -250, 300], "quat_wxyz": [0, 1, 0, 0], "max_speed_mm_s": 50})
+    assert response.status_code == 202, response.text
+    assert response.json()["target"]["max_speed_mm_s"] == 50.0
+
+
+@pytest.mark.parametrize(
+    ("body", "field", "words"),
+    [
+        (b'{"position_mm": [300, -250, NaN], "rotvec_rad": [3.14, 0, 0]}', "position_mm", "finite"),
+        (b'{"position_mm": [300, -250, Infinity], "rotvec_rad": [3.14, 0, 0]}', "position_mm", "finite"),
+        (b'{"position_mm": [300, -250], "rotvec_rad": [3.14, 0, 0]}', "position_mm", ""),
+        (b'{"position_mm": [1400, 0, 100], "rotvec_rad": [3.14, 0, 0]}', "position_mm", "workspace radius 1300"),
+        (b'{"position_mm": [300, 0, -50], "rotvec_rad": [3.14, 0, 0]}', "position_mm", "floor"),
+        (b'{"position_mm": [-1000, 0, 300], "rotvec_rad": [3.14, 0, 0]}', "position_mm", "not reachable"),
+        (b'{"position_mm": [300, 0, 300]}', "rotvec_rad", "exactly one"),
+        (b'{"position_mm": [300, 0, 300], "rotvec_rad": [3.14, 0, 0], "quat_wxyz": [1, 0, 0, 0]}', "", "exactly one"),
+        (b'{"position_mm": [300, 0, 300], "quat_wxyz": [2, 0, 0, 0]}', "", "unit quaternion"),
+        (b'{"position_mm": [300, 0, 300], "rotvec_rad": [3.14, 0, 0], "max_speed_mm_s": 900}', "max_speed_mm_s",
+         "limit 250"),
+        (b'{"position_mm": [300, 0, 300], "rotvec_rad": [3.14, 0, 0], "max_speed_mm_s": -1}', "max_speed_mm_s", ""),
+        (b'{"position_mm": [300, 0, 300], "rotvec_rad": [3.14, 0, 0], "colour": "red"}', "colour", ""),
+        (b'not json', "", ""),
+    ],
+)
+async def test_invalid_targets_are_refused_and_change_nothing(api, body: bytes, field: str, words: str) -> None:
+    client, system = api
+    before = (await client.get("/api/v1/arms/ur5")).json()
+    response = await client.post("/api/v1/arms/ur5/target", content=body, headers={"content-type": "application/json"})
+    assert response.status_code == 422, response.text
+    detail = response.json()["detail"]
+    assert isinstance(detail, str) and field in detail and words in detail
+    after = (await client.get("/api/v1/arms/ur5")).json()
+    assert after["state"] == before["state"] == "idle" and after["target"] is None
+    assert system.arms["ur5"].target is None
+
+
+async def test_target_for_an_unknown_arm_is_404(api) -> None:
+    client, _ = api
+    response = await client.post("/api/v1/arms/ur3/target", json={"position_mm": [0, 0, 300], "rotvec_rad": DOWN})
+    assert response.status_code == 404
+
+
+async def test_standby_resume_cycle(api) -> None:
+    client, system = api
+    assert (await client.post("/api/v1/arms/ur5/resume")).status_code == 409  # idle: nothing to resume
+    await client.post("/api/v1/arms/ur5/target", json={"position_mm": [250, -250, 350], "rotvec_rad": DOWN})
+    response = await client.post("/api/v1/arms/ur5/standby")
+    assert response.status_code == 202 and response.json()["state"] == "standby"
+    assert system.arms["ur5"].driver.controller.qd_target.tolist() == [0.0] * 6  # type: ignore[attr-defined]
+    response = await client.post("/api/v1/arms/ur5/resume")
+    assert response.status_code == 202 and response.json()["state"] == "moving"
+    assert (await client.post("/api/v1/arms/ur3/standby")).status_code == 404
+    assert (await client.post("/api/v1/arms/ur3/resume")).status_code == 404
+
+
+async def test_estop_latches_refuses_and_resets(api) -> None:
+    client, system = api
+    await client.post("/api/v1/arms/ur10/target", json={"position_mm": [-300, 250, 400], "rotvec_rad": DOWN})
+    response = await client.post("/api/v1/estop")
+    assert response.status_code == 200 and response.json()["arms"] == {"ur10": "estop", "ur5": "estop"}
+    for name in ("ur10", "ur5"):
+        refused = await client.post(f"/api/v1/arms/{name}/target", json={"position_mm": [0, 0, 500], "rotvec_rad": DOWN})
+        assert refused.status_code == 409 and "estop" in refused.json()["detail"]
+        assert (await client.post(f"/api/v1/arms/{name}/standby")).status_code == 409
+        assert (await client.post(f"/api/v1/arms/{name}/resume")).status_code == 409
+    assert system.amplifier.status().target_current_a == 0.0
+    response = await client.post("/api/v1/estop/reset")
+    assert response.status_code == 200 and response.json()["arms"] == {"ur10": "standby", "ur5": "standby"}
+    assert (await client.post("/api/v1/estop/reset")).status_code == 409
+    response = await client.post("/api/v1/arms/ur10/resume")
+    assert response.status_code == 202 and response.json()["state"] == "moving"
+
+
+async def test_world_reports_the_tool_bodies(api) -> None:
+    client, _ = api
+
+    async def bodies():
+        world = (await client.get("/api/v1/world")).json()
+        names = {b["name"] for b in world["bodies"]}
+        return world if {"UR10", "UR5"} <= names else None
+
+    world = await wait_for(bodies)
+    assert world["objects"] == [] and world["stamp_ns"] > 0
+    body = next(b for b in world["bodies"] if b["name"] == "UR5")
+    assert body["valid"] and not body["lost"] and len(body["velocity_mm_s"]) == 3
+
+
+async def test_sim_bodies_lifecycle(api) -> None:
+    client, _ = api
+    body = {"name": "OBS", "position_mm": [0, 300, 200],
+            "motion": {"kind": "sine", "axis": [0, 0, 1], "amplitude_mm": 5, "period_s": 4}}
+    created = await client.post("/api/v1/sim/bodies", json=body)
+    assert created.status_code == 201, created.text
+    assert created.json()["motion"]["amplitude_mm"] == pytest.approx(5.0)
+    assert (await client.post("/api/v1/sim/bodies", json=body)).status_code == 409
+    reserved = await client.post("/api/v1/sim/bodies", json={"name": "UR10", "position_mm": [0, 0, 0]})
+    assert reserved.status_code == 409
+    bad = await client.post("/api/v1/sim/bodies", json={"name": "X", "position_mm": [0, 0, 0],
+                                                        "motion": {"kind": "sine", "axis": [0, 0, 0]}})
+    assert bad.status_code == 422 and "axis" in bad.json()["detail"]
+    bad = await client.post("/api/v1/sim/bodies", content=b'{"name": "X", "position_mm": [0, 0, Infinity]}',
+                            headers={"content-type": "application/json"})
+    assert bad.status_code == 422
+
+    async def seen():
+        world = (await client.get("/api/v1/world")).json()
+        return next((b for b in world["bodies"] if b["name"] == "OBS"), None)
+
+    obs = await wait_for(seen)
+    assert abs(obs["position_mm"][1] - 300) < 2
+    assert [b["name"] for b in (await client.get("/api/v1/sim/bodies")).json()] == ["OBS"]
+    assert (await client.delete("/api/v1/sim/bodies/OBS")).status_code == 200
+    assert (await client.delete("/api/v1/sim/bodies/OBS")).status_code == 404
+
+
+async def test_health_ready_docs_schema_events_catheter_dashboard(api) -> None:
+    client, _ = api
+    await asyncio.sleep(0.2)
+    health = await client.get("/health")
+    assert health.status_code == 200 and health.json()["healthy"]
+    assert set(health.json()["components"]) >= {"tracking", "arm:ur10", "arm:ur5", "telemetry", "sim"}
+    ready = await client.get("/ready")
+    assert ready.status_code == 200 and ready.json()["devices"]["arm:ur10"]["state"] == "connected"
+    assert (await client.get("/docs")).status_code == 200
+    assert "/api/v1/arms/{name}/target" in (await client.get("/openapi.json")).json()["paths"]
+    assert "properties" in (await client.get("/api/v1/config/schema")).json()
+    events = (await client.get("/api/v1/events")).json()
+    assert events["events"][0]["message"] == "daemon started"
+    assert (await client.get("/api/v1/events", params={"since": -1})).status_code == 422
+    catheter = (await client.get("/api/v1/catheter")).json()
+    assert set(catheter) >= {"coil_current_a", "field_mt", "predicted_angle_deg", "insertion_length_mm",
+                             "commanded_length_mm", "state"}
+    page = await client.get("/")
+    assert page.status_code == 200 and "ARMM" in page.text
+
+
+async def test_sim_endpoints_are_404_without_the_embedded_simulation() -> None:
+    mock = {"kind": "mock"}
+    config = config_with(arms={name: {**arm, "driver": mock} for name, arm in
+                               config_with().model_dump()["arms"].items()},
+                         tracking={"driver": mock}, coil={"driver": mock}, cid={"driver": mock})
+    async with lifespan_client(config) as (client, system):
+        assert system.sim is None
+        response = await client.get("/api/v1/sim/bodies")
+        assert response.status_code == 404 and "embedded simulators" in response.json()["detail"]
+        assert isinstance(client, httpx.AsyncClient)
+
+
+def test_every_route_and_dependency_runs_on_the_event_loop() -> None:
+    """Plain ``def`` routes run in a worker thread and would race the control tasks."""
+    import inspect
+
+    from fastapi.routing import APIRoute, APIWebSocketRoute
+
+    from armm_server.api import arms, sim, system, world, ws
+
+    routes = [r for m in (arms, sim, system, world, ws) for r in m.router.routes
+              if isinstance(r, APIRoute | APIWebSocketRoute)]
+    assert len(routes) > 15
+    for route in routes:
+        assert inspect.iscoroutinefunction(route.endpoint), route.path
+        for dependency in route.dependant.dependencies:
+            assert inspect.iscoroutinefunction(dependency.call), (route.path, dependency.call)
