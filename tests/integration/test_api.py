@@ -45,7 +45,7 @@ async def test_list_and_get_arms(api) -> None:
 
 
 async def test_target_is_accepted_and_followed(api) -> None:
-    client, system = api
+    client, _ = api
     response = await client.post("/api/v1/arms/ur10/target", json={"position_mm": [-300, 250, 400], "rotvec_rad": DOWN})
     assert response.status_code == 202, response.text
     body = response.json()
@@ -61,8 +61,8 @@ async def test_target_is_accepted_and_followed(api) -> None:
 
 async def test_quaternion_target_and_speed_limit_accepted(api) -> None:
     client, _ = api
-    response = await client.post("/api/v1/arms/ur5/target",
-                                 json={"position_mm": [300, -250, 300], "quat_wxyz": [0, 1, 0, 0], "max_speed_mm_s": 50})
+    body = {"position_mm": [300, -250, 300], "quat_wxyz": [0, 1, 0, 0], "max_speed_mm_s": 50}
+    response = await client.post("/api/v1/arms/ur5/target", json=body)
     assert response.status_code == 202, response.text
     assert response.json()["target"]["max_speed_mm_s"] == 50.0
 
@@ -123,7 +123,8 @@ async def test_estop_latches_refuses_and_resets(api) -> None:
     response = await client.post("/api/v1/estop")
     assert response.status_code == 200 and response.json()["arms"] == {"ur10": "estop", "ur5": "estop"}
     for name in ("ur10", "ur5"):
-        refused = await client.post(f"/api/v1/arms/{name}/target", json={"position_mm": [0, 0, 500], "rotvec_rad": DOWN})
+        target = {"position_mm": [0, 0, 500], "rotvec_rad": DOWN}
+        refused = await client.post(f"/api/v1/arms/{name}/target", json=target)
         assert refused.status_code == 409 and "estop" in refused.json()["detail"]
         assert (await client.post(f"/api/v1/arms/{name}/standby")).status_code == 409
         assert (await client.post(f"/api/v1/arms/{name}/resume")).status_code == 409
