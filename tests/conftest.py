@@ -82,7 +82,7 @@ async def served(config: ArmmConfig) -> AsyncIterator[tuple[str, System]]:
     app = create_app(config)
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
-                                           lifespan="on", ws="websockets"))
+                                           lifespan="on", ws="websockets-sansio"))
     task = asyncio.create_task(server.serve(), name="test:uvicorn")
     try:
         for _ in range(500):

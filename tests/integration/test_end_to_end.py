@@ -1,0 +1,131 @@
+"""The daemon on its simulated hardware, served on a real socket: targets followed over the
+telemetry WebSocket until reached, estop mid-motion, a crashed task, a client that never reads."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import httpx
+import numpy as np
+import websockets
+
+from armm_server.arm import ArmState
+from armm_server.config import ArmmConfig
+from tests.conftest import served
+
+DOWN = [3.14159265, 0.0, 0.0]
+TARGETS = {"ur10": [-300.0, 280.0, 420.0], "ur5": [320.0, -260.0, 330.0]}
+
+
+async def test_targets_are_reached_as_seen_over_telemetry(config: ArmmConfig) -> None:
+    async with served(config) as (address, _system), httpx.AsyncClient(base_url=f"http://{address}") as client:
+        async with websockets.connect(f"ws://{address}/ws/telemetry") as ws:
+            snapshot = json.loads(await ws.recv())
+            assert snapshot["type"] == "snapshot" and snapshot["schema"] == 1
+            assert snapshot["workspace"]["radius_mm"] == 1300.0
+            assert {a["name"] for a in snapshot["arms"]} == {"ur10", "ur5"}
+            for name, position in TARGETS.items():
+                response = await client.post(f"/api/v1/arms/{name}/target",
+                                             json={"position_mm": position, "rotvec_rad": DOWN})
+                assert response.status_code == 202, response.text
+            states: dict[str, str] = {}
+            seen_events: list[dict] = []
+            frames = 0
+            async with asyncio.timeout(30):
+                while set(states.values()) != {"reached"} or len(states) < 2:
+                    frame = json.loads(await ws.recv())
+                    assert frame["type"] == "telemetry"
+                    frames += 1
+                    seen_events += frame["events"]
+                    for arm in frame["arms"]:
+                        # a frame built before the POST was answered may still show "idle"
+                        allowed = ("moving", "reached") if arm["name"] in states else ("idle", "moving", "reached")
+                        assert arm["state"] in allowed, arm
+                        if arm["state"] != "idle":
+                            states[arm["name"]] = arm["state"]
+            for arm in frame["arms"]:
+                error = np.subtract(arm["tcp"]["position_mm"], TARGETS[arm["name"]])
+                assert np.linalg.norm(error) <= 1.0 + 1e-6
+                assert arm["planner"]["angle_error_deg"] <= 0.5
+            reasons = [(e["data"]["arm"], e["data"]["state"]) for e in seen_events if e["kind"] == "transition"]
+            assert ("ur10", "reached") in reasons and ("ur5", "reached") in reasons
+            assert frames > 10
+
+
+async def test_estop_mid_motion_stops_both_arms_within_one_cycle_and_latches(config: ArmmConfig) -> None:
+    async with served(config) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
+        for name, position in TARGETS.items():
+            await client.post(f"/api/v1/arms/{name}/target", json={"position_mm": position, "rotvec_rad": DOWN})
+        await asyncio.sleep(0.4)
+        controllers = {n: a.driver.controller for n, a in system.arms.items()}  # type: ignore[attr-defined]
+        assert all(np.max(np.abs(c.qd)) > 0.05 for c in controllers.values()), "arms should be moving"
+        response = await client.post("/api/v1/estop")
+        assert response.status_code == 200
+        for name, controller in controllers.items():
+            # the zero-velocity command is sent by the estop handler itself, before any further cycle
+            assert np.all(controller.qd_target == 0.0), name
+            assert controller.acceleration == system.arms[name].stop_acceleration
+        await asyncio.sleep(1.0)  # 1.05 rad/s at 4 rad/s² stops in 0.27 s
+        for name, controller in controllers.items():
+            assert np.all(controller.qd == 0.0), name
+            assert system.arms[name].state == ArmState.ESTOP
+        refused = await client.post("/api/v1/arms/ur5/target", json={"position_mm": [300, -200, 300],
+                                                                        "rotvec_rad": DOWN})
+        assert refused.status_code == 409
+        assert (await client.post("/api/v1/estop/reset")).status_code == 200
+        q_before = {n: c.q.copy() for n, c in controllers.items()}
+        await asyncio.sleep(0.5)
+        for name, controller in controllers.items():  # still after reset until resumed
+            np.testing.assert_array_equal(controller.q, q_before[name])
+            assert system.arms[name].state == ArmState.STANDBY
+
+
+async def test_a_crashed_task_fails_health_and_leaves_the_arms_safe(config: ArmmConfig) -> None:
+    async with served(config) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
+        await asyncio.sleep(0.3)
+        assert (await client.get("/health")).status_code == 200
+        await client.post("/api/v1/arms/ur10/target", json={"position_mm": TARGETS["ur10"], "rotvec_rad": DOWN})
+        await asyncio.sleep(0.2)
+        arm = system.arms["ur10"]
+
+        def broken(sample: object) -> None:
+            raise RuntimeError("injected planner failure")
+
+        arm._track = broken  # type: ignore[method-assign]
+        await asyncio.sleep(0.2)
+        health = await client.get("/health")
+        assert health.status_code == 503
+        component = health.json()["components"]["arm:ur10"]
+        assert component["status"] == "fault" and "injected planner failure" in component["error"]
+        assert (await client.get("/ready")).status_code == 503
+        arms = {a["name"]: a for a in (await client.get("/api/v1/arms")).json()}
+        assert arms["ur10"]["state"] == "fault" and "arm:ur10:control crashed" in arms["ur10"]["reason"]
+        assert arms["ur5"]["state"] == "fault"
+        controller = arm.driver.controller  # type: ignore[attr-defined]
+        assert np.all(controller.qd_target == 0.0)
+        await asyncio.sleep(0.6)
+        assert np.all(controller.qd == 0.0)
+        events = (await client.get("/api/v1/events")).json()["events"]
+        assert any(e["kind"] == "fault" and "arm:ur10:control" in e["message"] for e in events)
+
+
+async def test_a_client_that_never_reads_costs_the_others_nothing(config: ArmmConfig) -> None:
+    async with served(config) as (address, system):
+        stalled = await websockets.connect(f"ws://{address}/ws/telemetry", max_size=None)
+        try:
+            stalled.transport.pause_reading()  # type: ignore[attr-defined]
+            async with websockets.connect(f"ws://{address}/ws/telemetry") as reader:
+                await reader.recv()
+                built_before = system.telemetry.frames_built
+                received = 0
+                async with asyncio.timeout(10):
+                    while received < 45:  # 1.5 s at 30 Hz
+                        await reader.recv()
+                        received += 1
+                built = system.telemetry.frames_built - built_before
+                assert received >= built - 3  # the reader got (nearly) every frame while the other stalled
+                assert system.telemetry.clients == 2
+        finally:
+            stalled.transport.resume_reading()  # type: ignore[attr-defined]
+            await stalled.close()
