@@ -63,17 +63,52 @@ class TargetRequest:
                 "max_speed_mm_s": self.max_speed_mm_s}
 
 
-@dataclass
 class LoopStats:
-    """Pacing of the control loop, for telemetry and the benchmarks."""
+    """Pacing of the control loop over a sliding window, for diagnostics and the benchmarks.
 
-    cycles: int = 0
-    skipped_samples: int = 0  # robot states that arrived while the previous step still ran
-    last_step_ns: int = 0
-    max_step_ns: int = 0
-    last_period_ns: int = 0
-    max_period_ns: int = 0
-    record: list[tuple[int, int]] | None = None  # (period_ns, step_ns) per cycle while recording
+    A *deadline miss* is a robot state that got no command of its own: it was overwritten by the
+    next state before the loop read it (the driver counts those), or it arrived more than 1.5
+    periods after the previous one.
+    """
+
+    WINDOW = 32_768  # cycles kept: 65 s at 500 Hz
+
+    def __init__(self, nominal_period_s: float) -> None:
+        self.nominal_ns = int(nominal_period_s * 1e9)
+        self.reset()
+
+    def reset(self) -> None:
+        self.cycles = 0
+        self.late = 0
+        self.max_step_ns = 0
+        self.last_step_ns = 0
+        self.last_period_ns = 0
+        self._periods = np.zeros(self.WINDOW, dtype=np.int64)
+        self._steps = np.zeros(self.WINDOW, dtype=np.int64)
+
+    def record(self, period_ns: int, step_ns: int) -> None:
+        i = self.cycles % self.WINDOW
+        self._periods[i] = period_ns
+        self._steps[i] = step_ns
+        self.cycles += 1
+        self.last_period_ns = period_ns
+        self.last_step_ns = step_ns
+        self.max_step_ns = max(self.max_step_ns, step_ns)
+        if period_ns > 1.5 * self.nominal_ns:
+            self.late += 1
+
+    def summary(self) -> dict:
+        n = min(self.cycles, self.WINDOW)
+        periods = self._periods[:n][self._periods[:n] > 0] / 1e6
+        steps = self._steps[:n] / 1e3
+
+        def pct(values: np.ndarray, q: float) -> float | None:
+            return None if values.size == 0 else round(float(np.percentile(values, q)), 4)
+
+        return {"cycles": self.cycles, "window": int(n), "late_periods": self.late,
+                "nominal_period_ms": self.nominal_ns / 1e6,
+                "period_ms": {"p50": pct(periods, 50), "p99": pct(periods, 99), "max": pct(periods, 100)},
+                "step_us": {"p50": pct(steps, 50), "p99": pct(steps, 99), "max": pct(steps, 100)}}
 
 
 def pose_transform(position_mm: tuple[float, ...], rotvec_rad: tuple[float, ...]) -> np.ndarray:
@@ -119,7 +154,7 @@ class Arm:
         self.sample: ArmSample | None = None
         self.qd_command = np.zeros(6)
         self.last_step: StepResult | None = None
-        self.stats = LoopStats()
+        self.stats = LoopStats(self.dt)
         self.silence_s = max(0.1, 20 * self.dt)
         self.kin.update(np.array(config.initial_q_rad))
         health.register(self.component, max_silence_s=max(0.5, 50 * self.dt))
@@ -228,10 +263,7 @@ class Arm:
     def on_sample(self, sample: ArmSample) -> None:
         """Step the controller for one robot state and send the command (synchronous, no I/O wait)."""
         started = time.perf_counter_ns()
-        if self.sample is not None:
-            period = sample.arrival_ns - self.sample.arrival_ns
-            self.stats.last_period_ns = period
-            self.stats.max_period_ns = max(self.stats.max_period_ns, period)
+        period = sample.arrival_ns - self.sample.arrival_ns if self.sample is not None else 0
         if self.driver.link.state != LinkState.CONNECTED and self.driver.link.set(LinkState.CONNECTED):
             self.events.emit(self.component, "link", f"{self.name}: robot state stream back")
         self.sample = sample
@@ -243,12 +275,7 @@ class Arm:
         else:
             self.qd_command = sample.qd.copy()
             self._halt()
-        step_ns = time.perf_counter_ns() - started
-        self.stats.cycles += 1
-        self.stats.last_step_ns = step_ns
-        self.stats.max_step_ns = max(self.stats.max_step_ns, step_ns)
-        if self.stats.record is not None:
-            self.stats.record.append((self.stats.last_period_ns, step_ns))
+        self.stats.record(period, time.perf_counter_ns() - started)
 
     def _track(self, sample: ArmSample) -> None:
         assert self.target is not None
@@ -309,8 +336,8 @@ class Arm:
             "damping": round(step.damping, 5),
         }
         out["loop"] = {"cycles": self.stats.cycles, "skipped_samples": self.driver.link.skipped,
+                       "late_periods": self.stats.late,
                        "last_step_us": round(self.stats.last_step_ns / 1e3, 1),
                        "max_step_us": round(self.stats.max_step_ns / 1e3, 1),
-                       "last_period_ms": round(self.stats.last_period_ns / 1e6, 3),
-                       "max_period_ms": round(self.stats.max_period_ns / 1e6, 3)}
+                       "last_period_ms": round(self.stats.last_period_ns / 1e6, 3)}
         return out

@@ -124,6 +124,12 @@ class EmbeddedSimulation:
     def reserved_body_names(self) -> set[str]:
         return self.world.reserved_names()
 
+    def loop_stats(self) -> dict[str, dict]:
+        out = {f"arm:{n}": vars(h.stats).copy() for n, h in self.arms.items()}
+        if self.tracker is not None:
+            out["tracker"] = vars(self.tracker.stats).copy()
+        return out
+
     # ---- time ----------------------------------------------------------------------------------
 
     async def run(self) -> None:

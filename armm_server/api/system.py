@@ -51,3 +51,26 @@ async def config_schema() -> dict:
 async def events(since: int = Query(0, ge=0), system: System = Depends(get_system)) -> dict:
     items, missed = system.events.since(since)
     return {"events": [e.as_dict() for e in items], "missed": missed, "last_seq": system.events.last_seq}
+
+
+@router.get("/api/v1/diagnostics/loops")
+async def loop_diagnostics(system: System = Depends(get_system)) -> dict:
+    """Control-loop pacing per arm (periods, step times, deadline misses) and the simulators' own."""
+    arms = {}
+    for name, arm in system.arms.items():
+        summary = arm.stats.summary()
+        summary["skipped_samples"] = arm.driver.link.skipped
+        summary["deadline_misses"] = summary["skipped_samples"] + summary["late_periods"]
+        arms[name] = summary
+    sim = system.sim
+    simulators = {} if sim is None else sim.loop_stats()  # type: ignore[attr-defined]
+    return {"arms": arms, "simulators": simulators, "telemetry": {"clients": system.telemetry.clients,
+                                                                 "frames_built": system.telemetry.frames_built}}
+
+
+@router.post("/api/v1/diagnostics/loops/reset")
+async def reset_loop_diagnostics(system: System = Depends(get_system)) -> dict:
+    for arm in system.arms.values():
+        arm.stats.reset()
+        arm.driver.link.skipped = 0
+    return {"reset": True}

@@ -199,6 +199,20 @@ async def test_health_ready_docs_schema_events_catheter_dashboard(api) -> None:
     assert page.status_code == 200 and "ARMM" in page.text
 
 
+async def test_loop_diagnostics_count_cycles_and_reset(api) -> None:
+    client, _ = api
+    await asyncio.sleep(0.3)
+    loops = (await client.get("/api/v1/diagnostics/loops")).json()
+    for name in ("ur10", "ur5"):
+        arm = loops["arms"][name]
+        assert arm["cycles"] > 50 and arm["nominal_period_ms"] == 2.0
+        assert arm["period_ms"]["p50"] is not None and 1.0 < arm["period_ms"]["p50"] < 4.0
+        assert arm["deadline_misses"] == arm["skipped_samples"] + arm["late_periods"]
+    assert loops["simulators"]["arm:ur10"]["ticks"] > 50
+    assert (await client.post("/api/v1/diagnostics/loops/reset")).status_code == 200
+    assert (await client.get("/api/v1/diagnostics/loops")).json()["arms"]["ur10"]["cycles"] < 20
+
+
 async def test_sim_endpoints_are_404_without_the_embedded_simulation() -> None:
     mock = {"kind": "mock"}
     config = config_with(arms={name: {**arm, "driver": mock} for name, arm in

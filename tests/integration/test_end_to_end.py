@@ -19,7 +19,7 @@ TARGETS = {"ur10": [-300.0, 280.0, 420.0], "ur5": [320.0, -260.0, 330.0]}
 
 
 async def test_targets_are_reached_as_seen_over_telemetry(config: ArmmConfig) -> None:
-    async with served(config) as (address, _system), httpx.AsyncClient(base_url=f"http://{address}") as client:
+    async with served(config) as (address, _system), httpx.AsyncClient(base_url=f"http://{address}") as client:  # noqa: SIM117
         async with websockets.connect(f"ws://{address}/ws/telemetry") as ws:
             snapshot = json.loads(await ws.recv())
             assert snapshot["type"] == "snapshot" and snapshot["schema"] == 1
