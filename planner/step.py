@@ -7,6 +7,7 @@ within the outer margin r2; everything around it (twist, limits, reached) stays 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -14,7 +15,7 @@ import pinocchio as pin
 
 from planner.kinematics import ArmKinematics
 from planner.limits import JointLimits, scale_into_box, velocity_bounds
-from planner.potential import attraction, clip_norm, orientation_rate
+from planner.potential import attraction, clip_norm
 
 
 @dataclass(frozen=True)
@@ -69,15 +70,20 @@ def damped_least_squares(J: np.ndarray, twist: np.ndarray, sigma_0: float, lambd
 
 def task_twist(kin: ArmKinematics, target: Target, gains: FreeSpaceGains
                ) -> tuple[np.ndarray, np.ndarray, float, float]:
-    """(v_a, ω, position error, angle error) for the TCP at the kinematics' current state."""
+    """(v_a, ω, position error, angle error) for the TCP at the kinematics' current state.
+
+    Same maths as :func:`attraction` and :func:`orientation_rate`, with the rotation error's
+    logarithm computed once and shared (this runs every cycle).
+    """
     pose = kin.data.oMf[kin.tcp_frame]
     p_e = pose.translation
-    R_e = pose.rotation
     v_max = gains.v_tcp_max if target.max_speed is None else min(gains.v_tcp_max, target.max_speed)
     v_a = clip_norm(attraction(p_e, target.p_g, gains.K_a, gains.r_g), v_max)
-    omega = orientation_rate(R_e, target.R_g, gains.K_omega, gains.omega_max)
-    position_error = float(np.linalg.norm(p_e - target.p_g))
-    angle_error = float(np.linalg.norm(pin.log3(target.R_g @ R_e.T)))
+    rotation_error = np.asarray(pin.log3(target.R_g @ pose.rotation.T))
+    angle_error = math.sqrt(float(rotation_error @ rotation_error))
+    omega = clip_norm(gains.K_omega * rotation_error, gains.omega_max)
+    e = p_e - target.p_g
+    position_error = math.sqrt(float(e @ e))
     return v_a, omega, position_error, angle_error
 
 
