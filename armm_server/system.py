@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -152,6 +153,10 @@ class System:
     async def running(self) -> AsyncIterator[System]:
         for device in self.devices().values():
             await device.connect()  # type: ignore[attr-defined]
+        # Everything built so far lives as long as the daemon: move it out of the collector's
+        # sight, so that a full collection does not stall a 2 ms control cycle for ~10 ms.
+        gc.collect()
+        gc.freeze()
         self.events.emit("system", "lifecycle", "daemon started")
         try:
             async with asyncio.TaskGroup() as group:

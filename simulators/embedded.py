@@ -5,6 +5,11 @@ for ``kind: sim`` devices; each simulated driver registers its device with it. `
 every arm's controller model at its control rate and the tracker at its frame rate, on absolute
 schedules so that late ticks do not accumulate drift (overruns are counted, not hidden).
 
+Each arm's controller ticks in a thread of its own, as a robot controller is a clock outside the
+daemon: the event loop's timers have millisecond granularity (uvloop's and epoll's alike), which
+at 500 Hz would jitter the robot itself by half a period. The thread hands each state to the loop
+with ``call_soon_threadsafe``; the model's commands are serialised by its lock.
+
 What it does not model: any wire protocol (the protocol simulators do), communication delays,
 and everything each device model lists in its own docstring.
 """
@@ -13,6 +18,8 @@ from __future__ import annotations
 
 import asyncio
 import math
+import sys
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -135,6 +142,10 @@ class EmbeddedSimulation:
     async def run(self) -> None:
         """Tick every device until cancelled."""
         self.running = True
+        # The controller threads must get the GIL on time: CPython hands it over only every
+        # switch interval (5 ms by default, longer than a 500 Hz period).
+        previous_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(previous_interval, 2e-4))
         try:
             async with asyncio.TaskGroup() as group:
                 for name, handle in self.arms.items():
@@ -142,6 +153,7 @@ class EmbeddedSimulation:
                 if self.tracker is not None:
                     group.create_task(self._run_tracker(self.tracker), name="sim:tracker")
         finally:
+            sys.setswitchinterval(previous_interval)
             self.running = False
 
     @staticmethod
@@ -164,14 +176,40 @@ class EmbeddedSimulation:
             tick()
 
     async def _run_arm(self, handle: _ArmHandle) -> None:
+        loop = asyncio.get_running_loop()
+        stop = threading.Event()
+        thread = threading.Thread(target=self._arm_thread, args=(handle, loop, stop),
+                                  name=f"sim-arm-{handle.arm.name}", daemon=True)
+        thread.start()
+        try:
+            await asyncio.Future()  # until cancelled
+        finally:
+            stop.set()
+            await asyncio.to_thread(thread.join, 1.0)
+
+    @staticmethod
+    def _arm_thread(handle: _ArmHandle, loop: asyncio.AbstractEventLoop, stop: threading.Event) -> None:
         controller = handle.arm.controller
-
-        def tick() -> None:
+        stats = handle.stats
+        period = controller.dt
+        deadline = time.monotonic()
+        while not stop.is_set():
+            deadline += period
+            delay = deadline - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            else:
+                stats.worst_lateness_s = max(stats.worst_lateness_s, -delay)
+                if -delay > period:
+                    stats.overruns += 1
+                    deadline = time.monotonic()
+            stats.ticks += 1
             s = controller.tick()
-            handle.samples.publish(ArmSample(s.q, s.qd, s.time_s, time.monotonic_ns(), s.protective_stop,
-                                             s.speed_scaling))
-
-        await self._paced(controller.dt, handle.stats, tick)
+            sample = ArmSample(s.q, s.qd, s.time_s, time.monotonic_ns(), s.protective_stop, s.speed_scaling)
+            try:
+                loop.call_soon_threadsafe(handle.samples.publish, sample)
+            except RuntimeError:  # the loop closed under us: shutting down
+                return
 
     async def _run_tracker(self, handle: _TrackerHandle) -> None:
         frame_number = 0

@@ -10,12 +10,16 @@ wraps the very same core. Each :meth:`URControllerModel.tick` is one controller 
   commands are ignored until :meth:`unlock_protective_stop`;
 - a watchdog stops the arm (at the stop deceleration) when no command came for ``watchdog_s``.
 
+Thread-safe: commands and ticks may come from different threads (the embedded simulation ticks
+in a thread of its own); one lock serialises them.
+
 Not modelled: dynamics and payload, tracking error of the joint servos, singularity protection,
 the safety system's TCP/elbow limits, brakes and power states (a later simulator adds those).
 """
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -62,36 +66,48 @@ class URControllerModel:
         self.time_s = 0.0
         self._last_command_s = 0.0
         self.ticks = 0
+        self._lock = threading.Lock()
 
     def speedj(self, qd: np.ndarray, acceleration: float) -> None:
         """Ramp to ``qd`` at ``acceleration``: the URScript speedj, re-issued every cycle."""
-        if self.protective_stop:
-            return
-        qd = np.asarray(qd, dtype=float)
-        if qd.shape != (6,) or not np.all(np.isfinite(qd)) or not np.isfinite(acceleration) or acceleration <= 0:
-            self.trigger_protective_stop("invalid speedj arguments")
-            return
-        self.qd_target = qd.copy()
-        self.acceleration = float(acceleration)
-        self._last_command_s = self.time_s
+        qd = np.array(qd, dtype=float)
+        with self._lock:
+            if self.protective_stop:
+                return
+            if qd.shape != (6,) or not np.all(np.isfinite(qd)) or not np.isfinite(acceleration) or acceleration <= 0:
+                self._protective_stop("invalid speedj arguments")
+                return
+            self.qd_target = qd
+            self.acceleration = float(acceleration)
+            self._last_command_s = self.time_s
 
     def stopj(self, acceleration: float | None = None) -> None:
-        self.qd_target = np.zeros(6)
-        self.acceleration = self.stop_acceleration if acceleration is None else float(acceleration)
-        self._last_command_s = self.time_s
+        with self._lock:
+            self.qd_target = np.zeros(6)
+            self.acceleration = self.stop_acceleration if acceleration is None else float(acceleration)
+            self._last_command_s = self.time_s
 
     def trigger_protective_stop(self, reason: str) -> None:
+        with self._lock:
+            self._protective_stop(reason)
+
+    def _protective_stop(self, reason: str) -> None:
         self.protective_stop = True
         self.protective_stop_reason = reason
         self.qd = np.zeros(6)
         self.qd_target = np.zeros(6)
 
     def unlock_protective_stop(self) -> None:
-        self.protective_stop = False
-        self.protective_stop_reason = None
+        with self._lock:
+            self.protective_stop = False
+            self.protective_stop_reason = None
 
     def tick(self) -> ControllerState:
         """Advance one controller cycle."""
+        with self._lock:
+            return self._tick()
+
+    def _tick(self) -> ControllerState:
         self.time_s += self.dt
         self.ticks += 1
         if self.time_s - self._last_command_s > self.watchdog_s and np.any(self.qd_target != 0.0):
@@ -105,7 +121,7 @@ class URControllerModel:
             outside = (q_next < self.q_lower) | (q_next > self.q_upper)
             if np.any(outside):
                 joint = int(np.argmax(outside)) + 1
-                self.trigger_protective_stop(f"joint {joint} position limit")
+                self._protective_stop(f"joint {joint} position limit")
             else:
                 self.q = q_next
         return self.state()
