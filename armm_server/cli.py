@@ -42,6 +42,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--host", default="127.0.0.1")
     parser.add_argument("--port", type=int, default=8000)
     parser.add_argument("--log-level", default="info")
+    parser.add_argument("--access-log", action="store_true", help="log every HTTP request (off: transitions only)")
     parser.add_argument("--print-config-schema", action="store_true", help="print the JSON schema and exit")
     args = parser.parse_args(argv)
     if args.print_config_schema:
@@ -56,7 +57,7 @@ def main(argv: list[str] | None = None) -> int:
     from .app import create_app
 
     uvicorn.run(create_app(config), host=args.host, port=args.port, log_level=args.log_level,
-                ws_ping_interval=20.0, ws_ping_timeout=20.0)
+                access_log=args.access_log, ws_ping_interval=20.0, ws_ping_timeout=20.0)
     return 0
 
 

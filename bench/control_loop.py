@@ -3,9 +3,10 @@
 Starts ``armm-server`` on its embedded simulated hardware in a child process (so the load
 generator does not share its event loop), connects 20 telemetry WebSocket clients that read every
 frame, keeps both arms moving between targets and polls the REST API, then reads the daemon's own
-loop diagnostics. Runs once per control rate (500 Hz e-Series, 125 Hz CB3) in the same session.
+loop diagnostics. Runs once per control rate (500 Hz e-Series, 125 Hz CB3) and simulator clock
+(on the event loop, or in a thread) in the same session, so the variants compare as ratios.
 
-    python -m bench.control_loop [--seconds 30] [--clients 20] [--rates 500 125]
+    python -m bench.control_loop [--seconds 30] [--clients 20] [--rates 500 125] [--clocks loop thread]
 """
 
 from __future__ import annotations
@@ -42,11 +43,12 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def config_for(rate: int) -> Path:
+def config_for(rate: int, clock: str) -> Path:
     data = yaml.safe_load((ROOT / "config.yaml").read_text())
     for arm in data["arms"].values():
         arm["control_rate_hz"] = rate
-    path = Path(tempfile.mkdtemp()) / f"config-{rate}.yaml"
+        arm["driver"]["clock"] = clock
+    path = Path(tempfile.mkdtemp()) / f"config-{rate}-{clock}.yaml"
     path.write_text(yaml.safe_dump(data))
     return path
 
@@ -90,9 +92,9 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def run(rate: int, seconds: float, clients: int) -> dict:
+async def run(rate: int, clock: str, seconds: float, clients: int) -> dict:
     port = free_port()
-    process = subprocess.Popen([sys.executable, "-m", "armm_server.cli", "--config", str(config_for(rate)),
+    process = subprocess.Popen([sys.executable, "-m", "armm_server.cli", "--config", str(config_for(rate, clock)),
                                 "--port", str(port), "--log-level", "warning"], cwd=ROOT)
     base = f"http://127.0.0.1:{port}"
     try:
@@ -129,9 +131,9 @@ async def run(rate: int, seconds: float, clients: int) -> dict:
                       "miss_rate": round(d["deadline_misses"] / max(d["cycles"], 1), 6),
                       "period_ms": d["period_ms"], "step_us": d["step_us"]}
     frames = sorted(counts)
-    return {"rate_hz": rate, "seconds": seconds, "telemetry_clients": clients, "arms": arms,
+    return {"rate_hz": rate, "simulator_clock": clock, "seconds": seconds, "telemetry_clients": clients, "arms": arms,
             "simulator_overruns": {k: v["overruns"] for k, v in diagnostics["simulators"].items()},
-            "frames_per_client": {"min": frames[0], "max": frames[-1]},
+            "frames_per_client": {"min": frames[0], "max": frames[-1]} if frames else None,
             "targets_sent": targets_sent, "rest_polls": polls, "daemon_cpu_share_of_one_core": round(cpu, 3)}
 
 
@@ -140,8 +142,9 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--clients", type=int, default=20)
     parser.add_argument("--rates", type=int, nargs="+", default=[500, 125])
+    parser.add_argument("--clocks", nargs="+", default=["loop", "thread"], choices=["loop", "thread"])
     args = parser.parse_args()
-    runs = [asyncio.run(run(rate, args.seconds, args.clients)) for rate in args.rates]
+    runs = [asyncio.run(run(rate, clock, args.seconds, args.clients)) for rate in args.rates for clock in args.clocks]
     save("control_loop", {"runs": runs})
 
 

@@ -29,6 +29,12 @@ class SimArmDriverConfig(_Strict):
 
     kind: Literal["sim"]
     watchdog_s: PositiveFloat = Field(0.1, description="stop when no command came for this long")
+    clock: Literal["loop", "thread"] = Field(
+        "loop",
+        description="tick the controller model on the event loop (every state is answered in time; the "
+        "loop's 1 ms timer granularity jitters the period) or in a thread of its own (an exact period, "
+        "but the thread competes with the daemon for the GIL and states get skipped)",
+    )
 
 
 class SimTrackerDriverConfig(_Strict):

@@ -5,10 +5,13 @@ for ``kind: sim`` devices; each simulated driver registers its device with it. `
 every arm's controller model at its control rate and the tracker at its frame rate, on absolute
 schedules so that late ticks do not accumulate drift (overruns are counted, not hidden).
 
-Each arm's controller ticks in a thread of its own, as a robot controller is a clock outside the
-daemon: the event loop's timers have millisecond granularity (uvloop's and epoll's alike), which
-at 500 Hz would jitter the robot itself by half a period. The thread hands each state to the loop
-with ``call_soon_threadsafe``; the model's commands are serialised by its lock.
+Each arm's controller ticks either on the event loop (``clock: loop``, the default) or in a thread
+of its own (``clock: thread``). On the loop, every state is answered before the next one (the
+daemon and the model take turns), but the loop's timers have millisecond granularity (uvloop's
+and epoll's alike), so a 2 ms period jitters by up to a millisecond. In a thread, the period is
+exact, but the model then competes with the daemon for the GIL: every GIL-releasing numpy call of
+a control step lets a controller thread in, and states get skipped. A real robot is another
+machine and costs the daemon neither; bench/control_loop.py measures both clocks.
 
 What it does not model: any wire protocol (the protocol simulators do), communication delays,
 and everything each device model lists in its own docstring.
@@ -18,7 +21,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -65,6 +67,7 @@ class LoopStats:
 @dataclass
 class _ArmHandle:
     arm: SimArm
+    clock: str = "loop"
     samples: Latest[ArmSample] = field(default_factory=Latest)
     stats: LoopStats = field(default_factory=LoopStats)
 
@@ -98,7 +101,7 @@ class EmbeddedSimulation:
             spec.model, np.array(spec.initial_q), spec.control_rate_hz,
             kinematics.q_lower, kinematics.q_upper, watchdog_s=config.watchdog_s,
         )
-        handle = _ArmHandle(SimArm(spec.name, controller, kinematics, tool_body=spec.tool_body))
+        handle = _ArmHandle(SimArm(spec.name, controller, kinematics, tool_body=spec.tool_body), config.clock)
         self.world.arms[spec.name] = handle.arm
         self.arms[spec.name] = handle
         return handle
@@ -142,10 +145,6 @@ class EmbeddedSimulation:
     async def run(self) -> None:
         """Tick every device until cancelled."""
         self.running = True
-        # The controller threads must get the GIL on time: CPython hands it over only every
-        # switch interval (5 ms by default, longer than a 500 Hz period).
-        previous_interval = sys.getswitchinterval()
-        sys.setswitchinterval(min(previous_interval, 2e-4))
         try:
             async with asyncio.TaskGroup() as group:
                 for name, handle in self.arms.items():
@@ -153,7 +152,6 @@ class EmbeddedSimulation:
                 if self.tracker is not None:
                     group.create_task(self._run_tracker(self.tracker), name="sim:tracker")
         finally:
-            sys.setswitchinterval(previous_interval)
             self.running = False
 
     @staticmethod
@@ -176,6 +174,16 @@ class EmbeddedSimulation:
             tick()
 
     async def _run_arm(self, handle: _ArmHandle) -> None:
+        if handle.clock == "loop":
+            controller = handle.arm.controller
+
+            def tick() -> None:
+                s = controller.tick()
+                handle.samples.publish(ArmSample(s.q, s.qd, s.time_s, time.monotonic_ns(), s.protective_stop,
+                                                 s.speed_scaling))
+
+            await self._paced(controller.dt, handle.stats, tick)
+            return
         loop = asyncio.get_running_loop()
         stop = threading.Event()
         thread = threading.Thread(target=self._arm_thread, args=(handle, loop, stop),

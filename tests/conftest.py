@@ -17,6 +17,8 @@ from armm_server.app import create_app
 from armm_server.config import ArmmConfig, load_config
 from armm_server.system import System
 
+pytest_plugins = ["pytester"]
+
 ROOT = Path(__file__).resolve().parent.parent
 CONFIG = ROOT / "config.yaml"
 

@@ -240,3 +240,18 @@ def test_every_route_and_dependency_runs_on_the_event_loop() -> None:
         assert inspect.iscoroutinefunction(route.endpoint), route.path
         for dependency in route.dependant.dependencies:
             assert inspect.iscoroutinefunction(dependency.call), (route.path, dependency.call)
+
+
+async def test_arms_on_the_thread_clock_reach_their_target() -> None:
+    arms = config_with().model_dump()["arms"]
+    for arm in arms.values():
+        arm["driver"]["clock"] = "thread"
+    async with lifespan_client(config_with(arms=arms)) as (client, system):
+        target = {"position_mm": [320, -260, 330], "rotvec_rad": DOWN}
+        assert (await client.post("/api/v1/arms/ur5/target", json=target)).status_code == 202
+
+        async def reached():
+            return (await client.get("/api/v1/arms/ur5")).json()["state"] == "reached"
+
+        await wait_for(reached, timeout=15)
+        assert system.sim.loop_stats()["arm:ur5"]["ticks"] > 100  # type: ignore[attr-defined]

@@ -129,3 +129,15 @@ async def test_a_client_that_never_reads_costs_the_others_nothing(config: ArmmCo
         finally:
             stalled.transport.resume_reading()  # type: ignore[attr-defined]
             await stalled.close()
+
+
+async def test_shutdown_stops_the_arms_before_the_tasks(config: ArmmConfig) -> None:
+    async with served(config) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
+        await client.post("/api/v1/arms/ur10/target", json={"position_mm": TARGETS["ur10"], "rotvec_rad": DOWN})
+        await asyncio.sleep(0.3)
+        controller = system.arms["ur10"].driver.controller  # type: ignore[attr-defined]
+        assert np.max(np.abs(controller.qd)) > 0.05
+    # the server has shut down: the arm was decelerated to standstill while the simulation still ran
+    assert np.all(controller.qd == 0.0)
+    assert system.arms["ur10"].state == ArmState.STANDBY and system.arms["ur10"].reason == "daemon shutting down"
+    assert system.events.recent(1)[0].message == "daemon stopped"

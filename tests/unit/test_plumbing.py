@@ -59,3 +59,24 @@ def test_registry_imports_lazily_and_names_the_known_kinds() -> None:
     assert driver_class("arm", "mock") is MockArm
     with pytest.raises(LookupError, match="known: mock, sim"):
         driver_class("arm", "telepathy")
+
+
+def test_the_leak_check_fails_a_test_that_leaves_a_task(pytester: pytest.Pytester) -> None:
+    from pathlib import Path
+
+    pytester.makeconftest((Path(__file__).resolve().parents[1] / "conftest.py").read_text())
+    pytester.makepyfile(
+        """
+        import asyncio
+
+        async def test_leaks():
+            asyncio.create_task(asyncio.sleep(30), name="forgotten")
+
+        async def test_clean():
+            task = asyncio.create_task(asyncio.sleep(0), name="awaited")
+            await task
+        """
+    )
+    result = pytester.runpytest_subprocess("-p", "no:cacheprovider", "-o", "asyncio_mode=auto")
+    result.assert_outcomes(passed=2, errors=1)
+    result.stdout.fnmatch_lines(["*test left tasks running: forgotten*"])
