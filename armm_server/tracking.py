@@ -121,6 +121,8 @@ class TrackingTask:
             self.world.publish(self.ingest(frame))
 
     def _on_silence(self) -> None:
+        if self.world.value is None or self.world.value.frame_number == 0:
+            return  # no frame yet: still connecting, nothing can be lost
         if not self._silent:
             self._silent = True
             self.driver.link.set(LinkState.LOST, f"no frame for {self.lost_after_s * 1e3:.0f} ms")
