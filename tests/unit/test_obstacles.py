@@ -46,9 +46,10 @@ def test_box_follows_its_body() -> None:
     obstacle = Obstacle.register("OBS", "OBS", p0, R0, np.array([0.1, 0.2, 0.15]), dynamic=True)
     # the body turns 90° about z around its marker and moves 0.1 m up
     turn = rotvec_to_matrix(np.array([0.0, 0.0, np.pi / 2]))
-    placed = obstacle.place(p0 + [0, 0, 0.1], turn @ R0)
+    up = np.array([0.0, 0.0, 0.1])
+    placed = obstacle.place(p0 + up, turn @ R0)
     at_registration = obstacle.place(p0, R0).vertices()
-    expected = (at_registration - p0) @ turn.T + p0 + [0, 0, 0.1]
+    expected = (at_registration - p0) @ turn.T + p0 + up
     assert _as_set(placed.vertices()) == _as_set(expected)
     # turned about z: x extents became y extents
     lo, hi = placed.vertices().min(axis=0), placed.vertices().max(axis=0)
