@@ -1,0 +1,195 @@
+"""Signed distances and nearest points between the arms' links and the obstacles (SPEC §5).
+
+python-fcl (GJK) on convex primitives: capsules for links, cylinder/box for tools, boxes for OBBs.
+The fcl objects are built once and only their transforms change each cycle. A collision is
+reported as a negative distance, never as a small positive number: fcl's unsigned distance says
+"colliding" (−1), then ``fcl.collide`` with contacts gives the penetration depth and normal.
+fcl's own signed distance (EPA) is not used: it was seen to spin forever on a small sphere centred
+on a capsule's end point, which in a control loop is a frozen arm. Capsule–sphere pairs (a link
+and the hand or a safety sphere) have a closed form and do not go through fcl at all.
+
+``p_r`` is the nearest point on the arm, ``p_n`` the one on the obstacle, and
+``n̂ = (p_r − p_n)/‖p_r − p_n‖`` points from the obstacle towards the arm (SPEC §6).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import fcl
+import numpy as np
+
+from planner.arm_geometry import LinkCapsule, ToolShape
+from planner.kinematics import ArmKinematics
+
+_DISTANCE = fcl.DistanceRequest(enable_nearest_points=True)
+_CONTACT = fcl.CollisionRequest(enable_contact=True, num_max_contacts=1)
+
+
+def _z_to(direction: np.ndarray) -> np.ndarray:
+    """A rotation taking z onto ``direction`` (unit), for placing fcl's z-aligned capsules."""
+    z = np.array([0.0, 0.0, 1.0])
+    c = float(z @ direction)
+    if c > 1.0 - 1e-12:
+        return np.eye(3)
+    if c < -1.0 + 1e-12:
+        return np.diag([1.0, -1.0, -1.0])
+    axis = np.cross(z, direction)
+    s = float(np.linalg.norm(axis))
+    k = axis / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * K + (1 - c) * K @ K
+
+
+@dataclass
+class Part:
+    """One convex part of an arm: its fcl object and where it sits in its link frame.
+
+    Capsules also keep their segment in {G} (``a``, ``b``) and ``radius`` for the closed forms.
+    """
+
+    name: str
+    link: int
+    obj: fcl.CollisionObject
+    R_local: np.ndarray
+    p_local: np.ndarray
+    half_length: float = 0.0
+    radius: float = 0.0  # > 0 for capsules
+    a: np.ndarray | None = None
+    b: np.ndarray | None = None
+
+    def set_pose(self, R: np.ndarray, p: np.ndarray) -> None:
+        self.obj.setTransform(fcl.Transform(R, p))
+        if self.radius > 0.0:
+            axis = R[:, 2] * self.half_length
+            self.a = p - axis
+            self.b = p + axis
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """A sphere obstacle (the hand, a safety sphere): handled in closed form against capsules."""
+
+    center: np.ndarray
+    radius: float
+    obj: fcl.CollisionObject
+
+
+@dataclass(frozen=True)
+class Proximity:
+    """The nearest pair between one arm part and one obstacle (or a part of the other arm)."""
+
+    part: str
+    link: int  # the joint index whose frame carries the arm part (for J_c,v)
+    other: str
+    distance: float  # signed, m: ≤ 0 is a collision
+    p_r: np.ndarray  # nearest point on the arm, {G}
+    p_n: np.ndarray  # nearest point on the obstacle, {G}
+
+    @property
+    def normal(self) -> np.ndarray:
+        """n̂: unit vector from the obstacle towards the arm (for a collision: the escape direction)."""
+        r = self.p_r - self.p_n
+        n = float(np.linalg.norm(r))
+        if n < 1e-12:
+            return np.zeros(3)
+        return r / n if self.distance >= 0 else -r / n
+
+
+class ArmCollisionModel:
+    """The fcl parts of one arm, placed from its kinematics each cycle."""
+
+    def __init__(self, capsules: list[LinkCapsule], tool: ToolShape | None, flange: np.ndarray) -> None:
+        self.parts: list[Part] = []
+        for c in capsules:
+            axis = c.end - c.start
+            length = float(np.linalg.norm(axis))
+            R = _z_to(axis / length)
+            self.parts.append(Part(c.name, c.link, fcl.CollisionObject(fcl.Capsule(c.radius, length)), R,
+                                   0.5 * (c.start + c.end), 0.5 * length, c.radius))
+        if tool is not None:
+            geometry = fcl.Cylinder(tool.size[0], tool.size[1]) if tool.kind == "cylinder" else fcl.Box(*tool.size)
+            R_f, p_f = flange[:3, :3], flange[:3, 3]
+            self.parts.append(Part("tool", 6, fcl.CollisionObject(geometry), R_f, R_f @ tool.center + p_f))
+
+    def place(self, kin: ArmKinematics) -> None:
+        """Move every part to where the kinematics (already updated) put its link."""
+        oMi = kin.data.oMi
+        for part in self.parts:
+            M = oMi[part.link]
+            part.set_pose(M.rotation @ part.R_local, M.rotation @ part.p_local + M.translation)
+
+
+def box_object(center: np.ndarray, rotation: np.ndarray, half_extents: np.ndarray) -> fcl.CollisionObject:
+    return fcl.CollisionObject(fcl.Box(*(2.0 * np.asarray(half_extents))), fcl.Transform(rotation, center))
+
+
+def sphere_object(center: np.ndarray, radius: float) -> Sphere:
+    center = np.asarray(center, dtype=float)
+    return Sphere(center, float(radius), fcl.CollisionObject(fcl.Sphere(radius), fcl.Transform(center)))
+
+
+def closest_on_segment(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    ab = b - a
+    denominator = float(ab @ ab)
+    t = 0.0 if denominator < 1e-18 else min(max(float((c - a) @ ab) / denominator, 0.0), 1.0)
+    return a + t * ab
+
+
+def _capsule_sphere(part: Part, sphere: Sphere, name: str) -> Proximity:
+    """Closed form: the sphere's centre against the capsule's axis segment.
+
+    With n̂ from the sphere's centre towards the nearest axis point, ``p_r = axis − r_c n̂`` and
+    ``p_n = centre + r_s n̂`` give ``p_r − p_n = d n̂`` for penetration (d < 0) as well.
+    """
+    assert part.a is not None and part.b is not None
+    axis_point = closest_on_segment(part.a, part.b, sphere.center)
+    r = axis_point - sphere.center
+    gap = float(np.sqrt(r @ r))
+    n = r / gap if gap > 1e-12 else np.array([0.0, 0.0, 1.0])
+    return Proximity(part.name, part.link, name, gap - part.radius - sphere.radius,
+                     axis_point - part.radius * n, sphere.center + sphere.radius * n)
+
+
+def _penetration(part: Part, other: fcl.CollisionObject, name: str) -> Proximity:
+    result = fcl.CollisionResult()
+    fcl.collide(part.obj, other, _CONTACT, result)
+    if not result.contacts:  # touching within fcl's tolerance: a zero-distance contact
+        return Proximity(part.name, part.link, name, 0.0, part.obj.getTranslation(), part.obj.getTranslation())
+    contact = result.contacts[0]
+    depth = float(contact.penetration_depth)
+    towards_obstacle = np.asarray(contact.normal, dtype=float)
+    norm = float(np.linalg.norm(towards_obstacle))
+    if norm < 1e-9:  # degenerate contact: escape straight away from the obstacle's centre
+        towards_obstacle = np.asarray(other.getTranslation()) - np.asarray(part.obj.getTranslation())
+        norm = float(np.linalg.norm(towards_obstacle)) or 1.0
+    towards_obstacle = towards_obstacle / norm
+    pos = np.asarray(contact.pos, dtype=float)
+    # p_r − p_n = depth · (towards the obstacle), so Proximity.normal = −that = the escape direction
+    return Proximity(part.name, part.link, name, -depth, pos + 0.5 * depth * towards_obstacle,
+                     pos - 0.5 * depth * towards_obstacle)
+
+
+def nearest(part: Part, other: fcl.CollisionObject | Sphere, other_name: str) -> Proximity:
+    if isinstance(other, Sphere):
+        if part.radius > 0.0:
+            return _capsule_sphere(part, other, other_name)
+        other = other.obj
+    result = fcl.DistanceResult()
+    d = fcl.distance(part.obj, other, _DISTANCE, result)
+    if d < 0.0:
+        return _penetration(part, other, other_name)
+    p_r, p_n = result.nearest_points
+    return Proximity(part.name, part.link, other_name, float(d), np.array(p_r), np.array(p_n))
+
+
+def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, fcl.CollisionObject | Sphere]],
+                cutoff: float = np.inf) -> list[Proximity]:
+    """The nearest pair of every (arm part, obstacle), keeping those closer than ``cutoff``."""
+    out = []
+    for part in model.parts:
+        for name, obj in obstacles:
+            p = nearest(part, obj, name)
+            if p.distance < cutoff:
+                out.append(p)
+    return out
