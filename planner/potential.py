@@ -36,3 +36,55 @@ def clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
     if n > limit > 0.0:
         return v * (limit / n)
     return v
+
+
+def turn_side(p_e: np.ndarray, p_g: np.ndarray, c: np.ndarray) -> str:
+    """Which way the TCP goes around an obstacle with centroid ``c``, seen from above (SPEC §5).
+
+    With ``g`` the horizontal direction to the goal, the sign of ``((c − p_e) × g)_z`` tells on
+    which side of the straight path the obstacle lies. SPEC §5 asks that the TCP "keeps the side it
+    is already on, so it goes around the short way"; with the tangents of Algorithm 2b as SPEC §6
+    writes them (left: ``(n̂_y, −n̂_x)``, right: ``(−n̂_y, n̂_x)``) that is ``left`` for a positive z
+    component. (The spec's sentence "turn right when … positive" combined with those tangents would
+    send the TCP across the path, the long way round; the stated intent is the one built, and
+    ``test_turn_goes_around_the_short_way`` shows it.)
+    """
+    a = c - p_e
+    g = p_g - p_e
+    cross_z = a[0] * g[1] - a[1] * g[0]
+    return "left" if cross_z > 0.0 else "right"
+
+
+def tangent(n_hat: np.ndarray, turn: str, above_top: bool) -> np.ndarray:
+    """u_t of Algorithm 2b: sideways around the obstacle, and upwards too when below its top.
+
+    left: ``(n̂_y, −n̂_x, 0)``; right: ``(−n̂_y, n̂_x, 0)``; below the top (z_e < z_max) the z
+    component is 1 (go up and around); normalised. A purely vertical n̂ (the TCP right above the
+    obstacle) has no sideways direction: u_t is then zero above the top and straight up below it.
+    """
+    if turn == "left":
+        u = np.array([n_hat[1], -n_hat[0], 0.0 if above_top else 1.0])
+    else:
+        u = np.array([-n_hat[1], n_hat[0], 0.0 if above_top else 1.0])
+    norm = float(np.sqrt(u @ u))
+    return u / norm if norm > 1e-12 else np.zeros(3)
+
+
+def repulsion(n_hat: np.ndarray, d: float, u_t: np.ndarray, K_n: float, K_t: float, r_c: float) -> np.ndarray:
+    """Eq. 5c as SPEC §6 corrects it: ``v_r = (K_n n̂ + K_t u_t) exp(−d/r_c)`` for d ≤ r_c, else 0.
+
+    ``n̂`` points from the obstacle towards the arm, so the normal term pushes the arm away (the
+    paper's printed ``−K_n u_n`` with ``u_n`` from obstacle to arm would pull it in).
+    """
+    if d > r_c:
+        return np.zeros(3)
+    return (K_n * n_hat + K_t * u_t) * float(np.exp(-max(d, 0.0) / r_c))
+
+
+def smoothing(d: float, r1: float, r2: float) -> float:
+    """s(d) of the damper rows (SPEC §7): 0 for d ≤ r1, sin²(π/2 · (d − r1)/(r2 − r1)) between, 1 beyond r2."""
+    if d <= r1:
+        return 0.0
+    if d >= r2:
+        return 1.0
+    return float(np.sin(0.5 * np.pi * (d - r1) / (r2 - r1)) ** 2)
