@@ -93,12 +93,12 @@ class CollisionQP:
         Ax[self._dense_index] = 0.0
         if m:
             Ax[self._dense_index[:m]] = rows
-        l, u = self._l, self._u
-        u[:m] = bounds
-        u[m:self.max_rows] = np.inf
-        l[self.max_rows:] = lower
-        u[self.max_rows:] = upper
-        self.solver.update(Px=H[self._triu], Ax=Ax, q=g, l=l, u=u)
+        lo, hi = self._l, self._u
+        hi[:m] = bounds
+        hi[m:self.max_rows] = np.inf
+        lo[self.max_rows:] = lower
+        hi[self.max_rows:] = upper
+        self.solver.update(Px=H[self._triu], Ax=Ax, q=g, l=lo, u=hi)
         result = self.solver.solve(raise_error=False)
         info = result.info
         qd = np.asarray(result.x, dtype=float) if result.x is not None else np.full(N, np.nan)

@@ -3,6 +3,8 @@ and the damper smoothing."""
 
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -59,4 +61,4 @@ def test_smoothing_profile() -> None:
     assert smoothing(r2, r1, r2) == 1.0 and smoothing(1.0, r1, r2) == 1.0
     assert smoothing(0.04, r1, r2) == pytest.approx(0.5)
     values = [smoothing(d, r1, r2) for d in np.linspace(r1, r2, 50)]
-    assert all(b >= a for a, b in zip(values, values[1:], strict=False))
+    assert all(b >= a for a, b in itertools.pairwise(values))
