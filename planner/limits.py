@@ -35,9 +35,12 @@ class JointLimits:
 
 
 def velocity_bounds(
-    q: np.ndarray, qd_prev: np.ndarray, dt: float, limits: JointLimits
+    q: np.ndarray, qd_prev: np.ndarray, dt: float, limits: JointLimits, acceleration_limited: bool = True
 ) -> tuple[np.ndarray, np.ndarray]:
     """The box (l_b, u_b) of joint velocities allowed this cycle.
+
+    ``acceleration_limited=False`` drops the ``q̇_prev ± a dt`` terms (velocity and position limits
+    only), for a collision QP that cannot otherwise be satisfied this cycle.
 
     Plain float arithmetic over the six joints: on 6-vectors a numpy call costs about as much as
     the whole scalar expression, and this runs every control cycle (≈ 8 µs against ≈ 14 µs).
@@ -51,8 +54,10 @@ def velocity_bounds(
         room_down = max(q_i - lo_i, 0.0)
         brake_up = math.sqrt(half * half + 2.0 * a_i * max(room_up - slack, 0.0)) - half
         brake_down = math.sqrt(half * half + 2.0 * a_i * max(room_down - slack, 0.0)) - half
-        u = min(v_i, p_i + a_dt, brake_up, room_up / dt)
-        lo = max(-v_i, p_i - a_dt, -brake_down, -room_down / dt)
+        reach_up = p_i + a_dt if acceleration_limited else v_i
+        reach_down = p_i - a_dt if acceleration_limited else -v_i
+        u = min(v_i, reach_up, brake_up, room_up / dt)
+        lo = max(-v_i, reach_down, -brake_down, -room_down / dt)
         if lo > u:  # already too fast towards a limit: brake as hard as allowed, never an empty box
             lo = u = min(max(0.0, p_i - a_dt), p_i + a_dt)
         lower.append(lo)

@@ -1,0 +1,165 @@
+"""The obstacle-aware step of one arm (SPEC §5–§7, Algorithms 2a and 2b).
+
+Each cycle: place the arm's collision parts, take the nearest pair of every (part, obstacle),
+build the TCP twist from the potential field — attraction (eq. 5b) plus, for each obstacle within
+``r_c`` that the attraction points into, the repulsion of its closest pair with the tangent of
+Algorithm 2b (an obstacle already passed no longer repels: with a goal inside r_c of an obstacle
+the paper's field has its equilibrium short of the goal) — clip it to the TCP
+speed limit, then turn it into joint velocities: by damped least squares when every pair is
+farther than ``rows_within`` (free space), otherwise by the collision QP with one damper row per
+close pair (eqs. 6–10, with the moving-obstacle feed-forward). A failed QP yields zero velocity
+and says so in the result; the caller reports the event.
+
+The obstacles of one arm include the other arm's parts, given as obstacles with their velocity.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from planner.distance import ArmCollisionModel, Proximity, Sphere, proximities
+from planner.kinematics import ArmKinematics
+from planner.limits import JointLimits, scale_into_box, velocity_bounds
+from planner.potential import clip_norm, repulsion, smoothing, tangent, turn_side
+from planner.qp import CollisionQP, QPResult, damper_row
+from planner.step import FreeSpaceGains, Target, damped_least_squares, task_twist
+
+
+@dataclass(frozen=True)
+class AvoidanceGains:
+    r_c: float = 0.30  # critical radius of the repulsion (eq. 5c), m
+    K_n: float = 0.10  # normal repulsion gain, m/s
+    K_t: float = 0.10  # tangential repulsion gain, m/s
+    r1: float = 0.03  # inner margin: no approach at all inside it, m
+    r2: float = 0.05  # outer margin: full approach speed beyond it, m
+    rows_within: float = 0.10  # pairs closer than this get a damper row, m
+    v_approach_max: float = 0.10  # approach speed allowed at s(d) = 1, m/s
+    v_recover: float = 0.02  # separation speed demanded inside r1, m/s
+    max_rows: int = 16
+    orientation_weight: float = 0.1  # W of the QP for the angular rows (the linear rows weigh 1)
+
+
+@dataclass(frozen=True)
+class ObstacleInput:
+    """One obstacle as the step sees it: geometry in {G} now, centroid, top height, velocity."""
+
+    name: str
+    geometry: object  # fcl.CollisionObject or planner.distance.Sphere
+    centroid: np.ndarray
+    z_max: float
+    velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+
+
+@dataclass(frozen=True)
+class AvoidanceResult:
+    qd: np.ndarray
+    v_a: np.ndarray
+    v_r: np.ndarray
+    v_e: np.ndarray
+    omega: np.ndarray
+    position_error: float
+    angle_error: float
+    reached: bool
+    min_distance: float  # over every pair, m (inf without obstacles)
+    closest: Proximity | None
+    rows: int  # damper rows in the QP (0: free space, DLS)
+    active_rows: int
+    qp_ok: bool
+    qp_status: str
+    qp_time_s: float
+    turns: dict[str, str]
+
+
+class AvoidancePlanner:
+    def __init__(self, kin: ArmKinematics, model: ArmCollisionModel, limits: JointLimits,
+                 gains: FreeSpaceGains, avoid: AvoidanceGains | None = None) -> None:
+        self.kin = kin
+        self.model = model
+        self.limits = limits
+        self.gains = gains
+        self.avoid = avoid or AvoidanceGains()
+        w = self.avoid.orientation_weight
+        self.qp = CollisionQP(self.avoid.max_rows, weights=np.array([1.0, 1.0, 1.0, w, w, w]))
+        self.turns: dict[str, str] = {}
+
+    def pairs(self, obstacles: list[ObstacleInput]) -> list[Proximity]:
+        self.model.place(self.kin)
+        return proximities(self.model, [(o.name, o.geometry) for o in obstacles])
+
+    def step(self, target: Target, obstacles: list[ObstacleInput], qd_prev: np.ndarray, dt: float
+             ) -> AvoidanceResult:
+        """One step at the configuration last passed to ``kin.update``."""
+        a = self.avoid
+        pairs = self.pairs(obstacles)
+        v_a, omega, position_error, angle_error = task_twist(self.kin, target, self.gains)
+        p_e = self.kin.data.oMf[self.kin.tcp_frame].translation
+        closest_per: dict[str, Proximity] = {}
+        for p in pairs:
+            best = closest_per.get(p.other)
+            if best is None or p.distance < best.distance:
+                closest_per[p.other] = p
+        v_r = np.zeros(3)
+        for o in obstacles:
+            p = closest_per.get(o.name)
+            if p is None or p.distance > a.r_c:
+                self.turns.pop(o.name, None)
+                continue
+            turn = self.turns.setdefault(o.name, turn_side(p_e, target.p_g, o.centroid))
+            if float(p.normal @ v_a) >= 0.0:
+                # the goal lies away from this obstacle: no detour needed, and repelling would
+                # only leave the TCP short of a goal that sits within r_c of it (a local minimum)
+                continue
+            u_t = tangent(p.normal, turn, above_top=p_e[2] >= o.z_max)
+            v_r = v_r + repulsion(p.normal, p.distance, u_t, a.K_n, a.K_t, a.r_c)
+        v_max = self.gains.v_tcp_max if target.max_speed is None else min(self.gains.v_tcp_max, target.max_speed)
+        v_e = clip_norm(v_a + v_r, v_max)
+        twist = np.concatenate([v_e, omega])
+        lower, upper = velocity_bounds(self.kin.q, qd_prev, dt, self.limits)
+        close = sorted((p for p in pairs if p.distance < a.rows_within), key=lambda p: p.distance)[: a.max_rows]
+        closest = min(pairs, key=lambda p: p.distance) if pairs else None
+        min_distance = closest.distance if closest is not None else float("inf")
+        J = self.kin.tcp_jacobian()
+        if not close:
+            qd_wanted, _, _ = damped_least_squares(J, twist, self.gains.sigma_0, self.gains.lambda_max)
+            ratio = float(np.max(np.abs(qd_wanted) / self.limits.velocity))
+            if ratio > 1.0:
+                qd_wanted = qd_wanted / ratio
+            qd = scale_into_box(qd_wanted, qd_prev, lower, upper)
+            ok, status, solve_time, active = True, "free space", 0.0, 0
+        else:
+            velocity = {o.name: o.velocity for o in obstacles}
+            rows = np.empty((len(close), 6))
+            bounds = np.empty(len(close))
+            for i, p in enumerate(close):
+                J_c = self.kin.point_jacobian(p.link, p.p_r)
+                rows[i], bounds[i] = damper_row(J_c, p.normal, p.distance, velocity.get(p.other, np.zeros(3)),
+                                                smoothing(p.distance, a.r1, a.r2), a.v_approach_max, a.v_recover,
+                                                a.r1)
+            result = self.qp.solve(J, twist, rows, bounds, lower, upper)
+            if not result.ok:
+                # Clearance before smoothness: when the damper rows cannot be met within one cycle's
+                # acceleration, retry with the velocity and position limits only (the robot's own
+                # speedj ramp still bounds the acceleration it actually applies).
+                relaxed_lower, relaxed_upper = velocity_bounds(self.kin.q, qd_prev, dt, self.limits,
+                                                               acceleration_limited=False)
+                retry = self.qp.solve(J, twist, rows, bounds, relaxed_lower, relaxed_upper)
+                if retry.ok:
+                    result = QPResult(retry.qd, True, "solved, acceleration limit relaxed", retry.iterations,
+                                      retry.solve_time_s + result.solve_time_s, retry.violation, retry.active_rows)
+            qd, ok, status, solve_time, active = result.qd, result.ok, result.status, result.solve_time_s, \
+                result.active_rows
+        reached = position_error <= self.gains.reached_position and angle_error <= self.gains.reached_angle
+        return AvoidanceResult(qd, v_a, v_r, v_e, omega, position_error, angle_error, reached, min_distance,
+                               closest, len(close), active, ok, status, solve_time, dict(self.turns))
+
+
+def sphere_input(name: str, center: np.ndarray, radius: float, velocity: np.ndarray | None = None
+                 ) -> ObstacleInput:
+    """A spherical obstacle (the hand, a safety sphere) as a step input."""
+    from planner.distance import sphere_object
+
+    s: Sphere = sphere_object(center, radius)
+    return ObstacleInput(name, s, np.asarray(center, dtype=float), float(center[2] + radius),
+                         np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float))

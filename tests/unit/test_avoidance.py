@@ -1,0 +1,98 @@
+"""The obstacle-aware step in closed loop on an ideal velocity-tracking UR10: static boxes between
+the TCP and its goal, and a box driven at the arm. Zero collisions; clearance never below r1 − 2 mm."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from planner.arm_geometry import coil_tool, ur_capsules
+from planner.avoidance import AvoidanceGains, AvoidancePlanner, ObstacleInput, sphere_input
+from planner.distance import ArmCollisionModel, box_object
+from planner.kinematics import ArmKinematics
+from planner.limits import JointLimits
+from planner.se3 import transform_from_rotvec
+from planner.step import FreeSpaceGains, Target
+
+DT = 0.002
+Q0 = np.array([3.1416, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
+LIMITS = JointLimits(np.array([1.05] * 3 + [1.57] * 3), np.full(6, 3.0), np.full(6, -2 * np.pi),
+                     np.full(6, 2 * np.pi))
+R1 = AvoidanceGains().r1
+
+
+def make_planner() -> AvoidancePlanner:
+    base = transform_from_rotvec(np.array([-0.65, 0.0, 0.0]), np.zeros(3))
+    tool = transform_from_rotvec(np.array([0.0, 0.0, 0.18]), np.zeros(3))
+    kin = ArmKinematics("ur10", base, tool)
+    flange = kin.model.frames[kin.model.getFrameId("flange")].placement.homogeneous
+    model = ArmCollisionModel(ur_capsules("ur10"), coil_tool(0.05, 0.16, 0.02), flange)
+    return AvoidancePlanner(kin, model, LIMITS, FreeSpaceGains())
+
+
+def box_input(center: np.ndarray, half: np.ndarray, velocity: np.ndarray | None = None) -> ObstacleInput:
+    return ObstacleInput("OBS", box_object(center, np.eye(3), half), center, float(center[2] + half[2]),
+                         np.zeros(3) if velocity is None else velocity)
+
+
+def test_arm_goes_around_static_boxes_between_tcp_and_goal() -> None:
+    rng = np.random.default_rng(2026)
+    reached = 0
+    scenes = 6
+    for _ in range(scenes):
+        planner = make_planner()
+        kin = planner.kin
+        q, qd = Q0.copy(), np.zeros(6)
+        kin.update(q)
+        T = kin.forward(q)
+        p0 = T[:3, 3]
+        goal = p0 + np.array([rng.uniform(-0.1, 0.1), -rng.uniform(0.35, 0.5), rng.uniform(-0.05, 0.05)])
+        center = 0.5 * (p0 + goal) + np.array([rng.uniform(-0.03, 0.03), 0.0, rng.uniform(-0.12, -0.04)])
+        half = np.array([rng.uniform(0.04, 0.09), rng.uniform(0.02, 0.04), rng.uniform(0.08, 0.15)])
+        obstacle = box_input(center, half)
+        target = Target(goal, T[:3, :3])
+        clearance = np.inf
+        for _ in range(6000):
+            kin.update(q)
+            result = planner.step(target, [obstacle], qd, DT)
+            clearance = min(clearance, result.min_distance)
+            assert result.qp_ok, result.qp_status
+            if result.reached:
+                reached += 1
+                break
+            qd = result.qd
+            q = q + qd * DT
+        assert clearance > 0.0, "collision"
+        assert clearance >= R1 - 0.002, f"clearance {clearance * 1e3:.1f} mm"
+    assert reached >= scenes - 1
+
+
+def test_a_box_driven_at_the_arm_is_kept_beyond_r1_by_the_feed_forward() -> None:
+    planner = make_planner()
+    kin = planner.kin
+    q, qd = Q0.copy(), np.zeros(6)
+    kin.update(q)
+    T = kin.forward(q)
+    target = Target(T[:3, 3].copy(), T[:3, :3])  # hold the pose
+    half = np.array([0.05, 0.05, 0.05])
+    start = T[:3, 3] + np.array([0.0, -0.35, 0.0])
+    velocity = np.array([0.0, 0.2, 0.0])  # 0.2 m/s straight at the coil
+    clearance = np.inf
+    for k in range(int(2.0 / DT)):
+        center = start + velocity * min(k * DT, 1.5)
+        moving = velocity if k * DT < 1.5 else np.zeros(3)
+        kin.update(q)
+        result = planner.step(target, [box_input(center, half, moving)], qd, DT)
+        clearance = min(clearance, result.min_distance)
+        qd = result.qd
+        q = q + qd * DT
+    assert clearance >= R1 - 0.002, f"clearance {clearance * 1e3:.1f} mm"
+
+
+def test_without_obstacles_the_step_is_the_free_space_step() -> None:
+    planner = make_planner()
+    planner.kin.update(Q0)
+    T = planner.kin.forward(Q0)
+    far = sphere_input("FAR", np.array([3.0, 3.0, 3.0]), 0.1)
+    result = planner.step(Target(T[:3, 3] + np.array([0.1, 0.0, 0.0]), T[:3, :3]), [far], np.zeros(6), DT)
+    assert result.rows == 0 and result.qp_status == "free space" and np.linalg.norm(result.v_r) == 0.0
+    assert np.all(np.abs(result.qd) <= LIMITS.acceleration * DT + 1e-12)
