@@ -13,21 +13,30 @@ from __future__ import annotations
 import asyncio
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
 
 from drivers.base import ArmDriver, ArmSample, LinkState
+from planner.arm_geometry import coil_tool, probe_tool, ur_capsules
+from planner.avoidance import AvoidanceGains, AvoidancePlanner, AvoidanceResult, ObstacleInput, closest_by_obstacle
+from planner.distance import ArmCollisionModel, Proximity, Sphere, nearest
 from planner.ik import seeds_for, solve_from_seed
 from planner.kinematics import ArmKinematics
 from planner.limits import JointLimits
 from planner.se3 import matrix_to_rotvec, transform_from_rotvec
-from planner.step import FreeSpaceGains, ProgressMonitor, StepResult, Target, free_space_step
+from planner.step import FreeSpaceGains, ProgressMonitor, Target
 
-from .config import ArmConfig, PlannerConfig
+from .config import ArmConfig, HandConfig, PlannerConfig
 from .events import EventLog
 from .health import Health
+from .safety import SeparationDistance, protective_separation
+
+# What an arm's step needs of the world: obstacle inputs, which of them are lost, the stamp
+# (monotonic ns) of the tracker frame they come from.
+ObstacleSource = Callable[["Arm"], tuple[list[ObstacleInput], dict[str, bool], int]]
 
 
 class ArmState(StrEnum):
@@ -117,7 +126,8 @@ def pose_transform(position_mm: tuple[float, ...], rotvec_rad: tuple[float, ...]
 
 class Arm:
     def __init__(self, name: str, config: ArmConfig, planner: PlannerConfig, driver: ArmDriver,
-                 events: EventLog, health: Health) -> None:
+                 events: EventLog, health: Health, hand: HandConfig | None = None,
+                 tracker_rate_hz: float = 120.0) -> None:
         self.name = name
         self.config = config
         self.driver = driver
@@ -143,6 +153,33 @@ class Arm:
             reached_position=planner.reached_tolerance_mm * 1e-3,
             reached_angle=np.deg2rad(planner.reached_tolerance_deg),
         )
+        self.avoid = AvoidanceGains(
+            r_c=planner.critical_radius_mm * 1e-3, K_n=planner.repulsion_normal_mm_s * 1e-3,
+            K_t=planner.repulsion_tangent_mm_s * 1e-3, r1=planner.inner_margin_mm * 1e-3,
+            r2=planner.outer_margin_mm * 1e-3, rows_within=planner.damper_range_mm * 1e-3,
+            v_approach_max=planner.max_approach_speed_mm_s * 1e-3, v_recover=planner.recovery_speed_mm_s * 1e-3)
+        tool_shape = None
+        if config.tool.kind == "coil":
+            tool_shape = coil_tool(config.tool.radius_mm * 1e-3, max(config.tool.offset_mm[2], 1.0) * 1e-3)
+        elif config.tool.kind == "us_probe":
+            tool_shape = probe_tool(np.array(config.tool.size_mm) * 1e-3)
+        flange = self.kin.model.frames[self.kin.model.getFrameId("flange")].placement.homogeneous
+        self.collision = ArmCollisionModel(ur_capsules(config.model), tool_shape, flange)
+        self.planner = AvoidancePlanner(self.kin, self.collision, self.limits, self.gains, self.avoid)
+        self.obstacle_source: ObstacleSource = lambda arm: ([], {}, time.monotonic_ns())
+        self.pairs: list[Proximity] = []
+        self.last_result: AvoidanceResult | None = None
+        self.qp_failures = 0
+        self._qp_failing = False
+        self.hand = hand or HandConfig()
+        self.tracker_period = 1.0 / tracker_rate_hz
+        self._latencies = np.zeros(1024)
+        self._latency_count = 0
+        self.separation: SeparationDistance = protective_separation(
+            self.hand, self.tracker_period + 0.01 + self.dt, self.gains.v_tcp_max)
+        self.hand_distance = float("inf")
+        self._hand_clear_since: float | None = None
+        self._before_emergency = ArmState.IDLE
         self.leave_reached = planner.leave_reached_mm * 1e-3
         self.progress = ProgressMonitor(planner.stall_time_s, planner.stall_progress_mm * 1e-3)
         self.stop_acceleration = config.stop_acceleration_rad_s2
@@ -153,7 +190,6 @@ class Arm:
         self.target_request: TargetRequest | None = None
         self.sample: ArmSample | None = None
         self.qd_command = np.zeros(6)
-        self.last_step: StepResult | None = None
         self.stats = LoopStats(self.dt)
         self.silence_s = max(0.1, 20 * self.dt)
         self.kin.update(np.array(config.initial_q_rad))
@@ -217,9 +253,16 @@ class Arm:
         self._transition(ArmState.STANDBY, reason)
 
     def resume(self) -> None:
+        if self.state == ArmState.EMERGENCY_STANDBY:
+            if not self._hand_is_clear():
+                raise CommandRefused(f"arm {self.name} is in state {self.state}: the hand is "
+                                     f"{self.hand_distance * 1e3:.0f} mm away, inside "
+                                     f"{(self.separation.total_m + self.hand.hysteresis_mm * 1e-3) * 1e3:.0f} mm")
+            self._leave_emergency("resumed, hand clear")
+            return
         if self.state not in (ArmState.STANDBY, ArmState.STALLED):
             raise CommandRefused(f"arm {self.name} is in state {self.state} ({self.reason}): "
-                                 "resume needs standby or stalled")
+                                 "resume needs standby, stalled or emergency_standby")
         if self.target is None:
             self._transition(ArmState.IDLE, "resumed without a target")
             return
@@ -270,24 +313,114 @@ class Arm:
         self.kin.update(sample.q)
         if sample.protective_stop and self.state not in (ArmState.FAULT, ArmState.ESTOP):
             self.fault("protective stop reported by the robot")
-        if self.state in TRACKING_STATES and self.target is not None:
-            self._track(sample)
-        else:
+        if self.state in (ArmState.ESTOP, ArmState.FAULT):
             self.qd_command = sample.qd.copy()
             self._halt()
+        else:
+            obstacles, lost, world_stamp_ns = self.obstacle_source(self)
+            self.pairs = self.planner.pairs(obstacles)
+            self._watch_hand(obstacles)
+            self._watch_tracking(lost)
+            if self.state == ArmState.EMERGENCY_STANDBY:
+                hands = {o.name for o in obstacles if o.is_hand}
+                self._command(self.planner.retreat(hands, obstacles, self.qd_command, self.dt, self.pairs), sample)
+            elif self.state in TRACKING_STATES and self.target is not None:
+                self._track(sample, obstacles)
+            else:
+                self.qd_command = sample.qd.copy()
+                self._halt()
+            self._record_latency(time.monotonic_ns() - world_stamp_ns)
         self.stats.record(period, time.perf_counter_ns() - started)
 
-    def _track(self, sample: ArmSample) -> None:
-        assert self.target is not None
-        result = free_space_step(self.kin, self.target, self.qd_command, self.dt, self.limits, self.gains)
-        self.last_step = result
-        if not np.all(np.isfinite(result.qd)):
-            self.fault("planner returned a non-finite joint velocity")
+    def _record_latency(self, latency_ns: int) -> None:
+        self._latencies[self._latency_count % self._latencies.size] = latency_ns * 1e-9
+        self._latency_count += 1
+        if self._latency_count % 256 == 0:  # refresh the SSM figure a few times a second
+            window = self._latencies[: min(self._latency_count, self._latencies.size)]
+            reaction = self.tracker_period + float(np.percentile(window, 99)) + self.dt
+            self.separation = protective_separation(self.hand, reaction, self.gains.v_tcp_max)
+
+    def _hand_is_clear(self) -> bool:
+        return self.hand_distance > self.separation.total_m + self.hand.hysteresis_mm * 1e-3
+
+    def _watch_hand(self, obstacles: list[ObstacleInput]) -> None:
+        """SPEC §8: the hand's sphere within S_p of any part → emergency standby; clear → resume."""
+        distance = float("inf")
+        for o in obstacles:
+            if o.is_hand:
+                geometry = o.geometry
+                assert isinstance(geometry, Sphere)
+                for part in self.collision.parts:
+                    distance = min(distance, nearest(part, geometry, o.name).distance)
+        self.hand_distance = distance
+        if self.state == ArmState.EMERGENCY_STANDBY:
+            if not self._hand_is_clear():
+                self._hand_clear_since = None
+            elif self.hand.resume == "auto":
+                now = time.monotonic()
+                if self._hand_clear_since is None:
+                    self._hand_clear_since = now
+                elif now - self._hand_clear_since >= self.hand.clear_time_s:
+                    self._leave_emergency(f"hand clear for {self.hand.clear_time_s:g} s")
+        elif distance < self.separation.total_m:
+            self._before_emergency = self.state
+            self._hand_clear_since = None
+            self.qd_command = self.sample.qd.copy() if self.sample is not None else np.zeros(6)
+            reason = f"hand {distance * 1e3:.0f} mm from the arm, inside {self.separation.total_m * 1e3:.0f} mm"
+            self._transition(ArmState.EMERGENCY_STANDBY, reason, logging.WARNING)
+
+    def _leave_emergency(self, reason: str) -> None:
+        if self._before_emergency == ArmState.STANDBY:
+            self._halt()
+            self._transition(ArmState.STANDBY, reason)
+        elif self.target is not None:
+            self._start_motion(reason)
+        else:
+            self._halt()
+            self._transition(ArmState.IDLE, reason)
+
+    def _watch_tracking(self, lost: dict[str, bool]) -> None:
+        """A lost dynamic obstacle within r_c of a moving arm stops it (standby, tracking_lost)."""
+        if self.state not in TRACKING_STATES or not any(lost.values()):
             return
+        closest = closest_by_obstacle(self.pairs)
+        for label, is_lost in lost.items():
+            pair = closest.get(label)
+            if is_lost and pair is not None and pair.distance <= self.avoid.r_c:
+                self._halt()
+                self.qd_command = self.sample.qd.copy() if self.sample is not None else np.zeros(6)
+                self._transition(ArmState.STANDBY, "tracking_lost", logging.WARNING)
+                self.events.emit(self.component, "tracking", f"{self.name}: {label} lost "
+                                 f"{pair.distance * 1e3:.0f} mm from the arm", logging.WARNING, obstacle=label)
+                return
+
+    def _command(self, result: AvoidanceResult, sample: ArmSample) -> bool:
+        """Send a planner result; a failed or non-finite one sends zero velocity and an event."""
+        self.last_result = result
+        if not result.qp_ok or not np.all(np.isfinite(result.qd)):
+            self.qp_failures += 1
+            if not self._qp_failing:
+                self._qp_failing = True
+                self.events.emit(self.component, "planner", f"{self.name}: QP failed ({result.qp_status}); "
+                                 "commanding zero velocity", logging.WARNING, status=result.qp_status)
+            self.qd_command = np.zeros(6)
+            self.driver.command_velocity(self.qd_command, self.stop_acceleration)
+            return False
+        if self._qp_failing:
+            self._qp_failing = False
+            self.events.emit(self.component, "planner", f"{self.name}: QP solving again ({result.qp_status})")
+        self.qd_command = result.qd
+        self.driver.command_velocity(result.qd, self.max_acceleration)
+        return True
+
+    def _track(self, sample: ArmSample, obstacles: list[ObstacleInput]) -> None:
+        assert self.target is not None
+        result = self.planner.step(self.target, obstacles, self.qd_command, self.dt, self.pairs)
         if self.state == ArmState.MOVING:
             if result.reached:
                 self._transition(ArmState.REACHED, "within tolerance of the target")
             elif self.progress.update(time.monotonic(), result.position_error, result.angle_error):
+                self.last_result = result
                 self._halt()
                 self.qd_command = sample.qd.copy()
                 self._transition(ArmState.STALLED, f"no progress for {self.progress.stall_time:g} s",
@@ -295,8 +428,7 @@ class Arm:
                 return
         elif result.position_error > self.leave_reached:
             self._start_motion("pushed off the target")
-        self.qd_command = result.qd
-        self.driver.command_velocity(result.qd, self.max_acceleration)
+        self._command(result, sample)
 
     # ---- views --------------------------------------------------------------------------------
 
@@ -315,25 +447,37 @@ class Arm:
             "tcp": {"position_mm": (pose[:3, 3] * 1e3).round(3).tolist(),
                     "rotvec_rad": matrix_to_rotvec(pose[:3, :3]).round(6).tolist()},
             "target": None if self.target_request is None else self.target_request.as_dict(),
-            "min_distance_mm": None,
+            "min_distance_mm": None if not self.pairs else round(min(p.distance for p in self.pairs) * 1e3, 2),
             "control_rate_hz": self.config.control_rate_hz,
             "link": self.driver.link.as_dict(),
         }
 
     def telemetry(self) -> dict:
         out = self.as_dict()
-        step = self.last_step
+        step = self.last_result
         out["links_mm"] = (self.kin.chain_points() * 1e3).round(2).tolist()
         out["base_mm"] = list(self.config.base.position_mm)
+        closest = min(self.pairs, key=lambda p: p.distance) if self.pairs else None
+        out["closest_pair"] = None if closest is None else {
+            "part": closest.part, "other": closest.other, "distance_mm": round(closest.distance * 1e3, 2),
+            "p_r_mm": (closest.p_r * 1e3).round(2).tolist(), "p_n_mm": (closest.p_n * 1e3).round(2).tolist()}
+        hand_mm = None if not np.isfinite(self.hand_distance) else round(self.hand_distance * 1e3, 1)
+        out["hand"] = {"distance_mm": hand_mm, "trigger_mm": round(self.separation.total_m * 1e3, 1)}
         out["planner"] = None if step is None else {
             "v_a_mm_s": (step.v_a * 1e3).round(3).tolist(),
+            "v_r_mm_s": (step.v_r * 1e3).round(3).tolist(),
             "v_e_mm_s": (step.v_e * 1e3).round(3).tolist(),
             "omega_rad_s": step.omega.round(5).tolist(),
             "qd_cmd_rad_s": step.qd.round(5).tolist(),
             "position_error_mm": round(step.position_error * 1e3, 3),
             "angle_error_deg": round(float(np.rad2deg(step.angle_error)), 4),
-            "sigma_min": round(step.sigma_min, 5),
-            "damping": round(step.damping, 5),
+            "turn": step.turns,
+            "rows": step.rows,
+            "active_rows": step.active_rows,
+            "qp_status": step.qp_status,
+            "qp_ok": step.qp_ok,
+            "qp_solve_us": round(step.qp_time_s * 1e6, 1),
+            "qp_failures": self.qp_failures,
         }
         out["loop"] = {"cycles": self.stats.cycles, "skipped_samples": self.driver.link.skipped,
                        "late_periods": self.stats.late,

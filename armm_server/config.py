@@ -67,6 +67,9 @@ class ToolConfig(_Section):
     offset_mm: Vec3 = (0.0, 0.0, 0.0)
     rotvec_rad: Vec3 = (0.0, 0.0, 0.0)
     body: str | None = Field(None, description="name of the tracked rigid body on the tool")
+    radius_mm: Positive = Field(60.0, description="coil: radius of its cylinder (length = offset z)")
+    size_mm: tuple[Positive, Positive, Positive] = Field(
+        (60.0, 100.0, 120.0), description="US probe: its box (x, y, z); z hangs from the flange")
 
 
 class ArmConfig(_Section):
@@ -112,7 +115,36 @@ class PlannerConfig(_Section):
     stall_progress_mm: Positive = 1.0
     singular_value_threshold: Positive = Field(0.04, description="σ₀: damping starts below it")
     max_damping: Positive = Field(0.04, description="λ_max of the damped least squares")
+    critical_radius_mm: Positive = Field(300.0, description="r_c: obstacles nearer repel the TCP (eq. 5c)")
+    repulsion_normal_mm_s: Positive = Field(100.0, description="K_n of eq. 5c")
+    repulsion_tangent_mm_s: Positive = Field(100.0, description="K_t of eq. 5c / Algorithm 2b")
+    inner_margin_mm: Positive = Field(30.0, description="r1: no approach inside it (SPEC §7)")
+    outer_margin_mm: Positive = Field(50.0, description="r2: full approach speed beyond it")
+    damper_range_mm: Positive = Field(100.0, description="pairs nearer than this get a QP row")
+    max_approach_speed_mm_s: Positive = Field(100.0, description="approach speed allowed at s(d) = 1")
+    recovery_speed_mm_s: Positive = Field(20.0, description="separation speed demanded inside r1")
 
+    @model_validator(mode="after")
+    def _margins(self) -> PlannerConfig:
+        if not self.inner_margin_mm < self.outer_margin_mm <= self.damper_range_mm:
+            raise ValueError("need inner_margin_mm < outer_margin_mm ≤ damper_range_mm")
+        return self
+
+
+class HandConfig(_Section):
+    """The clinician's hand and the speed-and-separation figure behind emergency standby (SPEC §8)."""
+
+    label: str = Field("HAND", description="object label whose sphere triggers emergency standby")
+    radius_mm: Positive = Field(100.0, description="sphere about the hand's centre marker")
+    human_speed_mm_s: Positive = Field(2000.0, description="ISO 13855 K below 0.5 m")
+    human_speed_far_mm_s: Positive = Field(1600.0, description="ISO 13855 K beyond 0.5 m")
+    stopping_time_s: Positive = Field(0.3, description="T_s: the arm's stopping time")
+    intrusion_mm: Finite = Field(100.0, ge=0, description="C: reach past the sensed sphere")
+    tracking_uncertainty_mm: Finite = Field(7.0, ge=0, description="Z_d")
+    robot_uncertainty_mm: Finite = Field(5.0, ge=0, description="Z_r")
+    hysteresis_mm: Finite = Field(50.0, ge=0, description="clear beyond trigger + this to resume")
+    clear_time_s: Finite = Field(1.0, ge=0, description="the hand must stay clear this long")
+    resume: Literal["auto", "explicit"] = "auto"
 
 class WorkspaceConfig(_Section):
     """The arms' shared workspace: a hemisphere of radius 1300 mm on the floor of {G} (SPEC §4)."""
@@ -188,7 +220,7 @@ class ArmmConfig(BaseSettings):
     cid: CIDConfig
     telemetry: TelemetryConfig = TelemetryConfig()
     health: HealthConfig = HealthConfig()
-    hand_label: str = Field("HAND", description="the object label whose sphere triggers emergency standby")
+    hand: HandConfig = HandConfig()
 
     @field_validator("arms")
     @classmethod

@@ -30,11 +30,13 @@ from drivers.base import (
     TrackerDriver,
 )
 from drivers.registry import SIMULATION, driver_class, load
+from planner.avoidance import ObstacleInput
 
 from .arm import Arm, ArmState, pose_transform
 from .config import ArmmConfig
 from .events import EventLog
 from .health import Health
+from .objects import ObjectRegistry
 from .telemetry import Telemetry
 from .tracking import TrackingTask
 
@@ -55,7 +57,8 @@ class System:
         for name, arm_config in config.arms.items():
             driver: ArmDriver = driver_class("arm", arm_config.driver.kind)(
                 self._arm_spec(name), arm_config.driver, self.context)
-            self.arms[name] = Arm(name, arm_config, config.planner, driver, self.events, self.health)
+            self.arms[name] = Arm(name, arm_config, config.planner, driver, self.events, self.health, config.hand,
+                                  getattr(config.tracking.driver, "rate_hz", 120.0))
         self.tracker: TrackerDriver = driver_class("tracker", config.tracking.driver.kind)(
             config.tracking.driver, self.context)
         self.tracking = TrackingTask(self.tracker, np.array(config.tracking.tracker_to_global),
@@ -65,6 +68,10 @@ class System:
             config.coil.driver, self.context)
         self.cid: InsertionDeviceDriver = driver_class("cid", config.cid.driver.kind)(
             config.cid.driver, self.context)
+        self.objects = ObjectRegistry(config.hand.label, hand_radius_m=config.hand.radius_mm * 1e-3)
+        self._other_parts: dict[str, tuple[int, list[ObstacleInput]]] = {}
+        for arm in self.arms.values():
+            arm.obstacle_source = self._obstacles_for
         self.telemetry = Telemetry(self, config.telemetry.rate_hz)
         self.started_ns = time.monotonic_ns()
         self._tasks: list[asyncio.Task] = []
@@ -102,6 +109,33 @@ class System:
         links = {name: d.link.as_dict() for name, d in self.devices().items()}  # type: ignore[attr-defined]
         ready = all(link["state"] == LinkState.CONNECTED for link in links.values())
         return ready, links
+
+    # ---- what each arm must avoid ------------------------------------------------------------
+
+    def _obstacles_for(self, arm: Arm) -> tuple[list[ObstacleInput], dict[str, bool], int]:
+        """The registered objects at the latest tracker frame, plus the other arms' parts as
+        moving obstacles (their latest placed geometry and velocity ``J_c,v(centre) q̇``)."""
+        world = self.tracking.world.value
+        assert world is not None
+        inputs, lost = self.objects.inputs(world)
+        others: list[ObstacleInput] = []
+        for name, other in self.arms.items():
+            if other is not arm and other.sample is not None:
+                others += self._parts_of(name, other)
+        return inputs + others, lost, world.stamp_ns
+
+    def _parts_of(self, name: str, arm: Arm) -> list[ObstacleInput]:
+        cached = self._other_parts.get(name)
+        if cached is not None and cached[0] == arm.stats.cycles:
+            return cached[1]
+        qd = arm.sample.qd if arm.sample is not None else np.zeros(6)
+        parts = []
+        for part in arm.collision.parts:
+            velocity = arm.kin.point_jacobian(part.link, part.center) @ qd
+            parts.append(ObstacleInput(f"{name}:{part.name}", part.obj, part.center.copy(),
+                                       float(part.center[2] + part.bound_radius), velocity, part.bound_radius))
+        self._other_parts[name] = (arm.stats.cycles, parts)
+        return parts
 
     # ---- safety -------------------------------------------------------------------------------
 
@@ -218,7 +252,8 @@ class System:
         world = self.tracking.world.value
         assert world is not None
         return {"stamp_ns": world.stamp_ns, "frame_number": world.frame_number,
-                "bodies": [b.as_dict() for b in world.bodies.values()], "objects": []}
+                "bodies": [b.as_dict() for b in world.bodies.values()],
+                "objects": [self.objects.describe(label, world) for label in self.objects.objects]}
 
     def catheter_dict(self) -> dict:
         amp = self.amplifier.status()

@@ -21,10 +21,10 @@ import numpy as np
 
 from planner.distance import ArmCollisionModel, Proximity, Sphere, proximities
 from planner.kinematics import ArmKinematics
-from planner.limits import JointLimits, scale_into_box, velocity_bounds
+from planner.limits import JointLimits, velocity_bounds
 from planner.potential import clip_norm, repulsion, smoothing, tangent, turn_side
 from planner.qp import CollisionQP, QPResult, damper_row
-from planner.step import FreeSpaceGains, Target, damped_least_squares, task_twist
+from planner.step import FreeSpaceGains, Target, dls_joint_velocities, task_twist
 
 
 @dataclass(frozen=True)
@@ -43,13 +43,16 @@ class AvoidanceGains:
 
 @dataclass(frozen=True)
 class ObstacleInput:
-    """One obstacle as the step sees it: geometry in {G} now, centroid, top height, velocity."""
+    """One obstacle as the step sees it: geometry in {G} now, centroid, top height, velocity,
+    and the radius of a sphere about the centroid that holds it (for culling far pairs)."""
 
     name: str
     geometry: object  # fcl.CollisionObject or planner.distance.Sphere
     centroid: np.ndarray
     z_max: float
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    bound_radius: float = np.inf
+    is_hand: bool = False
 
 
 @dataclass(frozen=True)
@@ -85,21 +88,24 @@ class AvoidancePlanner:
         self.turns: dict[str, str] = {}
 
     def pairs(self, obstacles: list[ObstacleInput]) -> list[Proximity]:
+        """Nearest pairs closer than max(r_c, rows_within) (others matter to neither term)."""
         self.model.place(self.kin)
-        return proximities(self.model, [(o.name, o.geometry) for o in obstacles])
+        if not obstacles:
+            return []
+        cutoff = max(self.avoid.r_c, self.avoid.rows_within)
+        centers = np.array([o.centroid for o in obstacles])
+        radii = np.array([o.bound_radius for o in obstacles])
+        return proximities(self.model, [(o.name, o.geometry) for o in obstacles], cutoff, (centers, radii))
 
-    def step(self, target: Target, obstacles: list[ObstacleInput], qd_prev: np.ndarray, dt: float
-             ) -> AvoidanceResult:
-        """One step at the configuration last passed to ``kin.update``."""
+    def step(self, target: Target, obstacles: list[ObstacleInput], qd_prev: np.ndarray, dt: float,
+             pairs: list[Proximity] | None = None) -> AvoidanceResult:
+        """One step at the configuration last passed to ``kin.update`` (``pairs`` if already computed)."""
         a = self.avoid
-        pairs = self.pairs(obstacles)
+        if pairs is None:
+            pairs = self.pairs(obstacles)
         v_a, omega, position_error, angle_error = task_twist(self.kin, target, self.gains)
         p_e = self.kin.data.oMf[self.kin.tcp_frame].translation
-        closest_per: dict[str, Proximity] = {}
-        for p in pairs:
-            best = closest_per.get(p.other)
-            if best is None or p.distance < best.distance:
-                closest_per[p.other] = p
+        closest_per = closest_by_obstacle(pairs)
         v_r = np.zeros(3)
         for o in obstacles:
             p = closest_per.get(o.name)
@@ -115,51 +121,95 @@ class AvoidancePlanner:
             v_r = v_r + repulsion(p.normal, p.distance, u_t, a.K_n, a.K_t, a.r_c)
         v_max = self.gains.v_tcp_max if target.max_speed is None else min(self.gains.v_tcp_max, target.max_speed)
         v_e = clip_norm(v_a + v_r, v_max)
+        qd, rows, active, ok, status, solve_time = self._joint_velocities(v_e, omega, pairs, obstacles, qd_prev, dt)
+        reached = position_error <= self.gains.reached_position and angle_error <= self.gains.reached_angle
+        closest = min(pairs, key=lambda p: p.distance) if pairs else None
+        return AvoidanceResult(qd, v_a, v_r, v_e, omega, position_error, angle_error, reached,
+                               closest.distance if closest is not None else float("inf"), closest, rows, active,
+                               ok, status, solve_time, dict(self.turns))
+
+    def retreat(self, away_from: set[str], obstacles: list[ObstacleInput], qd_prev: np.ndarray, dt: float,
+                pairs: list[Proximity]) -> AvoidanceResult:
+        """Emergency standby (SPEC §8): no target, only the normal repulsion ``K_n n̂ exp(−d/r_c)``
+        from the obstacles in ``away_from`` (the hand), still honouring every damper row."""
+        a = self.avoid
+        closest_per = closest_by_obstacle(pairs)
+        v_r = np.zeros(3)
+        for name in away_from:
+            p = closest_per.get(name)
+            if p is not None:
+                v_r = v_r + a.K_n * p.normal * float(np.exp(-max(p.distance, 0.0) / a.r_c))
+        v_e = clip_norm(v_r, self.gains.v_tcp_max)
+        qd, rows, active, ok, status, solve_time = self._joint_velocities(v_e, np.zeros(3), pairs, obstacles,
+                                                                          qd_prev, dt)
+        closest = min(pairs, key=lambda p: p.distance) if pairs else None
+        zero = np.zeros(3)
+        return AvoidanceResult(qd, zero, v_r, v_e, zero, 0.0, 0.0, False,
+                               closest.distance if closest is not None else float("inf"), closest, rows, active,
+                               ok, status, solve_time, dict(self.turns))
+
+    def _joint_velocities(self, v_e: np.ndarray, omega: np.ndarray, pairs: list[Proximity],
+                          obstacles: list[ObstacleInput], qd_prev: np.ndarray, dt: float
+                          ) -> tuple[np.ndarray, int, int, bool, str, float]:
+        """DLS in free space, the collision QP when any pair is within ``rows_within``."""
+        a = self.avoid
         twist = np.concatenate([v_e, omega])
         lower, upper = velocity_bounds(self.kin.q, qd_prev, dt, self.limits)
         close = sorted((p for p in pairs if p.distance < a.rows_within), key=lambda p: p.distance)[: a.max_rows]
-        closest = min(pairs, key=lambda p: p.distance) if pairs else None
-        min_distance = closest.distance if closest is not None else float("inf")
         J = self.kin.tcp_jacobian()
         if not close:
-            qd_wanted, _, _ = damped_least_squares(J, twist, self.gains.sigma_0, self.gains.lambda_max)
-            ratio = float(np.max(np.abs(qd_wanted) / self.limits.velocity))
-            if ratio > 1.0:
-                qd_wanted = qd_wanted / ratio
-            qd = scale_into_box(qd_wanted, qd_prev, lower, upper)
-            ok, status, solve_time, active = True, "free space", 0.0, 0
-        else:
-            velocity = {o.name: o.velocity for o in obstacles}
-            rows = np.empty((len(close), 6))
-            bounds = np.empty(len(close))
-            for i, p in enumerate(close):
-                J_c = self.kin.point_jacobian(p.link, p.p_r)
-                rows[i], bounds[i] = damper_row(J_c, p.normal, p.distance, velocity.get(p.other, np.zeros(3)),
-                                                smoothing(p.distance, a.r1, a.r2), a.v_approach_max, a.v_recover,
-                                                a.r1)
-            result = self.qp.solve(J, twist, rows, bounds, lower, upper)
-            if not result.ok:
-                # Clearance before smoothness: when the damper rows cannot be met within one cycle's
-                # acceleration, retry with the velocity and position limits only (the robot's own
-                # speedj ramp still bounds the acceleration it actually applies).
-                relaxed_lower, relaxed_upper = velocity_bounds(self.kin.q, qd_prev, dt, self.limits,
-                                                               acceleration_limited=False)
-                retry = self.qp.solve(J, twist, rows, bounds, relaxed_lower, relaxed_upper)
-                if retry.ok:
-                    result = QPResult(retry.qd, True, "solved, acceleration limit relaxed", retry.iterations,
-                                      retry.solve_time_s + result.solve_time_s, retry.violation, retry.active_rows)
-            qd, ok, status, solve_time, active = result.qd, result.ok, result.status, result.solve_time_s, \
-                result.active_rows
-        reached = position_error <= self.gains.reached_position and angle_error <= self.gains.reached_angle
-        return AvoidanceResult(qd, v_a, v_r, v_e, omega, position_error, angle_error, reached, min_distance,
-                               closest, len(close), active, ok, status, solve_time, dict(self.turns))
+            qd, _, _ = dls_joint_velocities(J, twist, qd_prev, lower, upper, self.limits, self.gains)
+            return qd, 0, 0, True, "free space", 0.0
+        velocity = {o.name: o.velocity for o in obstacles}
+        rows = np.empty((len(close), 6))
+        bounds = np.empty(len(close))
+        for i, p in enumerate(close):
+            J_c = self.kin.point_jacobian(p.link, p.p_r)
+            rows[i], bounds[i] = damper_row(J_c, p.normal, p.distance, velocity.get(p.other, np.zeros(3)),
+                                            smoothing(p.distance, a.r1, a.r2), a.v_approach_max, a.v_recover, a.r1)
+        result = self.qp.solve(J, twist, rows, bounds, lower, upper)
+        if not result.ok:
+            # Clearance before smoothness: when the damper rows cannot be met within one cycle's
+            # acceleration, retry with the velocity and position limits only (the robot's own
+            # speedj ramp still bounds the acceleration it actually applies).
+            relaxed_lower, relaxed_upper = velocity_bounds(self.kin.q, qd_prev, dt, self.limits,
+                                                           acceleration_limited=False)
+            retry = self.qp.solve(J, twist, rows, bounds, relaxed_lower, relaxed_upper)
+            if retry.ok:
+                result = QPResult(retry.qd, True, "solved, acceleration limit relaxed", retry.iterations,
+                                  retry.solve_time_s + result.solve_time_s, retry.violation, retry.active_rows)
+        return result.qd, len(close), result.active_rows, result.ok, result.status, result.solve_time_s
 
 
-def sphere_input(name: str, center: np.ndarray, radius: float, velocity: np.ndarray | None = None
-                 ) -> ObstacleInput:
+def closest_by_obstacle(pairs: list[Proximity]) -> dict[str, Proximity]:
+    """The nearest pair per obstacle."""
+    out: dict[str, Proximity] = {}
+    for p in pairs:
+        best = out.get(p.other)
+        if best is None or p.distance < best.distance:
+            out[p.other] = p
+    return out
+
+
+def sphere_input(name: str, center: np.ndarray, radius: float, velocity: np.ndarray | None = None,
+                 is_hand: bool = False) -> ObstacleInput:
     """A spherical obstacle (the hand, a safety sphere) as a step input."""
     from planner.distance import sphere_object
 
     s: Sphere = sphere_object(center, radius)
     return ObstacleInput(name, s, np.asarray(center, dtype=float), float(center[2] + radius),
-                         np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float))
+                         np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float), float(radius),
+                         is_hand)
+
+
+def box_input(name: str, center: np.ndarray, rotation: np.ndarray, half_extents: np.ndarray,
+              velocity: np.ndarray | None = None) -> ObstacleInput:
+    """A box obstacle (an OBB of Algorithm 1) as a step input."""
+    from planner.distance import box_object
+
+    center = np.asarray(center, dtype=float)
+    half = np.asarray(half_extents, dtype=float)
+    z_max = float(center[2] + np.abs(np.asarray(rotation)[2]) @ half)
+    return ObstacleInput(name, box_object(center, rotation, half), center, z_max,
+                         np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float),
+                         float(np.linalg.norm(half)))

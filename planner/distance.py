@@ -14,7 +14,7 @@ and the hand or a safety sphere) have a closed form and do not go through fcl at
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import fcl
 import numpy as np
@@ -55,11 +55,14 @@ class Part:
     p_local: np.ndarray
     half_length: float = 0.0
     radius: float = 0.0  # > 0 for capsules
+    bound_radius: float = 0.0  # radius of a sphere about ``center`` that holds the whole part
     a: np.ndarray | None = None
     b: np.ndarray | None = None
+    center: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def set_pose(self, R: np.ndarray, p: np.ndarray) -> None:
         self.obj.setTransform(fcl.Transform(R, p))
+        self.center = p
         if self.radius > 0.0:
             axis = R[:, 2] * self.half_length
             self.a = p - axis
@@ -106,18 +109,27 @@ class ArmCollisionModel:
             length = float(np.linalg.norm(axis))
             R = _z_to(axis / length)
             self.parts.append(Part(c.name, c.link, fcl.CollisionObject(fcl.Capsule(c.radius, length)), R,
-                                   0.5 * (c.start + c.end), 0.5 * length, c.radius))
+                                   0.5 * (c.start + c.end), 0.5 * length, c.radius, 0.5 * length + c.radius))
         if tool is not None:
-            geometry = fcl.Cylinder(tool.size[0], tool.size[1]) if tool.kind == "cylinder" else fcl.Box(*tool.size)
+            if tool.kind == "cylinder":
+                geometry = fcl.Cylinder(tool.size[0], tool.size[1])
+                bound = float(np.hypot(tool.size[0], 0.5 * tool.size[1]))
+            else:
+                geometry = fcl.Box(*tool.size)
+                bound = float(0.5 * np.linalg.norm(tool.size))
             R_f, p_f = flange[:3, :3], flange[:3, 3]
-            self.parts.append(Part("tool", 6, fcl.CollisionObject(geometry), R_f, R_f @ tool.center + p_f))
+            self.parts.append(Part("tool", 6, fcl.CollisionObject(geometry), R_f, R_f @ tool.center + p_f,
+                                   bound_radius=bound))
+        self.centers = np.zeros((len(self.parts), 3))
+        self.bound_radii = np.array([part.bound_radius for part in self.parts])
 
     def place(self, kin: ArmKinematics) -> None:
         """Move every part to where the kinematics (already updated) put its link."""
         oMi = kin.data.oMi
-        for part in self.parts:
+        for i, part in enumerate(self.parts):
             M = oMi[part.link]
             part.set_pose(M.rotation @ part.R_local, M.rotation @ part.p_local + M.translation)
+            self.centers[i] = part.center
 
 
 def box_object(center: np.ndarray, rotation: np.ndarray, half_extents: np.ndarray) -> fcl.CollisionObject:
@@ -184,9 +196,25 @@ def nearest(part: Part, other: fcl.CollisionObject | Sphere, other_name: str) ->
 
 
 def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, fcl.CollisionObject | Sphere]],
-                cutoff: float = np.inf) -> list[Proximity]:
-    """The nearest pair of every (arm part, obstacle), keeping those closer than ``cutoff``."""
+                cutoff: float = np.inf, bounds: tuple[np.ndarray, np.ndarray] | None = None) -> list[Proximity]:
+    """The nearest pair of every (arm part, obstacle) closer than ``cutoff``.
+
+    ``bounds`` = (centres N×3, radii N) of spheres holding each obstacle: pairs whose bounding
+    spheres are already farther apart than ``cutoff`` are skipped without asking fcl (one numpy
+    distance matrix instead of parts × obstacles GJK runs).
+    """
     out = []
+    if bounds is not None and len(obstacles):
+        centers, radii = bounds
+        gaps = np.linalg.norm(model.centers[:, None, :] - centers[None, :, :], axis=2)
+        gaps -= model.bound_radii[:, None] + radii[None, :]
+        candidates = np.argwhere(gaps < cutoff)
+        for i, j in candidates:
+            name, obj = obstacles[j]
+            p = nearest(model.parts[i], obj, name)
+            if p.distance < cutoff:
+                out.append(p)
+        return out
     for part in model.parts:
         for name, obj in obstacles:
             p = nearest(part, obj, name)

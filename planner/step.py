@@ -87,6 +87,18 @@ def task_twist(kin: ArmKinematics, target: Target, gains: FreeSpaceGains
     return v_a, omega, position_error, angle_error
 
 
+def dls_joint_velocities(J: np.ndarray, twist: np.ndarray, qd_prev: np.ndarray, lower: np.ndarray,
+                         upper: np.ndarray, limits: JointLimits, gains: FreeSpaceGains
+                         ) -> tuple[np.ndarray, float, float]:
+    """Free-space joint velocities: DLS, then the velocity limits (direction-preserving), then the
+    cycle's box along the segment from the previous command. Returns (q̇, σ_min, λ)."""
+    qd_wanted, sigma_min, damping = damped_least_squares(J, twist, gains.sigma_0, gains.lambda_max)
+    ratio = float(np.max(np.abs(qd_wanted) / limits.velocity))
+    if ratio > 1.0:
+        qd_wanted = qd_wanted / ratio
+    return scale_into_box(qd_wanted, qd_prev, lower, upper), sigma_min, damping
+
+
 def free_space_step(
     kin: ArmKinematics,
     target: Target,
@@ -98,16 +110,8 @@ def free_space_step(
     """One free-space step at the configuration last passed to ``kin.update``."""
     v_a, omega, position_error, angle_error = task_twist(kin, target, gains)
     twist = np.concatenate([v_a, omega])
-    qd_wanted, sigma_min, damping = damped_least_squares(
-        kin.tcp_jacobian(), twist, gains.sigma_0, gains.lambda_max
-    )
-    # Velocity limits first, direction-preserving (so the TCP keeps its path), then the
-    # acceleration/position box along the segment from the previous command.
-    ratio = np.max(np.abs(qd_wanted) / limits.velocity)
-    if ratio > 1.0:
-        qd_wanted = qd_wanted / ratio
     lower, upper = velocity_bounds(kin.q, qd_prev, dt, limits)
-    qd = scale_into_box(qd_wanted, qd_prev, lower, upper)
+    qd, sigma_min, damping = dls_joint_velocities(kin.tcp_jacobian(), twist, qd_prev, lower, upper, limits, gains)
     reached = position_error <= gains.reached_position and angle_error <= gains.reached_angle
     return StepResult(
         qd=qd,

@@ -231,9 +231,9 @@ def test_every_route_and_dependency_runs_on_the_event_loop() -> None:
 
     from fastapi.routing import APIRoute, APIWebSocketRoute
 
-    from armm_server.api import arms, sim, system, world, ws
+    from armm_server.api import arms, objects, sim, system, world, ws
 
-    routes = [r for m in (arms, sim, system, world, ws) for r in m.router.routes
+    routes = [r for m in (arms, objects, sim, system, world, ws) for r in m.router.routes
               if isinstance(r, APIRoute | APIWebSocketRoute)]
     assert len(routes) > 15
     for route in routes:

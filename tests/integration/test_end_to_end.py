@@ -89,7 +89,7 @@ async def test_a_crashed_task_fails_health_and_leaves_the_arms_safe(config: Armm
         await asyncio.sleep(0.2)
         arm = system.arms["ur10"]
 
-        def broken(sample: object) -> None:
+        def broken(*args: object) -> None:
             raise RuntimeError("injected planner failure")
 
         arm._track = broken  # type: ignore[method-assign]

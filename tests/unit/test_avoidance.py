@@ -7,7 +7,8 @@ import numpy as np
 
 from planner.arm_geometry import coil_tool, ur_capsules
 from planner.avoidance import AvoidanceGains, AvoidancePlanner, ObstacleInput, sphere_input
-from planner.distance import ArmCollisionModel, box_object
+from planner.avoidance import box_input as make_box
+from planner.distance import ArmCollisionModel
 from planner.kinematics import ArmKinematics
 from planner.limits import JointLimits
 from planner.se3 import transform_from_rotvec
@@ -30,8 +31,7 @@ def make_planner() -> AvoidancePlanner:
 
 
 def box_input(center: np.ndarray, half: np.ndarray, velocity: np.ndarray | None = None) -> ObstacleInput:
-    return ObstacleInput("OBS", box_object(center, np.eye(3), half), center, float(center[2] + half[2]),
-                         np.zeros(3) if velocity is None else velocity)
+    return make_box("OBS", center, np.eye(3), half, velocity)
 
 
 def test_arm_goes_around_static_boxes_between_tcp_and_goal() -> None:

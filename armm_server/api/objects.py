@@ -1,0 +1,80 @@
+"""/api/v1/objects: register tracked bodies as obstacles (Algorithm 1), list them, remove them;
+/api/v1/safety: the speed-and-separation figure each arm uses for the hand."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import numpy as np
+from fastapi import APIRouter, Depends, HTTPException
+from pydantic import Field
+
+from ..objects import ObjectError
+from ..system import System
+from .deps import get_system
+from .models import Body
+
+router = APIRouter(prefix="/api/v1", tags=["objects"])
+
+Length = Annotated[float, Field(gt=0, le=3000, allow_inf_nan=False)]
+
+
+class ObjectBody(Body):
+    label: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
+    body: Annotated[str, Field(min_length=1, max_length=64)]
+    dims_mm: tuple[Length, Length, Length]
+    kind: Literal["static", "dynamic"]
+    safety_radius_mm: Annotated[float, Field(gt=0, le=3000, allow_inf_nan=False)] | None = None
+
+
+def _world(system: System):
+    world = system.tracking.world.value
+    assert world is not None
+    return world
+
+
+@router.post("/objects", status_code=201)
+async def post_object(body: ObjectBody, system: System = Depends(get_system)) -> dict:
+    radius = None if body.safety_radius_mm is None else body.safety_radius_mm * 1e-3
+    try:
+        system.objects.register(body.label, body.body, np.asarray(body.dims_mm) * 1e-3, body.kind == "dynamic",
+                                _world(system), radius)
+    except ObjectError as error:
+        raise HTTPException(error.status, str(error)) from None
+    system.events.emit("objects", "objects", f"object {body.label} registered ({body.kind}, body {body.body})",
+                       label=body.label)
+    return system.objects.describe(body.label, _world(system))
+
+
+@router.get("/objects")
+async def list_objects(system: System = Depends(get_system)) -> list[dict]:
+    world = _world(system)
+    return [system.objects.describe(label, world) for label in system.objects.objects]
+
+
+@router.get("/objects/{label}")
+async def get_object(label: str, system: System = Depends(get_system)) -> dict:
+    if label not in system.objects.objects:
+        raise HTTPException(404, f"unknown object {label!r}")
+    return system.objects.describe(label, _world(system))
+
+
+@router.delete("/objects/{label}")
+async def delete_object(label: str, system: System = Depends(get_system)) -> dict:
+    try:
+        description = system.objects.describe(label, _world(system)) if label in system.objects.objects else None
+        system.objects.remove(label)
+    except ObjectError as error:
+        raise HTTPException(error.status, str(error)) from None
+    system.events.emit("objects", "objects", f"object {label} removed", label=label)
+    return description or {"label": label}
+
+
+@router.get("/safety")
+async def safety(system: System = Depends(get_system)) -> dict:
+    """The protective separation distance S_p (ISO/TS 15066) each arm uses for the hand, term by term."""
+    return {"hand_label": system.config.hand.label,
+            "arms": {name: {"separation": arm.separation.as_dict(),
+                            "hand_distance_mm": None if not np.isfinite(arm.hand_distance)
+                            else round(arm.hand_distance * 1e3, 1)}
+                     for name, arm in system.arms.items()}}

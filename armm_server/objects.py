@@ -1,0 +1,113 @@
+"""The registered obstacles (API: /api/v1/objects; SPEC §3, Algorithm 1).
+
+An object is a tracked rigid body turned into an OBB (built from its corner marker towards the
+origin of {G}) and a safety sphere. Static objects are fixed where their body was at registration;
+dynamic ones follow their body every tracker frame. The label ``HAND`` (configurable) is the
+clinician's hand: a sphere about its centre, whose proximity triggers emergency standby.
+
+For the planner, :meth:`ObjectRegistry.inputs` turns the latest WorldModel into step inputs once
+per tracker frame (cached by frame), shared by both arms' control tasks.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from planner.avoidance import ObstacleInput, box_input, sphere_input
+from planner.obstacles import Obstacle, PlacedObstacle
+
+from .tracking import WorldModel
+
+
+class ObjectError(Exception):
+    def __init__(self, status: int, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+
+
+@dataclass
+class RegisteredObject:
+    obstacle: Obstacle
+    fixed: PlacedObstacle | None  # static objects: placed once, at registration
+
+    def placed(self, world: WorldModel) -> tuple[PlacedObstacle, bool, np.ndarray]:
+        """(geometry now, lost?, velocity) — a lost body keeps its last known place."""
+        if self.fixed is not None:
+            return self.fixed, False, np.zeros(3)
+        body = world.bodies.get(self.obstacle.body)
+        if body is None:
+            raise KeyError(self.obstacle.body)
+        return self.obstacle.place(body.position, body.rotation), body.lost, body.velocity
+
+
+class ObjectRegistry:
+    def __init__(self, hand_label: str, margin_m: float = 0.02, hand_radius_m: float = 0.10) -> None:
+        self.hand_label = hand_label
+        self.margin = margin_m
+        self.hand_radius = hand_radius_m
+        self.objects: dict[str, RegisteredObject] = {}
+        self._cache: tuple[int, list[ObstacleInput], dict[str, bool]] | None = None
+
+    def register(self, label: str, body: str, dims_m: np.ndarray, dynamic: bool, world: WorldModel,
+                 safety_radius_m: float | None = None) -> RegisteredObject:
+        if label in self.objects:
+            raise ObjectError(409, f"object {label!r} is already registered; DELETE it first")
+        state = world.bodies.get(body)
+        if state is None:
+            raise ObjectError(404, f"no tracked body {body!r} (tracked: {', '.join(sorted(world.bodies)) or 'none'})")
+        if not state.valid:
+            raise ObjectError(409, f"body {body!r} is not tracked right now (lost or invalid): register it when seen")
+        is_hand = label == self.hand_label
+        radius = safety_radius_m if safety_radius_m is not None else (self.hand_radius if is_hand else None)
+        obstacle = Obstacle.register(label, body, state.position, state.rotation, dims_m, dynamic or is_hand,
+                                     is_hand, radius, self.margin)
+        fixed = None if obstacle.dynamic else obstacle.place(state.position, state.rotation)
+        registered = RegisteredObject(obstacle, fixed)
+        self.objects[label] = registered
+        self._cache = None
+        return registered
+
+    def remove(self, label: str) -> RegisteredObject:
+        try:
+            removed = self.objects.pop(label)
+        except KeyError:
+            raise ObjectError(404, f"unknown object {label!r}") from None
+        self._cache = None
+        return removed
+
+    def inputs(self, world: WorldModel) -> tuple[list[ObstacleInput], dict[str, bool]]:
+        """Planner inputs for every object at this world frame, and which of them are lost."""
+        key = id(world)
+        if self._cache is not None and self._cache[0] == key:
+            return self._cache[1], self._cache[2]
+        inputs, lost = [], {}
+        for label, obj in self.objects.items():
+            try:
+                placed, is_lost, velocity = obj.placed(world)
+            except KeyError:
+                continue
+            lost[label] = is_lost
+            if placed.is_hand:
+                inputs.append(sphere_input(label, placed.sphere_center, placed.sphere_radius, velocity, is_hand=True))
+            else:
+                inputs.append(box_input(label, placed.center, placed.rotation, placed.half_extents, velocity))
+        self._cache = (key, inputs, lost)
+        return inputs, lost
+
+    def describe(self, label: str, world: WorldModel) -> dict:
+        obj = self.objects[label]
+        try:
+            placed, lost, velocity = obj.placed(world)
+        except KeyError:
+            placed, lost, velocity = None, True, np.zeros(3)
+        o = obj.obstacle
+        out = {"label": label, "body": o.body, "kind": "dynamic" if o.dynamic else "static", "is_hand": o.is_hand,
+               "dims_mm": (2e3 * o.half_extents).round(3).tolist(), "lost": lost,
+               "velocity_mm_s": (velocity * 1e3).round(2).tolist()}
+        if placed is not None:
+            out["obb_vertices_mm"] = (placed.vertices() * 1e3).round(3).tolist()
+            out["sphere"] = {"center_mm": (placed.sphere_center * 1e3).round(3).tolist(),
+                             "radius_mm": round(placed.sphere_radius * 1e3, 3)}
+        return out
