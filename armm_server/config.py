@@ -117,7 +117,7 @@ class PlannerConfig(_Section):
     max_damping: Positive = Field(0.04, description="λ_max of the damped least squares")
     critical_radius_mm: Positive = Field(300.0, description="r_c: obstacles nearer repel the TCP (eq. 5c)")
     repulsion_normal_mm_s: Positive = Field(100.0, description="K_n of eq. 5c")
-    repulsion_tangent_mm_s: Positive = Field(100.0, description="K_t of eq. 5c / Algorithm 2b")
+    repulsion_tangent_mm_s: Positive = Field(200.0, description="K_t of eq. 5c / Algorithm 2b")
     inner_margin_mm: Positive = Field(30.0, description="r1: no approach inside it (SPEC §7)")
     outer_margin_mm: Positive = Field(50.0, description="r2: full approach speed beyond it")
     damper_range_mm: Positive = Field(100.0, description="pairs nearer than this get a QP row")

@@ -31,7 +31,7 @@ from planner.step import FreeSpaceGains, Target, dls_joint_velocities, task_twis
 class AvoidanceGains:
     r_c: float = 0.30  # critical radius of the repulsion (eq. 5c), m
     K_n: float = 0.10  # normal repulsion gain, m/s
-    K_t: float = 0.10  # tangential repulsion gain, m/s
+    K_t: float = 0.20  # tangential repulsion gain, m/s: must beat the attraction's pull back to the straight path
     r1: float = 0.03  # inner margin: no approach at all inside it, m
     r2: float = 0.05  # outer margin: full approach speed beyond it, m
     rows_within: float = 0.10  # pairs closer than this get a damper row, m

@@ -1,0 +1,180 @@
+"""Obstacle avoidance through the API on the simulated hardware: objects registered from sim
+bodies (Algorithm 1), a static box between TCP and target, a breathing box, the hand, a lost body."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from armm_server.arm import ArmState
+from armm_server.config import ArmmConfig
+from tests.conftest import config_with, lifespan_client
+from tests.integration.test_api import DOWN, wait_for
+
+R1_MM = 30.0
+
+
+def track_clearance(system, name: str) -> dict[str, float]:
+    """Record the smallest distance any pair of arm ``name`` reached, every control cycle."""
+    arm = system.arms[name]
+    record = {"min": float("inf")}
+    original = arm.planner.pairs
+
+    def pairs(obstacles):
+        out = original(obstacles)
+        for p in out:
+            record["min"] = min(record["min"], p.distance * 1e3)
+        return out
+
+    arm.planner.pairs = pairs
+    return record
+
+
+async def add_body(client, name: str, position_mm, motion=None) -> None:
+    body = {"name": name, "position_mm": position_mm}
+    if motion is not None:
+        body["motion"] = motion
+    assert (await client.post("/api/v1/sim/bodies", json=body)).status_code == 201
+
+    async def seen():
+        world = (await client.get("/api/v1/world")).json()
+        return any(b["name"] == name and b["valid"] for b in world["bodies"])
+
+    await wait_for(seen)
+
+
+async def test_objects_api(config: ArmmConfig) -> None:
+    async with lifespan_client(config) as (client, _system):
+        await add_body(client, "OBS", [118, 337, 550])
+        response = await client.post("/api/v1/objects", json={"label": "OBS", "body": "OBS",
+                                                                "dims_mm": [160, 60, 300], "kind": "static"})
+        assert response.status_code == 201, response.text
+        created = response.json()
+        vertices = np.array(created["obb_vertices_mm"])
+        assert vertices.shape == (8, 3)
+        np.testing.assert_allclose(vertices.min(axis=0), [-42, 277, 250], atol=1.5)  # tracker noise ~0.1 mm
+        np.testing.assert_allclose(vertices.max(axis=0), [118, 337, 550], atol=1.5)
+        assert created["sphere"]["radius_mm"] == pytest.approx(np.linalg.norm([80, 30, 150]) + 20, abs=0.1)
+        again = await client.post("/api/v1/objects", json={"label": "OBS", "body": "OBS", "dims_mm": [1, 1, 1],
+                                                            "kind": "static"})
+        assert again.status_code == 409
+        unknown = await client.post("/api/v1/objects", json={"label": "X", "body": "NOPE", "dims_mm": [1, 1, 1],
+                                                              "kind": "static"})
+        assert unknown.status_code == 404 and "NOPE" in unknown.json()["detail"]
+        for dims in ([0, 1, 1], [1, 1, 5000]):
+            bad = await client.post("/api/v1/objects", json={"label": "X", "body": "OBS", "dims_mm": dims,
+                                                              "kind": "static"})
+            assert bad.status_code == 422 and "dims_mm" in bad.json()["detail"]
+        bad = await client.post("/api/v1/objects", content=b'{"label": "X", "body": "OBS", "dims_mm": [1, NaN, 1], '
+                                b'"kind": "static"}', headers={"content-type": "application/json"})
+        assert bad.status_code == 422
+        bad = await client.post("/api/v1/objects", json={"label": "X", "body": "OBS", "dims_mm": [1, 1, 1],
+                                                          "kind": "wobbly"})
+        assert bad.status_code == 422 and "kind" in bad.json()["detail"]
+        assert [o["label"] for o in (await client.get("/api/v1/objects")).json()] == ["OBS"]
+        assert (await client.get("/api/v1/objects/OBS")).json()["kind"] == "static"
+        assert (await client.get("/api/v1/objects/NOPE")).status_code == 404
+        assert [o["label"] for o in (await client.get("/api/v1/world")).json()["objects"]] == ["OBS"]
+        assert (await client.delete("/api/v1/objects/OBS")).status_code == 200
+        assert (await client.delete("/api/v1/objects/OBS")).status_code == 404
+        safety = (await client.get("/api/v1/safety")).json()
+        assert safety["arms"]["ur10"]["separation"]["total_m"] > 0.3
+
+
+async def test_arm_goes_around_a_static_obstacle_and_reaches_its_target(config: ArmmConfig) -> None:
+    async with lifespan_client(config) as (client, system):
+        await add_body(client, "OBS", [118, 337, 550])
+        assert (await client.post("/api/v1/objects", json={"label": "OBS", "body": "OBS", "dims_mm": [160, 60, 300],
+                                                            "kind": "static"})).status_code == 201
+        clearance = track_clearance(system, "ur10")
+        target = {"position_mm": [38, 450, 467], "rotvec_rad": DOWN}
+        assert (await client.post("/api/v1/arms/ur10/target", json=target)).status_code == 202
+
+        async def reached():
+            return (await client.get("/api/v1/arms/ur10")).json()["state"] == "reached"
+
+        await wait_for(reached, timeout=30)
+        assert clearance["min"] >= R1_MM - 2.0, clearance
+        telemetry = system.arms["ur10"].telemetry()
+        assert telemetry["planner"]["qp_failures"] == 0
+
+
+async def test_a_breathing_obstacle_is_avoided(config: ArmmConfig) -> None:
+    async with lifespan_client(config) as (client, system):
+        await add_body(client, "MOCKUP", [118, 337, 550],
+                       motion={"kind": "sine", "axis": [0, 0, 1], "amplitude_mm": 5, "period_s": 4})
+        mockup = {"label": "MOCKUP", "body": "MOCKUP", "dims_mm": [160, 60, 300], "kind": "dynamic"}
+        assert (await client.post("/api/v1/objects", json=mockup)).status_code == 201
+        clearance = track_clearance(system, "ur10")
+        target = {"position_mm": [38, 450, 467], "rotvec_rad": DOWN}
+        assert (await client.post("/api/v1/arms/ur10/target", json=target)).status_code == 202
+
+        async def reached():
+            return (await client.get("/api/v1/arms/ur10")).json()["state"] == "reached"
+
+        await wait_for(reached, timeout=30)
+        assert clearance["min"] >= R1_MM - 2.0, clearance
+
+
+async def test_hand_intrusion_triggers_emergency_standby_then_auto_resume() -> None:
+    config = config_with(hand={"clear_time_s": 0.3, "stopping_time_s": 0.1})
+    async with lifespan_client(config) as (client, system):
+        arm = system.arms["ur5"]
+        tcp = np.array((await client.get("/api/v1/arms/ur5")).json()["tcp"]["position_mm"])
+        start = tcp + np.array([0.0, -900.0, 150.0])
+        await add_body(client, "HAND", start.tolist(),
+                       motion={"kind": "path", "waypoints_mm": [(tcp + np.array([0.0, -150.0, 150.0])).tolist()],
+                               "speed_mm_s": 500})
+        assert (await client.post("/api/v1/objects", json={"label": "HAND", "body": "HAND", "dims_mm": [100, 100, 100],
+                                                            "kind": "dynamic"})).status_code == 201
+        transitions = []
+        original = arm._transition
+
+        def spy(state, reason, level=20):
+            transitions.append((state, reason, arm.hand_distance))
+            original(state, reason, level)
+
+        arm._transition = spy  # type: ignore[method-assign]
+
+        async def emergency():
+            return arm.state == ArmState.EMERGENCY_STANDBY
+
+        await wait_for(emergency, timeout=10)
+        entered = next(t for t in transitions if t[0] == ArmState.EMERGENCY_STANDBY)
+        assert entered[2] > 0.0, "the hand's sphere was breached before emergency standby"
+        assert "hand" in entered[1]
+        assert (await client.post("/api/v1/arms/ur5/target", json={"position_mm": [300, -250, 300],
+                                                                    "rotvec_rad": DOWN})).status_code == 409
+        await asyncio.sleep(0.5)
+        assert arm.hand_distance > 0.0  # backed away, never touched
+        # the hand leaves the room: after clear_time the arm resumes by itself
+        assert (await client.delete("/api/v1/objects/HAND")).status_code == 200
+
+        async def resumed():
+            return arm.state == ArmState.IDLE
+
+        await wait_for(resumed, timeout=5)
+        assert "hand clear" in arm.reason
+
+
+async def test_a_lost_dynamic_obstacle_near_a_moving_arm_stops_it(config: ArmmConfig) -> None:
+    async with lifespan_client(config) as (client, system):
+        await add_body(client, "NEEDLE", [118, 337, 550])
+        needle = {"label": "NEEDLE", "body": "NEEDLE", "dims_mm": [160, 60, 300], "kind": "dynamic"}
+        assert (await client.post("/api/v1/objects", json=needle)).status_code == 201
+        target = {"position_mm": [38, 450, 467], "rotvec_rad": DOWN}
+        assert (await client.post("/api/v1/arms/ur10/target", json=target)).status_code == 202
+
+        async def near():
+            return system.arms["ur10"].telemetry()["min_distance_mm"] is not None
+
+        await wait_for(near, timeout=10)
+        assert (await client.delete("/api/v1/sim/bodies/NEEDLE")).status_code == 200  # the tracker loses it
+
+        async def stopped():
+            return system.arms["ur10"].state == ArmState.STANDBY
+
+        await wait_for(stopped, timeout=5)
+        assert system.arms["ur10"].reason == "tracking_lost"
