@@ -140,7 +140,10 @@ class AvoidancePlanner:
             if p is not None:
                 v_r = v_r + a.K_n * p.normal * float(np.exp(-max(p.distance, 0.0) / a.r_c))
         v_e = clip_norm(v_r, self.gains.v_tcp_max)
-        qd, rows, active, ok, status, solve_time = self._joint_velocities(v_e, np.zeros(3), pairs, obstacles,
+        # No damper rows for the hand itself: the retreat twist already moves away from it, and a
+        # hand faster than the arm would only make the rows infeasible (and the arm stop dead).
+        others = [p for p in pairs if p.other not in away_from]
+        qd, rows, active, ok, status, solve_time = self._joint_velocities(v_e, np.zeros(3), others, obstacles,
                                                                           qd_prev, dt)
         closest = min(pairs, key=lambda p: p.distance) if pairs else None
         zero = np.zeros(3)
