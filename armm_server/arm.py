@@ -21,7 +21,7 @@ import numpy as np
 
 from drivers.base import ArmDriver, ArmSample, LinkState
 from planner.arm_geometry import coil_tool, probe_tool, ur_capsules
-from planner.avoidance import AvoidanceGains, AvoidancePlanner, AvoidanceResult, ObstacleInput, closest_by_obstacle
+from planner.avoidance import AvoidanceGains, AvoidancePlanner, AvoidanceResult, ObstacleInput
 from planner.distance import ArmCollisionModel, Proximity, Sphere, nearest
 from planner.ik import seeds_for, solve_from_seed
 from planner.kinematics import ArmKinematics
@@ -318,9 +318,9 @@ class Arm:
             self._halt()
         else:
             obstacles, lost, world_stamp_ns = self.obstacle_source(self)
-            self.pairs = self.planner.pairs(obstacles)
+            self.pairs = self.planner.pairs(obstacles, sample.arrival_ns)
             self._watch_hand(obstacles)
-            self._watch_tracking(lost)
+            self._watch_tracking(lost, obstacles)
             if self.state == ArmState.EMERGENCY_STANDBY:
                 hands = {o.name for o in obstacles if o.is_hand}
                 self._command(self.planner.retreat(hands, obstacles, self.qd_command, self.dt, self.pairs), sample)
@@ -379,19 +379,26 @@ class Arm:
             self._halt()
             self._transition(ArmState.IDLE, reason)
 
-    def _watch_tracking(self, lost: dict[str, bool]) -> None:
-        """A lost dynamic obstacle within r_c of a moving arm stops it (standby, tracking_lost)."""
+    def _watch_tracking(self, lost: dict[str, bool], obstacles: list[ObstacleInput]) -> None:
+        """A lost dynamic obstacle within r_c of a moving arm stops it (standby, tracking_lost).
+
+        "Within" is judged on bounding spheres (a lower bound of the distance), so it errs on the
+        side of stopping."""
         if self.state not in TRACKING_STATES or not any(lost.values()):
             return
-        closest = closest_by_obstacle(self.pairs)
-        for label, is_lost in lost.items():
-            pair = closest.get(label)
-            if is_lost and pair is not None and pair.distance <= self.avoid.r_c:
+        model = self.collision
+        for o in obstacles:
+            if not lost.get(o.name):
+                continue
+            gaps = np.linalg.norm(model.centers - o.centroid, axis=1) - model.bound_radii - o.bound_radius
+            if float(gaps.min()) <= self.avoid.r_c:
+                gap = float(gaps.min())
+                label = o.name
                 self._halt()
                 self.qd_command = self.sample.qd.copy() if self.sample is not None else np.zeros(6)
                 self._transition(ArmState.STANDBY, "tracking_lost", logging.WARNING)
                 self.events.emit(self.component, "tracking", f"{self.name}: {label} lost "
-                                 f"{pair.distance * 1e3:.0f} mm from the arm", logging.WARNING, obstacle=label)
+                                 f"within {max(gap, 0.0) * 1e3:.0f} mm of the arm", logging.WARNING, obstacle=label)
                 return
 
     def _command(self, result: AvoidanceResult, sample: ArmSample) -> bool:

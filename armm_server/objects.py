@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import fcl
 import numpy as np
 
 from planner.avoidance import ObstacleInput, box_input, sphere_input
@@ -31,6 +32,8 @@ class ObjectError(Exception):
 class RegisteredObject:
     obstacle: Obstacle
     fixed: PlacedObstacle | None  # static objects: placed once, at registration
+    fixed_input: ObstacleInput | None = None  # ... and turned into planner input once
+    box: fcl.CollisionObject | None = None  # dynamic boxes: one fcl object, moved every frame
 
     def placed(self, world: WorldModel) -> tuple[PlacedObstacle, bool, np.ndarray]:
         """(geometry now, lost?, velocity) — a lost body keeps its last known place."""
@@ -65,6 +68,10 @@ class ObjectRegistry:
                                      is_hand, radius, self.margin)
         fixed = None if obstacle.dynamic else obstacle.place(state.position, state.rotation)
         registered = RegisteredObject(obstacle, fixed)
+        if fixed is not None:
+            registered.fixed_input = box_input(label, fixed.center, fixed.rotation, fixed.half_extents)
+        elif not is_hand:
+            registered.box = fcl.CollisionObject(fcl.Box(*(2.0 * obstacle.half_extents)))
         self.objects[label] = registered
         self._cache = None
         return registered
@@ -84,6 +91,10 @@ class ObjectRegistry:
             return self._cache[1], self._cache[2]
         inputs, lost = [], {}
         for label, obj in self.objects.items():
+            if obj.fixed_input is not None:
+                inputs.append(obj.fixed_input)
+                lost[label] = False
+                continue
             try:
                 placed, is_lost, velocity = obj.placed(world)
             except KeyError:
@@ -92,7 +103,10 @@ class ObjectRegistry:
             if placed.is_hand:
                 inputs.append(sphere_input(label, placed.sphere_center, placed.sphere_radius, velocity, is_hand=True))
             else:
-                inputs.append(box_input(label, placed.center, placed.rotation, placed.half_extents, velocity))
+                assert obj.box is not None
+                obj.box.setTransform(fcl.Transform(placed.rotation, placed.center))
+                inputs.append(ObstacleInput(label, obj.box, placed.center, placed.z_max, velocity,
+                                            float(np.linalg.norm(placed.half_extents))))
         self._cache = (key, inputs, lost)
         return inputs, lost
 

@@ -114,7 +114,8 @@ class System:
 
     def _obstacles_for(self, arm: Arm) -> tuple[list[ObstacleInput], dict[str, bool], int]:
         """The registered objects at the latest tracker frame, plus the other arms' parts as
-        moving obstacles (their latest placed geometry and velocity ``J_c,v(centre) q̇``)."""
+        moving obstacles (their latest placed geometry, and their velocity from the last two
+        placements)."""
         world = self.tracking.world.value
         assert world is not None
         inputs, lost = self.objects.inputs(world)
@@ -128,12 +129,11 @@ class System:
         cached = self._other_parts.get(name)
         if cached is not None and cached[0] == arm.stats.cycles:
             return cached[1]
-        qd = arm.sample.qd if arm.sample is not None else np.zeros(6)
-        parts = []
-        for part in arm.collision.parts:
-            velocity = arm.kin.point_jacobian(part.link, part.center) @ qd
-            parts.append(ObstacleInput(f"{name}:{part.name}", part.obj, part.center.copy(),
-                                       float(part.center[2] + part.bound_radius), velocity, part.bound_radius))
+        model = arm.collision
+        parts = [ObstacleInput(f"{name}:{part.name}", part.obj, model.centers[i].copy(),
+                               float(model.centers[i, 2] + part.bound_radius), model.velocities[i].copy(),
+                               part.bound_radius)
+                 for i, part in enumerate(model.parts)]
         self._other_parts[name] = (arm.stats.cycles, parts)
         return parts
 

@@ -87,15 +87,16 @@ class AvoidancePlanner:
         self.qp = CollisionQP(self.avoid.max_rows, weights=np.array([1.0, 1.0, 1.0, w, w, w]))
         self.turns: dict[str, str] = {}
 
-    def pairs(self, obstacles: list[ObstacleInput]) -> list[Proximity]:
-        """Nearest pairs closer than max(r_c, rows_within) (others matter to neither term)."""
-        self.model.place(self.kin)
+    def pairs(self, obstacles: list[ObstacleInput], stamp_ns: int | None = None) -> list[Proximity]:
+        """The pairs that matter: end-effector parts out to r_c (the repulsion of eq. 5c acts on
+        the end effector), every part within the damper range (its QP rows)."""
+        self.model.place(self.kin, stamp_ns)
         if not obstacles:
             return []
-        cutoff = max(self.avoid.r_c, self.avoid.rows_within)
         centers = np.array([o.centroid for o in obstacles])
         radii = np.array([o.bound_radius for o in obstacles])
-        return proximities(self.model, [(o.name, o.geometry) for o in obstacles], cutoff, (centers, radii))
+        return proximities(self.model, [(o.name, o.geometry) for o in obstacles], self.avoid.rows_within,
+                           (centers, radii), end_effector_cutoff=max(self.avoid.r_c, self.avoid.rows_within))
 
     def step(self, target: Target, obstacles: list[ObstacleInput], qd_prev: np.ndarray, dt: float,
              pairs: list[Proximity] | None = None) -> AvoidanceResult:

@@ -14,6 +14,8 @@ and the hand or a safety sphere) have a closed form and do not go through fcl at
 
 from __future__ import annotations
 
+import functools
+import math
 from dataclasses import dataclass, field
 
 import fcl
@@ -78,7 +80,7 @@ class Sphere:
     obj: fcl.CollisionObject
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class Proximity:
     """The nearest pair between one arm part and one obstacle (or a part of the other arm)."""
 
@@ -89,11 +91,11 @@ class Proximity:
     p_r: np.ndarray  # nearest point on the arm, {G}
     p_n: np.ndarray  # nearest point on the obstacle, {G}
 
-    @property
+    @functools.cached_property
     def normal(self) -> np.ndarray:
         """n̂: unit vector from the obstacle towards the arm (for a collision: the escape direction)."""
         r = self.p_r - self.p_n
-        n = float(np.linalg.norm(r))
+        n = math.sqrt(float(r @ r))
         if n < 1e-12:
             return np.zeros(3)
         return r / n if self.distance >= 0 else -r / n
@@ -101,6 +103,10 @@ class Proximity:
 
 class ArmCollisionModel:
     """The fcl parts of one arm, placed from its kinematics each cycle."""
+
+    # Parts near the end effector: the potential field's repulsion (eq. 5c) acts on the end
+    # effector, so only these need their pairs out to r_c; the others only within the damper range.
+    END_EFFECTOR = frozenset({"tool", "wrist_3", "wrist_2"})
 
     def __init__(self, capsules: list[LinkCapsule], tool: ToolShape | None, flange: np.ndarray) -> None:
         self.parts: list[Part] = []
@@ -121,15 +127,24 @@ class ArmCollisionModel:
             self.parts.append(Part("tool", 6, fcl.CollisionObject(geometry), R_f, R_f @ tool.center + p_f,
                                    bound_radius=bound))
         self.centers = np.zeros((len(self.parts), 3))
+        self.velocities = np.zeros((len(self.parts), 3))  # of the part centres, from the last two placements
+        self._placed_ns = 0
         self.bound_radii = np.array([part.bound_radius for part in self.parts])
+        self.end_effector = np.array([part.name in self.END_EFFECTOR for part in self.parts])
 
-    def place(self, kin: ArmKinematics) -> None:
-        """Move every part to where the kinematics (already updated) put its link."""
+    def place(self, kin: ArmKinematics, stamp_ns: int | None = None) -> None:
+        """Move every part to where the kinematics (already updated) put its link; with a
+        monotonic ``stamp_ns``, also estimate the parts' velocities from the previous placement."""
         oMi = kin.data.oMi
+        previous = self.centers.copy() if stamp_ns is not None else None
         for i, part in enumerate(self.parts):
             M = oMi[part.link]
             part.set_pose(M.rotation @ part.R_local, M.rotation @ part.p_local + M.translation)
             self.centers[i] = part.center
+        if previous is not None and stamp_ns is not None:
+            if self._placed_ns and stamp_ns > self._placed_ns:
+                self.velocities = (self.centers - previous) / ((stamp_ns - self._placed_ns) * 1e-9)
+            self._placed_ns = stamp_ns
 
 
 def box_object(center: np.ndarray, rotation: np.ndarray, half_extents: np.ndarray) -> fcl.CollisionObject:
@@ -196,23 +211,28 @@ def nearest(part: Part, other: fcl.CollisionObject | Sphere, other_name: str) ->
 
 
 def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, fcl.CollisionObject | Sphere]],
-                cutoff: float = np.inf, bounds: tuple[np.ndarray, np.ndarray] | None = None) -> list[Proximity]:
+                cutoff: float = np.inf, bounds: tuple[np.ndarray, np.ndarray] | None = None,
+                end_effector_cutoff: float | None = None) -> list[Proximity]:
     """The nearest pair of every (arm part, obstacle) closer than ``cutoff``.
 
     ``bounds`` = (centres N×3, radii N) of spheres holding each obstacle: pairs whose bounding
-    spheres are already farther apart than ``cutoff`` are skipped without asking fcl (one numpy
-    distance matrix instead of parts × obstacles GJK runs).
+    spheres are already farther apart than the cutoff are skipped without asking fcl (one numpy
+    distance matrix instead of parts × obstacles GJK runs). ``end_effector_cutoff``, if given,
+    applies to the end-effector parts instead of ``cutoff``.
     """
     out = []
     if bounds is not None and len(obstacles):
         centers, radii = bounds
         gaps = np.linalg.norm(model.centers[:, None, :] - centers[None, :, :], axis=2)
         gaps -= model.bound_radii[:, None] + radii[None, :]
-        candidates = np.argwhere(gaps < cutoff)
+        limits = np.full(len(model.parts), cutoff)
+        if end_effector_cutoff is not None:
+            limits[model.end_effector] = end_effector_cutoff
+        candidates = np.argwhere(gaps < limits[:, None])
         for i, j in candidates:
             name, obj = obstacles[j]
             p = nearest(model.parts[i], obj, name)
-            if p.distance < cutoff:
+            if p.distance < limits[i]:
                 out.append(p)
         return out
     for part in model.parts:

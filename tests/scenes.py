@@ -153,9 +153,12 @@ class Scene:
         standby_before_breach = True
         reached_at: float | None = None
         watched = "ur5" if self.kind == "hand" else "ur10"
+        frame = -1
         for step in range(int(duration_s / self.dt)):
             self.t = step * self.dt
-            self.publish_world()
+            if int(self.t * 120.0) != frame:  # the tracker's 120 Hz, whatever the control rate
+                frame = int(self.t * 120.0)
+                self.publish_world()
             for name, arm in arms.items():
                 model = self.models[name]
                 state = model.tick()

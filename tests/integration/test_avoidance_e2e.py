@@ -22,8 +22,8 @@ def track_clearance(system, name: str) -> dict[str, float]:
     record = {"min": float("inf")}
     original = arm.planner.pairs
 
-    def pairs(obstacles):
-        out = original(obstacles)
+    def pairs(obstacles, stamp_ns=None):
+        out = original(obstacles, stamp_ns)
         for p in out:
             record["min"] = min(record["min"], p.distance * 1e3)
         return out
