@@ -31,6 +31,7 @@ from drivers.base import (
 )
 from drivers.registry import SIMULATION, driver_class, load
 from planner.avoidance import ObstacleInput
+from planner.distance import CapsuleShape
 
 from .arm import Arm, ArmState, pose_transform
 from .config import ArmmConfig
@@ -130,7 +131,8 @@ class System:
         if cached is not None and cached[0] == arm.stats.cycles:
             return cached[1]
         model = arm.collision
-        parts = [ObstacleInput(f"{name}:{part.name}", part.obj, model.centers[i].copy(),
+        parts = [ObstacleInput(f"{name}:{part.name}", CapsuleShape(part) if part.radius > 0.0 else part.synced(),
+                               model.centers[i].copy(),
                                float(model.centers[i, 2] + part.bound_radius), model.velocities[i].copy(),
                                part.bound_radius)
                  for i, part in enumerate(model.parts)]

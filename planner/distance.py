@@ -62,13 +62,32 @@ class Part:
     b: np.ndarray | None = None
     center: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
+    R: np.ndarray = field(default_factory=lambda: np.eye(3))
+    stale: bool = True  # the fcl object's transform lags the pose until someone needs it
+
     def set_pose(self, R: np.ndarray, p: np.ndarray) -> None:
-        self.obj.setTransform(fcl.Transform(R, p))
+        """Record the pose; the fcl transform is only updated when fcl is asked about this part
+        (capsule–sphere and capsule–capsule pairs use closed forms and never need it)."""
+        self.R = R
         self.center = p
+        self.stale = True
         if self.radius > 0.0:
             axis = R[:, 2] * self.half_length
             self.a = p - axis
             self.b = p + axis
+
+    def synced(self) -> fcl.CollisionObject:
+        if self.stale:
+            self.obj.setTransform(fcl.Transform(self.R, self.center))
+            self.stale = False
+        return self.obj
+
+
+@dataclass(frozen=True)
+class CapsuleShape:
+    """A capsule obstacle (a link of the other arm): closed form against this arm's capsules."""
+
+    part: Part
 
 
 @dataclass(frozen=True)
@@ -131,6 +150,22 @@ class ArmCollisionModel:
         self._placed_ns = 0
         self.bound_radii = np.array([part.bound_radius for part in self.parts])
         self.end_effector = np.array([part.name in self.END_EFFECTOR for part in self.parts])
+        self._segment_a = np.zeros((len(self.parts), 3))
+        self._segment_b = np.zeros((len(self.parts), 3))
+        # capsules: the radius about the axis; tools: the bounding radius about the centre
+        self._reach = np.array([part.radius if part.radius > 0.0 else part.bound_radius for part in self.parts])
+
+    def lower_bounds(self, centers: np.ndarray, radii: np.ndarray) -> np.ndarray:
+        """Lower bounds (parts × obstacles) of the distances: each part's axis segment (capsules)
+        or centre (tools) to each obstacle's bounding sphere, less the radii."""
+        a, b = self._segment_a, self._segment_b
+        ab = b - a
+        length2 = np.einsum("ij,ij->i", ab, ab)
+        ac = centers[None, :, :] - a[:, None, :]
+        t = np.einsum("ijk,ik->ij", ac, ab) / np.maximum(length2, 1e-18)[:, None]
+        t = np.clip(t, 0.0, 1.0)
+        closest = a[:, None, :] + t[:, :, None] * ab[:, None, :]
+        return np.linalg.norm(centers[None, :, :] - closest, axis=2) - self._reach[:, None] - radii[None, :]
 
     def place(self, kin: ArmKinematics, stamp_ns: int | None = None) -> None:
         """Move every part to where the kinematics (already updated) put its link; with a
@@ -141,6 +176,11 @@ class ArmCollisionModel:
             M = oMi[part.link]
             part.set_pose(M.rotation @ part.R_local, M.rotation @ part.p_local + M.translation)
             self.centers[i] = part.center
+            if part.radius > 0.0:
+                self._segment_a[i] = part.a
+                self._segment_b[i] = part.b
+            else:
+                self._segment_a[i] = self._segment_b[i] = part.center
         if previous is not None and stamp_ns is not None:
             if self._placed_ns and stamp_ns > self._placed_ns:
                 self.velocities = (self.centers - previous) / ((stamp_ns - self._placed_ns) * 1e-9)
@@ -178,9 +218,42 @@ def _capsule_sphere(part: Part, sphere: Sphere, name: str) -> Proximity:
                      axis_point - part.radius * n, sphere.center + sphere.radius * n)
 
 
+def closest_between_segments(p1: np.ndarray, q1: np.ndarray, p2: np.ndarray, q2: np.ndarray
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """Closest points of segments p1q1 and p2q2 (Ericson, Real-Time Collision Detection §5.1.9)."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a, e, f = float(d1 @ d1), float(d2 @ d2), float(d2 @ r)
+    if a <= 1e-18 and e <= 1e-18:
+        return p1, p2
+    if a <= 1e-18:
+        return p1, p2 + min(max(f / e, 0.0), 1.0) * d2
+    c = float(d1 @ r)
+    if e <= 1e-18:
+        return p1 + min(max(-c / a, 0.0), 1.0) * d1, p2
+    b = float(d1 @ d2)
+    denominator = a * e - b * b
+    s = min(max((b * f - c * e) / denominator, 0.0), 1.0) if denominator > 1e-18 else 0.0
+    t = (b * s + f) / e
+    if t < 0.0:
+        t, s = 0.0, min(max(-c / a, 0.0), 1.0)
+    elif t > 1.0:
+        t, s = 1.0, min(max((b - c) / a, 0.0), 1.0)
+    return p1 + s * d1, p2 + t * d2
+
+
+def _capsule_capsule(part: Part, other: Part, name: str) -> Proximity:
+    assert part.a is not None and part.b is not None and other.a is not None and other.b is not None
+    on_part, on_other = closest_between_segments(part.a, part.b, other.a, other.b)
+    r = on_part - on_other
+    gap = math.sqrt(float(r @ r))
+    n = r / gap if gap > 1e-12 else np.array([0.0, 0.0, 1.0])
+    return Proximity(part.name, part.link, name, gap - part.radius - other.radius,
+                     on_part - part.radius * n, on_other + other.radius * n)
+
+
 def _penetration(part: Part, other: fcl.CollisionObject, name: str) -> Proximity:
     result = fcl.CollisionResult()
-    fcl.collide(part.obj, other, _CONTACT, result)
+    fcl.collide(part.synced(), other, _CONTACT, result)
     if not result.contacts:  # touching within fcl's tolerance: a zero-distance contact
         return Proximity(part.name, part.link, name, 0.0, part.obj.getTranslation(), part.obj.getTranslation())
     contact = result.contacts[0]
@@ -197,13 +270,17 @@ def _penetration(part: Part, other: fcl.CollisionObject, name: str) -> Proximity
                      pos - 0.5 * depth * towards_obstacle)
 
 
-def nearest(part: Part, other: fcl.CollisionObject | Sphere, other_name: str) -> Proximity:
+def nearest(part: Part, other: fcl.CollisionObject | Sphere | CapsuleShape, other_name: str) -> Proximity:
     if isinstance(other, Sphere):
         if part.radius > 0.0:
             return _capsule_sphere(part, other, other_name)
         other = other.obj
+    elif isinstance(other, CapsuleShape):
+        if part.radius > 0.0 and other.part.radius > 0.0:
+            return _capsule_capsule(part, other.part, other_name)
+        other = other.part.synced()
     result = fcl.DistanceResult()
-    d = fcl.distance(part.obj, other, _DISTANCE, result)
+    d = fcl.distance(part.synced(), other, _DISTANCE, result)
     if d < 0.0:
         return _penetration(part, other, other_name)
     p_r, p_n = result.nearest_points
@@ -223,8 +300,7 @@ def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, fcl.Collisi
     out = []
     if bounds is not None and len(obstacles):
         centers, radii = bounds
-        gaps = np.linalg.norm(model.centers[:, None, :] - centers[None, :, :], axis=2)
-        gaps -= model.bound_radii[:, None] + radii[None, :]
+        gaps = model.lower_bounds(centers, radii)
         limits = np.full(len(model.parts), cutoff)
         if end_effector_cutoff is not None:
             limits[model.end_effector] = end_effector_cutoff

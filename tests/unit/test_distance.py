@@ -18,8 +18,10 @@ def capsule_part(start: np.ndarray, end: np.ndarray, radius: float) -> Part:
     axis = end - start
     length = float(np.linalg.norm(axis))
     R = _z_to(axis / length)
-    obj = fcl.CollisionObject(fcl.Capsule(radius, length), fcl.Transform(R, 0.5 * (start + end)))
-    return Part("capsule", 1, obj, R, 0.5 * (start + end))
+    obj = fcl.CollisionObject(fcl.Capsule(radius, length))
+    part = Part("capsule", 1, obj, R, 0.5 * (start + end), 0.5 * length, radius, 0.5 * length + radius)
+    part.set_pose(R, 0.5 * (start + end))
+    return part
 
 
 def point_box_distance(points: np.ndarray, center: np.ndarray, R: np.ndarray, half: np.ndarray) -> np.ndarray:
@@ -153,3 +155,38 @@ def test_random_penetrations_always_answer_with_a_negative_distance() -> None:
         result = fcl.CollisionResult()
         colliding = fcl.collide(part.obj, box, fcl.CollisionRequest(), result) > 0
         assert (p.distance <= 0.0) == colliding or abs(p.distance) < 1e-6
+
+
+def test_capsule_capsule_closed_form_matches_fcl() -> None:
+    from planner.distance import CapsuleShape
+
+    rng = np.random.default_rng(23)
+    for _ in range(300):
+        a1, a2 = rng.uniform(-0.3, 0.3, 3), rng.uniform(-0.3, 0.3, 3)
+        one = capsule_part(a1, a1 + rng.normal(size=3) * 0.2, rng.uniform(0.02, 0.06))
+        two = capsule_part(a2, a2 + rng.normal(size=3) * 0.2, rng.uniform(0.02, 0.06))
+        closed = nearest(one, CapsuleShape(two), "two")
+        result = fcl.DistanceResult()
+        by_fcl = fcl.distance(one.synced(), two.synced(), fcl.DistanceRequest(enable_nearest_points=True), result)
+        if by_fcl > 1e-4:
+            assert closed.distance == pytest.approx(by_fcl, abs=1e-6)
+            assert np.linalg.norm(closed.p_r - closed.p_n) == pytest.approx(closed.distance, abs=1e-9)
+        else:
+            assert closed.distance < 1e-4  # both say touching or colliding
+
+
+def test_lower_bounds_never_exceed_the_true_distance() -> None:
+    kin = ArmKinematics("ur10")
+    flange = kin.model.frames[kin.model.getFrameId("flange")].placement.homogeneous
+    model = ArmCollisionModel(ur_capsules("ur10"), coil_tool(0.06, 0.15), flange)
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        kin.update(rng.uniform(-np.pi, np.pi, 6))
+        model.place(kin)
+        centers = rng.uniform(-1.2, 1.2, (15, 3))
+        radii = rng.uniform(0.02, 0.2, 15)
+        bounds = model.lower_bounds(centers, radii)
+        for j in range(15):
+            sphere = sphere_object(centers[j], radii[j])
+            for i, part in enumerate(model.parts):
+                assert bounds[i, j] <= nearest(part, sphere, "s").distance + 1e-9
