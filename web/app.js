@@ -45,7 +45,9 @@ function renderArms(arms) {
       card.innerHTML = `<span class="name"></span> <span class="state"></span> <span class="reason"></span>
         <div class="mono">TCP <span class="tcp"></span> mm</div>
         <div class="mono">target <span class="target"></span></div>
-        <div class="mono">error <span class="error"></span></div>`;
+        <div class="mono">error <span class="error"></span></div>
+        <div class="mono">clearance <span class="clearance"></span></div>
+        <div class="mono">planner <span class="qp"></span></div>`;
       box.appendChild(card);
       const option = document.createElement("option");
       option.value = arm.name;
@@ -61,6 +63,10 @@ function renderArms(arms) {
     card.querySelector(".target").textContent = arm.target ? fmt(arm.target.position_mm) + " mm" : "none";
     const p = arm.planner;
     card.querySelector(".error").textContent = p ? `${p.position_error_mm.toFixed(2)} mm, ${p.angle_error_deg.toFixed(2)}°` : "-";
+    const pair = arm.closest_pair;
+    const hand = arm.hand && arm.hand.distance_mm !== null ? `, hand ${arm.hand.distance_mm.toFixed(0)} mm (trigger ${arm.hand.trigger_mm.toFixed(0)})` : "";
+    card.querySelector(".clearance").textContent = pair ? `${pair.distance_mm.toFixed(1)} mm (${pair.part} ↔ ${pair.other})${hand}` : `clear${hand}`;
+    card.querySelector(".qp").textContent = p ? `${p.qp_status}, ${p.rows} rows (${p.active_rows} active), ${p.qp_solve_us} µs` : "-";
   }
 }
 
@@ -128,13 +134,72 @@ function drawBodies(world) {
   ctx.globalAlpha = 1.0;
 }
 
+function renderObjects(world) {
+  const list = document.getElementById("objects");
+  const items = (world.objects || []).map((o) => `${o.label} (${o.kind}${o.is_hand ? ", hand" : ""}${o.lost ? ", LOST" : ""})`);
+  const text = items.join("|");
+  if (list.dataset.text === text) return;
+  list.dataset.text = text;
+  list.innerHTML = "";
+  for (const item of items) {
+    const li = document.createElement("li");
+    li.textContent = item;
+    list.appendChild(li);
+  }
+}
+
+function hull(points) {  // convex hull (monotone chain) of canvas points, for an OBB seen from above
+  const p = points.slice().sort((a, b) => a[0] - b[0] || a[1] - b[1]);
+  const cross = (o, a, b) => (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
+  const lower = [], upper = [];
+  for (const q of p) { while (lower.length >= 2 && cross(lower[lower.length - 2], lower[lower.length - 1], q) <= 0) lower.pop(); lower.push(q); }
+  for (const q of p.reverse()) { while (upper.length >= 2 && cross(upper[upper.length - 2], upper[upper.length - 1], q) <= 0) upper.pop(); upper.push(q); }
+  return lower.slice(0, -1).concat(upper.slice(0, -1));
+}
+
+function drawObjects(world) {
+  for (const o of world.objects || []) {
+    if (!o.obb_vertices_mm) continue;
+    const colour = o.is_hand ? "#ff6b6b" : (o.lost ? "#777" : "#feca57");
+    ctx.strokeStyle = colour;
+    if (!o.is_hand) {
+      const outline = hull(o.obb_vertices_mm.map(toCanvas));
+      ctx.fillStyle = "rgba(254, 202, 87, 0.15)";
+      ctx.beginPath();
+      outline.forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y)));
+      ctx.closePath(); ctx.fill(); ctx.stroke();
+    }
+    const [cx, cy] = toCanvas(o.sphere.center_mm);
+    const r = toCanvas([o.sphere.center_mm[0] + o.sphere.radius_mm, 0, 0])[0] - toCanvas([o.sphere.center_mm[0], 0, 0])[0];
+    ctx.setLineDash([4, 4]);
+    ctx.beginPath(); ctx.arc(cx, cy, r, 0, 2 * Math.PI); ctx.stroke();
+    ctx.setLineDash([]);
+    ctx.fillStyle = colour;
+    ctx.fillText(o.label, cx + 4, cy - 4);
+  }
+}
+
+function drawClosestPairs(arms) {
+  ctx.strokeStyle = "#ff6b6b";
+  ctx.lineWidth = 2;
+  for (const arm of arms) {
+    const pair = arm.closest_pair;
+    if (!pair) continue;
+    const [ax, ay] = toCanvas(pair.p_r_mm);
+    const [bx, by] = toCanvas(pair.p_n_mm);
+    ctx.beginPath(); ctx.moveTo(ax, ay); ctx.lineTo(bx, by); ctx.stroke();
+  }
+  ctx.lineWidth = 1;
+}
+
 function render(frame) {
   renderArms(frame.arms);
   renderEvents(frame.events);
   document.getElementById("estop-state").textContent = frame.estop ? "ESTOP LATCHED" : "";
   drawWorkspace();
-  if (frame.world) drawBodies(frame.world);
+  if (frame.world) { renderObjects(frame.world); drawObjects(frame.world); drawBodies(frame.world); }
   for (const arm of frame.arms) drawArm(arm);
+  drawClosestPairs(frame.arms);
 }
 
 async function post(path, body) {

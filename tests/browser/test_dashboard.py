@@ -18,62 +18,95 @@ ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--
         "--disable-dev-shm-usage"]
 
 
-async def test_dashboard_goes_live_shows_both_arms_and_follows_a_target(config: ArmmConfig, tmp_path) -> None:
+@pytest.fixture
+async def browser():
+    """Chromium, launched before the daemon starts: the launch stalls this event loop a moment."""
     from playwright.async_api import async_playwright
 
-    async with served(config) as (address, _system), async_playwright() as p:
-        browser = await p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+    async with async_playwright() as p:
+        instance = await p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
         try:
-            page = await browser.new_page()
-            errors: list[str] = []
-            page.on("pageerror", lambda e: errors.append(str(e)))
-            await page.goto(f"http://{address}/")
-            await page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=10_000)
-            await page.wait_for_selector("#arm-ur10 .state")
-            await page.wait_for_selector("#arm-ur5 .state")
-            assert await page.text_content("#arm-ur10 .state") == "idle"
-            before = await page.text_content("#arm-ur10 .tcp")
-            async with httpx.AsyncClient(base_url=f"http://{address}") as client:
-                response = await client.post("/api/v1/arms/ur10/target",
-                                             json={"position_mm": [-300, 280, 420], "rotvec_rad": [3.14159265, 0, 0]})
-                assert response.status_code == 202
-            await page.wait_for_function(
-                f"document.querySelector('#arm-ur10 .tcp').textContent !== {before!r}", timeout=10_000)
-            await page.wait_for_function("document.querySelector('#arm-ur10 .state').textContent === 'reached'",
-                                         timeout=20_000)
-            # the top view drew the TCP marker where telemetry says it is
-            drawn = await page.evaluate("""() => {
-                const arm = window.armm.frame.arms.find(a => a.name === 'ur10');
-                return arm.tcp.position_mm; }""")
-            assert abs(drawn[0] + 300) < 1.5 and abs(drawn[1] - 280) < 1.5
-            await page.screenshot(path=str(tmp_path / "dashboard.png"))
-            assert not errors, errors
+            yield instance
         finally:
-            await browser.close()
+            await instance.close()
 
 
-async def test_dashboard_form_sends_a_target_and_shows_refusals(config: ArmmConfig) -> None:
-    from playwright.async_api import async_playwright
+async def test_dashboard_goes_live_shows_both_arms_and_follows_a_target(config: ArmmConfig, tmp_path,
+                                                                        browser) -> None:
+    async with served(config) as (address, _system):
+        page = await browser.new_page()
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        await page.goto(f"http://{address}/")
+        await page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=10_000)
+        await page.wait_for_selector("#arm-ur10 .state")
+        await page.wait_for_selector("#arm-ur5 .state")
+        assert await page.text_content("#arm-ur10 .state") == "idle"
+        before = await page.text_content("#arm-ur10 .tcp")
+        async with httpx.AsyncClient(base_url=f"http://{address}") as client:
+            response = await client.post("/api/v1/arms/ur10/target",
+                                         json={"position_mm": [-300, 280, 420], "rotvec_rad": [3.14159265, 0, 0]})
+            assert response.status_code == 202
+        await page.wait_for_function(
+            f"document.querySelector('#arm-ur10 .tcp').textContent !== {before!r}", timeout=10_000)
+        await page.wait_for_function("document.querySelector('#arm-ur10 .state').textContent === 'reached'",
+                                     timeout=20_000)
+        # the top view drew the TCP marker where telemetry says it is
+        drawn = await page.evaluate("""() => {
+            const arm = window.armm.frame.arms.find(a => a.name === 'ur10');
+            return arm.tcp.position_mm; }""")
+        assert abs(drawn[0] + 300) < 1.5 and abs(drawn[1] - 280) < 1.5
+        await page.screenshot(path=str(tmp_path / "dashboard.png"))
+        assert not errors, errors
 
-    async with served(config) as (address, system), async_playwright() as p:
-        browser = await p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
-        try:
-            page = await browser.new_page()
-            await page.goto(f"http://{address}/")
-            await page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=10_000)
-            await page.select_option("#target-arm", "ur5")
-            for axis, value in zip("xyz", ["2000", "0", "300"], strict=True):
-                await page.fill(f"#target-{axis}", value)
-            await page.click("#target-form button[type=submit]")
-            await page.wait_for_function("document.getElementById('target-result').textContent.includes('422')")
-            assert "workspace radius" in (await page.text_content("#target-result") or "")
-            for axis, value in zip("xyz", ["300", "-250", "350"], strict=True):
-                await page.fill(f"#target-{axis}", value)
-            await page.click("#target-form button[type=submit]")
-            await page.wait_for_function("document.getElementById('target-result').textContent.includes('202')")
-            assert system.arms["ur5"].target is not None
-            await page.click("#estop")
-            await page.wait_for_function("document.getElementById('estop-state').textContent.includes('ESTOP')")
-            assert system.estop_latched
-        finally:
-            await browser.close()
+
+async def test_dashboard_form_sends_a_target_and_shows_refusals(config: ArmmConfig, browser) -> None:
+    async with served(config) as (address, system):
+        page = await browser.new_page()
+        await page.goto(f"http://{address}/")
+        await page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=10_000)
+        await page.select_option("#target-arm", "ur5")
+        for axis, value in zip("xyz", ["2000", "0", "300"], strict=True):
+            await page.fill(f"#target-{axis}", value)
+        await page.click("#target-form button[type=submit]")
+        await page.wait_for_function("document.getElementById('target-result').textContent.includes('422')")
+        assert "workspace radius" in (await page.text_content("#target-result") or "")
+        for axis, value in zip("xyz", ["300", "-250", "350"], strict=True):
+            await page.fill(f"#target-{axis}", value)
+        await page.click("#target-form button[type=submit]")
+        await page.wait_for_function("document.getElementById('target-result').textContent.includes('202')")
+        assert system.arms["ur5"].target is not None
+        await page.click("#estop")
+        await page.wait_for_function("document.getElementById('estop-state').textContent.includes('ESTOP')")
+        assert system.estop_latched
+
+
+async def test_dashboard_draws_obstacles_and_the_closest_pair(config: ArmmConfig, tmp_path, browser) -> None:
+    async with served(config) as (address, _system):
+        async with httpx.AsyncClient(base_url=f"http://{address}") as client:
+            assert (await client.post("/api/v1/sim/bodies", json={"name": "OBS", "position_mm": [118, 337, 550]})
+                    ).status_code == 201
+            for _ in range(100):
+                world = (await client.get("/api/v1/world")).json()
+                if any(b["name"] == "OBS" for b in world["bodies"]):
+                    break
+            response = await client.post("/api/v1/objects", json={"label": "OBS", "body": "OBS",
+                                                                    "dims_mm": [160, 60, 300], "kind": "static"})
+            assert response.status_code == 201
+            await client.post("/api/v1/arms/ur10/target", json={"position_mm": [38, 450, 467],
+                                                                 "rotvec_rad": [3.14159265, 0, 0]})
+        page = await browser.new_page()
+        await page.goto(f"http://{address}/")
+        await page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=10_000)
+        await page.wait_for_function("document.getElementById('objects').textContent.includes('OBS (static')")
+        await page.wait_for_function(
+            "document.querySelector('#arm-ur10 .clearance').textContent.includes('OBS')", timeout=15_000)
+        # the OBB is drawn: the canvas has the box's fill colour somewhere
+        drawn = await page.evaluate("""() => {
+            const c = document.getElementById('topview');
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            let n = 0;
+            for (let i = 0; i < d.length; i += 4) if (d[i] > 200 && d[i + 1] > 150 && d[i + 2] < 120) n++;
+            return n; }""")
+        assert drawn > 20
+        await page.screenshot(path=str(tmp_path / "obstacles.png"))
