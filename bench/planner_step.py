@@ -12,6 +12,7 @@ a naive baseline: the same QP solved from scratch by scipy.optimize (SLSQP) each
 from __future__ import annotations
 
 import argparse
+import logging
 import time
 
 import numpy as np
@@ -111,6 +112,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--cycles", type=int, default=3000)
     args = parser.parse_args()
+    logging.getLogger("armm").setLevel(logging.ERROR)  # the scenes' transitions are counted, not printed
     scene = scene_with_boxes(6)
     times, info = time_steps(scene, args.cycles)
     figures = {"two_arm_step_6_obstacles": {**percentiles_us(times[200:]), **info,

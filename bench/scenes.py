@@ -10,6 +10,7 @@ to 0.3 m/s, 5 mm breathing, both arms swapping sides, the hand intruding), at th
 from __future__ import annotations
 
 import argparse
+import logging
 import time
 
 import numpy as np
@@ -23,6 +24,7 @@ def main() -> None:
     parser.add_argument("--scenes", type=int, default=1000)
     parser.add_argument("--rate", type=int, default=125)
     args = parser.parse_args()
+    logging.getLogger("armm").setLevel(logging.ERROR)  # the scenes' transitions are counted, not printed
     started = time.perf_counter()
     results = run_batch(args.scenes, first_seed=50_000, rate_hz=args.rate)
     elapsed = time.perf_counter() - started
