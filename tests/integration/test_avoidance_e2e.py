@@ -83,11 +83,16 @@ async def test_objects_api(config: ArmmConfig) -> None:
         assert safety["arms"]["ur10"]["separation"]["total_m"] > 0.3
 
 
-async def test_arm_goes_around_a_static_obstacle_and_reaches_its_target(config: ArmmConfig) -> None:
+@pytest.mark.parametrize(
+    ("kind", "motion"),
+    [("static", None), ("dynamic", {"kind": "sine", "axis": [0, 0, 1], "amplitude_mm": 5, "period_s": 4})],
+    ids=["static", "breathing"],
+)
+async def test_arm_goes_around_an_obstacle_and_reaches_its_target(config: ArmmConfig, kind: str, motion) -> None:
     async with lifespan_client(config) as (client, system):
-        await add_body(client, "OBS", [118, 337, 550])
-        assert (await client.post("/api/v1/objects", json={"label": "OBS", "body": "OBS", "dims_mm": [160, 60, 300],
-                                                            "kind": "static"})).status_code == 201
+        await add_body(client, "OBS", [118, 337, 550], motion=motion)
+        obstacle = {"label": "OBS", "body": "OBS", "dims_mm": [160, 60, 300], "kind": kind}
+        assert (await client.post("/api/v1/objects", json=obstacle)).status_code == 201
         clearance = track_clearance(system, "ur10")
         target = {"position_mm": [38, 450, 467], "rotvec_rad": DOWN}
         assert (await client.post("/api/v1/arms/ur10/target", json=target)).status_code == 202
@@ -97,25 +102,7 @@ async def test_arm_goes_around_a_static_obstacle_and_reaches_its_target(config: 
 
         await wait_for(reached, timeout=30)
         assert clearance["min"] >= R1_MM - 2.0, clearance
-        telemetry = system.arms["ur10"].telemetry()
-        assert telemetry["planner"]["qp_failures"] == 0
-
-
-async def test_a_breathing_obstacle_is_avoided(config: ArmmConfig) -> None:
-    async with lifespan_client(config) as (client, system):
-        await add_body(client, "MOCKUP", [118, 337, 550],
-                       motion={"kind": "sine", "axis": [0, 0, 1], "amplitude_mm": 5, "period_s": 4})
-        mockup = {"label": "MOCKUP", "body": "MOCKUP", "dims_mm": [160, 60, 300], "kind": "dynamic"}
-        assert (await client.post("/api/v1/objects", json=mockup)).status_code == 201
-        clearance = track_clearance(system, "ur10")
-        target = {"position_mm": [38, 450, 467], "rotvec_rad": DOWN}
-        assert (await client.post("/api/v1/arms/ur10/target", json=target)).status_code == 202
-
-        async def reached():
-            return (await client.get("/api/v1/arms/ur10")).json()["state"] == "reached"
-
-        await wait_for(reached, timeout=30)
-        assert clearance["min"] >= R1_MM - 2.0, clearance
+        assert system.arms["ur10"].telemetry()["planner"]["qp_failures"] == 0
 
 
 async def test_hand_intrusion_triggers_emergency_standby_then_auto_resume() -> None:
