@@ -323,7 +323,7 @@ class Arm:
             self._watch_tracking(lost, obstacles)
             if self.state == ArmState.EMERGENCY_STANDBY:
                 hands = {o.name for o in obstacles if o.is_hand}
-                self._command(self.planner.retreat(hands, obstacles, self.qd_command, self.dt, self.pairs), sample)
+                self._command(self.planner.retreat(hands, obstacles, self.qd_command, self.dt, self.pairs))
             elif self.state in TRACKING_STATES and self.target is not None:
                 self._track(sample, obstacles)
             else:
@@ -382,26 +382,23 @@ class Arm:
     def _watch_tracking(self, lost: dict[str, bool], obstacles: list[ObstacleInput]) -> None:
         """A lost dynamic obstacle within r_c of a moving arm stops it (standby, tracking_lost).
 
-        "Within" is judged on bounding spheres (a lower bound of the distance), so it errs on the
-        side of stopping."""
+        "Within" is judged on a lower bound of the distance (each link's axis to the obstacle's
+        bounding sphere), so it errs on the side of stopping."""
         if self.state not in TRACKING_STATES or not any(lost.values()):
             return
-        model = self.collision
         for o in obstacles:
             if not lost.get(o.name):
                 continue
-            gaps = np.linalg.norm(model.centers - o.centroid, axis=1) - model.bound_radii - o.bound_radius
-            if float(gaps.min()) <= self.avoid.r_c:
-                gap = float(gaps.min())
-                label = o.name
+            gap = float(self.collision.lower_bounds(o.centroid[None, :], np.array([o.bound_radius])).min())
+            if gap <= self.avoid.r_c:
                 self._halt()
                 self.qd_command = self.sample.qd.copy() if self.sample is not None else np.zeros(6)
                 self._transition(ArmState.STANDBY, "tracking_lost", logging.WARNING)
-                self.events.emit(self.component, "tracking", f"{self.name}: {label} lost "
-                                 f"within {max(gap, 0.0) * 1e3:.0f} mm of the arm", logging.WARNING, obstacle=label)
+                self.events.emit(self.component, "tracking", f"{self.name}: {o.name} lost within "
+                                 f"{max(gap, 0.0) * 1e3:.0f} mm of the arm", logging.WARNING, obstacle=o.name)
                 return
 
-    def _command(self, result: AvoidanceResult, sample: ArmSample) -> bool:
+    def _command(self, result: AvoidanceResult) -> bool:
         """Send a planner result; a failed or non-finite one sends zero velocity and an event."""
         self.last_result = result
         if not result.qp_ok or not np.all(np.isfinite(result.qd)):
@@ -435,7 +432,7 @@ class Arm:
                 return
         elif result.position_error > self.leave_reached:
             self._start_motion("pushed off the target")
-        self._command(result, sample)
+        self._command(result)
 
     # ---- views --------------------------------------------------------------------------------
 

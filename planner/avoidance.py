@@ -24,7 +24,7 @@ from planner.kinematics import ArmKinematics
 from planner.limits import JointLimits, velocity_bounds
 from planner.potential import clip_norm, repulsion, smoothing, tangent, turn_side
 from planner.qp import CollisionQP, QPResult, damper_row
-from planner.step import FreeSpaceGains, Target, dls_joint_velocities, task_twist
+from planner.step import FreeSpaceGains, Target, damped_least_squares, dls_joint_velocities, task_twist
 
 
 @dataclass(frozen=True)
@@ -171,6 +171,12 @@ class AvoidancePlanner:
             J_c = self.kin.point_jacobian(p.link, p.p_r)
             rows[i], bounds[i] = damper_row(J_c, p.normal, p.distance, velocity.get(p.other, np.zeros(3)),
                                             smoothing(p.distance, a.r1, a.r2), a.v_approach_max, a.v_recover, a.r1)
+        # Fast path: when the exact task solution already satisfies every row and the box, it is
+        # the QP's optimum (the task term is zero there; only ε would move it), so OSQP is skipped.
+        unconstrained, sigma_min, _ = damped_least_squares(J, twist, self.gains.sigma_0, self.gains.lambda_max)
+        if (sigma_min >= self.gains.sigma_0 and np.all(unconstrained >= lower) and np.all(unconstrained <= upper)
+                and np.all(rows @ unconstrained <= bounds)):
+            return unconstrained, len(close), 0, True, "rows inactive", 0.0
         result = self.qp.solve(J, twist, rows, bounds, lower, upper)
         if not result.ok:
             # Clearance before smoothness: when the damper rows cannot be met within one cycle's

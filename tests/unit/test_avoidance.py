@@ -96,3 +96,38 @@ def test_without_obstacles_the_step_is_the_free_space_step() -> None:
     result = planner.step(Target(T[:3, 3] + np.array([0.1, 0.0, 0.0]), T[:3, :3]), [far], np.zeros(6), DT)
     assert result.rows == 0 and result.qp_status == "free space" and np.linalg.norm(result.v_r) == 0.0
     assert np.all(np.abs(result.qd) <= LIMITS.acceleration * DT + 1e-12)
+
+
+def test_the_inactive_rows_fast_path_is_the_qp_optimum() -> None:
+    """When no row binds, the step skips OSQP; its answer must be what OSQP would have said."""
+    from planner.qp import CollisionQP
+    from planner.step import damped_least_squares
+
+    planner = make_planner()
+    kin = planner.kin
+    kin.update(Q0)
+    T = kin.forward(Q0)
+    target = Target(T[:3, 3] + np.array([0.0, 0.003, 0.0]), T[:3, :3])
+    far_side = make_box("OBS", T[:3, 3] + np.array([0.0, -0.12, 0.0]), np.eye(3), np.array([0.03, 0.03, 0.03]))
+    # steady motion: the previous command is already the task's solution, so the box does not bind
+    first = planner.step(target, [far_side], np.zeros(6), DT)
+    qd_prev, _, _ = damped_least_squares(kin.tcp_jacobian(), np.concatenate([first.v_e, first.omega]), 0.04, 0.04)
+    result = planner.step(target, [far_side], qd_prev, DT)
+    assert result.rows > 0 and result.qp_status == "rows inactive"
+    # the same problem through OSQP
+    from planner.limits import velocity_bounds
+    from planner.potential import smoothing
+    from planner.qp import damper_row
+
+    pairs = [p for p in planner.pairs([far_side]) if p.distance < planner.avoid.rows_within]
+    rows, bounds = zip(*[damper_row(kin.point_jacobian(p.link, p.p_r), p.normal, p.distance, np.zeros(3),
+                                    smoothing(p.distance, 0.03, 0.05), 0.1, 0.02, 0.03) for p in pairs], strict=True)
+    lower, upper = velocity_bounds(kin.q, qd_prev, DT, LIMITS)
+    twist = np.concatenate([result.v_e, result.omega])
+    reference = CollisionQP(weights=np.array([1, 1, 1, 0.1, 0.1, 0.1])).solve(
+        kin.tcp_jacobian(), twist, np.array(rows), np.array(bounds), lower, upper)
+    assert reference.ok and reference.active_rows == 0
+    # equal up to the QP's ε‖q̇‖² regularisation, which the exact solution does not have
+    np.testing.assert_allclose(result.qd, reference.qd, atol=1e-4)
+    J = kin.tcp_jacobian()
+    assert np.linalg.norm(J @ result.qd - twist) <= np.linalg.norm(J @ reference.qd - twist) + 1e-12
