@@ -165,3 +165,25 @@ async def test_a_lost_dynamic_obstacle_near_a_moving_arm_stops_it(config: ArmmCo
 
         await wait_for(stopped, timeout=5)
         assert system.arms["ur10"].reason == "tracking_lost"
+
+
+async def test_explicit_resume_mode_waits_for_the_clinician() -> None:
+    config = config_with(hand={"resume": "explicit", "clear_time_s": 0.1, "stopping_time_s": 0.1})
+    async with lifespan_client(config) as (client, system):
+        arm = system.arms["ur5"]
+        tcp = np.array((await client.get("/api/v1/arms/ur5")).json()["tcp"]["position_mm"])
+        await add_body(client, "HAND", (tcp + np.array([0.0, -300.0, 150.0])).tolist())
+        assert (await client.post("/api/v1/objects", json={"label": "HAND", "body": "HAND", "dims_mm": [100, 100, 100],
+                                                            "kind": "dynamic"})).status_code == 201
+
+        async def emergency():
+            return arm.state == ArmState.EMERGENCY_STANDBY
+
+        await wait_for(emergency, timeout=5)
+        refused = await client.post("/api/v1/arms/ur5/resume")
+        assert refused.status_code == 409 and "hand" in refused.json()["detail"]
+        assert (await client.delete("/api/v1/objects/HAND")).status_code == 200
+        await asyncio.sleep(0.5)
+        assert arm.state == ArmState.EMERGENCY_STANDBY  # no automatic resume in this mode
+        resumed = await client.post("/api/v1/arms/ur5/resume")
+        assert resumed.status_code == 202 and resumed.json()["state"] == "idle"
