@@ -337,8 +337,10 @@ class Arm:
         self._latency_count += 1
         if self._latency_count % 256 == 0:  # refresh the SSM figure a few times a second
             window = self._latencies[: min(self._latency_count, self._latencies.size)]
-            reaction = self.tracker_period + float(np.percentile(window, 99)) + self.dt
+            p99 = float(np.percentile(window, 99))
+            reaction = self.tracker_period + p99 + self.dt
             self.separation = protective_separation(self.hand, reaction, self.gains.v_tcp_max)
+            self.planner.latency_s = p99 + self.dt  # frame → command → applied by the robot
 
     def _hand_is_clear(self) -> bool:
         return self.hand_distance > self.separation.total_m + self.hand.hysteresis_mm * 1e-3

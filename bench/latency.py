@@ -2,9 +2,10 @@
 from tracker frame to command (SPEC §7: "measure both in the scenario suite").
 
 A box is driven straight at the UR10's coil while the arm holds its pose; the planner sees the
-box ``latency`` late (its position and velocity as the tracker last reported them), with or
-without the obstacle-velocity feed-forward of the damper rows, at 500 Hz on an ideal
-velocity-tracking arm. Reported: the smallest clearance reached (r1 = 30 mm is the margin).
+box ``latency`` late (its position and velocity as the tracker last reported them), without the
+obstacle-velocity feed-forward of the damper rows, with it, and with it plus the latency
+compensation (the rows judge the box where it will be), at 500 Hz on an ideal velocity-tracking
+arm. Reported: the smallest clearance reached (r1 = 30 mm is the margin).
 
     python -m bench.latency
 """
@@ -19,8 +20,9 @@ from planner.step import Target
 from tests.unit.test_avoidance import DT, Q0, make_planner
 
 
-def run(speed: float, latency_s: float, feed_forward: bool, seconds: float = 2.0) -> float:
+def run(speed: float, latency_s: float, feed_forward: bool, compensate: bool, seconds: float = 2.0) -> float:
     planner = make_planner()
+    planner.latency_s = latency_s if compensate else 0.0
     kin = planner.kin
     q, qd = Q0.copy(), np.zeros(6)
     kin.update(q)
@@ -51,10 +53,11 @@ def main() -> None:
     rows = []
     for speed in (0.25, 0.5):
         for latency in (0.0, 0.025, 0.05):
-            for ff in (True, False):
-                c = run(speed, latency, ff)
+            for ff, compensate in ((False, False), (True, False), (True, True)):
+                c = run(speed, latency, ff, compensate)
                 rows.append({"speed_m_s": speed, "latency_ms": latency * 1e3, "feed_forward": ff,
-                             "min_clearance_mm": round(c * 1e3, 2), "held_r1": c >= 0.030 - 0.002})
+                             "latency_compensated": compensate, "min_clearance_mm": round(c * 1e3, 2),
+                             "held_r1": c >= 0.030 - 0.002})
     save("latency", {"rate_hz": 1 / DT, "r1_mm": 30.0, "runs": rows})
 
 

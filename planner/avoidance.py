@@ -86,6 +86,9 @@ class AvoidancePlanner:
         w = self.avoid.orientation_weight
         self.qp = CollisionQP(self.avoid.max_rows, weights=np.array([1.0, 1.0, 1.0, w, w, w]))
         self.turns: dict[str, str] = {}
+        # Age of the obstacle data when the command takes effect (tracker frame → command), s. The
+        # damper rows judge each moving obstacle where it will be by then, not where it was seen.
+        self.latency_s = 0.0
 
     def pairs(self, obstacles: list[ObstacleInput], stamp_ns: int | None = None) -> list[Proximity]:
         """The pairs that matter: end-effector parts out to r_c (the repulsion of eq. 5c acts on
@@ -169,8 +172,11 @@ class AvoidancePlanner:
         bounds = np.empty(len(close))
         for i, p in enumerate(close):
             J_c = self.kin.point_jacobian(p.link, p.p_r)
-            rows[i], bounds[i] = damper_row(J_c, p.normal, p.distance, velocity.get(p.other, np.zeros(3)),
-                                            smoothing(p.distance, a.r1, a.r2), a.v_approach_max, a.v_recover, a.r1)
+            v_obs = velocity.get(p.other, np.zeros(3))
+            # an obstacle closing in along n̂ is nearer by now than when it was seen
+            d = p.distance - max(float(p.normal @ v_obs), 0.0) * self.latency_s
+            rows[i], bounds[i] = damper_row(J_c, p.normal, d, v_obs, smoothing(d, a.r1, a.r2), a.v_approach_max,
+                                            a.v_recover, a.r1)
         # Fast path: when the exact task solution already satisfies every row and the box, it is
         # the QP's optimum (the task term is zero there; only ε would move it), so OSQP is skipped.
         unconstrained, sigma_min, _ = damped_least_squares(J, twist, self.gains.sigma_0, self.gains.lambda_max)

@@ -131,3 +131,12 @@ def test_the_inactive_rows_fast_path_is_the_qp_optimum() -> None:
     np.testing.assert_allclose(result.qd, reference.qd, atol=1e-4)
     J = kin.tcp_jacobian()
     assert np.linalg.norm(J @ result.qd - twist) <= np.linalg.norm(J @ reference.qd - twist) + 1e-12
+
+
+def test_feed_forward_and_latency_compensation_hold_the_margin() -> None:
+    """SPEC §7: without the obstacle-velocity feed-forward a 0.25 m/s box breaks through; with it and
+    the rows judging the box where it will be after 50 ms of latency, r1 holds."""
+    from bench.latency import run
+
+    assert run(0.25, 0.0, feed_forward=False, compensate=False) < 0.0
+    assert run(0.25, 0.05, feed_forward=True, compensate=True) >= R1 - 0.002
