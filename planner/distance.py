@@ -152,6 +152,12 @@ class ArmCollisionModel:
         self.end_effector = np.array([part.name in self.END_EFFECTOR for part in self.parts])
         self._segment_a = np.zeros((len(self.parts), 3))
         self._segment_b = np.zeros((len(self.parts), 3))
+        self._links = np.array([part.link for part in self.parts], dtype=int)
+        self._R_locals = np.array([part.R_local for part in self.parts]).reshape(-1, 3, 3)
+        self._p_locals = np.array([part.p_local for part in self.parts]).reshape(-1, 3)
+        self._half_lengths = np.array([part.half_length for part in self.parts])  # 0 for tools: a = b = centre
+        self._link_R = np.zeros((7, 3, 3))
+        self._link_p = np.zeros((7, 3))
         # capsules: the radius about the axis; tools: the bounding radius about the centre
         self._reach = np.array([part.radius if part.radius > 0.0 else part.bound_radius for part in self.parts])
 
@@ -172,15 +178,25 @@ class ArmCollisionModel:
         monotonic ``stamp_ns``, also estimate the parts' velocities from the previous placement."""
         oMi = kin.data.oMi
         previous = self.centers.copy() if stamp_ns is not None else None
+        # one batched product for every part instead of a few small numpy calls per part
+        for j in range(1, 7):
+            M = oMi[j]
+            self._link_R[j] = M.rotation
+            self._link_p[j] = M.translation
+        R_links = self._link_R[self._links]
+        R = np.einsum("pij,pjk->pik", R_links, self._R_locals)
+        centers = np.einsum("pij,pj->pi", R_links, self._p_locals) + self._link_p[self._links]
+        axes = R[:, :, 2] * self._half_lengths[:, None]
+        self._segment_a = centers - axes
+        self._segment_b = centers + axes
+        self.centers = centers
         for i, part in enumerate(self.parts):
-            M = oMi[part.link]
-            part.set_pose(M.rotation @ part.R_local, M.rotation @ part.p_local + M.translation)
-            self.centers[i] = part.center
+            part.R = R[i]
+            part.center = centers[i]
+            part.stale = True
             if part.radius > 0.0:
-                self._segment_a[i] = part.a
-                self._segment_b[i] = part.b
-            else:
-                self._segment_a[i] = self._segment_b[i] = part.center
+                part.a = self._segment_a[i]
+                part.b = self._segment_b[i]
         if previous is not None and stamp_ns is not None:
             if self._placed_ns and stamp_ns > self._placed_ns:
                 self.velocities = (self.centers - previous) / ((stamp_ns - self._placed_ns) * 1e-9)
