@@ -320,11 +320,12 @@ def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, fcl.Collisi
         limits = np.full(len(model.parts), cutoff)
         if end_effector_cutoff is not None:
             limits[model.end_effector] = end_effector_cutoff
-        candidates = np.argwhere(gaps < limits[:, None])
-        for i, j in candidates:
+        cutoffs = limits.tolist()
+        parts = model.parts
+        for i, j in np.argwhere(gaps < limits[:, None]).tolist():  # plain ints: cheaper to loop over
             name, obj = obstacles[j]
-            p = nearest(model.parts[i], obj, name)
-            if p.distance < limits[i]:
+            p = nearest(parts[i], obj, name)
+            if p.distance < cutoffs[i]:
                 out.append(p)
         return out
     for part in model.parts:
