@@ -118,9 +118,9 @@ class Scene:
             if self.kind == "static":
                 self.add_box("OBS", corner, dims, Motion(), static=True)
             elif self.kind == "breathing":
-                self.add_box("OBS", corner, dims, Motion("sine", (0.0, 0.0, 1.0), 0.005, 4.0), static=True)
+                # a dynamic object (it follows its body), held to the static clearance bound
+                self.add_box("OBS", corner, dims, Motion("sine", (0.0, 0.0, 1.0), 0.005, 4.0), static=False)
                 self.static_labels.add("OBS")
-                self.system.objects.objects["OBS"].fixed = None  # it moves: follow its body
             else:
                 speed = rng.uniform(0.05, 0.3)
                 start = corner + np.array([-0.4, 0.0, 0.0])
