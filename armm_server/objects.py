@@ -51,7 +51,8 @@ class ObjectRegistry:
         self.margin = margin_m
         self.hand_radius = hand_radius_m
         self.objects: dict[str, RegisteredObject] = {}
-        self._cache: tuple[int, list[ObstacleInput], dict[str, bool]] | None = None
+        # keyed by the WorldModel object itself (held, so its id cannot be reused by a newer frame)
+        self._cache: tuple[WorldModel, list[ObstacleInput], dict[str, bool]] | None = None
 
     def register(self, label: str, body: str, dims_m: np.ndarray, dynamic: bool, world: WorldModel,
                  safety_radius_m: float | None = None) -> RegisteredObject:
@@ -86,8 +87,7 @@ class ObjectRegistry:
 
     def inputs(self, world: WorldModel) -> tuple[list[ObstacleInput], dict[str, bool]]:
         """Planner inputs for every object at this world frame, and which of them are lost."""
-        key = id(world)
-        if self._cache is not None and self._cache[0] == key:
+        if self._cache is not None and self._cache[0] is world:
             return self._cache[1], self._cache[2]
         inputs, lost = [], {}
         for label, obj in self.objects.items():
@@ -107,7 +107,7 @@ class ObjectRegistry:
                 obj.box.setTransform(fcl.Transform(placed.rotation, placed.center))
                 inputs.append(ObstacleInput(label, obj.box, placed.center, placed.z_max, velocity,
                                             float(np.linalg.norm(placed.half_extents))))
-        self._cache = (key, inputs, lost)
+        self._cache = (world, inputs, lost)
         return inputs, lost
 
     def describe(self, label: str, world: WorldModel) -> dict:

@@ -70,7 +70,7 @@ class System:
         self.cid: InsertionDeviceDriver = driver_class("cid", config.cid.driver.kind)(
             config.cid.driver, self.context)
         self.objects = ObjectRegistry(config.hand.label, hand_radius_m=config.hand.radius_mm * 1e-3)
-        self._other_parts: dict[str, tuple[int, list[ObstacleInput]]] = {}
+        self._other_parts: dict[str, tuple[object, list[ObstacleInput]]] = {}
         for arm in self.arms.values():
             arm.obstacle_source = self._obstacles_for
         self.telemetry = Telemetry(self, config.telemetry.rate_hz)
@@ -128,7 +128,7 @@ class System:
 
     def _parts_of(self, name: str, arm: Arm) -> list[ObstacleInput]:
         cached = self._other_parts.get(name)
-        if cached is not None and cached[0] == arm.stats.cycles:
+        if cached is not None and cached[0] is arm.sample:  # placed from this very robot state
             return cached[1]
         model = arm.collision
         parts = [ObstacleInput(f"{name}:{part.name}", CapsuleShape(part) if part.radius > 0.0 else part.synced(),
@@ -136,7 +136,7 @@ class System:
                                float(model.centers[i, 2] + part.bound_radius), model.velocities[i].copy(),
                                part.bound_radius)
                  for i, part in enumerate(model.parts)]
-        self._other_parts[name] = (arm.stats.cycles, parts)
+        self._other_parts[name] = (arm.sample, parts)
         return parts
 
     # ---- safety -------------------------------------------------------------------------------
