@@ -21,8 +21,8 @@ import numpy as np
 
 from drivers.base import ArmDriver, ArmSample, LinkState
 from planner.arm_geometry import coil_tool, probe_tool, ur_capsules
-from planner.avoidance import AvoidanceGains, AvoidancePlanner, AvoidanceResult, ObstacleInput
-from planner.distance import ArmCollisionModel, Proximity, Sphere, nearest
+from planner.avoidance import AvoidanceGains, AvoidancePlanner, AvoidanceResult, ObstacleSet
+from planner.distance import ArmCollisionModel, Proximity
 from planner.ik import seeds_for, solve_from_seed
 from planner.kinematics import ArmKinematics
 from planner.limits import JointLimits
@@ -36,7 +36,7 @@ from .safety import SeparationDistance, protective_separation
 
 # What an arm's step needs of the world: obstacle inputs, which of them are lost, the stamp
 # (monotonic ns) of the tracker frame they come from.
-ObstacleSource = Callable[["Arm"], tuple[list[ObstacleInput], dict[str, bool], int]]
+ObstacleSource = Callable[["Arm"], tuple[ObstacleSet, dict[str, bool], int]]
 
 
 class ArmState(StrEnum):
@@ -157,7 +157,8 @@ class Arm:
             r_c=planner.critical_radius_mm * 1e-3, K_n=planner.repulsion_normal_mm_s * 1e-3,
             K_t=planner.repulsion_tangent_mm_s * 1e-3, r1=planner.inner_margin_mm * 1e-3,
             r2=planner.outer_margin_mm * 1e-3, rows_within=planner.damper_range_mm * 1e-3,
-            v_approach_max=planner.max_approach_speed_mm_s * 1e-3, v_recover=planner.recovery_speed_mm_s * 1e-3)
+            v_approach_max=planner.max_approach_speed_mm_s * 1e-3, v_recover=planner.recovery_speed_mm_s * 1e-3,
+            qp_solver=planner.qp_solver)
         tool_shape = None
         if config.tool.kind == "coil":
             tool_shape = coil_tool(config.tool.radius_mm * 1e-3, max(config.tool.offset_mm[2], 1.0) * 1e-3)
@@ -166,7 +167,7 @@ class Arm:
         flange = self.kin.model.frames[self.kin.model.getFrameId("flange")].placement.homogeneous
         self.collision = ArmCollisionModel(ur_capsules(config.model), tool_shape, flange)
         self.planner = AvoidancePlanner(self.kin, self.collision, self.limits, self.gains, self.avoid)
-        self.obstacle_source: ObstacleSource = lambda arm: ([], {}, time.monotonic_ns())
+        self.obstacle_source: ObstacleSource = lambda arm: (ObstacleSet([]), {}, time.monotonic_ns())
         self.pairs: list[Proximity] = []
         self.last_result: AvoidanceResult | None = None
         self.qp_failures = 0
@@ -345,15 +346,12 @@ class Arm:
     def _hand_is_clear(self) -> bool:
         return self.hand_distance > self.separation.total_m + self.hand.hysteresis_mm * 1e-3
 
-    def _watch_hand(self, obstacles: list[ObstacleInput]) -> None:
+    def _watch_hand(self, obstacles: ObstacleSet) -> None:
         """SPEC §8: the hand's sphere within S_p of any part → emergency standby; clear → resume."""
         distance = float("inf")
         for o in obstacles:
             if o.is_hand:
-                geometry = o.geometry
-                assert isinstance(geometry, Sphere)
-                for part in self.collision.parts:
-                    distance = min(distance, nearest(part, geometry, o.name).distance)
+                distance = min(distance, self.collision.min_distance(o.geometry))
         self.hand_distance = distance
         if self.state == ArmState.EMERGENCY_STANDBY:
             if not self._hand_is_clear():
@@ -381,7 +379,7 @@ class Arm:
             self._halt()
             self._transition(ArmState.IDLE, reason)
 
-    def _watch_tracking(self, lost: dict[str, bool], obstacles: list[ObstacleInput]) -> None:
+    def _watch_tracking(self, lost: dict[str, bool], obstacles: ObstacleSet) -> None:
         """A lost dynamic obstacle within r_c of a moving arm stops it (standby, tracking_lost).
 
         "Within" is judged on a lower bound of the distance (each link's axis to the obstacle's
@@ -419,7 +417,7 @@ class Arm:
         self.driver.command_velocity(result.qd, self.max_acceleration)
         return True
 
-    def _track(self, sample: ArmSample, obstacles: list[ObstacleInput]) -> None:
+    def _track(self, sample: ArmSample, obstacles: ObstacleSet) -> None:
         assert self.target is not None
         result = self.planner.step(self.target, obstacles, self.qd_command, self.dt, self.pairs)
         if self.state == ArmState.MOVING:

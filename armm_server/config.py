@@ -123,6 +123,8 @@ class PlannerConfig(_Section):
     damper_range_mm: Positive = Field(100.0, description="pairs nearer than this get a QP row")
     max_approach_speed_mm_s: Positive = Field(100.0, description="approach speed allowed at s(d) = 1")
     recovery_speed_mm_s: Positive = Field(20.0, description="separation speed demanded inside r1")
+    qp_solver: Literal["daqp", "osqp"] = Field(
+        "daqp", description="collision QP solver: daqp (exact active set, the default) or osqp (ADMM, SPEC §7)")
 
     @model_validator(mode="after")
     def _margins(self) -> PlannerConfig:

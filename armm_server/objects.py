@@ -13,10 +13,12 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import fcl
+import coal
 import numpy as np
+import pinocchio as pin
 
-from planner.avoidance import ObstacleInput, box_input, sphere_input
+from planner.avoidance import ObstacleInput, ObstacleSet, box_input, sphere_input
+from planner.distance import Shape
 from planner.obstacles import Obstacle, PlacedObstacle
 
 from .tracking import WorldModel
@@ -33,7 +35,7 @@ class RegisteredObject:
     obstacle: Obstacle
     fixed: PlacedObstacle | None  # static objects: placed once, at registration
     fixed_input: ObstacleInput | None = None  # ... and turned into planner input once
-    box: fcl.CollisionObject | None = None  # dynamic boxes: one fcl object, moved every frame
+    box: coal.Box | None = None  # dynamic boxes: one geometry, placed anew every frame
 
     def placed(self, world: WorldModel) -> tuple[PlacedObstacle, bool, np.ndarray]:
         """(geometry now, lost?, velocity) — a lost body keeps its last known place."""
@@ -52,7 +54,7 @@ class ObjectRegistry:
         self.hand_radius = hand_radius_m
         self.objects: dict[str, RegisteredObject] = {}
         # keyed by the WorldModel object itself (held, so its id cannot be reused by a newer frame)
-        self._cache: tuple[WorldModel, list[ObstacleInput], dict[str, bool]] | None = None
+        self._cache: tuple[WorldModel, ObstacleSet, dict[str, bool]] | None = None
 
     def register(self, label: str, body: str, dims_m: np.ndarray, dynamic: bool, world: WorldModel,
                  safety_radius_m: float | None = None) -> RegisteredObject:
@@ -72,7 +74,7 @@ class ObjectRegistry:
         if fixed is not None:
             registered.fixed_input = box_input(label, fixed.center, fixed.rotation, fixed.half_extents)
         elif not is_hand:
-            registered.box = fcl.CollisionObject(fcl.Box(*(2.0 * obstacle.half_extents)))
+            registered.box = coal.Box(*(2.0 * obstacle.half_extents).tolist())
         self.objects[label] = registered
         self._cache = None
         return registered
@@ -85,11 +87,12 @@ class ObjectRegistry:
         self._cache = None
         return removed
 
-    def inputs(self, world: WorldModel) -> tuple[list[ObstacleInput], dict[str, bool]]:
+    def inputs(self, world: WorldModel) -> tuple[ObstacleSet, dict[str, bool]]:
         """Planner inputs for every object at this world frame, and which of them are lost."""
         if self._cache is not None and self._cache[0] is world:
             return self._cache[1], self._cache[2]
-        inputs, lost = [], {}
+        inputs: list[ObstacleInput] = []
+        lost: dict[str, bool] = {}
         for label, obj in self.objects.items():
             if obj.fixed_input is not None:
                 inputs.append(obj.fixed_input)
@@ -104,11 +107,12 @@ class ObjectRegistry:
                 inputs.append(sphere_input(label, placed.sphere_center, placed.sphere_radius, velocity, is_hand=True))
             else:
                 assert obj.box is not None
-                obj.box.setTransform(fcl.Transform(placed.rotation, placed.center))
-                inputs.append(ObstacleInput(label, obj.box, placed.center, placed.z_max, velocity,
+                shape = Shape(obj.box, pin.SE3(placed.rotation, placed.center))
+                inputs.append(ObstacleInput(label, shape, placed.center, placed.z_max, velocity,
                                             float(np.linalg.norm(placed.half_extents))))
-        self._cache = (world, inputs, lost)
-        return inputs, lost
+        obstacles = ObstacleSet(inputs)
+        self._cache = (world, obstacles, lost)
+        return obstacles, lost
 
     def describe(self, label: str, world: WorldModel) -> dict:
         obj = self.objects[label]

@@ -30,8 +30,7 @@ from drivers.base import (
     TrackerDriver,
 )
 from drivers.registry import SIMULATION, driver_class, load
-from planner.avoidance import ObstacleInput
-from planner.distance import CapsuleShape
+from planner.avoidance import ObstacleInput, ObstacleSet
 
 from .arm import Arm, ArmState, pose_transform
 from .config import ArmmConfig
@@ -70,7 +69,7 @@ class System:
         self.cid: InsertionDeviceDriver = driver_class("cid", config.cid.driver.kind)(
             config.cid.driver, self.context)
         self.objects = ObjectRegistry(config.hand.label, hand_radius_m=config.hand.radius_mm * 1e-3)
-        self._other_parts: dict[str, tuple[object, list[ObstacleInput]]] = {}
+        self._other_parts: dict[str, tuple[object, ObstacleSet]] = {}
         for arm in self.arms.values():
             arm.obstacle_source = self._obstacles_for
         self.telemetry = Telemetry(self, config.telemetry.rate_hz)
@@ -113,29 +112,26 @@ class System:
 
     # ---- what each arm must avoid ------------------------------------------------------------
 
-    def _obstacles_for(self, arm: Arm) -> tuple[list[ObstacleInput], dict[str, bool], int]:
+    def _obstacles_for(self, arm: Arm) -> tuple[ObstacleSet, dict[str, bool], int]:
         """The registered objects at the latest tracker frame, plus the other arms' parts as
         moving obstacles (their latest placed geometry, and their velocity from the last two
         placements)."""
         world = self.tracking.world.value
         assert world is not None
-        inputs, lost = self.objects.inputs(world)
-        others: list[ObstacleInput] = []
-        for name, other in self.arms.items():
-            if other is not arm and other.sample is not None:
-                others += self._parts_of(name, other)
-        return inputs + others, lost, world.stamp_ns
+        objects, lost = self.objects.inputs(world)
+        others = [self._parts_of(name, other) for name, other in self.arms.items()
+                  if other is not arm and other.sample is not None]
+        return ObstacleSet.join(objects, *others), lost, world.stamp_ns
 
-    def _parts_of(self, name: str, arm: Arm) -> list[ObstacleInput]:
+    def _parts_of(self, name: str, arm: Arm) -> ObstacleSet:
         cached = self._other_parts.get(name)
         if cached is not None and cached[0] is arm.sample:  # placed from this very robot state
             return cached[1]
         model = arm.collision
-        parts = [ObstacleInput(f"{name}:{part.name}", CapsuleShape(part) if part.radius > 0.0 else part.synced(),
-                               model.centers[i].copy(),
-                               float(model.centers[i, 2] + part.bound_radius), model.velocities[i].copy(),
-                               part.bound_radius)
-                 for i, part in enumerate(model.parts)]
+        centers, velocities = model.centers, model.velocities  # replaced, never written in place, by place()
+        parts = ObstacleSet([ObstacleInput(f"{name}:{part.name}", part.shape(), centers[i],
+                                           float(centers[i, 2] + part.bound_radius), velocities[i], part.bound_radius)
+                             for i, part in enumerate(model.parts)], centers, model.bound_radii)
         self._other_parts[name] = (arm.sample, parts)
         return parts
 

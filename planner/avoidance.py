@@ -15,16 +15,17 @@ The obstacles of one arm include the other arm's parts, given as obstacles with 
 
 from __future__ import annotations
 
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner.distance import ArmCollisionModel, Proximity, Sphere, proximities
+from planner.distance import ArmCollisionModel, Proximity, Shape, box_shape, proximities, sphere_shape
 from planner.kinematics import ArmKinematics
 from planner.limits import JointLimits, velocity_bounds
 from planner.potential import clip_norm, repulsion, smoothing, tangent, turn_side
-from planner.qp import CollisionQP, QPResult, damper_row
-from planner.step import FreeSpaceGains, Target, damped_least_squares, dls_joint_velocities, task_twist
+from planner.qp import QP_SOLVERS, QPResult, damper_bound
+from planner.step import FreeSpaceGains, Target, bounded, damped_least_squares, task_twist
 
 
 @dataclass(frozen=True)
@@ -39,20 +40,52 @@ class AvoidanceGains:
     v_recover: float = 0.02  # separation speed demanded inside r1, m/s
     max_rows: int = 16
     orientation_weight: float = 0.1  # W of the QP for the angular rows (the linear rows weigh 1)
+    qp_solver: str = "daqp"  # a key of planner.qp.QP_SOLVERS
 
 
-@dataclass(frozen=True)
+@dataclass(eq=False, slots=True)
 class ObstacleInput:
     """One obstacle as the step sees it: geometry in {G} now, centroid, top height, velocity,
-    and the radius of a sphere about the centroid that holds it (for culling far pairs)."""
+    and the radius of a sphere about the centroid that holds it (for culling far pairs).
+    Treated as immutable once built (a new frame builds new inputs)."""
 
     name: str
-    geometry: object  # fcl.CollisionObject or planner.distance.Sphere
+    geometry: Shape
     centroid: np.ndarray
     z_max: float
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
     bound_radius: float = np.inf
     is_hand: bool = False
+
+
+class ObstacleSet(Sequence[ObstacleInput]):
+    """The obstacles of one step, with their bounding spheres as arrays for the broadphase (built
+    once per tracker frame or robot state by whoever builds the inputs, not once per arm cycle)."""
+
+    __slots__ = ("centers", "inputs", "radii")
+
+    def __init__(self, inputs: list[ObstacleInput], centers: np.ndarray | None = None,
+                 radii: np.ndarray | None = None) -> None:
+        self.inputs = inputs
+        self.centers = (np.array([o.centroid for o in inputs], dtype=float).reshape(-1, 3)
+                        if centers is None else centers)
+        self.radii = np.array([o.bound_radius for o in inputs], dtype=float) if radii is None else radii
+
+    @staticmethod
+    def join(*sets: ObstacleSet) -> ObstacleSet:
+        if len(sets) == 1:
+            return sets[0]
+        return ObstacleSet([o for s in sets for o in s.inputs], np.concatenate([s.centers for s in sets]),
+                           np.concatenate([s.radii for s in sets]))
+
+    def __len__(self) -> int:
+        return len(self.inputs)
+
+    def __iter__(self) -> Iterator[ObstacleInput]:
+        return iter(self.inputs)
+
+    def __getitem__(self, index):  # type: ignore[override]
+        return self.inputs[index]
 
 
 @dataclass(frozen=True)
@@ -84,24 +117,25 @@ class AvoidancePlanner:
         self.gains = gains
         self.avoid = avoid or AvoidanceGains()
         w = self.avoid.orientation_weight
-        self.qp = CollisionQP(self.avoid.max_rows, weights=np.array([1.0, 1.0, 1.0, w, w, w]))
+        self.qp = QP_SOLVERS[self.avoid.qp_solver](self.avoid.max_rows, weights=np.array([1.0, 1.0, 1.0, w, w, w]))
         self.turns: dict[str, str] = {}
         # Age of the obstacle data when the command takes effect (tracker frame → command), s. The
         # damper rows judge each moving obstacle where it will be by then, not where it was seen.
         self.latency_s = 0.0
 
-    def pairs(self, obstacles: list[ObstacleInput], stamp_ns: int | None = None) -> list[Proximity]:
+    def pairs(self, obstacles: Sequence[ObstacleInput], stamp_ns: int | None = None) -> list[Proximity]:
         """The pairs that matter: end-effector parts out to r_c (the repulsion of eq. 5c acts on
         the end effector), every part within the damper range (its QP rows)."""
         self.model.place(self.kin, stamp_ns)
         if not obstacles:
             return []
-        centers = np.array([o.centroid for o in obstacles])
-        radii = np.array([o.bound_radius for o in obstacles])
-        return proximities(self.model, [(o.name, o.geometry) for o in obstacles], self.avoid.rows_within,
-                           (centers, radii), end_effector_cutoff=max(self.avoid.r_c, self.avoid.rows_within))
+        if not isinstance(obstacles, ObstacleSet):
+            obstacles = ObstacleSet(list(obstacles))
+        return proximities(self.model, [(o.name, o.geometry) for o in obstacles.inputs], self.avoid.rows_within,
+                           (obstacles.centers, obstacles.radii),
+                           end_effector_cutoff=max(self.avoid.r_c, self.avoid.rows_within))
 
-    def step(self, target: Target, obstacles: list[ObstacleInput], qd_prev: np.ndarray, dt: float,
+    def step(self, target: Target, obstacles: Sequence[ObstacleInput], qd_prev: np.ndarray, dt: float,
              pairs: list[Proximity] | None = None) -> AvoidanceResult:
         """One step at the configuration last passed to ``kin.update`` (``pairs`` if already computed)."""
         a = self.avoid
@@ -132,7 +166,7 @@ class AvoidancePlanner:
                                closest.distance if closest is not None else float("inf"), closest, rows, active,
                                ok, status, solve_time, dict(self.turns))
 
-    def retreat(self, away_from: set[str], obstacles: list[ObstacleInput], qd_prev: np.ndarray, dt: float,
+    def retreat(self, away_from: set[str], obstacles: Sequence[ObstacleInput], qd_prev: np.ndarray, dt: float,
                 pairs: list[Proximity]) -> AvoidanceResult:
         """Emergency standby (SPEC §8): no target, only the normal repulsion ``K_n n̂ exp(−d/r_c)``
         from the obstacles in ``away_from`` (the hand), still honouring every damper row."""
@@ -156,30 +190,22 @@ class AvoidancePlanner:
                                ok, status, solve_time, dict(self.turns))
 
     def _joint_velocities(self, v_e: np.ndarray, omega: np.ndarray, pairs: list[Proximity],
-                          obstacles: list[ObstacleInput], qd_prev: np.ndarray, dt: float
+                          obstacles: Sequence[ObstacleInput], qd_prev: np.ndarray, dt: float
                           ) -> tuple[np.ndarray, int, int, bool, str, float]:
         """DLS in free space, the collision QP when any pair is within ``rows_within``."""
         a = self.avoid
         twist = np.concatenate([v_e, omega])
         lower, upper = velocity_bounds(self.kin.q, qd_prev, dt, self.limits)
-        close = sorted((p for p in pairs if p.distance < a.rows_within), key=lambda p: p.distance)[: a.max_rows]
         J = self.kin.tcp_jacobian()
-        if not close:
-            qd, _, _ = dls_joint_velocities(J, twist, qd_prev, lower, upper, self.limits, self.gains)
-            return qd, 0, 0, True, "free space", 0.0
-        velocity = {o.name: o.velocity for o in obstacles}
-        rows = np.empty((len(close), 6))
-        bounds = np.empty(len(close))
-        for i, p in enumerate(close):
-            J_c = self.kin.point_jacobian(p.link, p.p_r)
-            v_obs = velocity.get(p.other, np.zeros(3))
-            # an obstacle closing in along n̂ is nearer by now than when it was seen
-            d = p.distance - max(float(p.normal @ v_obs), 0.0) * self.latency_s
-            rows[i], bounds[i] = damper_row(J_c, p.normal, d, v_obs, smoothing(d, a.r1, a.r2), a.v_approach_max,
-                                            a.v_recover, a.r1)
-        # Fast path: when the exact task solution already satisfies every row and the box, it is
-        # the QP's optimum (the task term is zero there; only ε would move it), so OSQP is skipped.
         unconstrained, sigma_min, _ = damped_least_squares(J, twist, self.gains.sigma_0, self.gains.lambda_max)
+        close = [p for p in pairs if p.distance < a.rows_within]
+        if not close:
+            return bounded(unconstrained, qd_prev, lower, upper, self.limits), 0, 0, True, "free space", 0.0
+        if len(close) > a.max_rows:
+            close = sorted(close, key=lambda p: p.distance)[: a.max_rows]
+        rows, bounds = self._damper_rows(close, obstacles)
+        # Fast path: when the exact task solution already satisfies every row and the box, it is
+        # the QP's optimum (the task term is zero there; only ε would move it), so no QP is solved.
         if (sigma_min >= self.gains.sigma_0 and np.all(unconstrained >= lower) and np.all(unconstrained <= upper)
                 and np.all(rows @ unconstrained <= bounds)):
             return unconstrained, len(close), 0, True, "rows inactive", 0.0
@@ -196,6 +222,25 @@ class AvoidancePlanner:
                                   retry.solve_time_s + result.solve_time_s, retry.violation, retry.active_rows)
         return result.qd, len(close), result.active_rows, result.ok, result.status, result.solve_time_s
 
+    def _damper_rows(self, close: list[Proximity], obstacles: Sequence[ObstacleInput]
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """One row of A q̇ ≤ b per close pair (SPEC §7), with the moving-obstacle feed-forward."""
+        a = self.avoid
+        velocity = {o.name: o.velocity for o in obstacles}
+        rows = np.empty((len(close), 6))
+        bounds = np.empty(len(close))
+        for i, p in enumerate(close):
+            v_obs = velocity.get(p.other, _ZERO3)
+            closing = float(p.normal @ v_obs)
+            # an obstacle closing in along n̂ is nearer by now than when it was seen
+            d = p.distance - closing * self.latency_s if closing > 0.0 else p.distance
+            rows[i] = -self.kin.normal_row(p.link, p.p_r, p.normal)  # −n̂ᵀ J_c,v, as damper_row
+            bounds[i] = damper_bound(d, closing, smoothing(d, a.r1, a.r2), a.v_approach_max, a.v_recover, a.r1)
+        return rows, bounds
+
+
+_ZERO3 = np.zeros(3)
+
 
 def closest_by_obstacle(pairs: list[Proximity]) -> dict[str, Proximity]:
     """The nearest pair per obstacle."""
@@ -210,10 +255,7 @@ def closest_by_obstacle(pairs: list[Proximity]) -> dict[str, Proximity]:
 def sphere_input(name: str, center: np.ndarray, radius: float, velocity: np.ndarray | None = None,
                  is_hand: bool = False) -> ObstacleInput:
     """A spherical obstacle (the hand, a safety sphere) as a step input."""
-    from planner.distance import sphere_object
-
-    s: Sphere = sphere_object(center, radius)
-    return ObstacleInput(name, s, np.asarray(center, dtype=float), float(center[2] + radius),
+    return ObstacleInput(name, sphere_shape(center, radius), np.asarray(center, dtype=float), float(center[2] + radius),
                          np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float), float(radius),
                          is_hand)
 
@@ -221,11 +263,9 @@ def sphere_input(name: str, center: np.ndarray, radius: float, velocity: np.ndar
 def box_input(name: str, center: np.ndarray, rotation: np.ndarray, half_extents: np.ndarray,
               velocity: np.ndarray | None = None) -> ObstacleInput:
     """A box obstacle (an OBB of Algorithm 1) as a step input."""
-    from planner.distance import box_object
-
     center = np.asarray(center, dtype=float)
     half = np.asarray(half_extents, dtype=float)
     z_max = float(center[2] + np.abs(np.asarray(rotation)[2]) @ half)
-    return ObstacleInput(name, box_object(center, rotation, half), center, z_max,
+    return ObstacleInput(name, box_shape(center, rotation, half), center, z_max,
                          np.zeros(3) if velocity is None else np.asarray(velocity, dtype=float),
                          float(np.linalg.norm(half)))

@@ -162,6 +162,16 @@ class ArmKinematics:
         # v_p = v_o + ω × r = J_v − [r]× J_ω
         return J[:3] - pin.skew(r) @ J[3:]
 
+    def normal_row(self, link: int, point: np.ndarray, n_hat: np.ndarray) -> np.ndarray:
+        """``n̂ᵀ J_c,v`` (6,) for a point fixed to link ``link``: the speed of the point along n̂
+        per joint velocity. Same as ``n̂ @ point_jacobian(link, point)`` without forming J_c,v
+        (this runs for every damper row): since n̂ · (r × ω) = ω · (n̂ × r),
+        n̂ᵀ(J_v − [r]× J_ω) = [n̂; r × n̂]ᵀ J, written out in floats (np.cross costs ≈ 17 µs)."""
+        J = pin.getJointJacobian(self.model, self.data, link, LWA)
+        r0, r1, r2 = (point - self.data.oMi[link].translation).tolist()
+        n0, n1, n2 = n_hat.tolist()
+        return np.array([n0, n1, n2, r1 * n2 - r2 * n1, r2 * n0 - r0 * n2, r0 * n1 - r1 * n0]) @ J
+
     def forward(self, q: np.ndarray) -> np.ndarray:
         """TCP pose at ``q`` without touching the cached state (for IK and checks)."""
         data = self.model.createData()

@@ -1,9 +1,22 @@
-"""The collision-constrained joint-velocity QP of SPEC §7 (eqs. 6–10), solved with OSQP.
+"""The collision-constrained joint-velocity QP of SPEC §7 (eqs. 6–10).
 
     min_q̇  ½‖J q̇ − (v_e, ω)‖²_W + ½ ε‖q̇‖²    s.t.  A q̇ ≤ b,   l_b ≤ q̇ ≤ u_b
 
 The task enters as a weighted least-squares term (the paper's bare ½ q̇ᵀq̇ would be minimised by
 q̇ = 0); ``A`` holds one damper row per close (arm point, obstacle) pair (see :func:`damper_row`).
+
+Two solvers behind one interface (``solve(J, twist, rows, bounds, lower, upper) → QPResult``),
+chosen by configuration:
+
+- :class:`CollisionQP` — OSQP (ADMM), as SPEC §7 names it.
+- :class:`ActiveSetQP` — DAQP, a dual active-set solver for small dense QPs. A 6-variable QP with
+  a handful of rows is its home ground: it returns the exact optimum of the active set it finds
+  (no tolerance to tune, nothing to polish) in ≈ 4 µs, where OSQP needs ≈ 70 ADMM iterations and
+  ≈ 70–90 µs to bring the violation under 1e-6 (bench/planner_step.py measures both on the same
+  recorded problems). Pink and IsaacLab moved to DAQP for the same reason.
+
+Both report the same checks on every solve: a solution that violates a row or a bound by more
+than 1e-6, is not finite, or is not optimal, is a failure and the caller commands zero velocity.
 
 OSQP's matrices are set up once with a fixed sparsity pattern — P dense upper triangle, A with
 ``max_rows`` dense rows above the 6×6 identity of the bounds — and only their values change each
@@ -15,8 +28,10 @@ not finite, or is not "solved", is reported as a failure and the caller commands
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 
+import daqp
 import numpy as np
 import osqp
 import scipy.sparse as sp
@@ -24,6 +39,7 @@ import scipy.sparse as sp
 N = 6
 SOLVED = 1  # OSQP_SOLVED
 VIOLATION_TOLERANCE = 1e-6
+ACTIVE_TOLERANCE = 1e-7
 
 
 @dataclass(frozen=True)
@@ -44,9 +60,13 @@ def damper_row(J_c: np.ndarray, n_hat: np.ndarray, d: float, v_obs: np.ndarray, 
     Inside r1 the row demands separation: the relative speed along n̂ must be at least
     ``v_recover``. Returns (row, bound) with the obstacle's own velocity moved to the bound.
     """
-    row = -(n_hat @ J_c)
+    return -(n_hat @ J_c), damper_bound(d, float(n_hat @ v_obs), s_d, v_approach_max, v_recover, r1)
+
+
+def damper_bound(d: float, closing: float, s_d: float, v_approach_max: float, v_recover: float, r1: float) -> float:
+    """The right-hand side of a damper row, with ``closing = n̂ᵀ v_obs`` moved over from the left."""
     limit = -v_recover if d <= r1 else s_d * v_approach_max
-    return row, float(limit - n_hat @ v_obs)
+    return limit - closing
 
 
 class CollisionQP:
@@ -102,10 +122,58 @@ class CollisionQP:
         result = self.solver.solve(raise_error=False)
         info = result.info
         qd = np.asarray(result.x, dtype=float) if result.x is not None else np.full(N, np.nan)
-        if not np.all(np.isfinite(qd)):
-            return QPResult(np.zeros(N), False, f"{info.status} (non-finite)", info.iter, info.solve_time, np.inf, 0)
-        slack_rows = rows @ qd - bounds if m else np.zeros(0)
-        violation = float(max(np.max(slack_rows, initial=0.0), np.max(qd - upper), np.max(lower - qd), 0.0))
-        ok = info.status_val == SOLVED and violation <= VIOLATION_TOLERANCE
-        active = int(np.sum(slack_rows > -1e-7)) if m else 0
-        return QPResult(qd if ok else np.zeros(N), ok, info.status, info.iter, info.solve_time, violation, active)
+        return checked(qd, info.status_val == SOLVED, info.status, info.iter, info.solve_time, rows, bounds,
+                       lower, upper)
+
+
+def checked(qd: np.ndarray, optimal: bool, status: str, iterations: int, solve_time_s: float, rows: np.ndarray,
+            bounds: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> QPResult:
+    """The result of one solve after the checks every solver gets: finite, optimal, feasible."""
+    if not np.all(np.isfinite(qd)):
+        return QPResult(np.zeros(N), False, f"{status} (non-finite)", iterations, solve_time_s, np.inf, 0)
+    slack_rows = rows @ qd - bounds
+    violation = float(max(np.max(slack_rows, initial=0.0), np.max(qd - upper), np.max(lower - qd), 0.0))
+    ok = optimal and violation <= VIOLATION_TOLERANCE
+    active = int(np.count_nonzero(slack_rows > -ACTIVE_TOLERANCE))
+    return QPResult(qd if ok else np.zeros(N), ok, status, iterations, solve_time_s, violation, active)
+
+
+_DAQP_STATUS = {1: "solved", 2: "solved (soft)", -1: "infeasible", -2: "cycling", -3: "unbounded",
+                -4: "iteration limit", -5: "non-convex", -6: "initial point infeasible"}
+
+
+class ActiveSetQP:
+    """The same QP solved exactly by DAQP (dense, dual active set), cold-started each cycle."""
+
+    def __init__(self, max_rows: int = 16, epsilon: float = 1e-4, weights: np.ndarray | None = None) -> None:
+        self.max_rows = max_rows
+        self.epsilon = epsilon
+        self.W = np.ones(N) if weights is None else np.asarray(weights, dtype=float)
+        self._eps_I = epsilon * np.eye(N)
+        self._upper = np.empty(N + max_rows)
+        self._lower = np.full(N + max_rows, -1e30)  # DAQP's "no lower bound" for the rows
+        self._sense = np.zeros(N + max_rows, dtype=np.int32)
+
+    def solve(self, J: np.ndarray, twist: np.ndarray, rows: np.ndarray, bounds: np.ndarray,
+              lower: np.ndarray, upper: np.ndarray) -> QPResult:
+        """Solve for q̇. ``rows`` is m×6 (m ≤ max_rows), ``bounds`` m; ``lower``/``upper`` the joint box."""
+        m = rows.shape[0]
+        if m > self.max_rows:
+            raise ValueError(f"{m} constraint rows exceed the {self.max_rows} allocated")
+        JW = J.T * self.W
+        H = JW @ J + self._eps_I
+        g = -(JW @ twist)
+        # the first N bounds are DAQP's simple bounds on q̇, the rest those of A's rows
+        upper_all, lower_all = self._upper[: N + m], self._lower[: N + m]
+        upper_all[:N] = upper
+        upper_all[N:] = bounds
+        lower_all[:N] = lower
+        started = time.perf_counter_ns()
+        x, _, flag, info = daqp.solve(H, g, np.ascontiguousarray(rows), upper_all, lower_all, self._sense[: N + m])
+        elapsed = (time.perf_counter_ns() - started) * 1e-9
+        status = _DAQP_STATUS.get(int(flag), f"daqp exit {flag}")
+        return checked(np.asarray(x, dtype=float), flag in (1, 2), status, int(info["iterations"]), elapsed,
+                       rows, bounds, lower, upper)
+
+
+QP_SOLVERS = {"osqp": CollisionQP, "daqp": ActiveSetQP}

@@ -61,9 +61,11 @@ def damped_least_squares(J: np.ndarray, twist: np.ndarray, sigma_0: float, lambd
 
     Returns (q̇, σ_min, λ). Exactly J⁻¹x away from singularities; bounded near them.
     """
+    sigma_min = float(np.linalg.svd(J, compute_uv=False)[-1])
+    if sigma_min >= sigma_0:  # undamped: J⁻¹x, by one LU solve instead of the full decomposition
+        return np.linalg.solve(J, twist), sigma_min, 0.0
     U, S, Vt = np.linalg.svd(J)
-    sigma_min = float(S[-1])
-    lam2 = lambda_max**2 * (1.0 - (sigma_min / sigma_0) ** 2) if sigma_min < sigma_0 else 0.0
+    lam2 = lambda_max**2 * (1.0 - (sigma_min / sigma_0) ** 2)
     qd = Vt.T @ ((S / (S * S + lam2)) * (U.T @ twist))
     return qd, sigma_min, float(np.sqrt(lam2))
 
@@ -93,10 +95,17 @@ def dls_joint_velocities(J: np.ndarray, twist: np.ndarray, qd_prev: np.ndarray, 
     """Free-space joint velocities: DLS, then the velocity limits (direction-preserving), then the
     cycle's box along the segment from the previous command. Returns (q̇, σ_min, λ)."""
     qd_wanted, sigma_min, damping = damped_least_squares(J, twist, gains.sigma_0, gains.lambda_max)
+    return bounded(qd_wanted, qd_prev, lower, upper, limits), sigma_min, damping
+
+
+def bounded(qd_wanted: np.ndarray, qd_prev: np.ndarray, lower: np.ndarray, upper: np.ndarray,
+            limits: JointLimits) -> np.ndarray:
+    """The velocity limits (scaling the whole vector, so the TCP keeps its direction), then the
+    cycle's box along the segment from the previous command."""
     ratio = float(np.max(np.abs(qd_wanted) / limits.velocity))
     if ratio > 1.0:
         qd_wanted = qd_wanted / ratio
-    return scale_into_box(qd_wanted, qd_prev, lower, upper), sigma_min, damping
+    return scale_into_box(qd_wanted, qd_prev, lower, upper)
 
 
 def free_space_step(

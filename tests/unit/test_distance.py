@@ -1,27 +1,57 @@
-"""fcl distances and nearest points against independent closed forms and dense sampling."""
+"""coal distances and nearest points against independent truths: dense sampling, closed forms
+(point–segment, Ericson's segment–segment) and a second GJK implementation (python-fcl)."""
 
 from __future__ import annotations
 
+import coal
 import fcl
 import numpy as np
 import pytest
 
-from planner.arm_geometry import coil_tool, ur_capsules
-from planner.distance import ArmCollisionModel, Part, _z_to, box_object, nearest, proximities, sphere_object
+from planner.arm_geometry import coil_tool, probe_tool, ur_capsules
+from planner.distance import ArmCollisionModel, Part, box_shape, capsule_part, nearest, proximities, sphere_shape
 from planner.kinematics import ArmKinematics
 from planner.se3 import rotvec_to_matrix
 
 RNG = np.random.default_rng(5)
 
 
-def capsule_part(start: np.ndarray, end: np.ndarray, radius: float) -> Part:
-    axis = end - start
-    length = float(np.linalg.norm(axis))
-    R = _z_to(axis / length)
-    obj = fcl.CollisionObject(fcl.Capsule(radius, length))
-    part = Part("capsule", 1, obj, R, 0.5 * (start + end), 0.5 * length, radius, 0.5 * length + radius)
-    part.set_pose(R, 0.5 * (start + end))
-    return part
+def capsule(start: np.ndarray, end: np.ndarray, radius: float) -> Part:
+    """A capsule placed in {G} as given (its link frame is the world frame)."""
+    return capsule_part("capsule", 1, start, end, radius)
+
+
+def fcl_object(part: Part) -> fcl.CollisionObject:
+    """The same part in python-fcl, the independent GJK implementation."""
+    g = part.geometry
+    if part.radius > 0.0:
+        shape = fcl.Capsule(part.radius, 2.0 * part.half_length)
+    elif isinstance(g, coal.Cylinder):
+        shape = fcl.Cylinder(g.radius, 2.0 * g.halfLength)
+    else:
+        shape = fcl.Box(*(2.0 * np.asarray(g.halfSide)))
+    return fcl.CollisionObject(shape, fcl.Transform(part.pose.rotation, part.pose.translation))
+
+
+def closest_on_segment(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
+    ab = b - a
+    t = min(max(float((c - a) @ ab) / float(ab @ ab), 0.0), 1.0)
+    return a + t * ab
+
+
+def closest_between_segments(p1: np.ndarray, q1: np.ndarray, p2: np.ndarray, q2: np.ndarray
+                             ) -> tuple[np.ndarray, np.ndarray]:
+    """Closest points of segments p1q1 and p2q2 (Ericson, Real-Time Collision Detection §5.1.9)."""
+    d1, d2, r = q1 - p1, q2 - p2, p1 - p2
+    a, e, f, c, b = float(d1 @ d1), float(d2 @ d2), float(d2 @ r), float(d1 @ r), float(d1 @ d2)
+    denominator = a * e - b * b
+    s = min(max((b * f - c * e) / denominator, 0.0), 1.0) if denominator > 1e-18 else 0.0
+    t = (b * s + f) / e
+    if t < 0.0:
+        t, s = 0.0, min(max(-c / a, 0.0), 1.0)
+    elif t > 1.0:
+        t, s = 1.0, min(max((b - c) / a, 0.0), 1.0)
+    return p1 + s * d1, p2 + t * d2
 
 
 def point_box_distance(points: np.ndarray, center: np.ndarray, R: np.ndarray, half: np.ndarray) -> np.ndarray:
@@ -44,7 +74,7 @@ def test_capsule_box_distance_matches_dense_sampling_of_the_segment() -> None:
         truth = float(point_box_distance(segment, center, R, half).min()) - radius
         if truth <= 0.005:
             continue
-        p = nearest(capsule_part(start, end, radius), box_object(center, R, half), "box")
+        p = nearest(capsule(start, end, radius), box_shape(center, R, half), "box")
         assert p.distance == pytest.approx(truth, abs=2e-5)
         assert np.linalg.norm(p.p_r - p.p_n) == pytest.approx(p.distance, abs=1e-5)
         # p_n lies on the box surface, p_r on the capsule surface
@@ -64,16 +94,34 @@ def test_capsule_sphere_distance_closed_form() -> None:
         c, r1, r2 = RNG.uniform(-0.8, 0.8, 3), RNG.uniform(0.02, 0.06), RNG.uniform(0.05, 0.2)
         t = np.clip((c - start) @ (end - start) / ((end - start) @ (end - start)), 0.0, 1.0)
         truth = float(np.linalg.norm(start + t * (end - start) - c)) - r1 - r2
-        p = nearest(capsule_part(start, end, r1), sphere_object(c, r2), "sphere")
-        assert p.distance == pytest.approx(truth, abs=2e-5 if truth > 0 else 2e-3)
+        p = nearest(capsule(start, end, r1), sphere_shape(c, r2), "sphere")
+        assert p.distance == pytest.approx(truth, abs=2e-5 if truth > 0 else 1e-6)
+        n = closest_on_segment(start, end, c) - c
+        np.testing.assert_allclose(p.normal, n / np.linalg.norm(n), atol=1e-6)  # also when colliding
+        np.testing.assert_allclose(p.p_r - p.p_n, p.distance * p.normal, atol=1e-9)
 
 
 def test_penetration_is_a_negative_distance_with_an_escape_normal() -> None:
-    part = capsule_part(np.array([0.0, 0.0, 0.25]), np.array([0.0, 0.0, 0.6]), 0.05)
-    box = box_object(np.zeros(3), np.eye(3), np.array([0.2, 0.2, 0.25]))  # top at z = 0.25
+    part = capsule(np.array([0.0, 0.0, 0.25]), np.array([0.0, 0.0, 0.6]), 0.05)
+    box = box_shape(np.zeros(3), np.eye(3), np.array([0.2, 0.2, 0.25]))  # top at z = 0.25
     p = nearest(part, box, "box")
     assert p.distance == pytest.approx(-0.05, abs=1e-4)  # capsule bottom at z = 0.20
     np.testing.assert_allclose(p.normal, [0, 0, 1], atol=1e-3)  # out of the box is up
+
+
+def test_a_reused_result_answers_each_pair_afresh() -> None:
+    """coal's DistanceResult keeps the minimum over every call it saw (it serves broadphase): a
+    farther pair after a nearer one must still get its own points and normal."""
+    model = ArmCollisionModel([], coil_tool(0.06, 0.15), np.eye(4))
+    near, far = capsule(np.zeros(3), np.array([0.0, 0.0, 0.3]), 0.05), capsule(np.zeros(3), np.array([0, 0, 0.3]), 0.05)
+    near.set_pose(np.eye(3), np.array([0.3, 0.0, 0.0]))
+    far.set_pose(np.eye(3), np.array([0.0, -0.8, 0.0]))
+    box = box_shape(np.zeros(3), np.eye(3), np.full(3, 0.1))
+    first, second = model.nearest(near, box, "box"), model.nearest(far, box, "box")
+    assert second.distance == pytest.approx(0.8 - 0.1 - 0.05)
+    np.testing.assert_allclose(second.normal, [0.0, -1.0, 0.0], atol=1e-9)
+    np.testing.assert_allclose(second.p_r - second.p_n, second.distance * second.normal, atol=1e-9)
+    assert first.normal[0] == pytest.approx(1.0)
 
 
 def test_arm_parts_follow_the_kinematics() -> None:
@@ -85,14 +133,14 @@ def test_arm_parts_follow_the_kinematics() -> None:
         kin.update(q)
         model.place(kin)
         # a tiny sphere at joint 6's origin touches the wrist_3 capsule's axis: distance −r − r_s
-        probe = sphere_object(kin.joint_origin(6), 1e-3)
+        probe = sphere_shape(kin.joint_origin(6), 1e-3)
         wrist_3 = next(p for p in model.parts if p.name == "wrist_3")
         assert nearest(wrist_3, probe, "probe").distance == pytest.approx(-0.045 - 1e-3, abs=2e-3)
         # a sphere far along the flange axis beyond the coil: distance to the tool = gap
         pose = kin.data.oMi[6] * kin.model.frames[kin.model.getFrameId("flange")].placement
         far = pose.translation + pose.rotation[:, 2] * 0.5
         tool = next(p for p in model.parts if p.name == "tool")
-        assert nearest(tool, sphere_object(far, 0.01), "far").distance == pytest.approx(0.5 - 0.15 - 0.01, abs=1e-4)
+        assert nearest(tool, sphere_shape(far, 0.01), "far").distance == pytest.approx(0.5 - 0.15 - 0.01, abs=1e-4)
 
 
 def test_proximities_filters_by_cutoff() -> None:
@@ -101,8 +149,8 @@ def test_proximities_filters_by_cutoff() -> None:
     flange = kin.model.frames[kin.model.getFrameId("flange")].placement.homogeneous
     model = ArmCollisionModel(ur_capsules("ur10"), None, flange)
     model.place(kin)
-    near_box = box_object(kin.tcp_position() - np.array([0.0, 0.0, 0.3]), np.eye(3), np.array([0.05, 0.05, 0.05]))
-    far_box = box_object(np.array([5.0, 5.0, 5.0]), np.eye(3), np.array([0.05, 0.05, 0.05]))
+    near_box = box_shape(kin.tcp_position() - np.array([0.0, 0.0, 0.3]), np.eye(3), np.array([0.05, 0.05, 0.05]))
+    far_box = box_shape(np.array([5.0, 5.0, 5.0]), np.eye(3), np.array([0.05, 0.05, 0.05]))
     close = proximities(model, [("near", near_box), ("far", far_box)], cutoff=0.5)
     assert close and all(p.other == "near" and p.distance < 0.5 for p in close)
     assert len(proximities(model, [("near", near_box), ("far", far_box)])) == 2 * len(model.parts)
@@ -127,15 +175,15 @@ def test_capsule_chain_is_connected(model: str) -> None:
 
 
 def test_a_tiny_sphere_on_a_capsule_end_point_does_not_hang() -> None:
-    """fcl's EPA spun forever on this; the closed form answers at once."""
-    part = capsule_part(np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.0, 0.0823]), 0.045)
-    p = nearest(part, sphere_object(np.zeros(3), 1e-3), "probe")
+    """python-fcl's EPA spun forever on this; coal's answers with the exact depth."""
+    part = capsule(np.array([0.0, 0.0, 0.0]), np.array([0.0, 0.0, 0.0823]), 0.045)
+    p = nearest(part, sphere_shape(np.zeros(3), 1e-3), "probe")
     assert p.distance == pytest.approx(-0.046)
     assert np.linalg.norm(p.normal) == pytest.approx(1.0)
 
 
 def test_box_penetration_depth_and_escape_direction() -> None:
-    box = box_object(np.zeros(3), np.eye(3), np.array([0.2, 0.2, 0.25]))
+    box = box_shape(np.zeros(3), np.eye(3), np.array([0.2, 0.2, 0.25]))
     model = ArmCollisionModel([], coil_tool(0.06, 0.15), np.eye(4))
     part = model.parts[0]
     part.set_pose(np.eye(3), np.array([0.0, 0.0, 0.3]))  # cylinder z ∈ [0.225, 0.375]: 25 mm inside the box
@@ -148,31 +196,92 @@ def test_random_penetrations_always_answer_with_a_negative_distance() -> None:
     rng = np.random.default_rng(99)
     for _ in range(3000):
         start = rng.uniform(-0.3, 0.3, 3)
-        part = capsule_part(start, start + rng.normal(size=3) * 0.2, rng.uniform(0.01, 0.06))
-        box = box_object(rng.uniform(-0.1, 0.1, 3), rotvec_to_matrix(rng.normal(size=3)), rng.uniform(0.01, 0.2, 3))
+        part = capsule(start, start + rng.normal(size=3) * 0.2, rng.uniform(0.01, 0.06))
+        half = rng.uniform(0.01, 0.2, 3)
+        box = box_shape(rng.uniform(-0.1, 0.1, 3), rotvec_to_matrix(rng.normal(size=3)), half)
         p = nearest(part, box, "box")
-        assert np.isfinite(p.distance) and np.all(np.isfinite(p.normal))
-        result = fcl.CollisionResult()
-        colliding = fcl.collide(part.obj, box, fcl.CollisionRequest(), result) > 0
+        assert np.isfinite(p.distance) and np.linalg.norm(p.normal) == pytest.approx(1.0)
+        fcl_box = fcl.CollisionObject(fcl.Box(*(2 * half)), fcl.Transform(box.pose.rotation, box.pose.translation))
+        colliding = fcl.collide(fcl_object(part), fcl_box, fcl.CollisionRequest(), fcl.CollisionResult()) > 0
         assert (p.distance <= 0.0) == colliding or abs(p.distance) < 1e-6
+        if p.distance < -1e-4:
+            # the depth is the shortest way out: moving the capsule by it along n̂ just separates it,
+            # moving it by a little less leaves it colliding
+            for scale, outside in ((1.0 + 1e-3, True), (0.9, False)):
+                moved = Part("moved", 1, part.geometry, part.pose, part.half_length, part.radius)
+                moved.set_pose(part.pose.rotation, part.pose.translation - scale * p.distance * p.normal)
+                assert (nearest(moved, box, "box").distance > -1e-9) == outside
 
 
-def test_capsule_capsule_closed_form_matches_fcl() -> None:
-    from planner.distance import CapsuleShape
-
+def test_capsule_capsule_matches_the_closed_form_and_fcl() -> None:
     rng = np.random.default_rng(23)
     for _ in range(300):
         a1, a2 = rng.uniform(-0.3, 0.3, 3), rng.uniform(-0.3, 0.3, 3)
-        one = capsule_part(a1, a1 + rng.normal(size=3) * 0.2, rng.uniform(0.02, 0.06))
-        two = capsule_part(a2, a2 + rng.normal(size=3) * 0.2, rng.uniform(0.02, 0.06))
-        closed = nearest(one, CapsuleShape(two), "two")
-        result = fcl.DistanceResult()
-        by_fcl = fcl.distance(one.synced(), two.synced(), fcl.DistanceRequest(enable_nearest_points=True), result)
+        b1, b2 = a1 + rng.normal(size=3) * 0.2, a2 + rng.normal(size=3) * 0.2
+        r1, r2 = rng.uniform(0.02, 0.06), rng.uniform(0.02, 0.06)
+        one, two = capsule(a1, b1, r1), capsule(a2, b2, r2)
+        p = nearest(one, two.shape(), "two")
+        on_one, on_two = closest_between_segments(a1, b1, a2, b2)
+        truth = float(np.linalg.norm(on_one - on_two)) - r1 - r2
+        assert p.distance == pytest.approx(truth, abs=1e-6)
+        np.testing.assert_allclose(p.p_r - p.p_n, p.distance * p.normal, atol=1e-9)
+        by_fcl = fcl.distance(fcl_object(one), fcl_object(two), fcl.DistanceRequest(), fcl.DistanceResult())
         if by_fcl > 1e-4:
-            assert closed.distance == pytest.approx(by_fcl, abs=1e-6)
-            assert np.linalg.norm(closed.p_r - closed.p_n) == pytest.approx(closed.distance, abs=1e-9)
+            assert p.distance == pytest.approx(by_fcl, abs=1e-5)
+
+
+def cylinder_surface(radius: float, length: float, pitch: float = 5e-4) -> np.ndarray:
+    """Points on a z-aligned cylinder's side and caps, about ``pitch`` apart."""
+    theta = np.linspace(0.0, 2.0 * np.pi, int(2 * np.pi * radius / pitch), endpoint=False)
+    z = np.linspace(-0.5 * length, 0.5 * length, int(length / pitch) + 1)
+    side = np.stack(np.meshgrid(radius * np.cos(theta), z, indexing="ij"), -1).reshape(-1, 2)
+    side = np.column_stack([side[:, 0], np.repeat(radius * np.sin(theta), len(z)), side[:, 1]])
+    r = np.linspace(0.0, radius, int(radius / pitch) + 1)
+    disc = np.column_stack([np.outer(r, np.cos(theta)).ravel(), np.outer(r, np.sin(theta)).ravel()])
+    caps = [np.column_stack([disc, np.full(len(disc), s * 0.5 * length)]) for s in (-1.0, 1.0)]
+    return np.vstack([side, *caps])
+
+
+def test_cylinder_tool_distance_matches_dense_sampling() -> None:
+    """The coil: coal's cylinder–box distance against the sampled surface (python-fcl errs by up to
+    50 µm on cylinders, so it is no reference here)."""
+    rng = np.random.default_rng(31)
+    part = ArmCollisionModel([], coil_tool(0.06, 0.15), np.eye(4)).parts[0]
+    surface = cylinder_surface(0.06, 0.15)
+    checked = 0
+    for _ in range(40):
+        part.set_pose(rotvec_to_matrix(rng.normal(size=3)), rng.uniform(-0.4, 0.4, 3))
+        half, center, R = rng.uniform(0.02, 0.15, 3), rng.uniform(-0.1, 0.1, 3), rotvec_to_matrix(rng.normal(size=3))
+        p = nearest(part, box_shape(center, R, half), "box")
+        placed = surface @ part.pose.rotation.T + part.pose.translation
+        sampled = float(point_box_distance(placed, center, R, half).min())
+        if sampled < 2e-3:
+            continue
+        assert p.distance == pytest.approx(sampled, abs=3e-4)
+        assert p.distance <= sampled + 2e-6  # the sampled minimum can only be larger (GJK stops at 1e-6)
+        assert point_box_distance(p.p_n[None], center, R, half)[0] < 1e-6
+        checked += 1
+    assert checked > 20
+
+
+def test_box_tool_distance_matches_fcl() -> None:
+    """The transducer: box–box against python-fcl."""
+    rng = np.random.default_rng(37)
+    part = ArmCollisionModel([], probe_tool(np.array([0.04, 0.08, 0.12])), np.eye(4)).parts[0]
+    checked = 0
+    for _ in range(200):
+        part.set_pose(rotvec_to_matrix(rng.normal(size=3)), rng.uniform(-0.4, 0.4, 3))
+        half = rng.uniform(0.02, 0.15, 3)
+        box = box_shape(rng.uniform(-0.1, 0.1, 3), rotvec_to_matrix(rng.normal(size=3)), half)
+        p = nearest(part, box, "box")
+        fcl_box = fcl.CollisionObject(fcl.Box(*(2 * half)), fcl.Transform(box.pose.rotation, box.pose.translation))
+        by_fcl = fcl.distance(fcl_object(part), fcl_box, fcl.DistanceRequest(), fcl.DistanceResult())
+        if by_fcl > 1e-4:
+            assert p.distance == pytest.approx(by_fcl, abs=1e-5)
+            checked += 1
         else:
-            assert closed.distance < 1e-4  # both say touching or colliding
+            assert p.distance < 1e-4
+    assert checked > 50
 
 
 def test_lower_bounds_never_exceed_the_true_distance() -> None:
@@ -187,6 +296,39 @@ def test_lower_bounds_never_exceed_the_true_distance() -> None:
         radii = rng.uniform(0.02, 0.2, 15)
         bounds = model.lower_bounds(centers, radii)
         for j in range(15):
-            sphere = sphere_object(centers[j], radii[j])
+            sphere = sphere_shape(centers[j], radii[j])
             for i, part in enumerate(model.parts):
                 assert bounds[i, j] <= nearest(part, sphere, "s").distance + 1e-9
+
+
+def test_the_broadphase_keeps_every_pair_that_matters() -> None:
+    """With bounding-sphere culling and the end-effector pruning: every pair within the cutoff,
+    and per obstacle the nearest pair of those within the cutoff or end-effector pairs within the
+    end-effector cutoff (what the repulsion uses), exactly as the exhaustive computation finds them."""
+    from planner.avoidance import closest_by_obstacle
+
+    kin = ArmKinematics("ur10")
+    flange = kin.model.frames[kin.model.getFrameId("flange")].placement.homogeneous
+    model = ArmCollisionModel(ur_capsules("ur10"), coil_tool(0.06, 0.15), flange)
+    rng = np.random.default_rng(8)
+    compared = 0
+    for _ in range(40):
+        kin.update(rng.uniform(-np.pi, np.pi, 6))
+        model.place(kin)
+        names = [f"B{k}" for k in range(12)]
+        halves = rng.uniform(0.02, 0.1, (12, 3))
+        centers = kin.tcp_position() + rng.uniform(-0.6, 0.6, (12, 3))
+        shapes = [box_shape(c, rotvec_to_matrix(rng.normal(size=3)), h) for c, h in zip(centers, halves, strict=True)]
+        obstacles = list(zip(names, shapes, strict=True))
+        culled = proximities(model, obstacles, 0.1, (centers, np.linalg.norm(halves, axis=1)), end_effector_cutoff=0.3)
+        every = proximities(model, obstacles)
+        within = {(p.part, p.other) for p in every if p.distance < 0.1}
+        assert within <= {(p.part, p.other) for p in culled}
+        ee_every = closest_by_obstacle([p for p in every if p.distance < 0.1
+                                        or (p.part in model.END_EFFECTOR and p.distance < 0.3)])
+        ee_culled = closest_by_obstacle(culled)
+        assert ee_culled.keys() == ee_every.keys()
+        for name, p in ee_every.items():
+            assert ee_culled[name].distance == pytest.approx(p.distance, abs=1e-12)
+        compared += len(within) + len(ee_every)
+    assert compared > 40

@@ -90,6 +90,10 @@ def test_contact_point_jacobian_matches_finite_differences(model: str, link: int
     h = 1e-7
     numeric = np.column_stack([(point_at(q + h * e) - point_at(q - h * e)) / (2 * h) for e in np.eye(6)])
     np.testing.assert_allclose(J, numeric, atol=1e-6)
+    # the damper row's shortcut: n̂ᵀ J_c,v without forming J_c,v
+    n_hat = RNG.normal(size=3)
+    n_hat /= np.linalg.norm(n_hat)
+    np.testing.assert_allclose(kin.normal_row(link, point, n_hat), n_hat @ numeric, atol=1e-6)
     # eq. 8: column i ≤ link is z_{i−1} × (p − o_{i−1}); columns after the link are zero (eq. 9)
     for i in range(1, 7):
         expected = np.cross(kin.joint_axis(i), point - kin.joint_origin(i)) if i <= link else np.zeros(3)

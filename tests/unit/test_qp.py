@@ -7,19 +7,19 @@ import pytest
 from scipy.optimize import minimize
 
 from planner.kinematics import ArmKinematics
-from planner.qp import CollisionQP, damper_row
+from planner.qp import QP_SOLVERS, damper_row
 
 RNG = np.random.default_rng(17)
 V_MAX = np.array([1.05] * 3 + [1.57] * 3)
 
 
-def random_problem(m: int):
+def random_problem(m: int, rng: np.random.Generator = RNG):
     kin = ArmKinematics("ur5")
-    kin.update(RNG.uniform(-np.pi, np.pi, 6))
+    kin.update(rng.uniform(-np.pi, np.pi, 6))
     J = kin.tcp_jacobian()
-    twist = RNG.normal(size=6) * 0.2
-    rows = RNG.normal(size=(m, 6))
-    bounds = RNG.uniform(-0.05, 0.2, m)
+    twist = rng.normal(size=6) * 0.2
+    rows = rng.normal(size=(m, 6))
+    bounds = rng.uniform(-0.05, 0.2, m)
     return J, twist, rows, bounds, -V_MAX, V_MAX
 
 
@@ -34,12 +34,17 @@ def scipy_reference(J, twist, rows, bounds, lower, upper, epsilon=1e-4):
     return res
 
 
-def test_solution_matches_a_second_solver_and_satisfies_kkt() -> None:
-    qp = CollisionQP(max_rows=8)
+SOLVERS = pytest.mark.parametrize("solver", sorted(QP_SOLVERS))
+
+
+@SOLVERS
+def test_solution_matches_a_second_solver_and_satisfies_kkt(solver: str) -> None:
+    qp = QP_SOLVERS[solver](max_rows=8)
+    rng = np.random.default_rng(17)  # the same problems for every solver
     compared = 0
     for _ in range(40):
-        m = int(RNG.integers(0, 8))
-        J, twist, rows, bounds, lower, upper = random_problem(m)
+        m = int(rng.integers(0, 8))
+        J, twist, rows, bounds, lower, upper = random_problem(m, rng)
         ref = scipy_reference(J, twist, rows, bounds, lower, upper)
         if not ref.success:
             continue
@@ -64,11 +69,12 @@ def test_solution_matches_a_second_solver_and_satisfies_kkt() -> None:
     assert compared >= 30
 
 
-def test_damper_row_stops_approach_at_r1_and_leaves_motion_away_free() -> None:
+@SOLVERS
+def test_damper_row_stops_approach_at_r1_and_leaves_motion_away_free(solver: str) -> None:
     # a point whose velocity is q̇ itself (J_c = [I 0]), obstacle along −x: n̂ = +x points to the arm
     J_c = np.hstack([np.eye(3), np.zeros((3, 3))])
     n_hat = np.array([1.0, 0.0, 0.0])
-    qp = CollisionQP(max_rows=2)
+    qp = QP_SOLVERS[solver](max_rows=2)
     J = np.eye(6)
     towards = np.array([-0.5, 0.0, 0.0, 0.0, 0.0, 0.0])  # the task pulls the point into the obstacle
     away = -towards
@@ -82,10 +88,11 @@ def test_damper_row_stops_approach_at_r1_and_leaves_motion_away_free() -> None:
         assert free.qd[0] == pytest.approx(0.5 / (1 + 1e-4), abs=1e-6)  # moving away is never limited (ε shrinks it)
 
 
-def test_inside_r1_the_row_demands_separation_and_follows_a_moving_obstacle() -> None:
+@SOLVERS
+def test_inside_r1_the_row_demands_separation_and_follows_a_moving_obstacle(solver: str) -> None:
     J_c = np.hstack([np.eye(3), np.zeros((3, 3))])
     n_hat = np.array([1.0, 0.0, 0.0])
-    qp = CollisionQP(max_rows=1)
+    qp = QP_SOLVERS[solver](max_rows=1)
     row, bound = damper_row(J_c, n_hat, 0.02, np.zeros(3), 0.0, 0.1, 0.02, 0.03)
     result = qp.solve(np.eye(6), np.zeros(6), row[None], np.array([bound]), -V_MAX, V_MAX)
     assert result.qd[0] == pytest.approx(0.02, abs=1e-6)  # pushed out at the recovery speed
@@ -95,13 +102,33 @@ def test_inside_r1_the_row_demands_separation_and_follows_a_moving_obstacle() ->
     assert result.qd[0] == pytest.approx(0.3, abs=1e-6)
 
 
-def test_an_infeasible_problem_is_a_failure_with_zero_velocity() -> None:
-    qp = CollisionQP(max_rows=2)
+@SOLVERS
+def test_an_infeasible_problem_is_a_failure_with_zero_velocity(solver: str) -> None:
+    qp = QP_SOLVERS[solver](max_rows=2)
     rows = np.array([[1.0, 0, 0, 0, 0, 0], [-1.0, 0, 0, 0, 0, 0]])
     result = qp.solve(np.eye(6), np.ones(6) * 0.1, rows, np.array([-0.5, -0.5]), -V_MAX, V_MAX)
     assert not result.ok and np.all(result.qd == 0.0)
 
 
-def test_too_many_rows_are_refused() -> None:
+@SOLVERS
+def test_too_many_rows_are_refused(solver: str) -> None:
     with pytest.raises(ValueError, match="exceed"):
-        CollisionQP(max_rows=2).solve(np.eye(6), np.zeros(6), np.zeros((3, 6)), np.zeros(3), -V_MAX, V_MAX)
+        QP_SOLVERS[solver](max_rows=2).solve(np.eye(6), np.zeros(6), np.zeros((3, 6)), np.zeros(3), -V_MAX, V_MAX)
+
+
+def test_the_two_solvers_agree() -> None:
+    """OSQP (ADMM, eps 1e-8) against DAQP (exact active set) on the same 300 problems. DAQP meets
+    SLSQP to ≈ 1e-8; OSQP stops on its residuals and, where ε‖q̇‖² leaves H ill-conditioned, its
+    q̇ can sit up to ≈ 1e-4 rad/s off the optimum (never infeasible: its violation stays ≤ 1e-6)."""
+    rng = np.random.default_rng(29)
+    osqp_qp, daqp_qp = QP_SOLVERS["osqp"](max_rows=8), QP_SOLVERS["daqp"](max_rows=8)
+    agreed = 0
+    for _ in range(300):
+        problem = random_problem(int(rng.integers(0, 9)), rng)
+        a, b = osqp_qp.solve(*problem), daqp_qp.solve(*problem)
+        assert a.ok == b.ok or not (a.ok and b.ok)
+        if a.ok and b.ok:
+            np.testing.assert_allclose(a.qd, b.qd, atol=2e-4)
+            assert b.violation <= 1e-9 and a.violation <= 1e-6
+            agreed += 1
+    assert agreed > 200
