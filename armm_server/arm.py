@@ -315,6 +315,7 @@ class Arm:
         if sample.protective_stop and self.state not in (ArmState.FAULT, ArmState.ESTOP):
             self.fault("protective stop reported by the robot")
         if self.state in (ArmState.ESTOP, ArmState.FAULT):
+            self.collision.place(self.kin, sample.arrival_ns)  # still an obstacle to the other arm
             self.qd_command = sample.qd.copy()
             self._halt()
         else:

@@ -69,7 +69,7 @@ class System:
         self.cid: InsertionDeviceDriver = driver_class("cid", config.cid.driver.kind)(
             config.cid.driver, self.context)
         self.objects = ObjectRegistry(config.hand.label, hand_radius_m=config.hand.radius_mm * 1e-3)
-        self._other_parts: dict[str, tuple[object, ObstacleSet]] = {}
+        self._other_parts: dict[str, list] = {}  # arm → [centers it was refreshed from, its ObstacleSet]
         for arm in self.arms.values():
             arm.obstacle_source = self._obstacles_for
         self.telemetry = Telemetry(self, config.telemetry.rate_hz)
@@ -124,16 +124,26 @@ class System:
         return ObstacleSet.join(objects, *others), lost, world.stamp_ns
 
     def _parts_of(self, name: str, arm: Arm) -> ObstacleSet:
+        """The parts of arm ``name`` as obstacles. The inputs are built once and refreshed in place
+        when that arm has placed its parts from a new robot state; their geometry is the part
+        itself, so its pose is always the latest placement."""
         cached = self._other_parts.get(name)
-        if cached is not None and cached[0] is arm.sample:  # placed from this very robot state
-            return cached[1]
         model = arm.collision
-        centers, velocities = model.centers, model.velocities  # replaced, never written in place, by place()
-        parts = ObstacleSet([ObstacleInput(f"{name}:{part.name}", part.shape(), centers[i],
-                                           float(centers[i, 2] + part.bound_radius), velocities[i], part.bound_radius)
-                             for i, part in enumerate(model.parts)], centers, model.bound_radii)
-        self._other_parts[name] = (arm.sample, parts)
-        return parts
+        if cached is None:
+            inputs = [ObstacleInput(f"{name}:{part.name}", part, model.centers[i], 0.0, model.velocities[i],
+                                    part.bound_radius, group=name) for i, part in enumerate(model.parts)]
+            cached = self._other_parts[name] = [None, ObstacleSet(inputs, model.centers, model.bound_radii)]
+        if cached[0] is not model.centers:  # placed again since (place() replaces the array, never writes it)
+            centers, velocities = model.centers, model.velocities
+            tops = (centers[:, 2] + model.bound_radii).tolist()
+            parts = cached[1]
+            for i, o in enumerate(parts.inputs):
+                o.centroid = centers[i]
+                o.velocity = velocities[i]
+                o.z_max = tops[i]
+            parts.centers = centers
+            cached[0] = centers
+        return cached[1]
 
     # ---- safety -------------------------------------------------------------------------------
 

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from planner.distance import ArmCollisionModel, Proximity, Shape, box_shape, proximities, sphere_shape
+from planner.distance import ArmCollisionModel, Part, Proximity, Shape, box_shape, proximities, sphere_shape
 from planner.kinematics import ArmKinematics
 from planner.limits import JointLimits, velocity_bounds
 from planner.potential import clip_norm, repulsion, smoothing, tangent, turn_side
@@ -50,33 +50,49 @@ class ObstacleInput:
     Treated as immutable once built (a new frame builds new inputs)."""
 
     name: str
-    geometry: Shape
+    geometry: Shape | Part  # a part of the other arm is its own, always freshly placed, shape
     centroid: np.ndarray
     z_max: float
     velocity: np.ndarray = field(default_factory=lambda: np.zeros(3))
     bound_radius: float = np.inf
     is_hand: bool = False
+    # Inputs of one group (the parts of the other arm) repel as one obstacle, through their nearest
+    # pair, with one turn side: the arm is one body to go around, not nine pushes added up.
+    group: str = ""
+
+    @property
+    def key(self) -> str:
+        return self.group or self.name
 
 
 class ObstacleSet(Sequence[ObstacleInput]):
     """The obstacles of one step, with their bounding spheres as arrays for the broadphase (built
     once per tracker frame or robot state by whoever builds the inputs, not once per arm cycle)."""
 
-    __slots__ = ("centers", "inputs", "radii")
+    __slots__ = ("by_name", "centers", "inputs", "keys", "radii")
 
     def __init__(self, inputs: list[ObstacleInput], centers: np.ndarray | None = None,
-                 radii: np.ndarray | None = None) -> None:
+                 radii: np.ndarray | None = None, by_name: dict[str, ObstacleInput] | None = None,
+                 keys: list[str] | None = None) -> None:
         self.inputs = inputs
         self.centers = (np.array([o.centroid for o in inputs], dtype=float).reshape(-1, 3)
                         if centers is None else centers)
         self.radii = np.array([o.bound_radius for o in inputs], dtype=float) if radii is None else radii
+        self.by_name = {o.name: o for o in inputs} if by_name is None else by_name
+        self.keys = [o.key for o in inputs] if keys is None else keys
 
     @staticmethod
     def join(*sets: ObstacleSet) -> ObstacleSet:
+        sets = tuple(s for s in sets if s.inputs)
         if len(sets) == 1:
             return sets[0]
+        if not sets:
+            return ObstacleSet([])
+        by_name: dict[str, ObstacleInput] = {}
+        for s in sets:
+            by_name.update(s.by_name)
         return ObstacleSet([o for s in sets for o in s.inputs], np.concatenate([s.centers for s in sets]),
-                           np.concatenate([s.radii for s in sets]))
+                           np.concatenate([s.radii for s in sets]), by_name, [k for s in sets for k in s.keys])
 
     def __len__(self) -> int:
         return len(self.inputs)
@@ -88,7 +104,7 @@ class ObstacleSet(Sequence[ObstacleInput]):
         return self.inputs[index]
 
 
-@dataclass(frozen=True)
+@dataclass(eq=False, slots=True)
 class AvoidanceResult:
     qd: np.ndarray
     v_a: np.ndarray
@@ -129,11 +145,10 @@ class AvoidancePlanner:
         self.model.place(self.kin, stamp_ns)
         if not obstacles:
             return []
-        if not isinstance(obstacles, ObstacleSet):
-            obstacles = ObstacleSet(list(obstacles))
+        obstacles = as_set(obstacles)
         return proximities(self.model, [(o.name, o.geometry) for o in obstacles.inputs], self.avoid.rows_within,
                            (obstacles.centers, obstacles.radii),
-                           end_effector_cutoff=max(self.avoid.r_c, self.avoid.rows_within))
+                           end_effector_cutoff=max(self.avoid.r_c, self.avoid.rows_within), groups=obstacles.keys)
 
     def step(self, target: Target, obstacles: Sequence[ObstacleInput], qd_prev: np.ndarray, dt: float,
              pairs: list[Proximity] | None = None) -> AvoidanceResult:
@@ -141,22 +156,27 @@ class AvoidancePlanner:
         a = self.avoid
         if pairs is None:
             pairs = self.pairs(obstacles)
+        obstacles = as_set(obstacles)
         v_a, omega, position_error, angle_error = task_twist(self.kin, target, self.gains)
         p_e = self.kin.data.oMf[self.kin.tcp_frame].translation
-        closest_per = closest_by_obstacle(pairs)
         v_r = np.zeros(3)
-        for o in obstacles:
-            p = closest_per.get(o.name)
-            if p is None or p.distance > a.r_c:
-                self.turns.pop(o.name, None)
+        repelling = set()
+        for key, p in closest_by_obstacle(pairs, obstacles.by_name).items():
+            if p.distance > a.r_c:
                 continue
-            turn = self.turns.setdefault(o.name, turn_side(p_e, target.p_g, o.centroid))
+            repelling.add(key)
+            o = obstacles.by_name[p.other]  # for a group: the part nearest to the arm
+            turn = self.turns.get(key)
+            if turn is None:
+                turn = self.turns[key] = turn_side(p_e, target.p_g, o.centroid)
             if float(p.normal @ v_a) >= 0.0:
                 # the goal lies away from this obstacle: no detour needed, and repelling would
                 # only leave the TCP short of a goal that sits within r_c of it (a local minimum)
                 continue
             u_t = tangent(p.normal, turn, above_top=p_e[2] >= o.z_max)
             v_r = v_r + repulsion(p.normal, p.distance, u_t, a.K_n, a.K_t, a.r_c)
+        for key in [k for k in self.turns if k not in repelling]:
+            del self.turns[key]
         v_max = self.gains.v_tcp_max if target.max_speed is None else min(self.gains.v_tcp_max, target.max_speed)
         v_e = clip_norm(v_a + v_r, v_max)
         qd, rows, active, ok, status, solve_time = self._joint_velocities(v_e, omega, pairs, obstacles, qd_prev, dt)
@@ -206,8 +226,8 @@ class AvoidancePlanner:
         rows, bounds = self._damper_rows(close, obstacles)
         # Fast path: when the exact task solution already satisfies every row and the box, it is
         # the QP's optimum (the task term is zero there; only ε would move it), so no QP is solved.
-        if (sigma_min >= self.gains.sigma_0 and np.all(unconstrained >= lower) and np.all(unconstrained <= upper)
-                and np.all(rows @ unconstrained <= bounds)):
+        if (sigma_min >= self.gains.sigma_0 and (unconstrained >= lower).all() and (unconstrained <= upper).all()
+                and (rows @ unconstrained <= bounds).all()):
             return unconstrained, len(close), 0, True, "rows inactive", 0.0
         result = self.qp.solve(J, twist, rows, bounds, lower, upper)
         if not result.ok:
@@ -242,14 +262,25 @@ class AvoidancePlanner:
 _ZERO3 = np.zeros(3)
 
 
-def closest_by_obstacle(pairs: list[Proximity]) -> dict[str, Proximity]:
-    """The nearest pair per obstacle."""
+def closest_by_obstacle(pairs: list[Proximity], inputs: dict[str, ObstacleInput] | None = None
+                        ) -> dict[str, Proximity]:
+    """The nearest pair per obstacle — per group of obstacles (:attr:`ObstacleInput.key`) when
+    the inputs are given."""
     out: dict[str, Proximity] = {}
     for p in pairs:
-        best = out.get(p.other)
+        key = p.other
+        if inputs is not None:
+            o = inputs.get(key)
+            if o is not None and o.group:
+                key = o.group
+        best = out.get(key)
         if best is None or p.distance < best.distance:
-            out[p.other] = p
+            out[key] = p
     return out
+
+
+def as_set(obstacles: Sequence[ObstacleInput]) -> ObstacleSet:
+    return obstacles if isinstance(obstacles, ObstacleSet) else ObstacleSet(list(obstacles))
 
 
 def sphere_input(name: str, center: np.ndarray, radius: float, velocity: np.ndarray | None = None,

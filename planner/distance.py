@@ -150,6 +150,7 @@ class ArmCollisionModel:
         self.end_effector = np.array([part.name in self.END_EFFECTOR for part in self.parts])
         self._placement = [(part, part.link, part.local) for part in self.parts]
         self._result = coal.DistanceResult()
+        self._cutoffs: dict[tuple[float, float], np.ndarray] = {}
 
     def place(self, kin: ArmKinematics, stamp_ns: int | None = None) -> None:
         """Move every part to where the kinematics (already updated) put its link; with a
@@ -163,6 +164,14 @@ class ArmCollisionModel:
             if self._placed_ns and stamp_ns > self._placed_ns:
                 self.velocities = (self.centers - previous) * (1e9 / (stamp_ns - self._placed_ns))
             self._placed_ns = stamp_ns
+
+    def cutoffs(self, cutoff: float, end_effector_cutoff: float) -> np.ndarray:
+        """Per part (a column): ``end_effector_cutoff`` for the end-effector parts, ``cutoff`` for the others."""
+        key = (cutoff, end_effector_cutoff)
+        cached = self._cutoffs.get(key)
+        if cached is None:
+            cached = self._cutoffs[key] = np.where(self.end_effector, end_effector_cutoff, cutoff)[:, None]
+        return cached
 
     def nearest(self, part: Part, other: Shape | Part, other_name: str) -> Proximity:
         return nearest(part, other, other_name, self._result)
@@ -228,9 +237,10 @@ def _nearest_within(part: Part, other: Shape | Part, other_name: str, result: co
 
 def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, Shape | Part]], cutoff: float = np.inf,
                 bounds: tuple[np.ndarray, np.ndarray] | None = None,
-                end_effector_cutoff: float | None = None) -> list[Proximity]:
+                end_effector_cutoff: float | None = None, groups: list[str] | None = None) -> list[Proximity]:
     """The nearest pair of every (arm part, obstacle) closer than ``cutoff``, and of the
-    end-effector parts closer than ``end_effector_cutoff`` the nearest one per obstacle.
+    end-effector parts closer than ``end_effector_cutoff`` the nearest one per obstacle (per
+    group of obstacles, ``groups`` naming each obstacle's group).
 
     ``bounds`` = (centres N×3, radii N) of spheres holding each obstacle. Their gaps to the parts'
     bounding spheres are lower bounds of the distances: pairs whose gap is already beyond the
@@ -244,27 +254,29 @@ def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, Shape | Par
         found = (_nearest_within(part, shape, name, result, cutoff) for part in parts for name, shape in obstacles)
         return [p for p in found if p is not None]
     centers, radii = bounds
-    gaps = cdist(model.centers, centers) - model.bound_radii[:, None] - radii[None, :]
+    n = len(obstacles)
+    gaps = cdist(model.centers, centers) - model.bound_radii[:, None] - radii
     far = cutoff if end_effector_cutoff is None else max(cutoff, end_effector_cutoff)
-    limits = np.full(len(parts), cutoff)
-    limits[model.end_effector] = far
-    candidates = np.argwhere(gaps < limits[:, None])
+    candidates = np.flatnonzero(gaps < model.cutoffs(cutoff, far))
     if not len(candidates):
         return []
-    candidate_gaps = gaps[candidates[:, 0], candidates[:, 1]]
-    order = np.argsort(candidate_gaps, kind="stable")
+    candidate_gaps = gaps.ravel()[candidates]
+    order = candidate_gaps.argsort()
     end_effector = model.end_effector.tolist()
-    best = [math.inf] * len(obstacles)
+    group = list(range(len(obstacles))) if groups is None else groups
+    best: dict = {}
     out = []
-    for (i, j), gap in zip(candidates[order].tolist(), candidate_gaps[order].tolist(), strict=True):
-        if gap >= cutoff and gap >= best[j]:
-            continue  # an end-effector pair that cannot be this obstacle's nearest
+    for flat, gap in zip(candidates[order].tolist(), candidate_gaps[order].tolist(), strict=True):
+        i, j = divmod(flat, n)
+        g = group[j]
+        if gap >= cutoff and gap >= best.get(g, math.inf):
+            continue  # an end-effector pair that cannot be this obstacle's (group's) nearest
         name, shape = obstacles[j]
         p = _nearest_within(parts[i], shape, name, result, far if end_effector[i] else cutoff)
         if p is None:
             continue
-        if p.distance < best[j]:
-            best[j] = p.distance
-        if p.distance < cutoff or p.distance <= best[j]:
+        if p.distance < best.get(g, math.inf):
+            best[g] = p.distance
+        if p.distance < cutoff or p.distance <= best[g]:
             out.append(p)
     return out

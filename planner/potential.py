@@ -7,6 +7,8 @@ position, ``p_g`` the goal, ``K_a`` the attraction gain (m/s), ``r_g`` the goal 
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
 
@@ -18,10 +20,10 @@ def attraction(p_e: np.ndarray, p_g: np.ndarray, K_a: float, r_g: float) -> np.n
     (≈ K_a·‖p_e − p_g‖/r_g), so the TCP converges exponentially with rate K_a/r_g.
     """
     e = p_e - p_g
-    distance = float(np.sqrt(e @ e))
+    distance = math.sqrt(float(e @ e))
     if distance < 1e-12:
         return np.zeros(3)
-    return -K_a * (e / distance) * (1.0 - np.exp(-distance / r_g))
+    return e * (-K_a * (1.0 - math.exp(-distance / r_g)) / distance)
 
 
 def orientation_rate(R_e: np.ndarray, R_g: np.ndarray, K_omega: float, omega_max: float) -> np.ndarray:
@@ -32,7 +34,7 @@ def orientation_rate(R_e: np.ndarray, R_g: np.ndarray, K_omega: float, omega_max
 
 def clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
     """Scale ``v`` down (direction kept) so that ‖v‖ ≤ limit."""
-    n = float(np.sqrt(v @ v))
+    n = math.sqrt(float(v @ v))
     if n > limit > 0.0:
         return v * (limit / n)
     return v
@@ -62,12 +64,12 @@ def tangent(n_hat: np.ndarray, turn: str, above_top: bool) -> np.ndarray:
     component is 1 (go up and around); normalised. A purely vertical n̂ (the TCP right above the
     obstacle) has no sideways direction: u_t is then zero above the top and straight up below it.
     """
-    if turn == "left":
-        u = np.array([n_hat[1], -n_hat[0], 0.0 if above_top else 1.0])
-    else:
-        u = np.array([-n_hat[1], n_hat[0], 0.0 if above_top else 1.0])
-    norm = float(np.sqrt(u @ u))
-    return u / norm if norm > 1e-12 else np.zeros(3)
+    x, y = float(n_hat[1]), -float(n_hat[0])
+    if turn != "left":
+        x, y = -x, -y
+    z = 0.0 if above_top else 1.0
+    norm = math.sqrt(x * x + y * y + z * z)
+    return np.array([x / norm, y / norm, z / norm]) if norm > 1e-12 else np.zeros(3)
 
 
 def repulsion(n_hat: np.ndarray, d: float, u_t: np.ndarray, K_n: float, K_t: float, r_c: float) -> np.ndarray:
@@ -78,7 +80,7 @@ def repulsion(n_hat: np.ndarray, d: float, u_t: np.ndarray, K_n: float, K_t: flo
     """
     if d > r_c:
         return np.zeros(3)
-    return (K_n * n_hat + K_t * u_t) * float(np.exp(-max(d, 0.0) / r_c))
+    return (K_n * n_hat + K_t * u_t) * math.exp(-max(d, 0.0) / r_c)
 
 
 def smoothing(d: float, r1: float, r2: float) -> float:
@@ -87,4 +89,4 @@ def smoothing(d: float, r1: float, r2: float) -> float:
         return 0.0
     if d >= r2:
         return 1.0
-    return float(np.sin(0.5 * np.pi * (d - r1) / (r2 - r1)) ** 2)
+    return math.sin(0.5 * math.pi * (d - r1) / (r2 - r1)) ** 2

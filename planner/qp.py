@@ -42,7 +42,7 @@ VIOLATION_TOLERANCE = 1e-6
 ACTIVE_TOLERANCE = 1e-7
 
 
-@dataclass(frozen=True)
+@dataclass(eq=False, slots=True)
 class QPResult:
     qd: np.ndarray  # zero when not ok
     ok: bool
@@ -129,10 +129,10 @@ class CollisionQP:
 def checked(qd: np.ndarray, optimal: bool, status: str, iterations: int, solve_time_s: float, rows: np.ndarray,
             bounds: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> QPResult:
     """The result of one solve after the checks every solver gets: finite, optimal, feasible."""
-    if not np.all(np.isfinite(qd)):
+    if not np.isfinite(qd).all():
         return QPResult(np.zeros(N), False, f"{status} (non-finite)", iterations, solve_time_s, np.inf, 0)
     slack_rows = rows @ qd - bounds
-    violation = float(max(np.max(slack_rows, initial=0.0), np.max(qd - upper), np.max(lower - qd), 0.0))
+    violation = float(max(slack_rows.max(initial=0.0), (qd - upper).max(), (lower - qd).max(), 0.0))
     ok = optimal and violation <= VIOLATION_TOLERANCE
     active = int(np.count_nonzero(slack_rows > -ACTIVE_TOLERANCE))
     return QPResult(qd if ok else np.zeros(N), ok, status, iterations, solve_time_s, violation, active)

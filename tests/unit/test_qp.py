@@ -50,6 +50,8 @@ def test_solution_matches_a_second_solver_and_satisfies_kkt(solver: str) -> None
             continue
         result = qp.solve(J, twist, rows, bounds, lower, upper)
         assert result.ok, result.status
+        # plain Python types: the result goes into JSON telemetry as is
+        assert type(result.ok) is bool and type(result.violation) is float and type(result.active_rows) is int
         assert result.violation <= 1e-6
         np.testing.assert_allclose(result.qd, ref.x, atol=1e-6)
         # KKT: H q + g + Aᵀλ + μ_u − μ_l = 0 with λ, μ ≥ 0 on active constraints only
