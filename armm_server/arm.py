@@ -169,6 +169,8 @@ class Arm:
         self.planner = AvoidancePlanner(self.kin, self.collision, self.limits, self.gains, self.avoid)
         self.obstacle_source: ObstacleSource = lambda arm: (ObstacleSet([]), {}, time.monotonic_ns())
         self.pairs: list[Proximity] = []
+        # this cycle's command came from the planner and keeps its damper rows (see ObstacleInput.reciprocal)
+        self.honours_rows = False
         self.last_result: AvoidanceResult | None = None
         self.qp_failures = 0
         self._qp_failing = False
@@ -212,6 +214,7 @@ class Arm:
             raise CommandRefused(f"arm {self.name} is in state {self.state} ({self.reason}): {command} refused")
 
     def _halt(self) -> None:
+        self.honours_rows = False
         self.driver.stop(self.stop_acceleration)
 
     # ---- commands (API) -----------------------------------------------------------------------
@@ -409,12 +412,14 @@ class Arm:
                 self.events.emit(self.component, "planner", f"{self.name}: QP failed ({result.qp_status}); "
                                  "commanding zero velocity", logging.WARNING, status=result.qp_status)
             self.qd_command = np.zeros(6)
+            self.honours_rows = False
             self.driver.command_velocity(self.qd_command, self.stop_acceleration)
             return False
         if self._qp_failing:
             self._qp_failing = False
             self.events.emit(self.component, "planner", f"{self.name}: QP solving again ({result.qp_status})")
         self.qd_command = result.qd
+        self.honours_rows = True
         self.driver.command_velocity(result.qd, self.max_acceleration)
         return True
 

@@ -143,6 +143,9 @@ class System:
                 o.z_max = tops[i]
             parts.centers = centers
             cached[0] = centers
+        honours = arm.honours_rows
+        for o in cached[1].inputs:
+            o.reciprocal = honours
         return cached[1]
 
     # ---- safety -------------------------------------------------------------------------------

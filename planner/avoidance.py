@@ -59,10 +59,19 @@ class ObstacleInput:
     # Inputs of one group (the parts of the other arm) repel as one obstacle, through their nearest
     # pair, with one turn side: the arm is one body to go around, not nine pushes added up.
     group: str = ""
+    # A part of the other arm whose own planner keeps its damper rows against this arm this cycle:
+    # the two arms then share the approach allowance (each takes half, as in reciprocal collision
+    # avoidance) instead of each feeding the other's velocity forward — which would ask both to
+    # evade the whole approach and make both QPs infeasible. An arm that is stopping or stopped by
+    # a fault is not reciprocal: its part velocities are fed forward as for any moving obstacle.
+    reciprocal: bool = False
 
     @property
     def key(self) -> str:
         return self.group or self.name
+
+
+_JOINS: dict[tuple[int, ...], tuple[tuple[ObstacleSet, ...], ObstacleSet]] = {}
 
 
 class ObstacleSet(Sequence[ObstacleInput]):
@@ -88,11 +97,23 @@ class ObstacleSet(Sequence[ObstacleInput]):
             return sets[0]
         if not sets:
             return ObstacleSet([])
-        by_name: dict[str, ObstacleInput] = {}
-        for s in sets:
-            by_name.update(s.by_name)
-        return ObstacleSet([o for s in sets for o in s.inputs], np.concatenate([s.centers for s in sets]),
-                           np.concatenate([s.radii for s in sets]), by_name, [k for s in sets for k in s.keys])
+        # The names, keys and inputs of a join only change when one of the sets is replaced (a new
+        # tracker frame); the centres of a set refreshed in place (the other arm) change every cycle.
+        signature = tuple(map(id, sets))
+        cached = _JOINS.get(signature)
+        if cached is None or any(a is not b for a, b in zip(cached[0], sets, strict=True)):
+            by_name: dict[str, ObstacleInput] = {}
+            for s in sets:
+                by_name.update(s.by_name)
+            joined = ObstacleSet([o for s in sets for o in s.inputs], np.concatenate([s.centers for s in sets]),
+                                 np.concatenate([s.radii for s in sets]), by_name, [k for s in sets for k in s.keys])
+            if len(_JOINS) > 64:
+                _JOINS.clear()
+            _JOINS[signature] = (sets, joined)
+            return joined
+        joined = cached[1]
+        return ObstacleSet(joined.inputs, np.concatenate([s.centers for s in sets]), joined.radii, joined.by_name,
+                           joined.keys)
 
     def __len__(self) -> int:
         return len(self.inputs)
@@ -246,20 +267,21 @@ class AvoidancePlanner:
                      ) -> tuple[np.ndarray, np.ndarray]:
         """One row of A q̇ ≤ b per close pair (SPEC §7), with the moving-obstacle feed-forward."""
         a = self.avoid
-        velocity = {o.name: o.velocity for o in obstacles}
+        by_name = as_set(obstacles).by_name
         rows = np.empty((len(close), 6))
         bounds = np.empty(len(close))
         for i, p in enumerate(close):
-            v_obs = velocity.get(p.other, _ZERO3)
-            closing = float(p.normal @ v_obs)
+            rows[i] = -self.kin.normal_row(p.link, p.p_r, p.normal)  # −n̂ᵀ J_c,v, as damper_row
+            o = by_name.get(p.other)
+            if o is not None and o.reciprocal:
+                d = p.distance
+                bounds[i] = 0.5 * damper_bound(d, 0.0, smoothing(d, a.r1, a.r2), a.v_approach_max, a.v_recover, a.r1)
+                continue
+            closing = float(p.normal @ o.velocity) if o is not None else 0.0
             # an obstacle closing in along n̂ is nearer by now than when it was seen
             d = p.distance - closing * self.latency_s if closing > 0.0 else p.distance
-            rows[i] = -self.kin.normal_row(p.link, p.p_r, p.normal)  # −n̂ᵀ J_c,v, as damper_row
             bounds[i] = damper_bound(d, closing, smoothing(d, a.r1, a.r2), a.v_approach_max, a.v_recover, a.r1)
         return rows, bounds
-
-
-_ZERO3 = np.zeros(3)
 
 
 def closest_by_obstacle(pairs: list[Proximity], inputs: dict[str, ObstacleInput] | None = None

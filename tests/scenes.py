@@ -43,7 +43,7 @@ class SceneResult:
     qp_failures: int
 
 
-def scene_config(rate_hz: int) -> ArmmConfig:
+def scene_config(rate_hz: int, qp_solver: str | None = None) -> ArmmConfig:
     data = load_config(ROOT / "config.yaml").model_dump()
     mock = {"kind": "mock"}
     for arm in data["arms"].values():
@@ -54,14 +54,16 @@ def scene_config(rate_hz: int) -> ArmmConfig:
     data["hand"]["stopping_time_s"] = 0.1
     data["hand"]["clear_time_s"] = 0.5
     data["planner"]["stall_time_s"] = 2.0
+    if qp_solver is not None:
+        data["planner"]["qp_solver"] = qp_solver
     return ArmmConfig.model_validate(data)
 
 
 class Scene:
-    def __init__(self, seed: int, kind: str, rate_hz: int = 125) -> None:
+    def __init__(self, seed: int, kind: str, rate_hz: int = 125, qp_solver: str | None = None) -> None:
         self.seed, self.kind = seed, kind
         self.rng = np.random.default_rng(seed)
-        self.system = System(scene_config(rate_hz))
+        self.system = System(scene_config(rate_hz, qp_solver))
         self.dt = 1.0 / rate_hz
         self.models = {name: URControllerModel(arm.config.model, np.array(arm.config.initial_q_rad), rate_hz,
                                                watchdog_s=10.0)

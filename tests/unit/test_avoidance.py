@@ -4,6 +4,7 @@ the TCP and its goal, and a box driven at the arm. Zero collisions; clearance ne
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from planner.arm_geometry import coil_tool, ur_capsules
 from planner.avoidance import AvoidanceGains, AvoidancePlanner, ObstacleInput, sphere_input
@@ -140,3 +141,28 @@ def test_feed_forward_and_latency_compensation_hold_the_margin() -> None:
 
     assert run(0.25, 0.0, feed_forward=False, compensate=False) < 0.0
     assert run(0.25, 0.05, feed_forward=True, compensate=True) >= R1 - 0.002
+
+
+def test_reciprocal_rows_share_the_approach_and_others_feed_the_velocity_forward() -> None:
+    """Against a part of the other arm that keeps its own rows, each arm takes half of the approach
+    allowance and ignores the part's velocity; against anything else the velocity is fed forward."""
+    from planner.distance import Proximity
+
+    planner = make_planner()
+    kin = planner.kin
+    kin.update(Q0)
+    a = planner.avoid
+    normal = np.array([0.0, 1.0, 0.0])
+    pair = Proximity("tool", 6, "ur5:tool", 0.07, kin.tcp_position(), kin.tcp_position() - 0.07 * normal, normal)
+    approaching = np.array([0.0, 0.2, 0.0])  # 0.2 m/s along n̂, towards the arm
+    other = ObstacleInput("ur5:tool", make_box("X", np.zeros(3), np.eye(3), np.full(3, 0.01)).geometry,
+                          np.zeros(3), 0.0, approaching, 0.05, group="ur5")
+    rows, bounds = planner._damper_rows([pair], [other])
+    assert bounds[0] == pytest.approx(a.v_approach_max - 0.2)  # s(70 mm) = 1, less the closing speed
+    np.testing.assert_allclose(rows[0], -normal @ kin.point_jacobian(6, pair.p_r), atol=1e-12)
+    other.reciprocal = True
+    _, bounds = planner._damper_rows([pair], [other])
+    assert bounds[0] == pytest.approx(0.5 * a.v_approach_max)
+    inside = Proximity("tool", 6, "ur5:tool", 0.02, pair.p_r, pair.p_r - 0.02 * normal, normal)
+    _, bounds = planner._damper_rows([inside], [other])
+    assert bounds[0] == pytest.approx(-0.5 * a.v_recover)  # half the separation each
