@@ -69,11 +69,26 @@ def damper_bound(d: float, closing: float, s_d: float, v_approach_max: float, v_
     return limit - closing
 
 
-class CollisionQP:
-    def __init__(self, max_rows: int = 16, epsilon: float = 1e-4, weights: np.ndarray | None = None) -> None:
+class _TaskQP:
+    """What both solvers share: the task term of the objective, and the row budget."""
+
+    def __init__(self, max_rows: int, epsilon: float, weights: np.ndarray | None) -> None:
         self.max_rows = max_rows
         self.epsilon = epsilon
         self.W = np.ones(N) if weights is None else np.asarray(weights, dtype=float)
+        self._eps_I = epsilon * np.eye(N)
+
+    def _objective(self, J: np.ndarray, twist: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+        """(H, g) of ½ q̇ᵀHq̇ + gᵀq̇ = ½‖J q̇ − twist‖²_W + ½ ε‖q̇‖² + const, for m rows."""
+        if m > self.max_rows:
+            raise ValueError(f"{m} constraint rows exceed the {self.max_rows} allocated")
+        JW = J.T * self.W
+        return JW @ J + self._eps_I, -(JW @ twist)
+
+
+class CollisionQP(_TaskQP):
+    def __init__(self, max_rows: int = 16, epsilon: float = 1e-4, weights: np.ndarray | None = None) -> None:
+        super().__init__(max_rows, epsilon, weights)
         # P: dense upper triangle, column by column (CSC order)
         self._triu = np.triu_indices(N)
         order = np.lexsort((self._triu[0], self._triu[1]))  # sort by column, then row
@@ -104,11 +119,7 @@ class CollisionQP:
               lower: np.ndarray, upper: np.ndarray) -> QPResult:
         """Solve for q̇. ``rows`` is m×6 (m ≤ max_rows), ``bounds`` m; ``lower``/``upper`` the joint box."""
         m = rows.shape[0]
-        if m > self.max_rows:
-            raise ValueError(f"{m} constraint rows exceed the {self.max_rows} allocated")
-        JW = J.T * self.W
-        H = JW @ J + self.epsilon * np.eye(N)
-        g = -(JW @ twist)
+        H, g = self._objective(J, twist, m)
         Ax = self._Ax
         Ax[self._dense_index] = 0.0
         if m:
@@ -142,14 +153,11 @@ _DAQP_STATUS = {1: "solved", 2: "solved (soft)", -1: "infeasible", -2: "cycling"
                 -4: "iteration limit", -5: "non-convex", -6: "initial point infeasible"}
 
 
-class ActiveSetQP:
+class ActiveSetQP(_TaskQP):
     """The same QP solved exactly by DAQP (dense, dual active set), cold-started each cycle."""
 
     def __init__(self, max_rows: int = 16, epsilon: float = 1e-4, weights: np.ndarray | None = None) -> None:
-        self.max_rows = max_rows
-        self.epsilon = epsilon
-        self.W = np.ones(N) if weights is None else np.asarray(weights, dtype=float)
-        self._eps_I = epsilon * np.eye(N)
+        super().__init__(max_rows, epsilon, weights)
         self._upper = np.empty(N + max_rows)
         self._lower = np.full(N + max_rows, -1e30)  # DAQP's "no lower bound" for the rows
         self._sense = np.zeros(N + max_rows, dtype=np.int32)
@@ -158,11 +166,7 @@ class ActiveSetQP:
               lower: np.ndarray, upper: np.ndarray) -> QPResult:
         """Solve for q̇. ``rows`` is m×6 (m ≤ max_rows), ``bounds`` m; ``lower``/``upper`` the joint box."""
         m = rows.shape[0]
-        if m > self.max_rows:
-            raise ValueError(f"{m} constraint rows exceed the {self.max_rows} allocated")
-        JW = J.T * self.W
-        H = JW @ J + self._eps_I
-        g = -(JW @ twist)
+        H, g = self._objective(J, twist, m)
         # the first N bounds are DAQP's simple bounds on q̇, the rest those of A's rows
         upper_all, lower_all = self._upper[: N + m], self._lower[: N + m]
         upper_all[:N] = upper
