@@ -171,6 +171,7 @@ class Arm:
         self.pairs: list[Proximity] = []
         # this cycle's command came from the planner and keeps its damper rows (see ObstacleInput.reciprocal)
         self.honours_rows = False
+        self._silenced = False  # this task found the state stream silent and has not seen it back
         self.last_result: AvoidanceResult | None = None
         self.qp_failures = 0
         self._qp_failing = False
@@ -301,6 +302,7 @@ class Arm:
             self.on_sample(sample)
 
     def _on_silence(self) -> None:
+        self._silenced = True
         if self.driver.link.set(LinkState.LOST, f"no state for {self.silence_s * 1e3:.0f} ms"):
             self.events.emit(self.component, "link", f"{self.name}: robot state stream silent", logging.WARNING)
         if self.state in TRACKING_STATES:
@@ -311,12 +313,18 @@ class Arm:
         """Step the controller for one robot state and send the command (synchronous, no I/O wait)."""
         started = time.perf_counter_ns()
         period = sample.arrival_ns - self.sample.arrival_ns if self.sample is not None else 0
-        if self.driver.link.state != LinkState.CONNECTED and self.driver.link.set(LinkState.CONNECTED):
+        if self._silenced:  # the stream this task found silent is back (a driver may also have said so)
+            self._silenced = False
+            if self.driver.link.state == LinkState.LOST:
+                self.driver.link.set(LinkState.CONNECTED)
             self.events.emit(self.component, "link", f"{self.name}: robot state stream back")
         self.sample = sample
         self.kin.update(sample.q)
         if sample.protective_stop and self.state not in (ArmState.FAULT, ArmState.ESTOP):
             self.fault("protective stop reported by the robot")
+        if not sample.controllable and self.state in TRACKING_STATES:
+            self._halt()
+            self._transition(ArmState.STANDBY, "robot not executing commands", logging.WARNING)
         if self.state in (ArmState.ESTOP, ArmState.FAULT):
             self.collision.place(self.kin, sample.arrival_ns)  # still an obstacle to the other arm
             self.qd_command = sample.qd.copy()

@@ -29,6 +29,7 @@ from drivers.config import (
     SimArmDriverConfig,
     SimCIDDriverConfig,
     SimTrackerDriverConfig,
+    URArmDriverConfig,
 )
 from planner.kinematics import UR_MODELS
 
@@ -38,7 +39,7 @@ Vec3 = tuple[Finite, Finite, Finite]
 Vec6 = tuple[Finite, Finite, Finite, Finite, Finite, Finite]
 PositiveVec6 = tuple[Positive, Positive, Positive, Positive, Positive, Positive]
 
-ArmDriverConfig = Annotated[MockDriverConfig | SimArmDriverConfig, Field(discriminator="kind")]
+ArmDriverConfig = Annotated[MockDriverConfig | SimArmDriverConfig | URArmDriverConfig, Field(discriminator="kind")]
 TrackerDriverConfig = Annotated[MockDriverConfig | SimTrackerDriverConfig, Field(discriminator="kind")]
 AmplifierDriverConfig = Annotated[MockDriverConfig | SimAmplifierDriverConfig, Field(discriminator="kind")]
 CIDDriverConfig = Annotated[MockDriverConfig | SimCIDDriverConfig, Field(discriminator="kind")]

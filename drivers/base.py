@@ -73,6 +73,7 @@ class ArmSample:
     arrival_ns: int
     protective_stop: bool = False
     speed_scaling: float = 1.0
+    controllable: bool = True  # the controller executes commands (a UR: its control program runs)
 
 
 class ArmDriver(ABC):

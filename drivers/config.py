@@ -37,6 +37,26 @@ class SimArmDriverConfig(_Strict):
     )
 
 
+class URArmDriverConfig(_Strict):
+    """A Universal Robots controller over RTDE (30004), its secondary interface (30002) for the
+    control program, and its dashboard server (29999). Ports are UR's; change them only for a
+    simulator or a port forward."""
+
+    kind: Literal["ur"]
+    host: str = Field(..., description="the controller's address (a simulated arm: 127.0.0.x of its own)")
+    rtde_port: int = Field(30004, ge=1, le=65535)
+    secondary_port: int = Field(30002, ge=1, le=65535)
+    dashboard_port: int = Field(29999, ge=1, le=65535)
+    frequency_hz: PositiveFloat | None = Field(
+        None, description="RTDE output rate; default the controller's own (125 Hz CB3, 500 Hz e-Series)")
+    watchdog_hz: PositiveFloat = Field(
+        10.0, description="the controller stops the program if commands arrive less often than this")
+    power_up: bool = Field(True, description="power on and release the brakes at connect if needed")
+    timeout_s: PositiveFloat = Field(2.0, description="for each setup request and reply")
+    reconnect_min_s: PositiveFloat = Field(0.2, description="first wait before a reconnect attempt")
+    reconnect_max_s: PositiveFloat = Field(5.0, description="cap of the doubling wait between attempts")
+
+
 class SimTrackerDriverConfig(_Strict):
     """The simple embedded tracker: ground truth plus Gaussian noise."""
 

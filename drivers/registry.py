@@ -11,7 +11,8 @@ import importlib
 from typing import Any
 
 DRIVERS: dict[str, dict[str, str]] = {
-    "arm": {"mock": "drivers.mock:MockArm", "sim": "simulators.embedded:SimArmDriver"},
+    "arm": {"mock": "drivers.mock:MockArm", "sim": "simulators.embedded:SimArmDriver",
+            "ur": "drivers.ur.driver:URArmDriver"},
     "tracker": {"mock": "drivers.mock:MockTracker", "sim": "simulators.embedded:SimTrackerDriver"},
     "amplifier": {"mock": "drivers.mock:MockAmplifier", "sim": "simulators.embedded:SimAmplifierDriver"},
     "cid": {"mock": "drivers.mock:MockInsertionDevice", "sim": "simulators.embedded:SimInsertionDevice"},

@@ -1,9 +1,10 @@
 """``armm-sim``: run a simulator on its own.
 
-``armm-sim ur`` runs the kinematic UR controller model (the core the RTDE simulator wraps) under a
-constant speedj for a while and prints its state as JSON lines: a quick way to see the model's
-ramping, speed limits and protective stop. The wire protocols (RTDE, NatNet, CiA 402, Dynamixel)
-and their subcommands come with the protocol simulators.
+``armm-sim ur --model ur10 --host 127.0.0.2`` serves a simulated UR controller (RTDE 30004,
+secondary interface 30002, dashboard 29999) on that address until interrupted; each arm needs an
+address of its own, since UR's ports are fixed. ``armm-sim ur-model`` runs the bare kinematic
+controller model under a constant speedj and prints its state as JSON lines (ramping, speed
+limits, protective stop).
 """
 
 from __future__ import annotations
@@ -16,6 +17,35 @@ import time
 import numpy as np
 
 from simulators.ur_controller import URControllerModel
+
+
+def _serve_ur(args: argparse.Namespace) -> int:
+    import asyncio
+    import contextlib
+    import logging
+
+    from planner.kinematics import ArmKinematics
+    from simulators.ur import URPorts, URSimulator
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    kinematics = ArmKinematics(args.model)
+    model = URControllerModel(args.model, np.array(args.q0), args.rate, kinematics.q_lower, kinematics.q_upper,
+                              watchdog_s=1e9)  # a UR's speedj holds until the program stops it
+    sim = URSimulator(model, args.host, URPorts(args.rtde_port, args.secondary_port, args.dashboard_port,
+                                                args.realtime_port),
+                      powered=args.powered, tcp_pose=lambda q: _pose6(kinematics, q))
+    print(json.dumps({"serving": args.host, "model": args.model, "rate_hz": args.rate,
+                      "controller_version": ".".join(map(str, sim.version))}), flush=True)
+    with contextlib.suppress(KeyboardInterrupt):
+        asyncio.run(sim.run())
+    return 0
+
+
+def _pose6(kinematics, q: np.ndarray) -> list[float]:
+    from planner.se3 import matrix_to_rotvec
+
+    T = kinematics.forward(q)
+    return [*T[:3, 3].tolist(), *matrix_to_rotvec(T[:3, :3]).tolist()]
 
 
 def _run_ur(args: argparse.Namespace) -> int:
@@ -40,7 +70,17 @@ def _run_ur(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="armm-sim", description="Run an ARMM simulator on its own.")
     sub = parser.add_subparsers(dest="device", required=True)
-    ur = sub.add_parser("ur", help="the kinematic UR controller model under a constant speedj")
+    serve = sub.add_parser("ur", help="a simulated UR controller: RTDE, secondary interface, dashboard")
+    serve.add_argument("--model", choices=["ur5", "ur10"], default="ur10")
+    serve.add_argument("--host", default="127.0.0.2", help="address to serve on (one per simulated arm)")
+    serve.add_argument("--rate", type=float, default=500.0, help="controller rate, Hz (125 CB3, 500 e-Series)")
+    serve.add_argument("--q0", type=float, nargs=6, default=[0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
+    serve.add_argument("--powered", action="store_true", help="start powered with the brakes released")
+    serve.add_argument("--rtde-port", type=int, default=30004)
+    serve.add_argument("--secondary-port", type=int, default=30002)
+    serve.add_argument("--dashboard-port", type=int, default=29999)
+    serve.add_argument("--realtime-port", type=int, default=30003)
+    ur = sub.add_parser("ur-model", help="the kinematic UR controller model under a constant speedj")
     ur.add_argument("--model", choices=["ur5", "ur10"], default="ur10")
     ur.add_argument("--rate", type=float, default=500.0, help="controller rate, Hz (125 CB3, 500 e-Series)")
     ur.add_argument("--q0", type=float, nargs=6, default=[0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
@@ -51,6 +91,8 @@ def main(argv: list[str] | None = None) -> int:
     ur.add_argument("--realtime", action="store_true", help="pace the ticks on the wall clock")
     args = parser.parse_args(argv)
     if args.device == "ur":
+        return _serve_ur(args)
+    if args.device == "ur-model":
         return _run_ur(args)
     return 2
 

@@ -1,0 +1,187 @@
+"""The UR arm driver: RTDE state in, speedj through the control program's input registers out.
+
+At connect: the dashboard powers the arm up if asked (power on, brake release), RTDE is set up
+(one output recipe at the controller's rate, one input recipe for the command registers), the
+control program (drivers/ur/script.py) goes to the secondary interface, and the driver waits
+until the program reports ready. Then one task reads every state package and hands the newest to
+the arm's control task; commands are written from the control task without waiting.
+
+When the link breaks (socket closed, reset, a malformed package) the link becomes ``lost`` and
+the driver reconnects in the background with a doubling wait capped at ``reconnect_max_s``,
+redoing the whole handshake and resending the program. Motion never resumes by itself: the
+controller's watchdog has stopped the program, the first command after a reconnect is whatever
+the daemon decides on the fresh state (the arm's control task puts a moving arm in standby
+when its state stream goes silent, and only a resume moves it again).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import time
+
+import numpy as np
+
+from drivers.base import ArmDriver, ArmSample, ArmSpec, DriverContext, LinkHealth, LinkState
+from drivers.config import URArmDriverConfig
+from drivers.latest import Latest
+from drivers.ur import rtde
+from drivers.ur.client import DashboardClient, RTDEClient, URConnectionError, send_program
+from drivers.ur.script import INPUT_RECIPE, READY, SPEED_STOP, SPEEDJ, STOP_SCRIPT, control_program
+
+log = logging.getLogger("armm.drivers.ur")
+
+OUTPUT_RECIPE = ["timestamp", "actual_q", "actual_qd", "target_qd", "robot_mode", "safety_mode",
+                 "safety_status_bits", "runtime_state", "speed_scaling", "output_int_register_0"]
+
+
+class URArmDriver(ArmDriver):
+    def __init__(self, spec: ArmSpec, config: URArmDriverConfig, context: DriverContext | None = None) -> None:
+        self.spec = spec
+        self.config = config
+        self.link = LinkHealth()
+        self._samples: Latest[ArmSample] = Latest()
+        self._read_version = 0
+        self._rtde: RTDEClient | None = None
+        self._input: rtde.Recipe | None = None
+        self._task: asyncio.Task | None = None
+        self._period = 1.0 / spec.control_rate_hz
+        self._command: dict[str, object] = {name: 0.0 for name in INPUT_RECIPE}
+        self.state: dict[str, object] = {}  # the last state package, as decoded
+        self.reconnects = 0
+        self.dropped_commands = 0  # commands that found no link to go out on
+
+    # ---- ArmDriver -------------------------------------------------------------------------------
+
+    async def connect(self) -> None:
+        """The first connection must succeed (a wrong address is a start-up error); later losses
+        are handled in the background."""
+        await self._connect_once()
+        self._task = asyncio.create_task(self._keep(), name=f"ur:{self.spec.name}")
+
+    async def close(self) -> None:
+        if self._rtde is not None:
+            with contextlib.suppress(Exception):
+                self._write(SPEED_STOP, [4.0])
+                self._write(STOP_SCRIPT, [])
+                await asyncio.sleep(2 * self._period)
+        if self._task is not None:
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+            self._task = None
+        await self._drop_rtde()
+        self.link.set(LinkState.DISCONNECTED)
+
+    async def next_sample(self) -> ArmSample:
+        version, sample = await self._samples.wait_newer(self._read_version)
+        self.link.skipped += version - self._read_version - 1 if self._read_version else 0
+        self._read_version = version
+        return sample
+
+    def command_velocity(self, qd: np.ndarray, acceleration: float) -> None:
+        self._write(SPEEDJ, [*np.asarray(qd, dtype=float).tolist(), float(acceleration), self._period])
+
+    def stop(self, acceleration: float) -> None:
+        self._write(SPEED_STOP, [float(acceleration)])
+
+    # ---- link ------------------------------------------------------------------------------------
+
+    def _write(self, command: int, doubles: list[float]) -> None:
+        client, recipe = self._rtde, self._input
+        if client is None or recipe is None or self.link.state != LinkState.CONNECTED:
+            self.dropped_commands += 1
+            return
+        values = self._command
+        values["input_int_register_0"] = command
+        for i in range(8):
+            values[f"input_double_register_{i}"] = doubles[i] if i < len(doubles) else 0.0
+        try:
+            client.send(recipe, values)
+            self.link.sent += 1
+        except URConnectionError:
+            self.dropped_commands += 1
+
+    async def _connect_once(self) -> None:
+        c = self.config
+        self.link.set(LinkState.CONNECTING if self.link.state == LinkState.DISCONNECTED else LinkState.RECONNECTING)
+        if c.power_up:
+            dashboard = DashboardClient(c.host, c.dashboard_port, c.timeout_s)
+            try:
+                await dashboard.connect()
+                if await dashboard.safety_status() == "PROTECTIVE_STOP":
+                    log.warning("%s: in protective stop; not unlocking it by itself", self.spec.name)
+                await dashboard.power_up()
+            finally:
+                await dashboard.close()
+        client = RTDEClient(c.host, c.rtde_port, c.timeout_s)
+        try:
+            await client.connect()
+            await client.handshake(OUTPUT_RECIPE, c.frequency_hz, [INPUT_RECIPE])
+            self._input = next(iter(client.inputs.values()))
+            self._rtde = client
+            # no pending command in the registers before the program starts reading them
+            self._command.update({name: 0.0 for name in INPUT_RECIPE})
+            self._command["input_int_register_0"] = 0
+            client.send(self._input, self._command)
+            program = control_program(c.watchdog_hz, self._period, 4.0)
+            await send_program(c.host, c.secondary_port, program, c.timeout_s)
+            await self._wait_ready(client)
+        except BaseException:
+            await client.close()
+            self._rtde = None
+            raise
+        self.link.set(LinkState.CONNECTED)
+
+    async def _wait_ready(self, client: RTDEClient) -> None:
+        """The program is running and says ready (output_int_register_0 = 1), within 5 s."""
+        deadline = time.monotonic() + 5.0
+        while time.monotonic() < deadline:
+            for state in await asyncio.wait_for(client.receive(), self.config.timeout_s):
+                self._publish(state, controllable=False)  # commands are dropped until the program runs
+                if state["runtime_state"] == rtde.RUNTIME_PLAYING and state["output_int_register_0"] == READY:
+                    return
+        raise URConnectionError(f"{self.spec.name}: control program not running within 5 s")
+
+    def _publish(self, state: dict[str, object], controllable: bool = True) -> None:
+        self.state = state
+        self.link.received += 1
+        safety_bits = int(state["safety_status_bits"])  # type: ignore[call-overload]
+        self._samples.publish(ArmSample(np.array(state["actual_q"]), np.array(state["actual_qd"]),
+                                        float(state["timestamp"]), time.monotonic_ns(),  # type: ignore[arg-type]
+                                        bool(safety_bits & rtde.SAFETY_BIT_PROTECTIVE_STOP),
+                                        float(state["speed_scaling"]), controllable))  # type: ignore[arg-type]
+
+    async def _keep(self) -> None:
+        """Read states while the link holds; reconnect with capped backoff when it breaks."""
+        backoff = self.config.reconnect_min_s
+        while True:
+            client = self._rtde
+            if client is not None:
+                try:
+                    while True:
+                        for state in await client.receive():
+                            running = state["runtime_state"] == rtde.RUNTIME_PLAYING
+                            self._publish(state, controllable=running)
+                            if not running:
+                                raise URConnectionError("control program stopped (RTDE watchdog, protective "
+                                                        "stop or a program stop on the controller)")
+                        backoff = self.config.reconnect_min_s
+                except (URConnectionError, rtde.ProtocolError, OSError) as exc:
+                    self.link.set(LinkState.LOST, str(exc))
+                    log.warning("%s: RTDE link lost: %s", self.spec.name, exc)
+                await self._drop_rtde()
+            await asyncio.sleep(backoff)
+            backoff = min(2 * backoff, self.config.reconnect_max_s)
+            try:
+                await self._connect_once()
+                self.reconnects += 1
+                log.info("%s: reconnected", self.spec.name)
+            except (URConnectionError, rtde.ProtocolError, OSError) as exc:
+                self.link.set(LinkState.RECONNECTING, str(exc))
+
+    async def _drop_rtde(self) -> None:
+        client, self._rtde, self._input = self._rtde, None, None
+        if client is not None:
+            await client.close()
