@@ -1,4 +1,7 @@
 # ARMM daemon configuration: the embedded simulated hardware, as `armm-server` runs by default.
+# The arms are reached through their real drivers (UR RTDE) on loopback; `simulation` below
+# makes the daemon serve the simulated controllers at those addresses. For real robots, see
+# config.hardware.yaml: point the drivers at the robots and drop `simulation`.
 # Schema: config.schema.json (regenerate with `armm-server --print-config-schema`).
 # Units are in the key names where they are not SI. Frames: {G} global workspace, z up.
 
@@ -12,7 +15,7 @@ arms:
     stop_acceleration_rad_s2: 4.0
     initial_q_rad: [3.1416, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]
     tool: {kind: coil, offset_mm: [0.0, 0.0, 180.0], body: UR10}
-    driver: {kind: sim}
+    driver: {kind: ur, host: 127.0.0.2}   # RTDE + secondary interface + dashboard
   ur5:                        # carries the ultrasound transducer
     model: ur5
     base: {position_mm: [650.0, 0.0, 0.0], rotvec_rad: [0.0, 0.0, 0.0]}
@@ -22,7 +25,7 @@ arms:
     stop_acceleration_rad_s2: 4.0
     initial_q_rad: [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]
     tool: {kind: us_probe, offset_mm: [0.0, 0.0, 120.0], body: UR5}
-    driver: {kind: sim}
+    driver: {kind: ur, host: 127.0.0.3}   # RTDE + secondary interface + dashboard
 
 planner:
   attraction_speed_mm_s: 250.0   # K_a (eq. 5b)
@@ -55,3 +58,6 @@ cid:
 
 telemetry:
   rate_hz: 30.0
+
+simulation:
+  ur_arms: [ur10, ur5]        # serve simulated UR controllers at these arms' driver hosts

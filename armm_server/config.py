@@ -209,6 +209,15 @@ class HealthConfig(_Section):
 _yaml_path: contextvars.ContextVar[Path | None] = contextvars.ContextVar("armm_yaml_path", default=None)
 
 
+class SimulationConfig(_Section):
+    """Simulated hardware the daemon starts with itself, behind its real drivers (the default run).
+
+    ``ur_arms`` names arms whose driver is ``kind: ur``: the daemon serves a simulated UR controller
+    (RTDE, secondary interface, dashboard) at that driver's host, a loopback address of its own."""
+
+    ur_arms: list[str] = Field(default_factory=list, description="arms whose UR controllers the daemon simulates")
+
+
 class ArmmConfig(BaseSettings):
     """The whole daemon configuration (config.yaml)."""
 
@@ -224,6 +233,24 @@ class ArmmConfig(BaseSettings):
     telemetry: TelemetryConfig = TelemetryConfig()
     health: HealthConfig = HealthConfig()
     hand: HandConfig = HandConfig()
+    simulation: SimulationConfig = SimulationConfig()
+
+    @model_validator(mode="after")
+    def _simulated_arms(self) -> ArmmConfig:
+        for name in self.simulation.ur_arms:
+            arm = self.arms.get(name)
+            if arm is None:
+                raise ValueError(f"simulation.ur_arms names {name!r}, which is not an arm")
+            driver = arm.driver
+            if not isinstance(driver, URArmDriverConfig):
+                raise ValueError(f"simulation.ur_arms: arm {name!r} needs driver kind 'ur', not {driver.kind!r}")
+            if not driver.host.startswith("127."):
+                raise ValueError(f"simulation.ur_arms: arm {name!r} is simulated on {driver.host}; "
+                                 "a simulated controller serves a loopback address (127.x.y.z)")
+        hosts = [self.arms[n].driver.host for n in self.simulation.ur_arms]  # type: ignore[union-attr]
+        if len(set(hosts)) != len(hosts):
+            raise ValueError("simulation.ur_arms: each simulated controller needs an address of its own")
+        return self
 
     @field_validator("arms")
     @classmethod

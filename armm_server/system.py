@@ -53,6 +53,10 @@ class System:
         self.context = DriverContext()
         if self._uses_simulation():
             self.context.sim = load(SIMULATION)(tracker_to_global=np.array(config.tracking.tracker_to_global))
+            for name in config.simulation.ur_arms:
+                d = config.arms[name].driver
+                self.context.sim.serve_ur(self._arm_spec(name), d.host,  # type: ignore[attr-defined, union-attr]
+                                          (d.rtde_port, d.secondary_port, d.dashboard_port))  # type: ignore[union-attr]
         self.arms: dict[str, Arm] = {}
         for name, arm_config in config.arms.items():
             driver: ArmDriver = driver_class("arm", arm_config.driver.kind)(
@@ -79,7 +83,7 @@ class System:
     def _uses_simulation(self) -> bool:
         kinds = [a.driver.kind for a in self.config.arms.values()]
         kinds += [self.config.tracking.driver.kind, self.config.coil.driver.kind, self.config.cid.driver.kind]
-        return "sim" in kinds
+        return "sim" in kinds or bool(self.config.simulation.ur_arms)
 
     def _arm_spec(self, name: str) -> ArmSpec:
         c = self.config.arms[name]
@@ -196,18 +200,22 @@ class System:
 
     @contextlib.asynccontextmanager
     async def running(self) -> AsyncIterator[System]:
-        for device in self.devices().values():
-            await device.connect()  # type: ignore[attr-defined]
-        # Everything built so far lives as long as the daemon: move it out of the collector's
-        # sight, so that a full collection does not stall a 2 ms control cycle for ~10 ms.
-        gc.collect()
-        gc.freeze()
-        self.events.emit("system", "lifecycle", "daemon started")
-        try:
-            async with asyncio.TaskGroup() as group:
+        """Start the simulation (if any) first — the real drivers of the default run connect to
+        it — then connect every device and start the tasks; on the way out, stop the arms, close
+        the devices while the simulation still answers, then end the tasks."""
+        async with asyncio.TaskGroup() as group:
+            try:
                 if self.sim is not None:
                     self.health.register("sim")
                     self._spawn(group, "sim", "sim", self._run_sim)
+                    await asyncio.wait_for(self.sim.wait_ready(), 10.0)  # type: ignore[attr-defined]
+                for device in self.devices().values():
+                    await device.connect()  # type: ignore[attr-defined]
+                # Everything built so far lives as long as the daemon: move it out of the collector's
+                # sight, so that a full collection does not stall a 2 ms control cycle for ~10 ms.
+                gc.collect()
+                gc.freeze()
+                self.events.emit("system", "lifecycle", "daemon started")
                 self._spawn(group, "tracking", "tracking", self.tracking.run)
                 for name, arm in self.arms.items():
                     self._spawn(group, f"arm:{name}:control", arm.component, arm.run)
@@ -216,15 +224,15 @@ class System:
                     yield self
                 finally:
                     await self._stop_arms()
-                    for task in self._tasks:
-                        task.cancel()
-        finally:
-            for name, device in self.devices().items():
-                try:
-                    await device.close()  # type: ignore[attr-defined]
-                except Exception:
-                    log.exception("closing %s failed", name)
-            self.events.emit("system", "lifecycle", "daemon stopped")
+            finally:
+                for name, device in self.devices().items():
+                    try:
+                        await device.close()  # type: ignore[attr-defined]
+                    except Exception:
+                        log.exception("closing %s failed", name)
+                for task in self._tasks:
+                    task.cancel()
+                self.events.emit("system", "lifecycle", "daemon stopped")
 
     async def _run_sim(self) -> None:
         sim = self.sim

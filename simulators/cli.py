@@ -34,10 +34,18 @@ def _serve_ur(args: argparse.Namespace) -> int:
     sim = URSimulator(model, args.host, URPorts(args.rtde_port, args.secondary_port, args.dashboard_port,
                                                 args.realtime_port),
                       powered=args.powered, tcp_pose=lambda q: _pose6(kinematics, q))
-    print(json.dumps({"serving": args.host, "model": args.model, "rate_hz": args.rate,
-                      "controller_version": ".".join(map(str, sim.version))}), flush=True)
+
+    async def serve() -> None:
+        await sim.start()  # listening before it says so: a caller may connect as soon as it reads the line
+        print(json.dumps({"serving": args.host, "model": args.model, "rate_hz": args.rate,
+                          "controller_version": ".".join(map(str, sim.version))}), flush=True)
+        try:
+            await sim.tick_forever()
+        finally:
+            await sim.stop()
+
     with contextlib.suppress(KeyboardInterrupt):
-        asyncio.run(sim.run())
+        asyncio.run(serve())
     return 0
 
 

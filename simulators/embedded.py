@@ -13,8 +13,12 @@ exact, but the model then competes with the daemon for the GIL: every GIL-releas
 a control step lets a controller thread in, and states get skipped. A real robot is another
 machine and costs the daemon neither; bench/control_loop.py measures both clocks.
 
-What it does not model: any wire protocol (the protocol simulators do), communication delays,
-and everything each device model lists in its own docstring.
+It can also serve an arm over UR's wire protocols (:meth:`EmbeddedSimulation.serve_ur`): the
+arm's controller model then sits behind a :class:`simulators.ur.URSimulator` on its own loopback
+address, ticked by it, and the daemon reaches it through the real RTDE driver — the default run.
+
+What it does not model: communication delays, and everything each device model lists in its own
+docstring.
 """
 
 from __future__ import annotations
@@ -51,6 +55,7 @@ from drivers.latest import Latest
 from planner.kinematics import ArmKinematics
 from planner.se3 import rotvec_to_matrix
 from simulators.noisy_tracker import NoisyTracker
+from simulators.ur import URPorts, URSimulator
 from simulators.ur_controller import URControllerModel
 from simulators.world import Motion, SimArm, SimBody, SimWorld
 
@@ -86,8 +91,10 @@ class EmbeddedSimulation:
         self.arms: dict[str, _ArmHandle] = {}
         self.tracker: _TrackerHandle | None = None
         self.tracker_to_global = tracker_to_global
+        self.ur_servers: dict[str, URSimulator] = {}
         self._t0 = time.monotonic()
         self.running = False
+        self.ready = asyncio.Event()  # set once every server listens
 
     def now(self) -> float:
         """Simulation time, s since the simulation was built."""
@@ -105,6 +112,20 @@ class EmbeddedSimulation:
         self.world.arms[spec.name] = handle.arm
         self.arms[spec.name] = handle
         return handle
+
+    def serve_ur(self, spec: ArmSpec, host: str, ports: tuple[int, int, int] = (30004, 30002, 29999)) -> URSimulator:
+        """Simulate this arm's UR controller on the wire at ``host`` (RTDE, secondary, dashboard)."""
+        kinematics = ArmKinematics(spec.model, np.array(spec.base), np.array(spec.tool))
+        # a UR's speedj stays in force until its program stops it: no model watchdog behind RTDE
+        controller = URControllerModel(spec.model, np.array(spec.initial_q), spec.control_rate_hz,
+                                       kinematics.q_lower, kinematics.q_upper, watchdog_s=1e9)
+        self.world.arms[spec.name] = SimArm(spec.name, controller, kinematics, tool_body=spec.tool_body)
+        server = URSimulator(controller, host, URPorts(*ports), robot_model=spec.model)
+        self.ur_servers[spec.name] = server
+        return server
+
+    async def wait_ready(self) -> None:
+        await self.ready.wait()
 
     def add_tracker(self, config: SimTrackerDriverConfig) -> _TrackerHandle:
         tracker = NoisyTracker(self.world, config.noise_mm * 1e-3, math.radians(config.noise_deg), config.seed,
@@ -136,6 +157,7 @@ class EmbeddedSimulation:
 
     def loop_stats(self) -> dict[str, dict]:
         out = {f"arm:{n}": vars(h.stats).copy() for n, h in self.arms.items()}
+        out.update({f"arm:{n}": {"protocol": "ur", **s.stats} for n, s in self.ur_servers.items()})
         if self.tracker is not None:
             out["tracker"] = vars(self.tracker.stats).copy()
         return out
@@ -146,13 +168,21 @@ class EmbeddedSimulation:
         """Tick every device until cancelled."""
         self.running = True
         try:
+            for server in self.ur_servers.values():
+                await server.start()
+            self.ready.set()
             async with asyncio.TaskGroup() as group:
                 for name, handle in self.arms.items():
                     group.create_task(self._run_arm(handle), name=f"sim:arm:{name}")
+                for name, server in self.ur_servers.items():
+                    group.create_task(server.tick_forever(), name=f"sim:ur:{name}")
                 if self.tracker is not None:
                     group.create_task(self._run_tracker(self.tracker), name="sim:tracker")
         finally:
             self.running = False
+            self.ready.clear()
+            for server in self.ur_servers.values():
+                await server.stop()
 
     @staticmethod
     async def _paced(period: float, stats: LoopStats, tick) -> None:

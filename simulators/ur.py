@@ -119,20 +119,24 @@ class URSimulator:
         """Serve and tick at the controller rate until cancelled."""
         await self.start()
         try:
-            loop = asyncio.get_running_loop()
-            deadline = loop.time()
-            period = self.controller.dt
-            while True:
-                deadline += period
-                delay = deadline - loop.time()
-                if delay > 0:
-                    await asyncio.sleep(delay)
-                elif -delay > period:
-                    self.stats["overruns"] += 1
-                    deadline = loop.time()
-                self.tick()
+            await self.tick_forever()
         finally:
             await self.stop()
+
+    async def tick_forever(self) -> None:
+        """Tick on an absolute schedule at the controller rate (late ticks are dropped, counted)."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time()
+        period = self.controller.dt
+        while True:
+            deadline += period
+            delay = deadline - loop.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            elif -delay > period:
+                self.stats["overruns"] += 1
+                deadline = loop.time()
+            self.tick()
 
     # ---- the controller cycle ------------------------------------------------------------------
 

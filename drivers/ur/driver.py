@@ -6,6 +6,9 @@ control program (drivers/ur/script.py) goes to the secondary interface, and the 
 until the program reports ready. Then one task reads every state package and hands the newest to
 the arm's control task; commands are written from the control task without waiting.
 
+Between the daemon's commands the driver sends nothing of its own, except a speed stop when no
+command has come for half the watchdog period (see :meth:`URArmDriver._stop_if_idle`).
+
 When the link breaks (socket closed, reset, a malformed package) the link becomes ``lost`` and
 the driver reconnects in the background with a doubling wait capped at ``reconnect_max_s``,
 redoing the whole handshake and resending the program. Motion never resumes by itself: the
@@ -50,6 +53,10 @@ class URArmDriver(ArmDriver):
         self._command: dict[str, object] = {name: 0.0 for name in INPUT_RECIPE}
         self.state: dict[str, object] = {}  # the last state package, as decoded
         self.reconnects = 0
+        self.idle_stops = 0  # speed stops the driver sent because the daemon had gone quiet
+        self._last_command_s = 0.0
+        self._ready = False  # the control program runs and takes commands
+        self._closing = False
         self.dropped_commands = 0  # commands that found no link to go out on
 
     # ---- ArmDriver -------------------------------------------------------------------------------
@@ -61,6 +68,7 @@ class URArmDriver(ArmDriver):
         self._task = asyncio.create_task(self._keep(), name=f"ur:{self.spec.name}")
 
     async def close(self) -> None:
+        self._closing = True
         if self._rtde is not None:
             with contextlib.suppress(Exception):
                 self._write(SPEED_STOP, [4.0])
@@ -90,7 +98,7 @@ class URArmDriver(ArmDriver):
 
     def _write(self, command: int, doubles: list[float]) -> None:
         client, recipe = self._rtde, self._input
-        if client is None or recipe is None or self.link.state != LinkState.CONNECTED:
+        if client is None or recipe is None or not self._ready:
             self.dropped_commands += 1
             return
         values = self._command
@@ -100,6 +108,7 @@ class URArmDriver(ArmDriver):
         try:
             client.send(recipe, values)
             self.link.sent += 1
+            self._last_command_s = time.monotonic()
         except URConnectionError:
             self.dropped_commands += 1
 
@@ -128,6 +137,8 @@ class URArmDriver(ArmDriver):
             program = control_program(c.watchdog_hz, self._period, 4.0)
             await send_program(c.host, c.secondary_port, program, c.timeout_s)
             await self._wait_ready(client)
+            self._ready = True
+            self._last_command_s = time.monotonic()
         except BaseException:
             await client.close()
             self._rtde = None
@@ -167,8 +178,11 @@ class URArmDriver(ArmDriver):
                             if not running:
                                 raise URConnectionError("control program stopped (RTDE watchdog, protective "
                                                         "stop or a program stop on the controller)")
+                        self._stop_if_idle()
                         backoff = self.config.reconnect_min_s
                 except (URConnectionError, rtde.ProtocolError, OSError) as exc:
+                    if self._closing:
+                        return
                     self.link.set(LinkState.LOST, str(exc))
                     log.warning("%s: RTDE link lost: %s", self.spec.name, exc)
                 await self._drop_rtde()
@@ -181,7 +195,17 @@ class URArmDriver(ArmDriver):
             except (URConnectionError, rtde.ProtocolError, OSError) as exc:
                 self.link.set(LinkState.RECONNECTING, str(exc))
 
+    def _stop_if_idle(self) -> None:
+        """No command from the daemon for half the watchdog period (before its control task runs,
+        or when it has gone quiet while the event loop still turns): command a speed stop. That
+        keeps the program alive and the arm still; a loop that stalls entirely sends nothing, and
+        the controller's watchdog stops the program."""
+        if self._ready and time.monotonic() - self._last_command_s > 0.5 / self.config.watchdog_hz:
+            self.idle_stops += 1
+            self._write(SPEED_STOP, [4.0])
+
     async def _drop_rtde(self) -> None:
+        self._ready = False
         client, self._rtde, self._input = self._rtde, None, None
         if client is not None:
             await client.close()

@@ -110,7 +110,8 @@ async def test_standby_resume_cycle(api) -> None:
     await client.post("/api/v1/arms/ur5/target", json={"position_mm": [250, -250, 350], "rotvec_rad": DOWN})
     response = await client.post("/api/v1/arms/ur5/standby")
     assert response.status_code == 202 and response.json()["state"] == "standby"
-    assert system.arms["ur5"].driver.controller.qd_target.tolist() == [0.0] * 6  # type: ignore[attr-defined]
+    await asyncio.sleep(0.006)  # applied at the controller's next cycle
+    assert system.sim.world.arms["ur5"].controller.qd_target.tolist() == [0.0] * 6
     response = await client.post("/api/v1/arms/ur5/resume")
     assert response.status_code == 202 and response.json()["state"] == "moving"
     assert (await client.post("/api/v1/arms/ur3/standby")).status_code == 404
@@ -217,7 +218,8 @@ async def test_sim_endpoints_are_404_without_the_embedded_simulation() -> None:
     mock = {"kind": "mock"}
     config = config_with(arms={name: {**arm, "driver": mock} for name, arm in
                                config_with().model_dump()["arms"].items()},
-                         tracking={"driver": mock}, coil={"driver": mock}, cid={"driver": mock})
+                         tracking={"driver": mock}, coil={"driver": mock}, cid={"driver": mock},
+                         simulation={"ur_arms": []})
     async with lifespan_client(config) as (client, system):
         assert system.sim is None
         response = await client.get("/api/v1/sim/bodies")
@@ -245,8 +247,8 @@ def test_every_route_and_dependency_runs_on_the_event_loop() -> None:
 async def test_arms_on_the_thread_clock_reach_their_target() -> None:
     arms = config_with().model_dump()["arms"]
     for arm in arms.values():
-        arm["driver"]["clock"] = "thread"
-    async with lifespan_client(config_with(arms=arms)) as (client, system):
+        arm["driver"] = {"kind": "sim", "clock": "thread"}  # the in-process simulated driver
+    async with lifespan_client(config_with(arms=arms, simulation={"ur_arms": []})) as (client, system):
         target = {"position_mm": [320, -260, 330], "rotvec_rad": DOWN}
         assert (await client.post("/api/v1/arms/ur5/target", json=target)).status_code == 202
 

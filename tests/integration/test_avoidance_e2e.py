@@ -90,7 +90,9 @@ async def test_objects_api(config: ArmmConfig) -> None:
 )
 async def test_arm_goes_around_an_obstacle_and_reaches_its_target(config: ArmmConfig, kind: str, motion) -> None:
     async with lifespan_client(config) as (client, system):
-        await add_body(client, "OBS", [118, 337, 550], motion=motion)
+        # the box (built from its corner towards {G}) sits 10 mm to +x of the straight path: the short
+        # way round is unambiguous (centred on the path, tracker noise would pick the side)
+        await add_body(client, "OBS", [128, 337, 550], motion=motion)
         obstacle = {"label": "OBS", "body": "OBS", "dims_mm": [160, 60, 300], "kind": kind}
         assert (await client.post("/api/v1/objects", json=obstacle)).status_code == 201
         clearance = track_clearance(system, "ur10")

@@ -53,17 +53,23 @@ async def test_targets_are_reached_as_seen_over_telemetry(config: ArmmConfig) ->
             assert frames > 10
 
 
+def controller_of(system, name: str):
+    """The simulated controller model of an arm, behind whichever driver reaches it."""
+    return system.sim.world.arms[name].controller
+
+
 async def test_estop_mid_motion_stops_both_arms_within_one_cycle_and_latches(config: ArmmConfig) -> None:
     async with served(config) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
         for name, position in TARGETS.items():
             await client.post(f"/api/v1/arms/{name}/target", json={"position_mm": position, "rotvec_rad": DOWN})
         await asyncio.sleep(0.4)
-        controllers = {n: a.driver.controller for n, a in system.arms.items()}  # type: ignore[attr-defined]
+        controllers = {n: controller_of(system, n) for n in system.arms}
         assert all(np.max(np.abs(c.qd)) > 0.05 for c in controllers.values()), "arms should be moving"
         response = await client.post("/api/v1/estop")
         assert response.status_code == 200
+        await asyncio.sleep(0.006)  # the controller applies it at its next cycle (2 ms), after the socket
         for name, controller in controllers.items():
-            # the zero-velocity command is sent by the estop handler itself, before any further cycle
+            # the zero-velocity command was sent by the estop handler itself
             assert np.all(controller.qd_target == 0.0), name
             assert controller.acceleration == system.arms[name].stop_acceleration
         await asyncio.sleep(1.0)  # 1.05 rad/s at 4 rad/s² stops in 0.27 s
@@ -102,7 +108,8 @@ async def test_a_crashed_task_fails_health_and_leaves_the_arms_safe(config: Armm
         arms = {a["name"]: a for a in (await client.get("/api/v1/arms")).json()}
         assert arms["ur10"]["state"] == "fault" and "arm:ur10:control crashed" in arms["ur10"]["reason"]
         assert arms["ur5"]["state"] == "fault"
-        controller = arm.driver.controller  # type: ignore[attr-defined]
+        controller = controller_of(system, "ur10")
+        await asyncio.sleep(0.006)
         assert np.all(controller.qd_target == 0.0)
         await asyncio.sleep(0.6)
         assert np.all(controller.qd == 0.0)
@@ -135,7 +142,7 @@ async def test_shutdown_stops_the_arms_before_the_tasks(config: ArmmConfig) -> N
     async with served(config) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
         await client.post("/api/v1/arms/ur10/target", json={"position_mm": TARGETS["ur10"], "rotvec_rad": DOWN})
         await asyncio.sleep(0.3)
-        controller = system.arms["ur10"].driver.controller  # type: ignore[attr-defined]
+        controller = controller_of(system, "ur10")
         assert np.max(np.abs(controller.qd)) > 0.05
     # the server has shut down: the arm was decelerated to standstill while the simulation still ran
     assert np.all(controller.qd == 0.0)

@@ -110,6 +110,22 @@ async def test_socket_drop_mid_motion_watchdog_stops_the_arm_reconnect_keeps_it_
             await driver.close()
 
 
+async def test_a_quiet_daemon_gets_its_arm_stopped_by_the_driver_before_the_watchdog() -> None:
+    async with simulator("127.0.0.17", powered=True) as sim:
+        driver = URArmDriver(arm_spec(), URArmDriverConfig(kind="ur", host="127.0.0.17"))
+        await driver.connect()
+        try:
+            await samples(driver, 100, np.array([0.2, 0, 0, 0, 0, 0]))
+            assert sim.controller.qd[0] == pytest.approx(0.2)
+            await samples(driver, 200)  # 0.4 s of states, no commands: the control task went quiet
+            assert driver.idle_stops >= 1
+            np.testing.assert_allclose(sim.controller.qd, 0.0, atol=1e-12)
+            assert sim.program is not None  # stopped by a speed stop, not by the watchdog
+            assert not any("watchdog:" in e for e in sim.events)
+        finally:
+            await driver.close()
+
+
 async def test_a_program_stopped_on_the_controller_is_a_lost_link_not_a_silent_one() -> None:
     async with simulator("127.0.0.13", powered=True) as sim:
         driver = URArmDriver(arm_spec(), URArmDriverConfig(kind="ur", host="127.0.0.13", reconnect_min_s=0.2))
