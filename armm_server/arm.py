@@ -355,6 +355,15 @@ class Arm:
             self.separation = protective_separation(self.hand, reaction, self.gains.v_tcp_max)
             self.planner.latency_s = p99 + self.dt  # frame → command → applied by the robot
 
+    def latency_summary(self) -> dict:
+        """Tracker frame (its arrival) → the command computed from it, over the recent window, ms."""
+        window = self._latencies[: min(self._latency_count, self._latencies.size)] * 1e3
+        if window.size == 0:
+            return {"p50": None, "p99": None, "max": None, "samples": 0}
+        p50, p99 = np.percentile(window, [50, 99])
+        return {"p50": round(float(p50), 3), "p99": round(float(p99), 3), "max": round(float(window.max()), 3),
+                "samples": int(window.size)}
+
     def _hand_is_clear(self) -> bool:
         return self.hand_distance > self.separation.total_m + self.hand.hysteresis_mm * 1e-3
 

@@ -1,12 +1,18 @@
-"""Control loops under load: deadline misses and the loop period's p99 per arm (SPEC §12).
+"""Control loops under load: deadline misses, the loop period's p99, the latency from a tracker
+frame to the command that used it, per arm (SPEC §12; issue: wire protocols).
 
-Starts ``armm-server`` on its embedded simulated hardware in a child process (so the load
-generator does not share its event loop), connects 20 telemetry WebSocket clients that read every
-frame, keeps both arms moving between targets and polls the REST API, then reads the daemon's own
-loop diagnostics. Runs once per control rate (500 Hz e-Series, 125 Hz CB3) and simulator clock
-(on the event loop, or in a thread) in the same session, so the variants compare as ratios.
+Starts ``armm-server`` in a child process (so the load generator does not share its event loop),
+connects 20 telemetry WebSocket clients that read every frame, keeps both arms moving between
+targets and polls the REST API, then reads the daemon's own loop diagnostics. One run per control
+rate and per way of reaching the arms, in the same session so the variants compare as ratios:
 
-    python -m bench.control_loop [--seconds 30] [--clients 20] [--rates 500 125] [--clocks loop thread]
+- ``rtde``: the default run — real UR drivers over RTDE to simulated controllers the daemon
+  serves on its own event loop (127.0.0.2/.3);
+- ``rtde-apart``: the same drivers, the controllers simulated by ``armm-sim ur`` processes of
+  their own (as real robots would be: they cost the daemon nothing);
+- ``sim``: the in-process simulated driver (no protocol), its model ticked on the event loop.
+
+    python -m bench.control_loop [--seconds 60] [--clients 20] [--rates 500 125] [--variants rtde rtde-apart sim]
 """
 
 from __future__ import annotations
@@ -43,14 +49,22 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
-def config_for(rate: int, clock: str) -> Path:
+def config_for(rate: int, variant: str) -> tuple[Path, list[list[str]]]:
+    """The daemon's config for a variant, and the simulator processes it needs started first."""
     data = yaml.safe_load((ROOT / "config.yaml").read_text())
+    apart: list[list[str]] = []
     for arm in data["arms"].values():
         arm["control_rate_hz"] = rate
-        arm["driver"]["clock"] = clock
-    path = Path(tempfile.mkdtemp()) / f"config-{rate}-{clock}.yaml"
+        if variant == "sim":
+            arm["driver"] = {"kind": "sim", "clock": "loop"}
+        elif variant == "rtde-apart":
+            apart.append([sys.executable, "-m", "simulators.cli", "ur", "--model", arm["model"], "--host",
+                          arm["driver"]["host"], "--rate", str(rate), "--q0", *map(str, arm["initial_q_rad"])])
+    if variant != "rtde":
+        data["simulation"] = {"ur_arms": []}
+    path = Path(tempfile.mkdtemp()) / f"config-{rate}-{variant}.yaml"
     path.write_text(yaml.safe_dump(data))
-    return path
+    return path, apart
 
 
 async def reader(url: str, counts: list[int], index: int, stop: asyncio.Event) -> None:
@@ -92,9 +106,14 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def run(rate: int, clock: str, seconds: float, clients: int) -> dict:
+async def run(rate: int, variant: str, seconds: float, clients: int) -> dict:
     port = free_port()
-    process = subprocess.Popen([sys.executable, "-m", "armm_server.cli", "--config", str(config_for(rate, clock)),
+    config, apart = config_for(rate, variant)
+    simulators = [subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                  for command in apart]
+    for sim in simulators:
+        assert sim.stdout is not None and "serving" in sim.stdout.readline()
+    process = subprocess.Popen([sys.executable, "-m", "armm_server.cli", "--config", str(config),
                                 "--port", str(port), "--log-level", "warning"], cwd=ROOT)
     base = f"http://127.0.0.1:{port}"
     try:
@@ -113,38 +132,54 @@ async def run(rate: int, clock: str, seconds: float, clients: int) -> dict:
             await asyncio.sleep(1.0)
             await client.post("/api/v1/diagnostics/loops/reset")
             cpu0, wall0 = cpu_seconds(process.pid), time.monotonic()
+            sim_cpu0 = [cpu_seconds(sim.pid) for sim in simulators]
             move = asyncio.create_task(mover(client, stop))
             poll = asyncio.create_task(poller(client, stop))
             await asyncio.sleep(seconds)
             diagnostics = (await client.get("/api/v1/diagnostics/loops")).json()
-            cpu = (cpu_seconds(process.pid) - cpu0) / (time.monotonic() - wall0)
+            wall = time.monotonic() - wall0
+            cpu = (cpu_seconds(process.pid) - cpu0) / wall
+            sim_cpu = [(cpu_seconds(sim.pid) - c0) / wall for sim, c0 in zip(simulators, sim_cpu0, strict=True)]
             stop.set()
             targets_sent, polls = await move, await poll
             await asyncio.gather(*readers, return_exceptions=True)
     finally:
         process.send_signal(signal.SIGINT)
         process.wait(10)
+        for sim in simulators:
+            sim.send_signal(signal.SIGINT)
+            try:
+                sim.wait(10)
+            except subprocess.TimeoutExpired:
+                print(f"simulator {sim.args} did not stop on SIGINT; killed", file=sys.stderr)
+                sim.kill()
+                sim.wait(5)
     arms = {}
     for name, d in diagnostics["arms"].items():
         arms[name] = {"cycles": d["cycles"], "deadline_misses": d["deadline_misses"],
                       "skipped_samples": d["skipped_samples"], "late_periods": d["late_periods"],
                       "miss_rate": round(d["deadline_misses"] / max(d["cycles"], 1), 6),
-                      "period_ms": d["period_ms"], "step_us": d["step_us"]}
+                      "period_ms": d["period_ms"], "step_us": d["step_us"],
+                      "frame_to_command_ms": d["frame_to_command_ms"],
+                      "states_per_s": d["link"]["received_per_s"], "commands_per_s": d["link"]["sent_per_s"]}
     frames = sorted(counts)
-    return {"rate_hz": rate, "simulator_clock": clock, "seconds": seconds, "telemetry_clients": clients, "arms": arms,
+    return {"rate_hz": rate, "variant": variant, "seconds": seconds, "telemetry_clients": clients, "arms": arms,
             "simulator_overruns": {k: v["overruns"] for k, v in diagnostics["simulators"].items()},
+            "simulator_processes_cpu_share": [round(c, 3) for c in sim_cpu],
             "frames_per_client": {"min": frames[0], "max": frames[-1]} if frames else None,
             "targets_sent": targets_sent, "rest_polls": polls, "daemon_cpu_share_of_one_core": round(cpu, 3)}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seconds", type=float, default=30.0)
+    parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--clients", type=int, default=20)
     parser.add_argument("--rates", type=int, nargs="+", default=[500, 125])
-    parser.add_argument("--clocks", nargs="+", default=["loop", "thread"], choices=["loop", "thread"])
+    parser.add_argument("--variants", nargs="+", default=["rtde", "rtde-apart", "sim"],
+                        choices=["rtde", "rtde-apart", "sim"])
     args = parser.parse_args()
-    runs = [asyncio.run(run(rate, clock, args.seconds, args.clients)) for rate in args.rates for clock in args.clocks]
+    runs = [asyncio.run(run(rate, variant, args.seconds, args.clients))
+            for rate in args.rates for variant in args.variants]
     save("control_loop", {"runs": runs})
 
 

@@ -32,6 +32,7 @@ class LinkHealth:
     received: int = 0
     sent: int = 0
     skipped: int = 0  # samples overwritten by a newer one before anybody read them
+    _mark: tuple | None = field(default=None, init=False, repr=False)  # for rates(): (t, received, sent, rx, tx)
 
     def set(self, state: LinkState, error: str | None = None) -> bool:
         """Change state; True when it actually changed (so callers log transitions only)."""
@@ -44,9 +45,25 @@ class LinkHealth:
             self.last_error = error
         return changed
 
+    def rates(self) -> tuple[float, float]:
+        """(received, sent) packets per second since the previous call at least 0.5 s ago."""
+        now = time.monotonic_ns()
+        mark = self._mark
+        if mark is None:
+            self._mark = (now, self.received, self.sent, 0.0, 0.0)
+            return 0.0, 0.0
+        t, received, sent, rx, tx = mark
+        if now - t >= 500_000_000:
+            seconds = (now - t) / 1e9
+            rx, tx = (self.received - received) / seconds, (self.sent - sent) / seconds
+            self._mark = (now, self.received, self.sent, rx, tx)
+        return rx, tx
+
     def as_dict(self) -> dict:
+        rx, tx = self.rates()
         return {"state": str(self.state), "last_error": self.last_error,
-                "since_ns": self.since_ns, "received": self.received, "sent": self.sent, "skipped": self.skipped}
+                "since_ns": self.since_ns, "received": self.received, "sent": self.sent, "skipped": self.skipped,
+                "received_per_s": round(rx, 1), "sent_per_s": round(tx, 1)}
 
 
 @dataclass(frozen=True)

@@ -92,6 +92,7 @@ class URSimulator:
         self.tcp_pose = tcp_pose  # optional callable q → (6,) pose for actual_TCP_pose
         self.events: list[str] = []
         self._servers: list[asyncio.AbstractServer] = []
+        self._connections: set[asyncio.StreamWriter] = set()  # every client connection, to close at stop
         self._pending_mode: tuple[float, int] | None = None
         self._recipe_ids = 0
         self.stats = {"ticks": 0, "packets_out": 0, "packets_in": 0, "overruns": 0}
@@ -108,11 +109,11 @@ class URSimulator:
     async def stop(self) -> None:
         for server in self._servers:
             server.close()
-        for session in list(self.sessions):
-            session.writer.close()
+        for writer in list(self._connections):
+            writer.close()
         for server in self._servers:
             with contextlib.suppress(Exception):
-                await server.wait_closed()
+                await asyncio.wait_for(server.wait_closed(), 1.0)
         self._servers.clear()
 
     async def run(self) -> None:
@@ -243,6 +244,7 @@ class URSimulator:
 
     async def _rtde_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         _nodelay(writer)
+        self._connections.add(writer)
         session = _Session(writer)
         self.sessions.append(session)
         packets = rtde.PacketReader()
@@ -255,6 +257,7 @@ class URSimulator:
         except (ConnectionError, rtde.ProtocolError) as exc:
             log.info("RTDE client on %s dropped: %s", self.host, exc)
         finally:
+            self._connections.discard(writer)
             self.sessions.remove(session)
             for name in [n for n, s in self.owner.items() if s is session]:
                 del self.owner[name]
@@ -314,6 +317,7 @@ class URSimulator:
 
     async def _secondary_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         _nodelay(writer)
+        self._connections.add(writer)
         text = ""
         try:
             while data := await reader.read(65536):
@@ -324,6 +328,7 @@ class URSimulator:
         except ConnectionError:
             pass
         finally:
+            self._connections.discard(writer)
             writer.close()
 
     def _load_program(self, text: str) -> None:
@@ -355,6 +360,7 @@ class URSimulator:
 
     async def _dashboard_client(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         _nodelay(writer)
+        self._connections.add(writer)
         writer.write(b"Connected: Universal Robots Dashboard Server\n")
         try:
             while line := await reader.readline():
@@ -368,6 +374,7 @@ class URSimulator:
         except ConnectionError:
             pass
         finally:
+            self._connections.discard(writer)
             writer.close()
 
     def dashboard(self, command: str) -> str:

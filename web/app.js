@@ -47,7 +47,8 @@ function renderArms(arms) {
         <div class="mono">target <span class="target"></span></div>
         <div class="mono">error <span class="error"></span></div>
         <div class="mono">clearance <span class="clearance"></span></div>
-        <div class="mono">planner <span class="qp"></span></div>`;
+        <div class="mono">planner <span class="qp"></span></div>
+        <div class="mono">link <span class="link"></span></div>`;
       box.appendChild(card);
       const option = document.createElement("option");
       option.value = arm.name;
@@ -67,6 +68,11 @@ function renderArms(arms) {
     const hand = arm.hand && arm.hand.distance_mm !== null ? `, hand ${arm.hand.distance_mm.toFixed(0)} mm (trigger ${arm.hand.trigger_mm.toFixed(0)})` : "";
     card.querySelector(".clearance").textContent = pair ? `${pair.distance_mm.toFixed(1)} mm (${pair.part} ↔ ${pair.other})${hand}` : `clear${hand}`;
     card.querySelector(".qp").textContent = p ? `${p.qp_status}, ${p.rows} rows (${p.active_rows} active), ${p.qp_solve_us} µs` : "-";
+    const link = arm.link;
+    const linkText = card.querySelector(".link");
+    linkText.textContent = link ? `${link.state}, ${link.received_per_s} states/s in, ${link.sent_per_s} commands/s out`
+      + (link.last_error ? ` (last error: ${link.last_error})` : "") : "-";
+    linkText.className = `link ${link ? link.state : ""}`;
   }
 }
 

@@ -42,6 +42,10 @@ async def test_dashboard_goes_live_shows_both_arms_and_follows_a_target(config: 
         await page.wait_for_selector("#arm-ur10 .state")
         await page.wait_for_selector("#arm-ur5 .state")
         assert await page.text_content("#arm-ur10 .state") == "idle"
+        # the arm's link over RTDE: connected, with its packet rates
+        link = "document.querySelector('#arm-ur10 .link').textContent"
+        await page.wait_for_function(f"{link}.startsWith('connected, ') && !{link}.includes(' 0.0 states')",
+                                     timeout=10_000)
         before = await page.text_content("#arm-ur10 .tcp")
         async with httpx.AsyncClient(base_url=f"http://{address}") as client:
             response = await client.post("/api/v1/arms/ur10/target",

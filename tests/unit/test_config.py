@@ -28,6 +28,17 @@ def test_shipped_configs_validate() -> None:
     assert config.arms["ur5"].tool.kind == "us_probe"
     assert config.workspace.radius_mm == 1300.0
     assert config.tracking.driver.kind == "sim"
+    # the default run reaches both arms through their real drivers, at controllers it simulates
+    assert {a.driver.kind for a in config.arms.values()} == {"ur"}
+    assert config.simulation.ur_arms == ["ur10", "ur5"]
+    lab = load_config(ROOT / "config.hardware.yaml")
+    assert lab.simulation.ur_arms == [] and {a.driver.kind for a in lab.arms.values()} == {"ur"}
+    assert not any(a.driver.host.startswith("127.") for a in lab.arms.values())  # type: ignore[union-attr]
+    # the lab file differs from the default in the drivers and the simulation only
+    default, hardware = config.model_dump(), lab.model_dump()
+    for arm in ("ur10", "ur5"):
+        for key in ("base", "tool", "joint_velocity_limits_rad_s", "model"):
+            assert default["arms"][arm][key] == hardware["arms"][arm][key]
 
 
 @pytest.mark.parametrize(
@@ -41,6 +52,9 @@ def test_shipped_configs_validate() -> None:
         (lambda d: d["workspace"].update(radius_mm=".nan"), "workspace.radius_mm"),
         (lambda d: d.pop("tracking"), "tracking"),
         (lambda d: d["arms"]["ur10"].update(joint_velocity_limits_rad_s=[3, 1, 1, 1, 1, 1]), "arms.ur10"),
+        (lambda d: d["simulation"].update(ur_arms=["ur3"]), "'ur3', which is not an arm"),
+        (lambda d: d["arms"]["ur5"]["driver"].update(host="10.0.0.5"), "serves a loopback address"),
+        (lambda d: d["arms"]["ur5"]["driver"].update(host="127.0.0.2"), "an address of its own"),
     ],
 )
 def test_bad_config_names_the_key(tmp_path: Path, mutate, key: str) -> None:

@@ -1,0 +1,61 @@
+# ARMM daemon configuration for the lab: the same daemon as config.yaml, pointed at real hardware.
+#   armm-server --config config.hardware.yaml
+# Only the drivers differ from config.yaml; every planner, hand and workspace setting is the same.
+# Before the first run: put both robots in remote control, set their IPs below, and check that the
+# daemon machine reaches ports 29999 (dashboard), 30002 (secondary interface) and 30004 (RTDE).
+# Devices whose protocol drivers are not built yet still run simulated (`kind: sim`); see README.
+
+arms:
+  ur10:                       # carries the electromagnet (coil)
+    model: ur10
+    base: {position_mm: [-650.0, 0.0, 0.0], rotvec_rad: [0.0, 0.0, 0.0]}
+    control_rate_hz: 125      # CB3 controller (UR10 without "e"); an e-Series streams at 500
+    joint_velocity_limits_rad_s: [1.05, 1.05, 1.05, 1.57, 1.57, 1.57]
+    joint_acceleration_limits_rad_s2: [3.0, 3.0, 3.0, 3.0, 3.0, 3.0]
+    stop_acceleration_rad_s2: 4.0
+    initial_q_rad: [3.1416, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]
+    tool: {kind: coil, offset_mm: [0.0, 0.0, 180.0], body: UR10}
+    driver:
+      kind: ur
+      host: 192.168.1.10      # the UR10's controller
+      watchdog_hz: 10.0       # the program stops the arm if commands come less often
+      power_up: false         # the operator powers up and releases the brakes at the pendant
+      reconnect_max_s: 5.0
+  ur5:                        # carries the ultrasound transducer
+    model: ur5
+    base: {position_mm: [650.0, 0.0, 0.0], rotvec_rad: [0.0, 0.0, 0.0]}
+    control_rate_hz: 125
+    joint_velocity_limits_rad_s: [1.05, 1.05, 1.05, 1.57, 1.57, 1.57]
+    joint_acceleration_limits_rad_s2: [3.0, 3.0, 3.0, 3.0, 3.0, 3.0]
+    stop_acceleration_rad_s2: 4.0
+    initial_q_rad: [0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0]
+    tool: {kind: us_probe, offset_mm: [0.0, 0.0, 120.0], body: UR5}
+    driver: {kind: ur, host: 192.168.1.11, watchdog_hz: 10.0, power_up: false}
+
+planner:
+  qp_solver: daqp
+
+workspace:
+  center_mm: [0.0, 0.0, 0.0]
+  radius_mm: 1300.0
+  floor_z_mm: 0.0
+
+tracking:
+  driver: {kind: sim, rate_hz: 120.0, noise_mm: 0.1, noise_deg: 0.05}   # NatNet driver: not built yet
+  lost_after_s: 0.05
+
+coil:
+  driver: {kind: sim, resistance_ohm: 3.4, inductance_h: 0.15, slew_a_s: 10.0}   # CiA 402: not built yet
+  current_limit_a: 6.0
+  hard_limit_a: 15.0
+
+cid:
+  driver: {kind: sim}         # Dynamixel: not built yet
+  max_speed_mm_s: 10.0
+
+hand:
+  label: HAND
+  resume: explicit            # in the OR, a clinician resumes the arm after the hand has left
+
+simulation:
+  ur_arms: []                 # real robots: the daemon simulates none of them
