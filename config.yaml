@@ -1,7 +1,7 @@
 # ARMM daemon configuration: the embedded simulated hardware, as `armm-server` runs by default.
-# The arms are reached through their real drivers (UR RTDE) on loopback; `simulation` below
-# makes the daemon serve the simulated controllers at those addresses. For real robots, see
-# config.hardware.yaml: point the drivers at the robots and drop `simulation`.
+# The arms and the tracker are reached through their real drivers (UR RTDE, NatNet) on loopback;
+# `simulation` below makes the daemon serve the simulated devices at those addresses. For real
+# hardware, see config.hardware.yaml: point the drivers at it and drop `simulation`.
 # Schema: config.schema.json (regenerate with `armm-server --print-config-schema`).
 # Units are in the key names where they are not SI. Frames: {G} global workspace, z up.
 
@@ -44,7 +44,7 @@ workspace:
   floor_z_mm: 0.0
 
 tracking:
-  driver: {kind: sim, rate_hz: 120.0, noise_mm: 0.1, noise_deg: 0.05}
+  driver: {kind: natnet, server: 127.0.0.4, rate_hz: 120.0}   # NatNet 4.1, unicast
   lost_after_s: 0.05
 
 coil:
@@ -61,3 +61,4 @@ telemetry:
 
 simulation:
   ur_arms: [ur10, ur5]        # serve simulated UR controllers at these arms' driver hosts
+  tracker: {noise_mm: 0.1, noise_deg: 0.05}   # serve a simulated NatNet tracker at tracking.driver.server

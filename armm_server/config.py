@@ -25,6 +25,7 @@ from pydantic_settings import (
 
 from drivers.config import (
     MockDriverConfig,
+    NatNetTrackerDriverConfig,
     SimAmplifierDriverConfig,
     SimArmDriverConfig,
     SimCIDDriverConfig,
@@ -40,7 +41,8 @@ Vec6 = tuple[Finite, Finite, Finite, Finite, Finite, Finite]
 PositiveVec6 = tuple[Positive, Positive, Positive, Positive, Positive, Positive]
 
 ArmDriverConfig = Annotated[MockDriverConfig | SimArmDriverConfig | URArmDriverConfig, Field(discriminator="kind")]
-TrackerDriverConfig = Annotated[MockDriverConfig | SimTrackerDriverConfig, Field(discriminator="kind")]
+TrackerDriverConfig = Annotated[MockDriverConfig | SimTrackerDriverConfig | NatNetTrackerDriverConfig,
+                                Field(discriminator="kind")]
 AmplifierDriverConfig = Annotated[MockDriverConfig | SimAmplifierDriverConfig, Field(discriminator="kind")]
 CIDDriverConfig = Annotated[MockDriverConfig | SimCIDDriverConfig, Field(discriminator="kind")]
 
@@ -209,6 +211,14 @@ class HealthConfig(_Section):
 _yaml_path: contextvars.ContextVar[Path | None] = contextvars.ContextVar("armm_yaml_path", default=None)
 
 
+class SimulatedTrackerConfig(_Section):
+    """The simulated tracker behind the NatNet driver: ground truth of the simulated room plus noise."""
+
+    noise_mm: Finite = Field(0.1, ge=0, description="σ of the position noise per axis")
+    noise_deg: Finite = Field(0.05, ge=0, description="σ of the orientation noise")
+    seed: int = 0
+
+
 class SimulationConfig(_Section):
     """Simulated hardware the daemon starts with itself, behind its real drivers (the default run).
 
@@ -216,6 +226,8 @@ class SimulationConfig(_Section):
     (RTDE, secondary interface, dashboard) at that driver's host, a loopback address of its own."""
 
     ur_arms: list[str] = Field(default_factory=list, description="arms whose UR controllers the daemon simulates")
+    tracker: SimulatedTrackerConfig | None = Field(
+        None, description="serve a simulated NatNet tracker at tracking.driver.server (driver kind natnet)")
 
 
 class ArmmConfig(BaseSettings):
@@ -247,6 +259,13 @@ class ArmmConfig(BaseSettings):
             if not driver.host.startswith("127."):
                 raise ValueError(f"simulation.ur_arms: arm {name!r} is simulated on {driver.host}; "
                                  "a simulated controller serves a loopback address (127.x.y.z)")
+        if self.simulation.tracker is not None:
+            driver = self.tracking.driver
+            if not isinstance(driver, NatNetTrackerDriverConfig):
+                raise ValueError(f"simulation.tracker needs tracking.driver kind 'natnet', not {driver.kind!r}")
+            if not driver.server.startswith("127."):
+                raise ValueError(f"simulation.tracker is served on {driver.server}; a simulated tracker serves a "
+                                 "loopback address (127.x.y.z)")
         hosts = [self.arms[n].driver.host for n in self.simulation.ur_arms]  # type: ignore[union-attr]
         if len(set(hosts)) != len(hosts):
             raise ValueError("simulation.ur_arms: each simulated controller needs an address of its own")

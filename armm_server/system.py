@@ -57,6 +57,12 @@ class System:
                 d = config.arms[name].driver
                 self.context.sim.serve_ur(self._arm_spec(name), d.host,  # type: ignore[attr-defined, union-attr]
                                           (d.rtde_port, d.secondary_port, d.dashboard_port))  # type: ignore[union-attr]
+            tracker = config.simulation.tracker
+            if tracker is not None:
+                d = config.tracking.driver
+                self.context.sim.serve_natnet(  # type: ignore[attr-defined]
+                    d.server, d.command_port, d.data_port, d.rate_hz, tracker.noise_mm, tracker.noise_deg,  # type: ignore[union-attr]
+                    tracker.seed, d.multicast_group if d.multicast else None)  # type: ignore[union-attr]
         self.arms: dict[str, Arm] = {}
         for name, arm_config in config.arms.items():
             driver: ArmDriver = driver_class("arm", arm_config.driver.kind)(
@@ -83,7 +89,8 @@ class System:
     def _uses_simulation(self) -> bool:
         kinds = [a.driver.kind for a in self.config.arms.values()]
         kinds += [self.config.tracking.driver.kind, self.config.coil.driver.kind, self.config.cid.driver.kind]
-        return "sim" in kinds or bool(self.config.simulation.ur_arms)
+        simulation = self.config.simulation
+        return "sim" in kinds or bool(simulation.ur_arms) or simulation.tracker is not None
 
     def _arm_spec(self, name: str) -> ArmSpec:
         c = self.config.arms[name]

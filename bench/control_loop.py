@@ -61,7 +61,7 @@ def config_for(rate: int, variant: str) -> tuple[Path, list[list[str]]]:
             apart.append([sys.executable, "-m", "simulators.cli", "ur", "--model", arm["model"], "--host",
                           arm["driver"]["host"], "--rate", str(rate), "--q0", *map(str, arm["initial_q_rad"])])
     if variant != "rtde":
-        data["simulation"] = {"ur_arms": []}
+        data["simulation"]["ur_arms"] = []
     path = Path(tempfile.mkdtemp()) / f"config-{rate}-{variant}.yaml"
     path.write_text(yaml.safe_dump(data))
     return path, apart

@@ -57,6 +57,23 @@ class URArmDriverConfig(_Strict):
     reconnect_max_s: PositiveFloat = Field(5.0, description="cap of the doubling wait between attempts")
 
 
+class NatNetTrackerDriverConfig(_Strict):
+    """An OptiTrack Motive server over NatNet (UDP): unicast by default, multicast by config."""
+
+    kind: Literal["natnet"]
+    server: str = Field(..., description="Motive's address (the simulated tracker: 127.0.0.4)")
+    local_ip: str = Field("127.0.0.1", description="this machine's address on the tracker's network")
+    command_port: int = Field(1510, ge=1, le=65535)
+    data_port: int = Field(1511, ge=1, le=65535)
+    multicast: bool = False
+    multicast_group: str = "239.255.42.99"
+    natnet_version: Literal["3.0", "3.1", "4.0", "4.1", "4.2"] = "4.1"
+    rate_hz: PositiveFloat = Field(120.0, description="the cameras' frame rate (nominal)")
+    keepalive_s: PositiveFloat = 1.0
+    lost_after_s: PositiveFloat = Field(0.5, description="no frame for this long: the link is lost")
+    timeout_s: PositiveFloat = 2.0
+
+
 class SimTrackerDriverConfig(_Strict):
     """The simple embedded tracker: ground truth plus Gaussian noise."""
 

@@ -13,7 +13,8 @@ from typing import Any
 DRIVERS: dict[str, dict[str, str]] = {
     "arm": {"mock": "drivers.mock:MockArm", "sim": "simulators.embedded:SimArmDriver",
             "ur": "drivers.ur.driver:URArmDriver"},
-    "tracker": {"mock": "drivers.mock:MockTracker", "sim": "simulators.embedded:SimTrackerDriver"},
+    "tracker": {"mock": "drivers.mock:MockTracker", "sim": "simulators.embedded:SimTrackerDriver",
+                "natnet": "drivers.natnet.driver:NatNetTrackerDriver"},
     "amplifier": {"mock": "drivers.mock:MockAmplifier", "sim": "simulators.embedded:SimAmplifierDriver"},
     "cid": {"mock": "drivers.mock:MockInsertionDevice", "sim": "simulators.embedded:SimInsertionDevice"},
 }

@@ -23,6 +23,7 @@ def _serve_ur(args: argparse.Namespace) -> int:
     import asyncio
     import contextlib
     import logging
+    import signal
 
     from planner.kinematics import ArmKinematics
     from simulators.ur import URPorts, URSimulator
@@ -36,6 +37,13 @@ def _serve_ur(args: argparse.Namespace) -> int:
                       powered=args.powered, tcp_pose=lambda q: _pose6(kinematics, q))
 
     async def serve() -> None:
+        # SIGINT and SIGTERM end it cleanly even where SIGINT is inherited as ignored (a background
+        # job of a non-interactive shell) and under supervisors that send SIGTERM
+        loop = asyncio.get_running_loop()
+        task = asyncio.current_task()
+        assert task is not None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, task.cancel)
         await sim.start()  # listening before it says so: a caller may connect as soon as it reads the line
         print(json.dumps({"serving": args.host, "model": args.model, "rate_hz": args.rate,
                           "controller_version": ".".join(map(str, sim.version))}), flush=True)
@@ -44,7 +52,7 @@ def _serve_ur(args: argparse.Namespace) -> int:
         finally:
             await sim.stop()
 
-    with contextlib.suppress(KeyboardInterrupt):
+    with contextlib.suppress(KeyboardInterrupt, asyncio.CancelledError):
         asyncio.run(serve())
     return 0
 

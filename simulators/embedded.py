@@ -55,6 +55,7 @@ from drivers.latest import Latest
 from planner.kinematics import ArmKinematics
 from planner.se3 import rotvec_to_matrix
 from simulators.noisy_tracker import NoisyTracker
+from simulators.tracker import NatNetSimulator
 from simulators.ur import URPorts, URSimulator
 from simulators.ur_controller import URControllerModel
 from simulators.world import Motion, SimArm, SimBody, SimWorld
@@ -92,6 +93,7 @@ class EmbeddedSimulation:
         self.tracker: _TrackerHandle | None = None
         self.tracker_to_global = tracker_to_global
         self.ur_servers: dict[str, URSimulator] = {}
+        self.natnet: NatNetSimulator | None = None
         self._t0 = time.monotonic()
         self.running = False
         self.ready = asyncio.Event()  # set once every server listens
@@ -123,6 +125,15 @@ class EmbeddedSimulation:
         server = URSimulator(controller, host, URPorts(*ports), robot_model=spec.model)
         self.ur_servers[spec.name] = server
         return server
+
+    def serve_natnet(self, host: str, command_port: int = 1510, data_port: int = 1511, rate_hz: float = 120.0,
+                     noise_mm: float = 0.1, noise_deg: float = 0.05, seed: int = 0,
+                     multicast_group: str | None = None) -> NatNetSimulator:
+        """Stream the simulated room over NatNet at ``host`` (the noisy tracker's measurements)."""
+        tracker = NoisyTracker(self.world, noise_mm * 1e-3, math.radians(noise_deg), seed, self.tracker_to_global)
+        self.natnet = NatNetSimulator(tracker.measure, host, command_port, data_port, rate_hz,
+                                      multicast_group=multicast_group)
+        return self.natnet
 
     async def wait_ready(self) -> None:
         await self.ready.wait()
@@ -158,6 +169,8 @@ class EmbeddedSimulation:
     def loop_stats(self) -> dict[str, dict]:
         out = {f"arm:{n}": vars(h.stats).copy() for n, h in self.arms.items()}
         out.update({f"arm:{n}": {"protocol": "ur", **s.stats} for n, s in self.ur_servers.items()})
+        if self.natnet is not None:
+            out["tracker"] = {"protocol": "natnet", **self.natnet.stats}
         if self.tracker is not None:
             out["tracker"] = vars(self.tracker.stats).copy()
         return out
@@ -170,6 +183,8 @@ class EmbeddedSimulation:
         try:
             for server in self.ur_servers.values():
                 await server.start()
+            if self.natnet is not None:
+                await self.natnet.start()
             self.ready.set()
             async with asyncio.TaskGroup() as group:
                 for name, handle in self.arms.items():
@@ -178,11 +193,15 @@ class EmbeddedSimulation:
                     group.create_task(server.tick_forever(), name=f"sim:ur:{name}")
                 if self.tracker is not None:
                     group.create_task(self._run_tracker(self.tracker), name="sim:tracker")
+                if self.natnet is not None:
+                    group.create_task(self.natnet.tick_forever(), name="sim:natnet")
         finally:
             self.running = False
             self.ready.clear()
             for server in self.ur_servers.values():
                 await server.stop()
+            if self.natnet is not None:
+                await self.natnet.stop()
 
     @staticmethod
     async def _paced(period: float, stats: LoopStats, tick) -> None:

@@ -27,7 +27,7 @@ def test_shipped_configs_validate() -> None:
     assert config.arms["ur10"].model == "ur10" and config.arms["ur10"].tool.kind == "coil"
     assert config.arms["ur5"].tool.kind == "us_probe"
     assert config.workspace.radius_mm == 1300.0
-    assert config.tracking.driver.kind == "sim"
+    assert config.tracking.driver.kind == "natnet" and config.simulation.tracker is not None
     # the default run reaches both arms through their real drivers, at controllers it simulates
     assert {a.driver.kind for a in config.arms.values()} == {"ur"}
     assert config.simulation.ur_arms == ["ur10", "ur5"]
@@ -53,6 +53,7 @@ def test_shipped_configs_validate() -> None:
         (lambda d: d.pop("tracking"), "tracking"),
         (lambda d: d["arms"]["ur10"].update(joint_velocity_limits_rad_s=[3, 1, 1, 1, 1, 1]), "arms.ur10"),
         (lambda d: d["simulation"].update(ur_arms=["ur3"]), "'ur3', which is not an arm"),
+        (lambda d: d["tracking"].update(driver={"kind": "sim"}), "needs tracking.driver kind 'natnet'"),
         (lambda d: d["arms"]["ur5"]["driver"].update(host="10.0.0.5"), "serves a loopback address"),
         (lambda d: d["arms"]["ur5"]["driver"].update(host="127.0.0.2"), "an address of its own"),
     ],
