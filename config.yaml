@@ -1,5 +1,6 @@
 # ARMM daemon configuration: the embedded simulated hardware, as `armm-server` runs by default.
-# The arms and the tracker are reached through their real drivers (UR RTDE, NatNet) on loopback;
+# The arms, the tracker and the coil amplifier are reached through their real drivers (UR RTDE,
+# NatNet, CiA 402 over CANopen) on loopback and python-can's virtual bus;
 # `simulation` below makes the daemon serve the simulated devices at those addresses. For real
 # hardware, see config.hardware.yaml: point the drivers at it and drop `simulation`.
 # Schema: config.schema.json (regenerate with `armm-server --print-config-schema`).
@@ -48,7 +49,7 @@ tracking:
   lost_after_s: 0.05
 
 coil:
-  driver: {kind: sim, resistance_ohm: 3.4, inductance_h: 0.15, slew_a_s: 10.0}
+  driver: {kind: cia402, transport: canopen, interface: virtual, channel: armm-coil, node_id: 1, slew_a_s: 10.0}
   current_limit_a: 6.0
   hard_limit_a: 15.0
 
@@ -62,3 +63,4 @@ telemetry:
 simulation:
   ur_arms: [ur10, ur5]        # serve simulated UR controllers at these arms' driver hosts
   tracker: {noise_mm: 0.1, noise_deg: 0.05}   # serve a simulated NatNet tracker at tracking.driver.server
+  amplifier: {resistance_ohm: 3.4, inductance_h: 0.15}   # a CiA 402 coil drive on coil.driver's CAN bus

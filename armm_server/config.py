@@ -24,6 +24,7 @@ from pydantic_settings import (
 )
 
 from drivers.config import (
+    Cia402AmplifierDriverConfig,
     MockDriverConfig,
     NatNetTrackerDriverConfig,
     SimAmplifierDriverConfig,
@@ -43,7 +44,8 @@ PositiveVec6 = tuple[Positive, Positive, Positive, Positive, Positive, Positive]
 ArmDriverConfig = Annotated[MockDriverConfig | SimArmDriverConfig | URArmDriverConfig, Field(discriminator="kind")]
 TrackerDriverConfig = Annotated[MockDriverConfig | SimTrackerDriverConfig | NatNetTrackerDriverConfig,
                                 Field(discriminator="kind")]
-AmplifierDriverConfig = Annotated[MockDriverConfig | SimAmplifierDriverConfig, Field(discriminator="kind")]
+AmplifierDriverConfig = Annotated[MockDriverConfig | SimAmplifierDriverConfig | Cia402AmplifierDriverConfig,
+                                  Field(discriminator="kind")]
 CIDDriverConfig = Annotated[MockDriverConfig | SimCIDDriverConfig, Field(discriminator="kind")]
 
 # SPEC §7: ±1.05 rad/s on joints 1–3, ±1.57 rad/s on joints 4–6.
@@ -219,6 +221,17 @@ class SimulatedTrackerConfig(_Section):
     seed: int = 0
 
 
+class SimulatedAmplifierConfig(_Section):
+    """The simulated CiA 402 coil drive behind the cia402 driver (CANopen on python-can's virtual bus)."""
+
+    resistance_ohm: Positive = 3.4
+    inductance_h: Positive = 0.15
+    rated_current_a: Positive = Field(15.0, description="0x6075: what 1000 ‰ of target torque means")
+    trip_current_a: Positive = Field(16.0, description="over-current fault above this")
+    continuous_current_a: Positive = Field(8.0, description="the I²t integral grows above this")
+    i2t_limit_a2s: Positive = Field(200.0, description="over-temperature fault when the integral passes this")
+
+
 class SimulationConfig(_Section):
     """Simulated hardware the daemon starts with itself, behind its real drivers (the default run).
 
@@ -228,6 +241,8 @@ class SimulationConfig(_Section):
     ur_arms: list[str] = Field(default_factory=list, description="arms whose UR controllers the daemon simulates")
     tracker: SimulatedTrackerConfig | None = Field(
         None, description="serve a simulated NatNet tracker at tracking.driver.server (driver kind natnet)")
+    amplifier: SimulatedAmplifierConfig | None = Field(
+        None, description="simulate the coil drive on coil.driver's CAN bus (driver kind cia402, canopen)")
 
 
 class ArmmConfig(BaseSettings):
@@ -266,6 +281,10 @@ class ArmmConfig(BaseSettings):
             if not driver.server.startswith("127."):
                 raise ValueError(f"simulation.tracker is served on {driver.server}; a simulated tracker serves a "
                                  "loopback address (127.x.y.z)")
+        if self.simulation.amplifier is not None:
+            driver = self.coil.driver
+            if not isinstance(driver, Cia402AmplifierDriverConfig) or driver.transport != "canopen":
+                raise ValueError("simulation.amplifier needs coil.driver kind 'cia402' over canopen")
         hosts = [self.arms[n].driver.host for n in self.simulation.ur_arms]  # type: ignore[union-attr]
         if len(set(hosts)) != len(hosts):
             raise ValueError("simulation.ur_arms: each simulated controller needs an address of its own")

@@ -63,6 +63,13 @@ class System:
                 self.context.sim.serve_natnet(  # type: ignore[attr-defined]
                     d.server, d.command_port, d.data_port, d.rate_hz, tracker.noise_mm, tracker.noise_deg,  # type: ignore[union-attr]
                     tracker.seed, d.multicast_group if d.multicast else None)  # type: ignore[union-attr]
+            amplifier = config.simulation.amplifier
+            if amplifier is not None:
+                d = config.coil.driver
+                self.context.sim.serve_amplifier(  # type: ignore[attr-defined]
+                    d.interface, d.channel, d.node_id, amplifier.resistance_ohm,  # type: ignore[union-attr]
+                    amplifier.inductance_h, amplifier.rated_current_a, amplifier.trip_current_a,
+                    amplifier.continuous_current_a, amplifier.i2t_limit_a2s)
         self.arms: dict[str, Arm] = {}
         for name, arm_config in config.arms.items():
             driver: ArmDriver = driver_class("arm", arm_config.driver.kind)(
@@ -90,7 +97,8 @@ class System:
         kinds = [a.driver.kind for a in self.config.arms.values()]
         kinds += [self.config.tracking.driver.kind, self.config.coil.driver.kind, self.config.cid.driver.kind]
         simulation = self.config.simulation
-        return "sim" in kinds or bool(simulation.ur_arms) or simulation.tracker is not None
+        return ("sim" in kinds or bool(simulation.ur_arms) or simulation.tracker is not None
+                or simulation.amplifier is not None)
 
     def _arm_spec(self, name: str) -> ArmSpec:
         c = self.config.arms[name]

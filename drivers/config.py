@@ -84,6 +84,24 @@ class SimTrackerDriverConfig(_Strict):
     seed: int = 0
 
 
+class Cia402AmplifierDriverConfig(_Strict):
+    """A CiA 402 drive (Copley XEL class) in a torque/current mode, over CANopen or EtherCAT."""
+
+    kind: Literal["cia402"]
+    transport: Literal["canopen", "ethercat"] = "canopen"
+    interface: str = Field("virtual", description="python-can interface: virtual, socketcan, udp_multicast, …")
+    channel: str = Field("armm-coil", description="python-can channel (socketcan: can0)")
+    bitrate: int | None = Field(None, description="CAN bitrate where the interface needs one")
+    node_id: int = Field(1, ge=1, le=127)
+    ifname: str = Field("eth0", description="EtherCAT: the network interface of the master")
+    slave_position: int = Field(0, ge=0)
+    mode: Literal["cst", "pt"] = Field("cst", description="cyclic synchronous torque, or profile torque")
+    cycle_hz: PositiveFloat = Field(100.0, description="rate of the driver thread's exchange with the drive")
+    slew_a_s: PositiveFloat = Field(10.0, description="the current ramps at most this fast, both ways")
+    current_limit_a: PositiveFloat = Field(15.0, description="the driver refuses setpoints above this")
+    enable_timeout_s: PositiveFloat = 2.0
+
+
 class SimAmplifierDriverConfig(_Strict):
     """The embedded coil amplifier: an R-L coil under a rate-limited current loop."""
 

@@ -15,7 +15,8 @@ DRIVERS: dict[str, dict[str, str]] = {
             "ur": "drivers.ur.driver:URArmDriver"},
     "tracker": {"mock": "drivers.mock:MockTracker", "sim": "simulators.embedded:SimTrackerDriver",
                 "natnet": "drivers.natnet.driver:NatNetTrackerDriver"},
-    "amplifier": {"mock": "drivers.mock:MockAmplifier", "sim": "simulators.embedded:SimAmplifierDriver"},
+    "amplifier": {"mock": "drivers.mock:MockAmplifier", "sim": "simulators.embedded:SimAmplifierDriver",
+                  "cia402": "drivers.cia402.driver:Cia402AmplifierDriver"},
     "cid": {"mock": "drivers.mock:MockInsertionDevice", "sim": "simulators.embedded:SimInsertionDevice"},
 }
 

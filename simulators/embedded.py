@@ -54,6 +54,7 @@ from drivers.config import (
 from drivers.latest import Latest
 from planner.kinematics import ArmKinematics
 from planner.se3 import rotvec_to_matrix
+from simulators.amplifier import CoilDriveSimulator
 from simulators.noisy_tracker import NoisyTracker
 from simulators.tracker import NatNetSimulator
 from simulators.ur import URPorts, URSimulator
@@ -94,6 +95,7 @@ class EmbeddedSimulation:
         self.tracker_to_global = tracker_to_global
         self.ur_servers: dict[str, URSimulator] = {}
         self.natnet: NatNetSimulator | None = None
+        self.amplifier: CoilDriveSimulator | None = None
         self._t0 = time.monotonic()
         self.running = False
         self.ready = asyncio.Event()  # set once every server listens
@@ -134,6 +136,15 @@ class EmbeddedSimulation:
         self.natnet = NatNetSimulator(tracker.measure, host, command_port, data_port, rate_hz,
                                       multicast_group=multicast_group)
         return self.natnet
+
+    def serve_amplifier(self, interface: str, channel: str, node_id: int, resistance_ohm: float,
+                        inductance_h: float, rated_current_a: float, trip_current_a: float,
+                        continuous_current_a: float, i2t_limit_a2s: float) -> CoilDriveSimulator:
+        """A CiA 402 coil drive on a python-can bus (its physics in a thread of its own)."""
+        self.amplifier = CoilDriveSimulator(interface, channel, node_id, resistance_ohm, inductance_h, rated_current_a,
+                                            trip_current_a=trip_current_a, continuous_current_a=continuous_current_a,
+                                            i2t_limit_a2s=i2t_limit_a2s)
+        return self.amplifier
 
     async def wait_ready(self) -> None:
         await self.ready.wait()
@@ -185,6 +196,8 @@ class EmbeddedSimulation:
                 await server.start()
             if self.natnet is not None:
                 await self.natnet.start()
+            if self.amplifier is not None:
+                self.amplifier.start()
             self.ready.set()
             async with asyncio.TaskGroup() as group:
                 for name, handle in self.arms.items():
@@ -202,6 +215,8 @@ class EmbeddedSimulation:
                 await server.stop()
             if self.natnet is not None:
                 await self.natnet.stop()
+            if self.amplifier is not None:
+                self.amplifier.stop()
 
     @staticmethod
     async def _paced(period: float, stats: LoopStats, tick) -> None:
