@@ -1,6 +1,6 @@
 # ARMM daemon configuration: the embedded simulated hardware, as `armm-server` runs by default.
-# The arms, the tracker and the coil amplifier are reached through their real drivers (UR RTDE,
-# NatNet, CiA 402 over CANopen) on loopback and python-can's virtual bus;
+# Every device is reached through its real driver (UR RTDE, NatNet, CiA 402 over CANopen,
+# Dynamixel 2.0) on loopback, python-can's virtual bus and a pty;
 # `simulation` below makes the daemon serve the simulated devices at those addresses. For real
 # hardware, see config.hardware.yaml: point the drivers at it and drop `simulation`.
 # Schema: config.schema.json (regenerate with `armm-server --print-config-schema`).
@@ -54,7 +54,7 @@ coil:
   hard_limit_a: 15.0
 
 cid:
-  driver: {kind: sim}
+  driver: {kind: dynamixel, port: /tmp/armm-cid, baudrate: 57600, servo_id: 1, gear_radius_mm: 10.0}
   max_speed_mm_s: 10.0
 
 telemetry:
@@ -64,3 +64,4 @@ simulation:
   ur_arms: [ur10, ur5]        # serve simulated UR controllers at these arms' driver hosts
   tracker: {noise_mm: 0.1, noise_deg: 0.05}   # serve a simulated NatNet tracker at tracking.driver.server
   amplifier: {resistance_ohm: 3.4, inductance_h: 0.15}   # a CiA 402 coil drive on coil.driver's CAN bus
+  cid: true                   # an MX-64(2.0) on a pty, linked at cid.driver.port

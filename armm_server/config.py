@@ -25,6 +25,7 @@ from pydantic_settings import (
 
 from drivers.config import (
     Cia402AmplifierDriverConfig,
+    DynamixelCIDDriverConfig,
     MockDriverConfig,
     NatNetTrackerDriverConfig,
     SimAmplifierDriverConfig,
@@ -46,7 +47,8 @@ TrackerDriverConfig = Annotated[MockDriverConfig | SimTrackerDriverConfig | NatN
                                 Field(discriminator="kind")]
 AmplifierDriverConfig = Annotated[MockDriverConfig | SimAmplifierDriverConfig | Cia402AmplifierDriverConfig,
                                   Field(discriminator="kind")]
-CIDDriverConfig = Annotated[MockDriverConfig | SimCIDDriverConfig, Field(discriminator="kind")]
+CIDDriverConfig = Annotated[MockDriverConfig | SimCIDDriverConfig | DynamixelCIDDriverConfig,
+                            Field(discriminator="kind")]
 
 # SPEC §7: ±1.05 rad/s on joints 1–3, ±1.57 rad/s on joints 4–6.
 SPEC_JOINT_VELOCITY_LIMITS = (1.05, 1.05, 1.05, 1.57, 1.57, 1.57)
@@ -243,6 +245,7 @@ class SimulationConfig(_Section):
         None, description="serve a simulated NatNet tracker at tracking.driver.server (driver kind natnet)")
     amplifier: SimulatedAmplifierConfig | None = Field(
         None, description="simulate the coil drive on coil.driver's CAN bus (driver kind cia402, canopen)")
+    cid: bool = Field(False, description="simulate the CID's servo on a pty linked at cid.driver.port (dynamixel)")
 
 
 class ArmmConfig(BaseSettings):
@@ -285,6 +288,8 @@ class ArmmConfig(BaseSettings):
             driver = self.coil.driver
             if not isinstance(driver, Cia402AmplifierDriverConfig) or driver.transport != "canopen":
                 raise ValueError("simulation.amplifier needs coil.driver kind 'cia402' over canopen")
+        if self.simulation.cid and not isinstance(self.cid.driver, DynamixelCIDDriverConfig):
+            raise ValueError(f"simulation.cid needs cid.driver kind 'dynamixel', not {self.cid.driver.kind!r}")
         hosts = [self.arms[n].driver.host for n in self.simulation.ur_arms]  # type: ignore[union-attr]
         if len(set(hosts)) != len(hosts):
             raise ValueError("simulation.ur_arms: each simulated controller needs an address of its own")

@@ -70,6 +70,9 @@ class System:
                     d.interface, d.channel, d.node_id, amplifier.resistance_ohm,  # type: ignore[union-attr]
                     amplifier.inductance_h, amplifier.rated_current_a, amplifier.trip_current_a,
                     amplifier.continuous_current_a, amplifier.i2t_limit_a2s)
+            if config.simulation.cid:
+                d = config.cid.driver
+                self.context.sim.serve_cid(d.port, d.servo_id)  # type: ignore[attr-defined, union-attr]
         self.arms: dict[str, Arm] = {}
         for name, arm_config in config.arms.items():
             driver: ArmDriver = driver_class("arm", arm_config.driver.kind)(
@@ -98,7 +101,7 @@ class System:
         kinds += [self.config.tracking.driver.kind, self.config.coil.driver.kind, self.config.cid.driver.kind]
         simulation = self.config.simulation
         return ("sim" in kinds or bool(simulation.ur_arms) or simulation.tracker is not None
-                or simulation.amplifier is not None)
+                or simulation.amplifier is not None or simulation.cid)
 
     def _arm_spec(self, name: str) -> ArmSpec:
         c = self.config.arms[name]

@@ -111,6 +111,17 @@ class SimAmplifierDriverConfig(_Strict):
     slew_a_s: PositiveFloat = Field(10.0, description="ramp rate of the current setpoint")
 
 
+class DynamixelCIDDriverConfig(_Strict):
+    """The CID's MX-64(2.0) servo on a serial line (Dynamixel Protocol 2.0, extended position)."""
+
+    kind: Literal["dynamixel"]
+    port: str = Field(..., description="serial device (a USB2Dynamixel: /dev/ttyUSB0; simulated: a pty link)")
+    baudrate: int = Field(57600, description="the servo's configured rate (57600 is the factory default)")
+    servo_id: int = Field(1, ge=0, le=252)
+    gear_radius_mm: PositiveFloat = Field(10.0, description="radius of the wheel that feeds the catheter")
+    poll_hz: PositiveFloat = Field(50.0, description="rate of the driver thread's reads")
+
+
 class SimCIDDriverConfig(_Strict):
     """The embedded catheter insertion device: a servo that integrates its commanded speed."""
 

@@ -17,7 +17,8 @@ DRIVERS: dict[str, dict[str, str]] = {
                 "natnet": "drivers.natnet.driver:NatNetTrackerDriver"},
     "amplifier": {"mock": "drivers.mock:MockAmplifier", "sim": "simulators.embedded:SimAmplifierDriver",
                   "cia402": "drivers.cia402.driver:Cia402AmplifierDriver"},
-    "cid": {"mock": "drivers.mock:MockInsertionDevice", "sim": "simulators.embedded:SimInsertionDevice"},
+    "cid": {"mock": "drivers.mock:MockInsertionDevice", "sim": "simulators.embedded:SimInsertionDevice",
+            "dynamixel": "drivers.dynamixel.driver:DynamixelCIDDriver"},
 }
 
 SIMULATION = "simulators.embedded:EmbeddedSimulation"

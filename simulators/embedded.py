@@ -55,6 +55,7 @@ from drivers.latest import Latest
 from planner.kinematics import ArmKinematics
 from planner.se3 import rotvec_to_matrix
 from simulators.amplifier import CoilDriveSimulator
+from simulators.cid import MX64Simulator
 from simulators.noisy_tracker import NoisyTracker
 from simulators.tracker import NatNetSimulator
 from simulators.ur import URPorts, URSimulator
@@ -96,6 +97,7 @@ class EmbeddedSimulation:
         self.ur_servers: dict[str, URSimulator] = {}
         self.natnet: NatNetSimulator | None = None
         self.amplifier: CoilDriveSimulator | None = None
+        self.cid: MX64Simulator | None = None
         self._t0 = time.monotonic()
         self.running = False
         self.ready = asyncio.Event()  # set once every server listens
@@ -145,6 +147,11 @@ class EmbeddedSimulation:
                                             trip_current_a=trip_current_a, continuous_current_a=continuous_current_a,
                                             i2t_limit_a2s=i2t_limit_a2s)
         return self.amplifier
+
+    def serve_cid(self, link: str, servo_id: int = 1) -> MX64Simulator:
+        """The CID's servo on a pty whose slave side ``link`` points to."""
+        self.cid = MX64Simulator(servo_id, link)
+        return self.cid
 
     async def wait_ready(self) -> None:
         await self.ready.wait()
@@ -198,6 +205,8 @@ class EmbeddedSimulation:
                 await self.natnet.start()
             if self.amplifier is not None:
                 self.amplifier.start()
+            if self.cid is not None:
+                self.cid.start()
             self.ready.set()
             async with asyncio.TaskGroup() as group:
                 for name, handle in self.arms.items():
@@ -217,6 +226,8 @@ class EmbeddedSimulation:
                 await self.natnet.stop()
             if self.amplifier is not None:
                 self.amplifier.stop()
+            if self.cid is not None:
+                self.cid.stop()
 
     @staticmethod
     async def _paced(period: float, stats: LoopStats, tick) -> None:

@@ -51,7 +51,7 @@ def scene_config(rate_hz: int, qp_solver: str | None = None) -> ArmmConfig:
         arm["control_rate_hz"] = rate_hz
     for section in ("tracking", "coil", "cid"):
         data[section]["driver"] = mock
-    data["simulation"] = {"ur_arms": [], "tracker": None, "amplifier": None}
+    data["simulation"] = {"ur_arms": [], "tracker": None, "amplifier": None, "cid": False}
     data["hand"]["stopping_time_s"] = 0.1
     data["hand"]["clear_time_s"] = 0.5
     data["planner"]["stall_time_s"] = 2.0

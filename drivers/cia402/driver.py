@@ -120,6 +120,10 @@ class Cia402AmplifierDriver(CoilAmplifierDriver):
             except TransportError as exc:
                 self._lost(str(exc))
                 reading = None
+            except Exception as exc:  # never let the thread die silently: 0 A, report, keep trying
+                log.exception("coil amplifier cycle failed")
+                self._lost(f"{type(exc).__name__}: {exc}")
+                reading = None
             delay = deadline - time.monotonic()
             if delay > 0:
                 time.sleep(delay)

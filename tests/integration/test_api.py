@@ -219,7 +219,7 @@ async def test_sim_endpoints_are_404_without_the_embedded_simulation() -> None:
     config = config_with(arms={name: {**arm, "driver": mock} for name, arm in
                                config_with().model_dump()["arms"].items()},
                          tracking={"driver": mock}, coil={"driver": mock}, cid={"driver": mock},
-                         simulation={"ur_arms": [], "tracker": None, "amplifier": None})
+                         simulation={"ur_arms": [], "tracker": None, "amplifier": None, "cid": False})
     async with lifespan_client(config) as (client, system):
         assert system.sim is None
         response = await client.get("/api/v1/sim/bodies")
