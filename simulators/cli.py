@@ -2,7 +2,11 @@
 
 ``armm-sim ur --model ur10 --host 127.0.0.2`` serves a simulated UR controller (RTDE 30004,
 secondary interface 30002, dashboard 29999) on that address until interrupted; each arm needs an
-address of its own, since UR's ports are fixed. ``armm-sim ur-model`` runs the bare kinematic
+address of its own, since UR's ports are fixed. ``armm-sim all --config config.yaml`` serves every
+device that config's drivers point at — both UR controllers, the NatNet tracker (the arms' tool
+bodies follow the simulated arms), the CID's servo on a pty, and the CiA 402 coil drive when its
+bus reaches other processes (python-can ``virtual`` does not: use ``udp_multicast``) — for a daemon
+started apart with the same file minus its ``simulation`` section. ``armm-sim ur-model`` runs the bare kinematic
 controller model under a constant speedj and prints its state as JSON lines (ramping, speed
 limits, protective stop).
 """
@@ -57,6 +61,78 @@ def _serve_ur(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve_all(args: argparse.Namespace) -> int:
+    import asyncio
+    import contextlib
+    import logging
+    import signal
+
+    import yaml
+
+    from drivers.base import ArmSpec
+    from planner.se3 import transform_from_rotvec
+    from simulators.embedded import EmbeddedSimulation
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    with open(args.config) as file:  # simulators read the file themselves: they may not import the daemon
+        config = yaml.safe_load(file)
+    tracking = config["tracking"]
+    sim = EmbeddedSimulation(np.array(tracking.get("tracker_to_global", np.eye(4).tolist()), dtype=float))
+    served: dict[str, str] = {}
+
+    def pose(section: dict, key: str) -> tuple:
+        p = section.get(key, {})
+        T = transform_from_rotvec(np.array(p.get("position_mm", p.get("offset_mm", [0, 0, 0])), dtype=float) * 1e-3,
+                                  np.array(p.get("rotvec_rad", [0, 0, 0]), dtype=float))
+        return tuple(map(tuple, T.tolist()))
+
+    for name, arm in config["arms"].items():
+        driver = arm["driver"]
+        if driver.get("kind") != "ur":
+            continue
+        tool = arm.get("tool", {})
+        spec = ArmSpec(name, arm["model"], float(arm.get("control_rate_hz", 500)), tuple(arm["initial_q_rad"]),
+                       pose(arm, "base"), pose({"t": tool}, "t"), tuple(arm.get("joint_acceleration_limits_rad_s2",
+                                                                               [3.0] * 6)), tool.get("body"))
+        sim.serve_ur(spec, driver["host"], (driver.get("rtde_port", 30004), driver.get("secondary_port", 30002),
+                                            driver.get("dashboard_port", 29999)))
+        served[f"arm:{name}"] = driver["host"]
+    tracker = tracking["driver"]
+    if tracker.get("kind") == "natnet":
+        noise = (config.get("simulation") or {}).get("tracker") or {}
+        sim.serve_natnet(tracker["server"], tracker.get("command_port", 1510), tracker.get("data_port", 1511),
+                         tracker.get("rate_hz", 120.0), noise.get("noise_mm", 0.1), noise.get("noise_deg", 0.05))
+        served["tracker"] = tracker["server"]
+    coil = config["coil"]["driver"]
+    if coil.get("kind") == "cia402" and coil.get("transport", "canopen") == "canopen":
+        if coil.get("interface", "virtual") == "virtual":
+            print(json.dumps({"note": "coil.driver uses python-can's virtual bus, which reaches no other process: "
+                                      "not served here (use interface udp_multicast)"}), flush=True)
+        else:
+            sim.serve_amplifier(coil["interface"], coil.get("channel", "armm-coil"), coil.get("node_id", 1),
+                                3.4, 0.15, 15.0, 16.0, 8.0, 200.0)
+            served["amplifier"] = f"{coil['interface']}:{coil.get('channel')}"
+    cid = config["cid"]["driver"]
+    if cid.get("kind") == "dynamixel":
+        sim.serve_cid(cid["port"], cid.get("servo_id", 1))
+        served["cid"] = cid["port"]
+
+    async def serve() -> None:
+        loop = asyncio.get_running_loop()
+        task = asyncio.current_task()
+        assert task is not None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, task.cancel)
+        runner = asyncio.create_task(sim.run())
+        await sim.wait_ready()
+        print(json.dumps({"serving": served}), flush=True)
+        await runner
+
+    with contextlib.suppress(KeyboardInterrupt, asyncio.CancelledError):
+        asyncio.run(serve())
+    return 0
+
+
 def _pose6(kinematics, q: np.ndarray) -> list[float]:
     from planner.se3 import matrix_to_rotvec
 
@@ -96,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
     serve.add_argument("--secondary-port", type=int, default=30002)
     serve.add_argument("--dashboard-port", type=int, default=29999)
     serve.add_argument("--realtime-port", type=int, default=30003)
+    every = sub.add_parser("all", help="every device a config file's drivers point at, in this one process")
+    every.add_argument("--config", default="config.yaml")
     ur = sub.add_parser("ur-model", help="the kinematic UR controller model under a constant speedj")
     ur.add_argument("--model", choices=["ur5", "ur10"], default="ur10")
     ur.add_argument("--rate", type=float, default=500.0, help="controller rate, Hz (125 CB3, 500 e-Series)")
@@ -110,6 +188,8 @@ def main(argv: list[str] | None = None) -> int:
         return _serve_ur(args)
     if args.device == "ur-model":
         return _run_ur(args)
+    if args.device == "all":
+        return _serve_all(args)
     return 2
 
 

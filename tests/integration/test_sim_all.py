@@ -1,0 +1,54 @@
+"""`armm-sim all`: every device of a config file served by one process of its own, reached by the
+real drivers over real transports (what a daemon started apart does)."""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+
+import numpy as np
+import yaml
+
+from drivers.base import ArmSpec
+from drivers.config import NatNetTrackerDriverConfig, URArmDriverConfig
+from drivers.natnet.driver import NatNetTrackerDriver
+from drivers.ur.driver import URArmDriver
+from tests.conftest import CONFIG
+
+EYE = tuple(tuple(row) for row in np.eye(4))
+
+
+async def test_every_device_served_apart_answers_its_driver(tmp_path) -> None:
+    data = yaml.safe_load(CONFIG.read_text())
+    data["arms"]["ur10"]["driver"]["host"] = "127.0.0.61"
+    data["arms"]["ur5"]["driver"]["host"] = "127.0.0.62"
+    data["tracking"]["driver"]["server"] = "127.0.0.63"
+    data["cid"]["driver"]["port"] = str(tmp_path / "cid")
+    path = tmp_path / "config.yaml"
+    path.write_text(yaml.safe_dump(data))
+    process = subprocess.Popen([sys.executable, "-m", "simulators.cli", "all", "--config", str(path)],
+                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        assert process.stdout is not None
+        lines = [process.stdout.readline(), process.stdout.readline()]
+        served = next(json.loads(line)["serving"] for line in lines if '"serving"' in line)
+        assert served["arm:ur10"] == "127.0.0.61" and served["tracker"] == "127.0.0.63"
+        assert served["cid"] == str(tmp_path / "cid") and "amplifier" not in served  # virtual CAN stays in-process
+        arm = URArmDriver(ArmSpec("ur5", "ur5", 500.0, tuple(data["arms"]["ur5"]["initial_q_rad"]), EYE, EYE,
+                                  (3.0,) * 6), URArmDriverConfig(kind="ur", host="127.0.0.62"))
+        await arm.connect()
+        tracker = NatNetTrackerDriver(NatNetTrackerDriverConfig(kind="natnet", server="127.0.0.63"))
+        await tracker.connect()
+        try:
+            sample = await arm.next_sample()
+            np.testing.assert_allclose(sample.q, data["arms"]["ur5"]["initial_q_rad"], atol=1e-9)
+            frame = await tracker.next_frame()
+            assert {b.name for b in frame.bodies} == {"UR10", "UR5"}  # the tools follow the simulated arms
+        finally:
+            await tracker.close()
+            await arm.close()
+    finally:
+        process.send_signal(signal.SIGINT)
+        assert process.wait(10) == 0
