@@ -3,7 +3,8 @@
 # Only the drivers differ from config.yaml; every planner, hand and workspace setting is the same.
 # Before the first run: put both robots in remote control, set their IPs below, and check that the
 # daemon machine reaches ports 29999 (dashboard), 30002 (secondary interface) and 30004 (RTDE).
-# Devices whose protocol drivers are not built yet still run simulated (`kind: sim`); see README.
+# Check the tracker's network (Motive streaming unicast to this machine), the CAN interface
+# (`ip link set can0 up type can bitrate 1000000`) and the servo's serial port (dialout group).
 
 arms:
   ur10:                       # carries the electromagnet (coil)
@@ -41,16 +42,17 @@ workspace:
   floor_z_mm: 0.0
 
 tracking:
-  driver: {kind: sim, rate_hz: 120.0, noise_mm: 0.1, noise_deg: 0.05}   # NatNet driver: not built yet
+  driver: {kind: natnet, server: 192.168.1.20, local_ip: 192.168.1.5, natnet_version: "4.1", rate_hz: 120.0}
   lost_after_s: 0.05
 
 coil:
-  driver: {kind: sim, resistance_ohm: 3.4, inductance_h: 0.15, slew_a_s: 10.0}   # CiA 402: not built yet
+  driver: {kind: cia402, transport: canopen, interface: socketcan, channel: can0, node_id: 1, mode: cst,
+           slew_a_s: 10.0}         # over EtherCAT: {kind: cia402, transport: ethercat, ifname: eth1}
   current_limit_a: 6.0
   hard_limit_a: 15.0
 
 cid:
-  driver: {kind: sim}         # Dynamixel: not built yet
+  driver: {kind: dynamixel, port: /dev/ttyUSB0, baudrate: 57600, servo_id: 1, gear_radius_mm: 10.0}
   max_speed_mm_s: 10.0
 
 hand:

@@ -119,7 +119,7 @@ class DynamixelCIDDriverConfig(_Strict):
     baudrate: int = Field(57600, description="the servo's configured rate (57600 is the factory default)")
     servo_id: int = Field(1, ge=0, le=252)
     gear_radius_mm: PositiveFloat = Field(10.0, description="radius of the wheel that feeds the catheter")
-    poll_hz: PositiveFloat = Field(50.0, description="rate of the driver thread's reads")
+    poll_hz: PositiveFloat = Field(20.0, description="rate of the driver thread's reads")
 
 
 class SimCIDDriverConfig(_Strict):

@@ -133,6 +133,58 @@ def _serve_all(args: argparse.Namespace) -> int:
     return 0
 
 
+def _serve_one(args: argparse.Namespace) -> int:
+    """``armm-sim tracker|amplifier|cid``: one device on its own (a tracker streams an empty room)."""
+    import asyncio
+    import contextlib
+    import logging
+    import signal
+
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
+    device = None
+    if args.device == "tracker":
+        from simulators.tracker import NatNetSimulator
+
+        device = NatNetSimulator(lambda t: (), args.host, args.command_port, args.data_port, args.rate)
+        served = f"{args.host}:{args.command_port}"
+    elif args.device == "amplifier":
+        from simulators.amplifier import CoilDriveSimulator
+
+        device = CoilDriveSimulator(args.interface, args.channel, args.node_id, args.resistance, args.inductance)
+        served = f"{args.interface}:{args.channel} node {args.node_id}"
+    else:
+        from simulators.cid import MX64Simulator
+
+        device = MX64Simulator(args.servo_id, args.link)
+        served = args.link
+
+    async def serve() -> None:
+        loop = asyncio.get_running_loop()
+        task = asyncio.current_task()
+        assert task is not None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, task.cancel)
+        if args.device == "tracker":
+            await device.start()
+        else:
+            device.start()
+        print(json.dumps({"serving": served, "device": args.device}), flush=True)
+        try:
+            if args.device == "tracker":
+                await device.tick_forever()
+            else:
+                await asyncio.Future()
+        finally:
+            if args.device == "tracker":
+                await device.stop()
+            else:
+                device.stop()
+
+    with contextlib.suppress(KeyboardInterrupt, asyncio.CancelledError):
+        asyncio.run(serve())
+    return 0
+
+
 def _pose6(kinematics, q: np.ndarray) -> list[float]:
     from planner.se3 import matrix_to_rotvec
 
@@ -172,6 +224,21 @@ def main(argv: list[str] | None = None) -> int:
     serve.add_argument("--secondary-port", type=int, default=30002)
     serve.add_argument("--dashboard-port", type=int, default=29999)
     serve.add_argument("--realtime-port", type=int, default=30003)
+    tracker = sub.add_parser("tracker", help="a NatNet server (an empty room: `all` streams the arms' tools)")
+    tracker.add_argument("--host", default="127.0.0.4")
+    tracker.add_argument("--command-port", type=int, default=1510)
+    tracker.add_argument("--data-port", type=int, default=1511)
+    tracker.add_argument("--rate", type=float, default=120.0)
+    amplifier = sub.add_parser("amplifier", help="a CiA 402 coil drive on a python-can bus (not 'virtual': "
+                                                 "that bus reaches no other process)")
+    amplifier.add_argument("--interface", default="udp_multicast")
+    amplifier.add_argument("--channel", default="239.74.163.2")
+    amplifier.add_argument("--node-id", type=int, default=1)
+    amplifier.add_argument("--resistance", type=float, default=3.4)
+    amplifier.add_argument("--inductance", type=float, default=0.15)
+    cid = sub.add_parser("cid", help="the CID's MX-64(2.0) on a pty; --link makes PATH a symlink to it")
+    cid.add_argument("--link", required=True)
+    cid.add_argument("--servo-id", type=int, default=1)
     every = sub.add_parser("all", help="every device a config file's drivers point at, in this one process")
     every.add_argument("--config", default="config.yaml")
     ur = sub.add_parser("ur-model", help="the kinematic UR controller model under a constant speedj")
@@ -190,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
         return _run_ur(args)
     if args.device == "all":
         return _serve_all(args)
+    if args.device in ("tracker", "amplifier", "cid"):
+        return _serve_one(args)
     return 2
 
 

@@ -110,6 +110,10 @@ class DynamixelCIDDriver(InsertionDeviceDriver):
         if not port.setBaudRate(self.config.baudrate):
             port.closePort()
             raise ServoError(f"{self.config.port}: baud rate {self.config.baudrate} refused")
+        # The SDK opens the line with timeout=0 and spins on it while it waits for a reply; a short
+        # blocking timeout makes it wait in select() instead, with the GIL released, so the wait
+        # costs the daemon's control loops nothing (a spinning thread takes the GIL every 5 ms).
+        port.ser.timeout = 0.002
         self._port, self._packets = port, PacketHandler(2.0)
         try:
             model = self._call("ping")

@@ -52,3 +52,32 @@ async def test_every_device_served_apart_answers_its_driver(tmp_path) -> None:
     finally:
         process.send_signal(signal.SIGINT)
         assert process.wait(10) == 0
+
+
+async def test_single_device_simulators_serve_their_driver(tmp_path) -> None:
+    from drivers.config import DynamixelCIDDriverConfig
+    from drivers.dynamixel.driver import DynamixelCIDDriver
+
+    link = tmp_path / "cid"
+    cid = subprocess.Popen([sys.executable, "-m", "simulators.cli", "cid", "--link", str(link)],
+                           stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    tracker = subprocess.Popen([sys.executable, "-m", "simulators.cli", "tracker", "--host", "127.0.0.64"],
+                               stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        for process in (cid, tracker):
+            assert process.stdout is not None and '"serving"' in process.stdout.readline()
+        servo = DynamixelCIDDriver(DynamixelCIDDriverConfig(kind="dynamixel", port=str(link)))
+        await servo.connect()
+        natnet = NatNetTrackerDriver(NatNetTrackerDriverConfig(kind="natnet", server="127.0.0.64"))
+        await natnet.connect()
+        try:
+            assert servo.status().length_m == 0.0
+            assert (await natnet.next_frame()).bodies == ()  # an empty room, streaming
+        finally:
+            await natnet.close()
+            await servo.close()
+    finally:
+        for process in (cid, tracker):
+            process.send_signal(signal.SIGINT)
+            assert process.wait(10) == 0
+    assert not link.exists()  # the link goes with the simulator
