@@ -23,11 +23,29 @@ import numpy as np
 from simulators.ur_controller import URControllerModel
 
 
-def _serve_ur(args: argparse.Namespace) -> int:
+def until_signalled(main) -> int:
+    """Run ``main()`` until it ends or SIGINT / SIGTERM arrives. The handlers are the loop's own,
+    so they work even where SIGINT is inherited as ignored (a background job of a non-interactive
+    shell) and under supervisors that send SIGTERM."""
     import asyncio
     import contextlib
-    import logging
     import signal
+
+    async def run() -> None:
+        loop = asyncio.get_running_loop()
+        task = asyncio.current_task()
+        assert task is not None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, task.cancel)
+        await main()
+
+    with contextlib.suppress(KeyboardInterrupt, asyncio.CancelledError):
+        asyncio.run(run())
+    return 0
+
+
+def _serve_ur(args: argparse.Namespace) -> int:
+    import logging
 
     from planner.kinematics import ArmKinematics
     from simulators.ur import URPorts, URSimulator
@@ -41,13 +59,6 @@ def _serve_ur(args: argparse.Namespace) -> int:
                       powered=args.powered, tcp_pose=lambda q: _pose6(kinematics, q))
 
     async def serve() -> None:
-        # SIGINT and SIGTERM end it cleanly even where SIGINT is inherited as ignored (a background
-        # job of a non-interactive shell) and under supervisors that send SIGTERM
-        loop = asyncio.get_running_loop()
-        task = asyncio.current_task()
-        assert task is not None
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, task.cancel)
         await sim.start()  # listening before it says so: a caller may connect as soon as it reads the line
         print(json.dumps({"serving": args.host, "model": args.model, "rate_hz": args.rate,
                           "controller_version": ".".join(map(str, sim.version))}), flush=True)
@@ -56,16 +67,12 @@ def _serve_ur(args: argparse.Namespace) -> int:
         finally:
             await sim.stop()
 
-    with contextlib.suppress(KeyboardInterrupt, asyncio.CancelledError):
-        asyncio.run(serve())
-    return 0
+    return until_signalled(serve)
 
 
 def _serve_all(args: argparse.Namespace) -> int:
     import asyncio
-    import contextlib
     import logging
-    import signal
 
     import yaml
 
@@ -118,27 +125,18 @@ def _serve_all(args: argparse.Namespace) -> int:
         served["cid"] = cid["port"]
 
     async def serve() -> None:
-        loop = asyncio.get_running_loop()
-        task = asyncio.current_task()
-        assert task is not None
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, task.cancel)
         runner = asyncio.create_task(sim.run())
         await sim.wait_ready()
         print(json.dumps({"serving": served}), flush=True)
         await runner
 
-    with contextlib.suppress(KeyboardInterrupt, asyncio.CancelledError):
-        asyncio.run(serve())
-    return 0
+    return until_signalled(serve)
 
 
 def _serve_one(args: argparse.Namespace) -> int:
     """``armm-sim tracker|amplifier|cid``: one device on its own (a tracker streams an empty room)."""
     import asyncio
-    import contextlib
     import logging
-    import signal
 
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s %(message)s")
     device = None
@@ -159,11 +157,6 @@ def _serve_one(args: argparse.Namespace) -> int:
         served = args.link
 
     async def serve() -> None:
-        loop = asyncio.get_running_loop()
-        task = asyncio.current_task()
-        assert task is not None
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, task.cancel)
         if args.device == "tracker":
             await device.start()
         else:
@@ -180,9 +173,7 @@ def _serve_one(args: argparse.Namespace) -> int:
             else:
                 device.stop()
 
-    with contextlib.suppress(KeyboardInterrupt, asyncio.CancelledError):
-        asyncio.run(serve())
-    return 0
+    return until_signalled(serve)
 
 
 def _pose6(kinematics, q: np.ndarray) -> list[float]:

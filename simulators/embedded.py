@@ -56,6 +56,7 @@ from planner.kinematics import ArmKinematics
 from planner.se3 import rotvec_to_matrix
 from simulators.amplifier import CoilDriveSimulator
 from simulators.cid import MX64Simulator
+from simulators.clock import paced
 from simulators.noisy_tracker import NoisyTracker
 from simulators.tracker import NatNetSimulator
 from simulators.ur import URPorts, URSimulator
@@ -231,22 +232,17 @@ class EmbeddedSimulation:
 
     @staticmethod
     async def _paced(period: float, stats: LoopStats, tick) -> None:
-        loop = asyncio.get_running_loop()
-        deadline = loop.time()
-        while True:
-            deadline += period
-            delay = deadline - loop.time()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            else:
-                lateness = -delay
-                stats.worst_lateness_s = max(stats.worst_lateness_s, lateness)
-                if lateness > period:
-                    stats.overruns += 1
-                    deadline = loop.time()  # drop the missed ticks rather than bunching them
-                await asyncio.sleep(0)
+        def late(seconds: float) -> None:
+            stats.worst_lateness_s = max(stats.worst_lateness_s, seconds)
+
+        def overrun() -> None:
+            stats.overruns += 1
+
+        def counted() -> None:
             stats.ticks += 1
             tick()
+
+        await paced(period, counted, late, overrun)
 
     async def _run_arm(self, handle: _ArmHandle) -> None:
         if handle.clock == "loop":

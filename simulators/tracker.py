@@ -23,6 +23,7 @@ import numpy as np
 from drivers.base import BodySample
 from drivers.natnet import protocol as nn
 from planner.se3 import matrix_to_quat_wxyz
+from simulators.clock import paced
 
 log = logging.getLogger("armm.sim.tracker")
 
@@ -83,18 +84,10 @@ class NatNetSimulator:
             await self.stop()
 
     async def tick_forever(self) -> None:
-        loop = asyncio.get_running_loop()
-        period = 1.0 / self.rate_hz
-        deadline = loop.time()
-        while True:
-            deadline += period
-            delay = deadline - loop.time()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            elif -delay > period:
-                self.stats["overruns"] += 1
-                deadline = loop.time()
-            self.tick()
+        await paced(1.0 / self.rate_hz, self.tick, overrun=self._overrun)
+
+    def _overrun(self) -> None:
+        self.stats["overruns"] += 1
 
     # ---- streaming -----------------------------------------------------------------------------
 

@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.ur import rtde
+from simulators.clock import paced
 from simulators.ur_controller import URControllerModel
 
 log = logging.getLogger("armm.sim.ur")
@@ -126,18 +127,10 @@ class URSimulator:
 
     async def tick_forever(self) -> None:
         """Tick on an absolute schedule at the controller rate (late ticks are dropped, counted)."""
-        loop = asyncio.get_running_loop()
-        deadline = loop.time()
-        period = self.controller.dt
-        while True:
-            deadline += period
-            delay = deadline - loop.time()
-            if delay > 0:
-                await asyncio.sleep(delay)
-            elif -delay > period:
-                self.stats["overruns"] += 1
-                deadline = loop.time()
-            self.tick()
+        await paced(self.controller.dt, self.tick, overrun=self._overrun)
+
+    def _overrun(self) -> None:
+        self.stats["overruns"] += 1
 
     # ---- the controller cycle ------------------------------------------------------------------
 

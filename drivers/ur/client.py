@@ -23,6 +23,13 @@ class URConnectionError(ConnectionError):
     """The controller refused, answered nonsense, or did not answer in time."""
 
 
+async def _close(writer: asyncio.StreamWriter | None) -> None:
+    if writer is not None:
+        writer.close()
+        with contextlib.suppress(Exception):
+            await writer.wait_closed()
+
+
 def _nodelay(writer: asyncio.StreamWriter) -> None:
     sock = writer.get_extra_info("socket")
     if sock is not None:
@@ -51,10 +58,7 @@ class RTDEClient:
         _nodelay(self._writer)
 
     async def close(self) -> None:
-        if self._writer is not None:
-            self._writer.close()
-            with contextlib.suppress(Exception):
-                await self._writer.wait_closed()
+        await _close(self._writer)
         self._writer = self._reader = None
 
     # ---- setup ---------------------------------------------------------------------------------
@@ -206,10 +210,7 @@ class DashboardClient:
             await asyncio.sleep(0.05)
 
     async def close(self) -> None:
-        if self._writer is not None:
-            self._writer.close()
-            with contextlib.suppress(Exception):
-                await self._writer.wait_closed()
+        await _close(self._writer)
         self._writer = self._reader = None
 
 
@@ -223,6 +224,4 @@ async def send_program(host: str, port: int, program: str, timeout_s: float = 2.
         writer.write(program.encode())
         await asyncio.wait_for(writer.drain(), timeout_s)
     finally:
-        writer.close()
-        with contextlib.suppress(Exception):
-            await writer.wait_closed()
+        await _close(writer)
