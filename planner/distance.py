@@ -148,6 +148,7 @@ class ArmCollisionModel:
         self._placed_ns = 0
         self.bound_radii = np.array([part.bound_radius for part in self.parts])
         self.end_effector = np.array([part.name in self.END_EFFECTOR for part in self.parts])
+        self._end_effector_flags = self.end_effector.tolist()  # the same, for the pair loop
         self._placement = [(part, part.link, part.local) for part in self.parts]
         self._result = coal.DistanceResult()
         self._cutoffs: dict[tuple[float, float], np.ndarray] = {}
@@ -262,7 +263,7 @@ def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, Shape | Par
         return []
     candidate_gaps = gaps.ravel()[candidates]
     order = candidate_gaps.argsort()
-    end_effector = model.end_effector.tolist()
+    end_effector = model._end_effector_flags
     group = list(range(len(obstacles))) if groups is None else groups
     best: dict = {}
     out = []

@@ -54,7 +54,6 @@ class _Program:
     watchdog_register: int | None = None
     watchdog_hz: float = 0.0
     watchdog_action: str = "pause"
-    started_s: float = 0.0
 
 
 @dataclass
@@ -337,7 +336,7 @@ class URSimulator:
         if self.robot_mode != rtde.ROBOT_MODE_RUNNING or self.controller.protective_stop:
             self._event(f"program {name} refused: robot not running")
             return
-        program = _Program(name, started_s=self.controller.time_s)
+        program = _Program(name)
         watchdog = _WATCHDOG.search(text)
         if watchdog is not None:
             program.watchdog_register = int(watchdog.group(1))
