@@ -44,7 +44,12 @@ async def test_every_device_served_apart_answers_its_driver(tmp_path) -> None:
         try:
             sample = await arm.next_sample()
             np.testing.assert_allclose(sample.q, data["arms"]["ur5"]["initial_q_rad"], atol=1e-9)
-            frame = await tracker.next_frame()
+            # a model request answered before the server's first frame names nobody; the driver asks
+            # again when a frame carries bodies it cannot name
+            for _ in range(60):
+                frame = await tracker.next_frame()
+                if frame.bodies:
+                    break
             assert {b.name for b in frame.bodies} == {"UR10", "UR5"}  # the tools follow the simulated arms
         finally:
             await tracker.close()
