@@ -57,7 +57,10 @@ def main(argv: list[str] | None = None) -> int:
     from .app import create_app
 
     uvicorn.run(create_app(config), host=args.host, port=args.port, log_level=args.log_level,
-                access_log=args.access_log, ws_ping_interval=20.0, ws_ping_timeout=20.0)
+                access_log=args.access_log, ws_ping_interval=20.0, ws_ping_timeout=20.0,
+                # deflating every telemetry frame once per client cost the control loops ~4 % of a
+                # core with 20 clients (profiled); the console sits on the lab's LAN
+                ws_per_message_deflate=False)
     return 0
 
 

@@ -10,6 +10,9 @@ rate and per way of reaching the arms, in the same session so the variants compa
   serves on its own event loop (127.0.0.2/.3);
 - ``rtde-apart``: the same drivers, the controllers simulated by ``armm-sim ur`` processes of
   their own (as real robots would be: they cost the daemon nothing);
+- ``all-apart``: every device simulated by one ``armm-sim all`` process (both controllers, the
+  NatNet tracker, the CiA 402 coil drive on python-can's ``udp_multicast`` bus, the CID's pty):
+  the daemon runs only its drivers, as it would against the lab;
 - ``sim``: the in-process simulated driver (no protocol), its model ticked on the event loop.
 
     python -m bench.control_loop [--seconds 60] [--clients 20] [--rates 500 125] [--variants rtde rtde-apart sim]
@@ -63,6 +66,11 @@ def config_for(rate: int, variant: str) -> tuple[Path, list[list[str]]]:
     if variant != "rtde":
         data["simulation"]["ur_arms"] = []
     path = Path(tempfile.mkdtemp()) / f"config-{rate}-{variant}.yaml"
+    if variant == "all-apart":
+        data["coil"]["driver"].update(interface="udp_multicast", channel="239.74.163.2")
+        data["cid"]["driver"]["port"] = str(path.with_suffix(".cid"))
+        data.pop("simulation")
+        apart.append([sys.executable, "-m", "simulators.cli", "all", "--config", str(path)])
     path.write_text(yaml.safe_dump(data))
     return path, apart
 
@@ -176,7 +184,7 @@ def main() -> None:
     parser.add_argument("--clients", type=int, default=20)
     parser.add_argument("--rates", type=int, nargs="+", default=[500, 125])
     parser.add_argument("--variants", nargs="+", default=["rtde", "rtde-apart", "sim"],
-                        choices=["rtde", "rtde-apart", "sim"])
+                        choices=["rtde", "rtde-apart", "all-apart", "sim"])
     args = parser.parse_args()
     runs = [asyncio.run(run(rate, variant, args.seconds, args.clients))
             for rate in args.rates for variant in args.variants]

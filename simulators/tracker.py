@@ -115,6 +115,8 @@ class NatNetSimulator:
             if t - seen > CLIENT_TIMEOUT_S:
                 del self.clients[addr]  # it stopped sending keepalives (natnet never says disconnect)
                 continue
+            if self._multicast is not None:
+                continue  # Motive multicasting sends frames to the group only, never to each client
             data = encoded.get(version)
             if data is None:
                 data = encoded[version] = nn.frame_of_data(frame, version)

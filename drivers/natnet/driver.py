@@ -64,6 +64,8 @@ class NatNetTrackerDriver(TrackerDriver):
         self._task: asyncio.Task | None = None
         self._last_frame_s = 0.0
         self.decode_errors = 0
+        self.stale_frames = 0
+        self._last_frame_number = 0
         self.unknown_bodies = 0
 
     @property
@@ -87,6 +89,7 @@ class NatNetTrackerDriver(TrackerDriver):
             raise NatNetConnectionError(f"no NatNet server answered at {self.config.server}:"
                                         f"{self.config.command_port} within {self.config.timeout_s:g} s") from None
         self._last_frame_s = time.monotonic()
+        self.link.set(LinkState.CONNECTED)  # the server answered; frames follow at its rate
         self._task = asyncio.create_task(self._keepalive(), name="natnet:keepalive")
 
     async def close(self) -> None:
@@ -143,6 +146,10 @@ class NatNetTrackerDriver(TrackerDriver):
             self.link.last_error = f"undecodable NatNet packet: {exc}"
 
     def _frame(self, frame: nn.Frame, arrival_ns: int) -> None:
+        if 0 < frame.frame_number <= self._last_frame_number and self._last_frame_number - frame.frame_number < 1000:
+            self.stale_frames += 1  # UDP reordered or duplicated it (or two paths deliver it): older than what we have
+            return
+        self._last_frame_number = frame.frame_number
         self.link.received += 1
         self._last_frame_s = time.monotonic()
         if self.link.state != LinkState.CONNECTED and self.link.set(LinkState.CONNECTED):
@@ -167,6 +174,7 @@ class NatNetTrackerDriver(TrackerDriver):
             if silent > self.config.lost_after_s:
                 if self.link.set(LinkState.LOST, f"no NatNet frame for {silent:.1f} s"):
                     log.warning("NatNet frames from %s:%d stopped", *self._server)
+                self._last_frame_number = 0  # a restarted Motive counts frames from 1 again
                 self._send(nn.connect(self.version[:4]))  # type: ignore[arg-type]  # ask again
             else:
                 self._send(nn.packet(nn.NAT_KEEPALIVE))
