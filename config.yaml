@@ -47,6 +47,7 @@ workspace:
 tracking:
   driver: {kind: natnet, server: 127.0.0.4, rate_hz: 120.0}   # NatNet 4.1, unicast
   lost_after_s: 0.05
+  registration: {store: ~/.local/state/armm/registration.json}   # T_O^G once registered; max_rms_mm 1.0
 
 coil:
   driver: {kind: cia402, transport: canopen, interface: virtual, channel: armm-coil, node_id: 1, slew_a_s: 10.0}
@@ -62,6 +63,6 @@ telemetry:
 
 simulation:
   ur_arms: [ur10, ur5]        # serve simulated UR controllers at these arms' driver hosts
-  tracker: {noise_mm: 0.1, noise_deg: 0.05}   # serve a simulated NatNet tracker at tracking.driver.server
+  tracker: {model: cameras}   # a NatNet tracker at tracking.driver.server: the 8-camera rig, reconstructed as Motive would
   amplifier: {resistance_ohm: 3.4, inductance_h: 0.15}   # a CiA 402 coil drive on coil.driver's CAN bus
   cid: true                   # an MX-64(2.0) on a pty, linked at cid.driver.port

@@ -38,6 +38,7 @@ from planner.kinematics import UR_MODELS
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
 Positive = Annotated[float, Field(gt=0, allow_inf_nan=False)]
+NonNegative = Annotated[float, Field(ge=0, allow_inf_nan=False)]
 Vec3 = tuple[Finite, Finite, Finite]
 Vec6 = tuple[Finite, Finite, Finite, Finite, Finite, Finite]
 PositiveVec6 = tuple[Positive, Positive, Positive, Positive, Positive, Positive]
@@ -163,8 +164,33 @@ class WorkspaceConfig(_Section):
     floor_z_mm: Finite = Field(0.0, description="targets below this height are refused")
 
 
+def _reference_points() -> list[tuple[float, float, float]]:
+    """20 points spread through the UR10's side of the workspace (mm, {G}): a 3 × 3 × 2 grid and
+    two between its layers, so the fit is well conditioned in every direction."""
+    grid = [(x, y, z) for z in (300.0, 450.0) for x in (-450.0, -350.0, -250.0) for y in (-250.0, 0.0, 250.0)]
+    return [*grid, (-350.0, -125.0, 375.0), (-350.0, 125.0, 375.0)]
+
+
+class RegistrationConfig(_Section):
+    """Workspace registration ``T_O^G`` (SPEC §3): acceptance limits, persistence, the automatic run."""
+
+    store: str | None = Field(None, description="file the accepted T_O^G is kept in across restarts (none: not kept)")
+    max_rms_mm: Positive = Field(1.0, description="refuse a fit whose RMS residual (FRE) exceeds this")
+    max_loo_mm: Positive = Field(2.0, description="refuse a fit whose leave-one-out error exceeds this")
+    min_spread_mm: Positive = Field(10.0, description="refuse points closer than this (RMS) to a line")
+    arm: str = Field("ur10", description="the arm that carries the calibration tool")
+    body: str = Field("UR10", description="the calibration tool's tracked body (origin pivot-calibrated on the TCP)")
+    tool_rotvec_rad: Vec3 = Field((np.pi, 0.0, 0.0), description="the tool's orientation at every point")
+    reference_points_mm: list[Vec3] = Field(default_factory=_reference_points, min_length=3, max_length=200)
+    speed_mm_s: Positive = Field(150.0, description="TCP speed between points")
+    settle_s: NonNegative = Field(0.3, description="wait at each point before sampling")
+    samples: int = Field(12, ge=1, le=1200, description="tracker frames averaged at each point")
+    timeout_per_point_s: Positive = 30.0
+
+
 class TrackingConfig(_Section):
     driver: TrackerDriverConfig
+    registration: RegistrationConfig = RegistrationConfig()
     lost_after_s: Positive = Field(0.05, description="a body unseen this long is 'lost' (6 frames at 120 Hz)")
     velocity_window: int = Field(5, ge=2, le=60, description="frames in the constant-velocity fit")
     tracker_to_global: list[list[Finite]] = Field(
@@ -174,15 +200,17 @@ class TrackingConfig(_Section):
     @field_validator("tracker_to_global")
     @classmethod
     def _rigid(cls, value: list[list[float]]) -> list[list[float]]:
-        T = np.asarray(value, dtype=float)
-        if T.shape != (4, 4):
-            raise ValueError("must be a 4×4 matrix")
-        R = T[:3, :3]
-        if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 or not np.allclose(
-            T[3], [0, 0, 0, 1]
-        ):
-            raise ValueError("must be a rigid transform (orthonormal rotation, det +1, last row 0 0 0 1)")
-        return value
+        return _check_rigid(value)
+
+
+def _check_rigid(value: list[list[float]]) -> list[list[float]]:
+    T = np.asarray(value, dtype=float)
+    if T.shape != (4, 4):
+        raise ValueError("must be a 4×4 matrix")
+    R = T[:3, :3]
+    if not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0 or not np.allclose(T[3], [0, 0, 0, 1]):
+        raise ValueError("must be a rigid transform (orthonormal rotation, det +1, last row 0 0 0 1)")
+    return value
 
 
 class CoilConfig(_Section):
@@ -216,11 +244,32 @@ _yaml_path: contextvars.ContextVar[Path | None] = contextvars.ContextVar("armm_y
 
 
 class SimulatedTrackerConfig(_Section):
-    """The simulated tracker behind the NatNet driver: ground truth of the simulated room plus noise."""
+    """The simulated tracker behind the NatNet driver. ``cameras`` (default): the room's camera rig
+    (``rig_file``; the bundled 8 × Flex 13 layout when unset) projects every marker, hides what the
+    boxes and arms occlude, adds the error model below, and reconstructs and labels the bodies as
+    Motive would. ``noise``: ground truth plus Gaussian noise (no cameras, occlusion or latency)."""
 
-    noise_mm: Finite = Field(0.1, ge=0, description="σ of the position noise per axis")
-    noise_deg: Finite = Field(0.05, ge=0, description="σ of the orientation noise")
+    model: Literal["cameras", "noise"] = "cameras"
+    rig_file: str | None = Field(None, description="camera rig YAML (cameras: name, position_m, target_m, fov)")
+    centroid_noise_px: Finite = Field(0.1, ge=0, le=5, description="σ of each marker centroid, pixels")
+    dropout_rate: Finite = Field(0.005, ge=0, le=1, description="chance a camera misses a marker it could see")
+    ghosts_per_frame: Finite = Field(0.05, ge=0, le=50, description="mean false cross-camera matches a frame")
+    calibration_position_mm: Finite = Field(0.2, ge=0, le=20, description="each camera's calibration error, σ/axis")
+    calibration_rotation_deg: Finite = Field(0.01, ge=0, le=2, description="each camera's calibration error, σ/axis")
+    marker_placement_mm: Finite = Field(0.3, ge=0, le=10, description="physical markers vs their template, σ per axis")
+    marker_post_mm: Finite = Field(15.0, ge=0, le=100, description="height of a marker above the surface it sits on")
+    latency_frames: int = Field(1, ge=0, le=12, description="frames between exposure and the frame's delivery")
+    max_marker_error_mm: Positive = Field(2.0, description="a body fit with a larger mean marker error is invalid")
+    noise_mm: Finite = Field(0.1, ge=0, description="model noise: σ of the position noise per axis")
+    noise_deg: Finite = Field(0.05, ge=0, description="model noise: σ of the orientation noise")
     seed: int = 0
+
+    @field_validator("rig_file")
+    @classmethod
+    def _rig_exists(cls, value: str | None) -> str | None:
+        if value is not None and not Path(value).is_file():
+            raise ValueError(f"rig_file {value!r} does not exist")
+        return value
 
 
 class SimulatedAmplifierConfig(_Section):
@@ -246,6 +295,14 @@ class SimulationConfig(_Section):
     amplifier: SimulatedAmplifierConfig | None = Field(
         None, description="simulate the coil drive on coil.driver's CAN bus (driver kind cia402, canopen)")
     cid: bool = Field(False, description="simulate the CID's servo on a pty linked at cid.driver.port (dynamixel)")
+    tracker_to_global: list[list[Finite]] | None = Field(
+        None, description="the simulated room's true T_O^G (default: tracking.tracker_to_global, a perfect "
+                          "registration); set it apart to rehearse a registration")
+
+    @field_validator("tracker_to_global")
+    @classmethod
+    def _rigid_truth(cls, value: list[list[float]] | None) -> list[list[float]] | None:
+        return None if value is None else _check_rigid(value)
 
 
 class ArmmConfig(BaseSettings):

@@ -79,6 +79,23 @@ class ObjectRegistry:
         self._cache = None
         return registered
 
+    def replace_static(self, world: WorldModel) -> list[str]:
+        """Place the static objects again where their bodies are in ``world`` (after a new
+        ``T_O^G``: they were fixed in the old {G}). Returns the labels whose body was not seen and
+        which therefore keep their old placement."""
+        stale = []
+        for label, obj in self.objects.items():
+            if obj.fixed is None:
+                continue
+            state = world.bodies.get(obj.obstacle.body)
+            if state is None or not state.valid:
+                stale.append(label)
+                continue
+            obj.fixed = obj.obstacle.place(state.position, state.rotation)
+            obj.fixed_input = box_input(label, obj.fixed.center, obj.fixed.rotation, obj.fixed.half_extents)
+        self._cache = None
+        return stale
+
     def remove(self, label: str) -> RegisteredObject:
         try:
             removed = self.objects.pop(label)

@@ -37,6 +37,7 @@ from .config import ArmmConfig
 from .events import EventLog
 from .health import Health
 from .objects import ObjectRegistry
+from .registration import WorkspaceRegistration
 from .telemetry import Telemetry
 from .tracking import TrackingTask
 
@@ -52,7 +53,8 @@ class System:
         self.estop_reason: str | None = None
         self.context = DriverContext()
         if self._uses_simulation():
-            self.context.sim = load(SIMULATION)(tracker_to_global=np.array(config.tracking.tracker_to_global))
+            truth = config.simulation.tracker_to_global or config.tracking.tracker_to_global
+            self.context.sim = load(SIMULATION)(tracker_to_global=np.array(truth))
             for name in config.simulation.ur_arms:
                 d = config.arms[name].driver
                 self.context.sim.serve_ur(self._arm_spec(name), d.host,  # type: ignore[attr-defined, union-attr]
@@ -61,8 +63,8 @@ class System:
             if tracker is not None:
                 d = config.tracking.driver
                 self.context.sim.serve_natnet(  # type: ignore[attr-defined]
-                    d.server, d.command_port, d.data_port, d.rate_hz, tracker.noise_mm, tracker.noise_deg,  # type: ignore[union-attr]
-                    tracker.seed, d.multicast_group if d.multicast else None)  # type: ignore[union-attr]
+                    d.server, d.command_port, d.data_port, d.rate_hz, tracker.model_dump(),  # type: ignore[union-attr]
+                    d.multicast_group if d.multicast else None)  # type: ignore[union-attr]
             amplifier = config.simulation.amplifier
             if amplifier is not None:
                 d = config.coil.driver
@@ -89,6 +91,9 @@ class System:
         self.cid: InsertionDeviceDriver = driver_class("cid", config.cid.driver.kind)(
             config.cid.driver, self.context)
         self.objects = ObjectRegistry(config.hand.label, hand_radius_m=config.hand.radius_mm * 1e-3)
+        self.registration = WorkspaceRegistration(config.tracking.registration,
+                                                  np.array(config.tracking.tracker_to_global), self)
+        self.tracking.set_registration(self.registration.T)  # a stored registration outranks the config's
         self._other_parts: dict[str, list] = {}  # arm → [centers it was refreshed from, its ObstacleSet]
         for arm in self.arms.values():
             arm.obstacle_source = self._obstacles_for

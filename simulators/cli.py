@@ -84,7 +84,8 @@ def _serve_all(args: argparse.Namespace) -> int:
     with open(args.config) as file:  # simulators read the file themselves: they may not import the daemon
         config = yaml.safe_load(file)
     tracking = config["tracking"]
-    sim = EmbeddedSimulation(np.array(tracking.get("tracker_to_global", np.eye(4).tolist()), dtype=float))
+    truth = (config.get("simulation") or {}).get("tracker_to_global") or tracking.get("tracker_to_global")
+    sim = EmbeddedSimulation(np.array(truth if truth is not None else np.eye(4), dtype=float))
     served: dict[str, str] = {}
 
     def pose(section: dict, key: str) -> tuple:
@@ -106,9 +107,10 @@ def _serve_all(args: argparse.Namespace) -> int:
         served[f"arm:{name}"] = driver["host"]
     tracker = tracking["driver"]
     if tracker.get("kind") == "natnet":
-        noise = (config.get("simulation") or {}).get("tracker") or {}
+        options = (config.get("simulation") or {}).get("tracker") or {}
         sim.serve_natnet(tracker["server"], tracker.get("command_port", 1510), tracker.get("data_port", 1511),
-                         tracker.get("rate_hz", 120.0), noise.get("noise_mm", 0.1), noise.get("noise_deg", 0.05))
+                         tracker.get("rate_hz", 120.0), options,
+                         tracker.get("multicast_group", "239.255.42.99") if tracker.get("multicast") else None)
         served["tracker"] = tracker["server"]
     coil = config["coil"]["driver"]
     if coil.get("kind") == "cia402" and coil.get("transport", "canopen") == "canopen":

@@ -27,7 +27,7 @@ import asyncio
 import math
 import threading
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -55,6 +55,7 @@ from drivers.latest import Latest
 from planner.kinematics import ArmKinematics
 from planner.se3 import rotvec_to_matrix
 from simulators.amplifier import CoilDriveSimulator
+from simulators.camera_rig import CameraRigTracker, ErrorModel, load_rig
 from simulators.cid import MX64Simulator
 from simulators.clock import paced
 from simulators.noisy_tracker import NoisyTracker
@@ -97,6 +98,7 @@ class EmbeddedSimulation:
         self.tracker_to_global = tracker_to_global
         self.ur_servers: dict[str, URSimulator] = {}
         self.natnet: NatNetSimulator | None = None
+        self.camera_rig: CameraRigTracker | None = None
         self.amplifier: CoilDriveSimulator | None = None
         self.cid: MX64Simulator | None = None
         self._t0 = time.monotonic()
@@ -132,12 +134,25 @@ class EmbeddedSimulation:
         return server
 
     def serve_natnet(self, host: str, command_port: int = 1510, data_port: int = 1511, rate_hz: float = 120.0,
-                     noise_mm: float = 0.1, noise_deg: float = 0.05, seed: int = 0,
-                     multicast_group: str | None = None) -> NatNetSimulator:
-        """Stream the simulated room over NatNet at ``host`` (the noisy tracker's measurements)."""
-        tracker = NoisyTracker(self.world, noise_mm * 1e-3, math.radians(noise_deg), seed, self.tracker_to_global)
-        self.natnet = NatNetSimulator(tracker.measure, host, command_port, data_port, rate_hz,
-                                      multicast_group=multicast_group)
+                     options: dict | None = None, multicast_group: str | None = None) -> NatNetSimulator:
+        """Stream the simulated room over NatNet at ``host``. ``options`` (the keys of the daemon's
+        ``simulation.tracker``): ``model`` ``cameras`` (the camera rig, default) or ``noise``, and
+        that model's parameters."""
+        options = dict(options or {})
+        if options.get("model", "cameras") == "cameras":
+            known = {f.name for f in fields(ErrorModel)}
+            error = ErrorModel(**{k: v for k, v in options.items() if k in known})
+            cameras, _ = load_rig(options.get("rig_file"))
+            rig = CameraRigTracker(self.world, cameras, error, self.tracker_to_global, rate_hz)
+            self.camera_rig = rig
+            source, latency = rig.measure, rig.latency_s
+        else:
+            tracker = NoisyTracker(self.world, options.get("noise_mm", 0.1) * 1e-3,
+                                   math.radians(options.get("noise_deg", 0.05)), options.get("seed", 0),
+                                   self.tracker_to_global)
+            source, latency = tracker.measure, 0.0
+        self.natnet = NatNetSimulator(source, host, command_port, data_port, rate_hz,
+                                      multicast_group=multicast_group, latency_s=latency)
         return self.natnet
 
     def serve_amplifier(self, interface: str, channel: str, node_id: int, resistance_ohm: float,
@@ -166,13 +181,17 @@ class EmbeddedSimulation:
     # ---- the simulated room, for /api/v1/sim/bodies -------------------------------------------
 
     def add_body(self, name: str, position_m: np.ndarray, rotvec: np.ndarray,
-                 markers_m: np.ndarray | None = None, motion: dict | None = None) -> SimBody:
-        """Place a body; ``motion`` holds the fields of :class:`simulators.world.Motion` (SI units)."""
+                 markers_m: np.ndarray | None = None, motion: dict | None = None,
+                 box_m: tuple[np.ndarray, np.ndarray] | None = None) -> SimBody:
+        """Place a body; ``motion`` holds the fields of :class:`simulators.world.Motion` (SI units);
+        ``box_m`` (centre, size) in the body frame is the solid the cameras cannot see through."""
         if name in self.world.bodies or name in self.world.reserved_names():
             raise KeyError(name)
         body = SimBody(name, np.asarray(position_m, dtype=float), rotvec_to_matrix(rotvec),
                        np.zeros((0, 3)) if markers_m is None else np.asarray(markers_m, dtype=float),
-                       Motion(**motion) if motion else Motion(), t0=self.now())
+                       Motion(**motion) if motion else Motion(), t0=self.now(),
+                       box=None if box_m is None else (np.asarray(box_m[0], dtype=float),
+                                                       np.asarray(box_m[1], dtype=float)))
         self.world.add_body(body)
         return body
 

@@ -41,8 +41,10 @@ class _Endpoint(asyncio.DatagramProtocol):
 class NatNetSimulator:
     def __init__(self, source: Callable[[float], tuple[BodySample, ...]], host: str = "127.0.0.1",
                  command_port: int = 1510, data_port: int = 1511, rate_hz: float = 120.0,
-                 version: tuple[int, int, int, int] = (4, 1, 0, 0), multicast_group: str | None = None) -> None:
+                 version: tuple[int, int, int, int] = (4, 1, 0, 0), multicast_group: str | None = None,
+                 latency_s: float = 0.0) -> None:
         self.source = source
+        self.latency_s = latency_s  # the source's frames are this old: stamped with their exposure time
         self.host, self.command_port, self.data_port = host, command_port, data_port
         self.rate_hz = rate_hz
         self.version = version
@@ -107,9 +109,10 @@ class NatNetSimulator:
         self.frame_number += 1
         if self.paused:
             return
-        ticks = int(t * 1e9)
+        exposure = t - self.latency_s
+        ticks = int(exposure * 1e9)
         bodies = tuple(_rigid_body(self.ids[s.name], s) for s in samples)
-        frame = nn.Frame(self.frame_number, bodies, t, ticks, ticks, ticks, changed)
+        frame = nn.Frame(self.frame_number, bodies, exposure, ticks, ticks, ticks, changed)
         encoded: dict[tuple[int, ...], bytes] = {}
         for addr, (seen, version) in list(self.clients.items()):
             if t - seen > CLIENT_TIMEOUT_S:

@@ -65,6 +65,7 @@ class SimBody:
     markers: np.ndarray  # N×3 in the body frame, m
     motion: Motion = field(default_factory=Motion)
     t0: float = 0.0
+    box: tuple[np.ndarray, np.ndarray] | None = None  # (centre, size) in the body frame, m: hides markers
 
     def position_at(self, t: float) -> np.ndarray:
         return self.position + self.motion.displacement(t - self.t0, self.position)

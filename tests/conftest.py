@@ -46,14 +46,20 @@ async def no_leaked_tasks() -> AsyncIterator[None]:
         pytest.fail(f"test left tasks running: {names}")
 
 
+def _private_store(data: dict) -> dict:
+    """Never the user's registration file: each test's daemon keeps T_O^G nowhere (or where it says)."""
+    data["tracking"]["registration"]["store"] = None
+    return data
+
+
 @pytest.fixture
 def config() -> ArmmConfig:
-    return load_config(CONFIG)
+    return ArmmConfig.model_validate(_private_store(load_config(CONFIG).model_dump()))
 
 
 def config_with(**changes: object) -> ArmmConfig:
     """config.yaml with top-level sections replaced (dicts are merged one level deep)."""
-    base = load_config(CONFIG).model_dump()
+    base = _private_store(load_config(CONFIG).model_dump())
     for key, value in changes.items():
         if isinstance(value, dict) and isinstance(base.get(key), dict):
             base[key] = {**base[key], **value}

@@ -49,9 +49,36 @@ class MotionBody(Body):
         return self
 
 
+SizeMm = Annotated[float, Field(gt=0, le=5000, allow_inf_nan=False)]
+
+
+class BoxBody(Body):
+    """A simulated body's solid: what the cameras cannot see through (body frame, mm)."""
+
+    center_mm: Vec3 = (0.0, 0.0, 0.0)
+    size_mm: tuple[SizeMm, SizeMm, SizeMm]
+
+
 class SimBodyBody(Body):
     name: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
     position_mm: Vec3
     rotvec_rad: Vec3 = (0.0, 0.0, 0.0)
     markers_mm: list[Vec3] | None = Field(None, max_length=32)
     motion: MotionBody | None = None
+    box_mm: BoxBody | None = None
+
+
+class PairBody(Body):
+    tracker_mm: Vec3
+    global_mm: Vec3
+
+
+class RegistrationBody(Body):
+    pairs: list[PairBody] | None = Field(None, min_length=3, max_length=200)
+    auto: bool = False
+
+    @model_validator(mode="after")
+    def _one_source(self) -> RegistrationBody:
+        if self.auto == (self.pairs is not None):
+            raise ValueError("give either pairs (at least 3) or auto: true")
+        return self

@@ -1,0 +1,289 @@
+"""Workspace registration: ``T_O^G`` from point pairs, or automatically with the UR10 (SPEC §3;
+API: /api/v1/registration/workspace).
+
+From pairs: the caller gives N ≥ 3 (tracker {O}, global {G}) positions; the fit (planner.registration)
+is accepted only when the points are not degenerate and the RMS residual (FRE) is within
+``max_rms_mm`` and the leave-one-out error within ``max_loo_mm``; otherwise it is refused with its
+figures and the previous transform stays. An accepted transform goes to the tracking task, the
+static objects are placed again in the new {G}, and it is written atomically to ``store`` so that
+the next start uses it (until then, and without a store file, the config's ``tracker_to_global``).
+
+Automatic: the arm carrying the calibration tool (``arm``; its tracked tool body ``body``, whose
+rigid-body origin is pivot-calibrated onto the TCP) visits the configured reference points through
+the ordinary obstacle-aware target path. At each it waits until the arm reports ``reached``, lets
+it settle, then averages ``samples`` valid tracker frames of the body (in {O}) against the TCP
+position of the measured joints (in {G}). Anything that stops the arm (standby, fault, a refused
+target, a lost body, a timeout) ends the run as failed, with the arm stopped where it is and the
+reason reported; nothing moves by itself afterwards.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from planner.registration import DegenerateError, RegistrationFit, fit_registration
+from planner.se3 import invert_transform
+
+from .config import RegistrationConfig
+
+if TYPE_CHECKING:
+    from .system import System
+
+log = logging.getLogger("armm.registration")
+COMPONENT = "registration"
+
+
+class RegistrationRefused(Exception):
+    """The fit was not accepted; ``field`` names the request field at fault, ``figures`` the fit."""
+
+    def __init__(self, field: str, message: str, figures: dict | None = None) -> None:
+        super().__init__(message)
+        self.field = field
+        self.figures = figures or {}
+
+
+def figures(fit: RegistrationFit) -> dict:
+    return {
+        "T_O_G": fit.T.round(9).tolist(),
+        "rms_mm": round(fit.rms * 1e3, 4),
+        "max_mm": round(fit.max * 1e3, 4),
+        "residuals_mm": (fit.residuals * 1e3).round(4).tolist(),
+        "loo_tre_rms_mm": round(fit.loo_rms * 1e3, 4),
+        "loo_tre_max_mm": round(fit.loo_max * 1e3, 4),
+        "rotation_error_deg": round(float(np.degrees(fit.rotation_se)), 5),
+        "fle_mm": round(fit.fle * 1e3, 4),
+        "predicted_tre_centroid_mm": round(fit.tre_centroid * 1e3, 4),
+        "pairs": fit.n,
+    }
+
+
+@dataclass
+class AutoRun:
+    state: str = "idle"  # idle | running | done | failed | cancelled
+    point: int = 0
+    of: int = 0
+    pairs: list[dict] = field(default_factory=list)
+    error: str | None = None
+    started_at: float | None = None
+
+    def as_dict(self) -> dict:
+        return {"state": self.state, "point": self.point, "of": self.of, "pairs": self.pairs, "error": self.error,
+                "started_at": self.started_at}
+
+
+class WorkspaceRegistration:
+    def __init__(self, config: RegistrationConfig, initial: np.ndarray, system: System) -> None:
+        self.config = config
+        self.system = system
+        self.T = np.asarray(initial, dtype=float)
+        self.source = "config"
+        self.accepted_at: float | None = None
+        self.last: dict | None = None  # figures of the transform in force
+        self.last_refused: dict | None = None
+        self.auto = AutoRun()
+        self._task: asyncio.Task | None = None
+        self._load()
+
+    # ---- persistence ---------------------------------------------------------------------------
+
+    @property
+    def store(self) -> Path | None:
+        return None if self.config.store is None else Path(self.config.store).expanduser()
+
+    def _load(self) -> None:
+        path = self.store
+        if path is None or not path.exists():
+            return
+        try:
+            data = json.loads(path.read_text())
+            T = np.array(data["T_O_G"], dtype=float)
+            if T.shape != (4, 4) or not np.isfinite(T).all() or not _is_rigid(T):
+                raise ValueError("T_O_G is not a rigid transform")
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            self.system.events.emit(COMPONENT, "registration", f"stored registration {path} ignored: {exc}",
+                                    logging.ERROR, path=str(path))
+            return
+        self.T = T
+        self.source = f"stored ({data.get('source', 'unknown')})"
+        self.accepted_at = data.get("accepted_at")
+        self.last = data.get("figures")
+        log.info("workspace registration loaded from %s", path)
+
+    def _save(self) -> None:
+        path = self.store
+        if path is None:
+            return
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(path.suffix + ".tmp")
+        tmp.write_text(json.dumps({"T_O_G": self.T.tolist(), "source": self.source, "accepted_at": self.accepted_at,
+                                   "figures": self.last}, indent=1))
+        os.replace(tmp, path)  # atomic: a crash leaves the old file or the new one, never half
+
+    # ---- fitting -------------------------------------------------------------------------------
+
+    def as_dict(self) -> dict:
+        return {"T_O_G": self.T.round(9).tolist(), "source": self.source, "accepted_at": self.accepted_at,
+                "figures": self.last, "last_refused": self.last_refused, "auto": self.auto.as_dict(),
+                "limits": {"max_rms_mm": self.config.max_rms_mm, "max_loo_mm": self.config.max_loo_mm}}
+
+    def fit(self, tracker_m: np.ndarray, global_m: np.ndarray, source: str) -> dict:
+        """Fit, and apply if acceptable; raise :class:`RegistrationRefused` otherwise (nothing changes)."""
+        try:
+            fit = fit_registration(tracker_m, global_m, min_spread=self.config.min_spread_mm * 1e-3)
+        except DegenerateError as exc:
+            self._refused("pairs", f"degenerate point pairs: {exc}", {})
+        result = figures(fit)
+        if fit.rms * 1e3 > self.config.max_rms_mm:
+            self._refused("pairs", f"RMS residual {fit.rms * 1e3:.3f} mm exceeds the limit "
+                                   f"{self.config.max_rms_mm:g} mm", result)
+        if np.isfinite(fit.loo_rms) and fit.loo_rms * 1e3 > self.config.max_loo_mm:
+            self._refused("pairs", f"leave-one-out error {fit.loo_rms * 1e3:.3f} mm exceeds the limit "
+                                   f"{self.config.max_loo_mm:g} mm (an outlier pair?)", result)
+        self.apply(fit.T, source, result)
+        return result
+
+    def _refused(self, field_name: str, message: str, result: dict) -> None:
+        self.last_refused = {"error": message, "figures": result, "at": time.time()}
+        self.system.events.emit(COMPONENT, "registration", f"registration refused: {message}", logging.WARNING)
+        raise RegistrationRefused(field_name, message, result)
+
+    def apply(self, T: np.ndarray, source: str, result: dict) -> None:
+        self.T = np.asarray(T, dtype=float)
+        self.source = source
+        self.accepted_at = time.time()
+        self.last = result
+        self.last_refused = None
+        self.system.tracking.set_registration(self.T)
+        self._save()
+        self.system.events.emit(COMPONENT, "registration",
+                                f"workspace registration accepted ({source}): RMS {result.get('rms_mm')} mm, "
+                                f"max {result.get('max_mm')} mm", rms_mm=result.get("rms_mm"))
+        asyncio.get_running_loop().create_task(self._replace_static_objects(), name="registration:objects")
+
+    async def _replace_static_objects(self) -> None:
+        """Static objects were fixed in the old {G}: place them again from the first frame in the new one."""
+        tracking = self.system.tracking
+        world = tracking.world.value
+        version = tracking.world.version
+        try:
+            async with asyncio.timeout(1.0):
+                version, world = await tracking.world.wait_newer(version)
+        except TimeoutError:
+            pass
+        if world is None:
+            return
+        stale = self.system.objects.replace_static(world)
+        if stale:
+            self.system.events.emit(COMPONENT, "registration",
+                                    f"static objects not seen after the new registration keep their old place: "
+                                    f"{', '.join(stale)}; register them again", logging.WARNING, objects=stale)
+
+    # ---- automatic -----------------------------------------------------------------------------
+
+    def start_auto(self) -> AutoRun:
+        if self._task is not None and not self._task.done():
+            raise RegistrationRefused("auto", "an automatic registration is already running")
+        arm = self.system.arms.get(self.config.arm)
+        if arm is None:
+            raise RegistrationRefused("auto", f"registration.arm {self.config.arm!r} is not a configured arm")
+        self.auto = AutoRun("running", 0, len(self.config.reference_points_mm), started_at=time.time())
+        self._task = asyncio.get_running_loop().create_task(self._run_auto(), name="registration:auto")
+        self.system.events.emit(COMPONENT, "registration",
+                                f"automatic registration started: {self.auto.of} points with {self.config.arm}")
+        return self.auto
+
+    def cancel_auto(self) -> bool:
+        if self._task is None or self._task.done():
+            return False
+        self._task.cancel()
+        return True
+
+    async def _run_auto(self) -> None:
+        arm = self.system.arms[self.config.arm]
+        cfg = self.config
+        tracker_points, global_points = [], []
+        try:
+            for k, point_mm in enumerate(cfg.reference_points_mm):
+                self.auto.point = k + 1
+                p_g = np.asarray(point_mm, dtype=float) * 1e-3
+                R_g = _rotvec(cfg.tool_rotvec_rad)
+                if await arm.solve_reachability(p_g, R_g) is None:
+                    raise RegistrationRefused("auto", f"reference point {k + 1} {list(point_mm)} mm is not reachable "
+                                                      f"by {cfg.arm}")
+                arm.set_target(p_g, R_g, cfg.speed_mm_s * 1e-3)
+                await self._until_reached(arm, k, cfg.timeout_per_point_s)
+                await asyncio.sleep(cfg.settle_s)
+                p_o = await self._tracked_position(cfg.body, cfg.samples)
+                p_tcp = arm.kin.tcp_position()
+                tracker_points.append(p_o)
+                global_points.append(p_tcp)
+                self.auto.pairs.append({"tracker_mm": (p_o * 1e3).round(4).tolist(),
+                                        "global_mm": (p_tcp * 1e3).round(4).tolist()})
+            arm.standby()
+            self.fit(np.array(tracker_points), np.array(global_points), "auto")
+            self.auto.state = "done"
+        except asyncio.CancelledError:
+            self.auto.state = "cancelled"
+            self._stop(arm, "automatic registration cancelled")
+            raise
+        except Exception as exc:  # any reason at all: stop the arm, report, keep the old transform
+            self.auto.state = "failed"
+            self.auto.error = str(exc)
+            self._stop(arm, f"automatic registration failed: {exc}")
+
+    def _stop(self, arm, message: str) -> None:
+        with contextlib.suppress(Exception):  # already stopped (estop, fault): nothing to add
+            arm.standby()
+        self.system.events.emit(COMPONENT, "registration", message, logging.WARNING)
+
+    async def _until_reached(self, arm, k: int, timeout_s: float) -> None:
+        from .arm import ArmState
+
+        deadline = time.monotonic() + timeout_s
+        while True:
+            state = arm.state
+            if state == ArmState.REACHED:
+                return
+            if state not in (ArmState.MOVING, ArmState.IDLE):
+                raise RegistrationRefused("auto", f"{arm.name} is {state} at reference point {k + 1}")
+            if time.monotonic() > deadline:
+                raise RegistrationRefused("auto", f"{arm.name} did not reach reference point {k + 1} in "
+                                                  f"{timeout_s:g} s")
+            await asyncio.sleep(0.02)
+
+    async def _tracked_position(self, body: str, samples: int) -> np.ndarray:
+        """The mean of ``samples`` valid frames of ``body``, in {O} (undoing the transform in force)."""
+        tracking = self.system.tracking
+        T_G_O = invert_transform(tracking.T_O_G)
+        seen: list[np.ndarray] = []
+        version = tracking.world.version
+        async with asyncio.timeout(max(2.0, 4 * samples / 120.0)):
+            while len(seen) < samples:
+                version, world = await tracking.world.wait_newer(version)
+                state = world.bodies.get(body)
+                if state is None or not state.valid:
+                    continue
+                seen.append(T_G_O[:3, :3] @ state.position + T_G_O[:3, 3])
+        return np.mean(seen, axis=0)
+
+
+def _rotvec(rotvec) -> np.ndarray:
+    from planner.se3 import rotvec_to_matrix
+
+    return rotvec_to_matrix(np.asarray(rotvec, dtype=float))
+
+
+def _is_rigid(T: np.ndarray) -> bool:
+    R = T[:3, :3]
+    return bool(np.allclose(R @ R.T, np.eye(3), atol=1e-6) and abs(np.linalg.det(R) - 1.0) < 1e-6
+                and np.allclose(T[3], [0, 0, 0, 1]))

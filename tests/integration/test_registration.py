@@ -1,0 +1,130 @@
+"""Workspace registration through the API on the simulated hardware: from pairs (accepted,
+refused and kept, persisted across a restart), and automatically with the UR10 visiting its
+reference points while the camera rig tracks its tool."""
+
+from __future__ import annotations
+
+import asyncio
+
+import numpy as np
+import pytest
+
+from planner.se3 import transform_from_rotvec
+from tests.conftest import config_with, lifespan_client
+
+TRUTH = transform_from_rotvec(np.array([0.12, -0.08, 0.05]), np.array([0.02, -0.03, 0.4]))
+
+
+def pairs(n: int = 20, noise_mm: float = 0.1, seed: int = 0, outlier_mm: float = 0.0) -> list[dict]:
+    rng = np.random.default_rng(seed)
+    g = rng.uniform([-600, -300, 200], [-100, 300, 600], (n, 3))
+    R, t = TRUTH[:3, :3], TRUTH[:3, 3] * 1e3
+    o = (g - t) @ R  # T_O^G maps o onto g
+    o += rng.normal(0, noise_mm / np.sqrt(3), o.shape)
+    o[0, 0] += outlier_mm
+    return [{"tracker_mm": list(a), "global_mm": list(b)} for a, b in zip(o, g, strict=True)]
+
+
+def store_config(tmp_path, **tracking):
+    registration = {"store": str(tmp_path / "registration.json"), **tracking.pop("registration", {})}
+    return config_with(tracking={"registration": registration, **tracking})
+
+
+async def test_pairs_are_fitted_applied_and_kept_across_a_restart(tmp_path) -> None:
+    config = store_config(tmp_path)
+    async with lifespan_client(config) as (client, system):
+        response = await client.post("/api/v1/registration/workspace", json={"pairs": pairs()})
+        assert response.status_code == 200, response.text
+        fit = response.json()
+        np.testing.assert_allclose(np.array(fit["T_O_G"]), TRUTH, atol=5e-4)
+        assert 0.03 < fit["rms_mm"] < 0.2 and fit["max_mm"] >= fit["rms_mm"]
+        assert fit["loo_tre_rms_mm"] > fit["rms_mm"]  # FRE flatters; the left-out points show it
+        assert fit["rotation_error_deg"] > 0 and fit["pairs"] == 20
+        np.testing.assert_allclose(system.tracking.T_O_G, fit["T_O_G"], atol=1e-9)
+        state = (await client.get("/api/v1/registration/workspace")).json()
+        assert state["source"] == "pairs" and state["figures"]["rms_mm"] == fit["rms_mm"]
+        assert any("registration accepted" in e.message for e in system.events.recent())
+    assert (tmp_path / "registration.json").exists()
+    async with lifespan_client(config) as (client, system):  # a restart: the stored transform is in force
+        np.testing.assert_allclose(system.tracking.T_O_G, fit["T_O_G"], atol=1e-9)
+        state = (await client.get("/api/v1/registration/workspace")).json()
+        assert state["source"].startswith("stored")
+
+
+@pytest.mark.parametrize(("body", "needle"), [
+    ({"pairs": pairs(outlier_mm=15.0)}, "exceeds the limit"),
+    ({"pairs": [{"tracker_mm": [k * 10.0, 0, 0], "global_mm": [k * 10.0, 0, 0]} for k in range(6)]}, "collinear"),
+])
+async def test_a_poor_or_degenerate_fit_is_refused_and_the_old_transform_kept(tmp_path, body, needle) -> None:
+    async with lifespan_client(store_config(tmp_path)) as (client, system):
+        before = system.tracking.T_O_G.copy()
+        response = await client.post("/api/v1/registration/workspace", json=body)
+        assert response.status_code == 422
+        assert needle in response.json()["detail"] and response.json()["detail"].startswith("pairs")
+        np.testing.assert_array_equal(system.tracking.T_O_G, before)
+        assert not (tmp_path / "registration.json").exists()
+        state = (await client.get("/api/v1/registration/workspace")).json()
+        assert state["source"] == "config" and needle in state["last_refused"]["error"]
+
+
+@pytest.mark.parametrize("body", [
+    {"pairs": [{"tracker_mm": [float("nan"), 0, 0], "global_mm": [0, 0, 0]}] * 3},
+    {"pairs": pairs()[:2]},
+    {"pairs": pairs(), "auto": True},
+    {},
+])
+async def test_invalid_requests_are_422_and_change_nothing(body) -> None:
+    async with lifespan_client(config_with()) as (client, system):
+        before = system.tracking.T_O_G.copy()
+        response = await client.post("/api/v1/registration/workspace", content=_json(body),
+                                     headers={"content-type": "application/json"})
+        assert response.status_code == 422
+        np.testing.assert_array_equal(system.tracking.T_O_G, before)
+
+
+def _json(body: dict) -> str:
+    import json
+
+    return json.dumps(body, allow_nan=True)
+
+
+async def test_automatic_registration_with_the_ur10_recovers_the_rooms_transform(tmp_path) -> None:
+    """The simulated room's true T_O^G differs from the daemon's (identity): the UR10 visits six
+    reference points, the camera rig tracks its tool, and the fit recovers the truth."""
+    points = [[-450, -200, 300], [-250, -200, 450], [-350, 250, 300], [-250, 150, 350], [-450, 150, 450],
+              [-350, 0, 380]]
+    config = store_config(tmp_path, registration={"reference_points_mm": points, "speed_mm_s": 250.0,
+                                                  "samples": 6, "settle_s": 0.2})
+    config = config.model_copy(update={"simulation": config.simulation.model_copy(
+        update={"tracker_to_global": TRUTH.tolist()})})
+    async with lifespan_client(config) as (client, system):
+        response = await client.post("/api/v1/registration/workspace", json={"auto": True})
+        assert response.status_code == 202, response.text
+        again = await client.post("/api/v1/registration/workspace", json={"auto": True})
+        assert again.status_code == 409
+        for _ in range(1200):
+            state = (await client.get("/api/v1/registration/workspace")).json()
+            if state["auto"]["state"] != "running":
+                break
+            await asyncio.sleep(0.05)
+        assert state["auto"]["state"] == "done", state["auto"]
+        assert len(state["auto"]["pairs"]) == len(points)
+        T = np.array(state["T_O_G"])
+        assert np.linalg.norm(T[:3, 3] - TRUTH[:3, 3]) < 2e-3
+        angle = np.degrees(np.arccos(np.clip((np.trace(T[:3, :3] @ TRUTH[:3, :3].T) - 1) / 2, -1, 1)))
+        assert angle < 0.3
+        assert state["figures"]["rms_mm"] < 1.0
+        arm = (await client.get("/api/v1/arms/ur10")).json()
+        assert arm["state"] == "standby"  # it stops where it is; nothing moves by itself afterwards
+
+
+async def test_an_automatic_run_can_be_cancelled_and_stops_the_arm(tmp_path) -> None:
+    async with lifespan_client(store_config(tmp_path)) as (client, system):
+        assert (await client.delete("/api/v1/registration/workspace/auto")).status_code == 409
+        assert (await client.post("/api/v1/registration/workspace", json={"auto": True})).status_code == 202
+        await asyncio.sleep(0.3)
+        assert (await client.delete("/api/v1/registration/workspace/auto")).status_code == 200
+        await asyncio.sleep(0.1)
+        state = (await client.get("/api/v1/registration/workspace")).json()
+        assert state["auto"]["state"] == "cancelled" and state["source"] == "config"
+        assert (await client.get("/api/v1/arms/ur10")).json()["state"] == "standby"
