@@ -175,7 +175,8 @@ def main() -> None:
             if name != "static":
                 dynamic.append(delivered)
             table[name] = {"delivered": stats_mm(delivered), "exposure": stats_mm(exposure),
-                           "valid_share": round(1 - sum(r["invalid"] for r in runs) / sum(r["frames"] for r in runs), 4),
+                           "valid_share": round(1 - sum(r["invalid"] for r in runs)
+                                                / sum(r["frames"] for r in runs), 4),
                            "mean_cameras_per_marker": round(float(np.mean([r["views"] for r in runs])), 2),
                            "paper": PAPER[name]}
             print(f"{model:11s} {name:13s} delivered {table[name]['delivered']}  valid {table[name]['valid_share']}"

@@ -97,7 +97,7 @@ async def test_automatic_registration_with_the_ur10_recovers_the_rooms_transform
                                                   "samples": 6, "settle_s": 0.2})
     config = config.model_copy(update={"simulation": config.simulation.model_copy(
         update={"tracker_to_global": TRUTH.tolist()})})
-    async with lifespan_client(config) as (client, system):
+    async with lifespan_client(config) as (client, _):
         response = await client.post("/api/v1/registration/workspace", json={"auto": True})
         assert response.status_code == 202, response.text
         again = await client.post("/api/v1/registration/workspace", json={"auto": True})
@@ -119,7 +119,7 @@ async def test_automatic_registration_with_the_ur10_recovers_the_rooms_transform
 
 
 async def test_an_automatic_run_can_be_cancelled_and_stops_the_arm(tmp_path) -> None:
-    async with lifespan_client(store_config(tmp_path)) as (client, system):
+    async with lifespan_client(store_config(tmp_path)) as (client, _):
         assert (await client.delete("/api/v1/registration/workspace/auto")).status_code == 409
         assert (await client.post("/api/v1/registration/workspace", json={"auto": True})).status_code == 202
         await asyncio.sleep(0.3)
