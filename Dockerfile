@@ -9,6 +9,7 @@ COPY drivers ./drivers
 COPY planner ./planner
 COPY simulators ./simulators
 COPY web ./web
+COPY data ./data
 COPY config.yaml config.schema.json ./
 RUN pip install --no-cache-dir .
 EXPOSE 8000

@@ -11,7 +11,7 @@ from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
-from .api import arms, objects, registration, sim, system, world, ws
+from .api import arms, catheter, objects, registration, sim, system, world, ws
 from .config import ArmmConfig
 from .system import System
 
@@ -55,7 +55,7 @@ def create_app(config: ArmmConfig) -> FastAPI:
         message, details = _describe_validation(error)
         return JSONResponse({"detail": message, "errors": details}, status_code=422)
 
-    for module in (arms, objects, registration, system, world, sim, ws):
+    for module in (arms, catheter, objects, registration, system, world, sim, ws):
         app.include_router(module.router)
     app.mount("/", StaticFiles(directory=web_root(), html=True), name="web")
     return app

@@ -231,6 +231,74 @@ class CIDConfig(_Section):
     max_length_mm: Positive = 500.0
 
 
+def _resolve(path: str) -> Path:
+    """A data file named in the config: as given (absolute, or from the working directory), else
+    relative to the project (the files shipped with it, e.g. the field map)."""
+    p = Path(path).expanduser()
+    if p.is_absolute() or p.exists():
+        return p
+    return Path(__file__).resolve().parent.parent / p
+
+
+def resolve_data_file(path: str) -> Path:
+    return _resolve(path)
+
+
+class FieldMapConfig(_Section):
+    """The coil's current-to-field map at 1 A on its xz plane (SPEC §9) and how it is fitted."""
+
+    file: str = Field("data/coil_field_map_1A.csv", description="CSV: x_mm, z_mm, bx_mT, by_mT, bz_mT (z ≥ face)")
+    representation: Literal["multipole", "poly_u", "poly"] = Field(
+        "multipole", description="multipole: axisymmetric expansion in 1/r (harmonic); poly_u: 5th-order polynomial "
+                                 "in (ρ, 1/(z+z0)); poly: raw polynomial in (ρ, z), as the paper")
+    order: int = Field(7, ge=1, le=12)
+    center_mm: Finite = Field(-60.0, lt=0, description="multipole origin / poly_u offset on the axis, behind the face")
+    gain: Positive = Field(1.0, description="calibration: scales the whole map")
+
+    @field_validator("file")
+    @classmethod
+    def _exists(cls, value: str) -> str:
+        if not _resolve(value).is_file():
+            raise ValueError(f"field map {value!r} does not exist")
+        return value
+
+
+class CatheterConfig(_Section):
+    """The magnetic catheter and where its distal segment starts (SPEC §9–§10, reference notes a4, a6)."""
+
+    field_map: FieldMapConfig = FieldMapConfig()
+    bending_stiffness_nm2: Positive = Field(
+        6e-4, description="EI of the distal segment: calibrate per catheter (6 Fr braided; 1–6 A then spans the "
+                          "branch angles of experiment 1, as the paper reports)")
+    free_length_mm: Positive = Field(50.0, description="length of the segment that bends")
+    magnet_moment_am2: Positive = Field(0.135, description="N45 Ø4 × 10 mm")
+    magnet_length_mm: Positive = 10.0
+    anchor_body: str | None = Field(None, description="tracked body carrying the segment's base (none: fixed in {G})")
+    anchor_position_mm: Vec3 = Field((-300.0, -100.0, 150.0), description="the bending segment's base (body, {G})")
+    base_direction: Vec3 = Field((0.0, 1.0, 0.0), description="the catheter's direction at that base")
+    bending_normal: Vec3 = Field((1.0, 0.0, 0.0), description="normal of the plane it bends in (+angle: normal × base)")
+    standoff_mm: Positive = Field(30.0, description="default distance from the tip to the coil face")
+    min_standoff_mm: Positive = Field(20.0, description="never closer (the map starts at 10 mm)")
+    max_standoff_mm: Positive = Field(200.0, le=200.0, description="never further (SPEC §9: x_μ ≤ 200 mm)")
+    max_angle_deg: Positive = Field(90.0, le=120.0)
+    field_leads_deg: list[Finite] = Field(
+        default_factory=lambda: [0.0, 10.0, 20.0, 30.0, 45.0],
+        description="field directions tried beyond the tip angle when no direction is given (least current wins)")
+    coil_speed_mm_s: Positive = Field(150.0, description="UR10 TCP speed to the coil pose")
+    reach_timeout_s: Positive = 60.0
+
+    @model_validator(mode="after")
+    def _geometry(self) -> CatheterConfig:
+        base, normal = np.asarray(self.base_direction), np.asarray(self.bending_normal)
+        if np.linalg.norm(base) < 1e-9 or np.linalg.norm(normal) < 1e-9:
+            raise ValueError("base_direction and bending_normal must be non-zero")
+        if abs(base @ normal) > 1e-6 * np.linalg.norm(base) * np.linalg.norm(normal):
+            raise ValueError("bending_normal must be perpendicular to base_direction")
+        if self.min_standoff_mm > self.standoff_mm or self.standoff_mm > self.max_standoff_mm:
+            raise ValueError("standoff_mm must lie within [min_standoff_mm, max_standoff_mm]")
+        return self
+
+
 class TelemetryConfig(_Section):
     rate_hz: float = Field(30.0, gt=0, le=120, allow_inf_nan=False)
     event_history: int = Field(500, ge=10, le=100_000)
@@ -317,6 +385,7 @@ class ArmmConfig(BaseSettings):
     tracking: TrackingConfig
     coil: CoilConfig
     cid: CIDConfig
+    catheter: CatheterConfig = CatheterConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
     health: HealthConfig = HealthConfig()
     hand: HandConfig = HandConfig()

@@ -33,6 +33,7 @@ from drivers.registry import SIMULATION, driver_class, load
 from planner.avoidance import ObstacleInput, ObstacleSet
 
 from .arm import Arm, ArmState, pose_transform
+from .catheter import CatheterService
 from .config import ArmmConfig
 from .events import EventLog
 from .health import Health
@@ -91,6 +92,7 @@ class System:
         self.cid: InsertionDeviceDriver = driver_class("cid", config.cid.driver.kind)(
             config.cid.driver, self.context)
         self.objects = ObjectRegistry(config.hand.label, hand_radius_m=config.hand.radius_mm * 1e-3)
+        self.catheter = CatheterService(config.catheter, config.coil, config.cid, self)
         self.registration = WorkspaceRegistration(config.tracking.registration,
                                                   np.array(config.tracking.tracker_to_global), self)
         self.tracking.set_registration(self.registration.T)  # a stored registration outranks the config's
@@ -183,6 +185,7 @@ class System:
         self.estop_reason = reason
         for arm in self.arms.values():
             arm.estop(reason)
+        self.catheter.stop(reason)  # the coil current ramps to 0, the CID stops, a deflection in progress ends
         self.amplifier.ramp_to_zero()
         self.cid.stop()
         self.events.emit("system", "estop", f"estop latched: {reason}", logging.WARNING, reason=reason)
@@ -246,6 +249,7 @@ class System:
                 try:
                     yield self
                 finally:
+                    await self.catheter.close()
                     await self._stop_arms()
             finally:
                 for name, device in self.devices().items():
@@ -298,11 +302,4 @@ class System:
                 "objects": [self.objects.describe(label, world) for label in self.objects.objects]}
 
     def catheter_dict(self) -> dict:
-        amp = self.amplifier.status()
-        cid = self.cid.status()
-        return {"coil_current_a": round(amp.current_a, 4), "target_current_a": round(amp.target_current_a, 4),
-                "field_mt": None, "predicted_angle_deg": None,
-                "insertion_length_mm": round(cid.length_m * 1e3, 3),
-                "commanded_length_mm": round(cid.target_length_m * 1e3, 3),
-                "state": "fault" if (amp.fault or cid.fault) else ("moving" if cid.moving else "idle"),
-                "fault": amp.fault or cid.fault}
+        return self.catheter.status()

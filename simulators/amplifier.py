@@ -43,7 +43,7 @@ class CoilDriveSimulator:
     def __init__(self, interface: str = "virtual", channel: str = "armm-coil", node_id: int = 1,
                  resistance_ohm: float = 3.4, inductance_h: float = 0.15, rated_current_a: float = 15.0,
                  dc_link_v: float = 48.0, trip_current_a: float = 16.0, continuous_current_a: float = 8.0,
-                 i2t_limit_a2s: float = 200.0, comm_timeout_s: float = 0.1, rate_hz: float = 2000.0,
+                 i2t_limit_a2s: float = 200.0, comm_timeout_s: float = 0.3, rate_hz: float = 2000.0,
                  clock=time.monotonic) -> None:
         self.interface, self.channel, self.node_id = interface, channel, node_id
         self.R, self.L = resistance_ohm, inductance_h

@@ -236,8 +236,10 @@ class CameraRigTracker:
         templates = [self._marker_templates[n] for n in names]
         predictions = {n: (s.rotation, s.position + self._velocity.get(n, np.zeros(3)) / self.rate_hz)
                        for n, s in self._last.items() if s.valid and n in self._templates}
-        labelled = label(points, templates, predictions, tolerance=2.5e-3, gate=0.025,
-                         max_error=self.error.max_marker_error_mm * 1e-3)
+        # markers off their template by σ each: distances mismatch by up to ~4σ, fits by ~2σ on average
+        placement = self.error.marker_placement_mm * 1e-3
+        labelled = label(points, templates, predictions, tolerance=max(2.5e-3, 4.0 * placement), gate=0.025,
+                         max_error=max(self.error.max_marker_error_mm * 1e-3, 4.0 * placement))
         R_GO, p_GO = self.T_G_O[:3, :3], self.T_G_O[:3, 3]
         samples, truth, seen_by = [], {}, {}
         start = 0

@@ -178,6 +178,27 @@ def _serve_one(args: argparse.Namespace) -> int:
     return until_signalled(serve)
 
 
+def _survey(args: argparse.Namespace) -> int:
+    import dataclasses
+    from pathlib import Path
+
+    from planner.magnetics import CoilModel, synthetic_field_map
+
+    model = CoilModel()
+    x = np.arange(args.x_mm[0], args.x_mm[1] + 1e-9, args.x_mm[2])
+    z = np.arange(args.z_mm[0], args.z_mm[1] + 1e-9, args.z_mm[2])
+    rows = synthetic_field_map(model, x, z, args.noise_mt, args.relative_noise, args.seed)
+    header = (f"# ARMM coil current-to-field map at 1 A on the coil's xz plane (z from the front face), synthetic: "
+              f"armm-sim field-map from planner.magnetics.CoilModel {dataclasses.asdict(model)}; teslameter noise "
+              f"{args.noise_mt} mT + {args.relative_noise * 100:g} % of |B|, seed {args.seed}. A lab replaces this "
+              f"file with its own survey.\nx_mm,z_mm,bx_mT,by_mT,bz_mT")
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savetxt(out, rows, delimiter=",", fmt="%.6g", header=header, comments="")
+    print(json.dumps({"written": str(out), "points": len(rows)}))
+    return 0
+
+
 def _pose6(kinematics, q: np.ndarray) -> list[float]:
     from planner.se3 import matrix_to_rotvec
 
@@ -243,7 +264,17 @@ def main(argv: list[str] | None = None) -> int:
     ur.add_argument("--duration", type=float, default=2.0)
     ur.add_argument("--print-hz", type=float, default=10.0)
     ur.add_argument("--realtime", action="store_true", help="pace the ticks on the wall clock")
+    survey = sub.add_parser("field-map", help="survey the physical coil model at 1 A on its xz plane, as a "
+                                              "teslameter would: the CSV config.yaml's catheter.field_map names")
+    survey.add_argument("--out", default="data/coil_field_map_1A.csv")
+    survey.add_argument("--x-mm", type=float, nargs=3, default=[-100.0, 100.0, 10.0], metavar=("FROM", "TO", "STEP"))
+    survey.add_argument("--z-mm", type=float, nargs=3, default=[10.0, 200.0, 5.0], metavar=("FROM", "TO", "STEP"))
+    survey.add_argument("--noise-mt", type=float, default=0.02, help="teslameter noise, σ per component")
+    survey.add_argument("--relative-noise", type=float, default=0.002, help="… plus this share of |B|")
+    survey.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
+    if args.device == "field-map":
+        return _survey(args)
     if args.device == "ur":
         return _serve_ur(args)
     if args.device == "ur-model":

@@ -198,6 +198,34 @@ function drawClosestPairs(arms) {
   ctx.lineWidth = 1;
 }
 
+function renderCatheter(c) {
+  if (!c) return;
+  const n = (v, unit, digits = 1) => (v === null || v === undefined ? "–" : `${Number(v).toFixed(digits)} ${unit}`);
+  document.getElementById("catheter").innerHTML =
+    `<div>state <b>${c.state}</b>${c.reason ? ` <small>(${c.reason})</small>` : ""}</div>` +
+    `<div>coil current <b>${n(c.coil_current_a, "A", 3)}</b> → ${n(c.target_current_a, "A", 3)}</div>` +
+    `<div>field at the tip <b>${n(c.field_mt, "mT", 2)}</b></div>` +
+    `<div>predicted tip angle <b>${n(c.predicted_angle_deg, "°", 2)}</b></div>` +
+    `<div>insertion <b>${n(c.insertion_length_mm, "mm", 2)}</b> of ${n(c.commanded_length_mm, "mm", 2)}` +
+    `${c.insertion_error_pct === null || c.insertion_error_pct === undefined ? "" : ` (error ${c.insertion_error_pct.toFixed(2)} %)`}</div>`;
+}
+
+function drawCatheter(c) {
+  // top view: the coil axis (from the coil towards the tip) and the predicted tip direction
+  if (!c || !c.plan) return;
+  const coil = c.plan.coil.position_mm, axis = c.plan.coil.axis, tip = c.plan.tip_mm, dir = c.plan.tip_direction;
+  const [cx, cy] = toCanvas(coil), [tx, ty] = toCanvas(tip);
+  const [ax, ay] = toCanvas(coil.map((v, i) => v - 120 * axis[i]));  // the coil body behind its face
+  ctx.strokeStyle = "#e1a95f"; ctx.lineWidth = 6;
+  ctx.beginPath(); ctx.moveTo(ax, ay); ctx.lineTo(cx, cy); ctx.stroke();
+  ctx.lineWidth = 1; ctx.setLineDash([3, 3]);
+  ctx.beginPath(); ctx.moveTo(cx, cy); ctx.lineTo(tx, ty); ctx.stroke(); ctx.setLineDash([]);
+  const [ex, ey] = toCanvas(tip.map((v, i) => v + 40 * dir[i]));
+  ctx.strokeStyle = "#7bed9f"; ctx.lineWidth = 2;
+  ctx.beginPath(); ctx.moveTo(tx, ty); ctx.lineTo(ex, ey); ctx.stroke(); ctx.lineWidth = 1;
+  ctx.fillStyle = "#7bed9f"; ctx.beginPath(); ctx.arc(tx, ty, 3, 0, 2 * Math.PI); ctx.fill();
+}
+
 function render(frame) {
   renderArms(frame.arms);
   renderEvents(frame.events);
@@ -206,6 +234,8 @@ function render(frame) {
   if (frame.world) { renderObjects(frame.world); drawObjects(frame.world); drawBodies(frame.world); }
   for (const arm of frame.arms) drawArm(arm);
   drawClosestPairs(frame.arms);
+  renderCatheter(frame.catheter);
+  drawCatheter(frame.catheter);
 }
 
 async function post(path, body) {
@@ -226,6 +256,23 @@ document.getElementById("target-form").onsubmit = async (event) => {
   const result = await post(`/api/v1/arms/${name}/target`, { position_mm, rotvec_rad: arm.tcp.rotvec_rad });
   document.getElementById("target-result").textContent = result.ok ? `accepted (${result.status})`
     : `refused (${result.status}): ${typeof result.data.detail === "string" ? result.data.detail : JSON.stringify(result.data.detail)}`;
+};
+
+function showResult(id, result) {
+  document.getElementById(id).textContent = result.ok ? `accepted (${result.status})`
+    : `refused (${result.status}): ${typeof result.data.detail === "string" ? result.data.detail : JSON.stringify(result.data.detail)}`;
+}
+
+document.getElementById("catheter-form").onsubmit = async (event) => {
+  event.preventDefault();
+  const body = { angle_deg: Number(document.getElementById("deflect-angle").value),
+                 standoff_mm: Number(document.getElementById("deflect-standoff").value) };
+  showResult("catheter-result", await post("/api/v1/catheter/deflect", body));
+};
+document.getElementById("insert").onclick = async () => {
+  const body = { length_mm: Number(document.getElementById("insert-length").value),
+                 speed_mm_s: Number(document.getElementById("insert-speed").value) };
+  showResult("catheter-result", await post("/api/v1/catheter/insert", body));
 };
 
 connect();

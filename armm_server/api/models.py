@@ -82,3 +82,14 @@ class RegistrationBody(Body):
         if self.auto == (self.pairs is not None):
             raise ValueError("give either pairs (at least 3) or auto: true")
         return self
+
+
+class DeflectBody(Body):
+    angle_deg: Finite
+    direction: Vec3 | None = None
+    standoff_mm: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+
+
+class InsertBody(Body):
+    length_mm: Annotated[float, Field(ge=-2000, le=2000, allow_inf_nan=False)]
+    speed_mm_s: Annotated[float, Field(gt=0, allow_inf_nan=False)]

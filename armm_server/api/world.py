@@ -1,4 +1,4 @@
-"""/api/v1/world (the tracked bodies in {G}) and /api/v1/catheter (coil and CID status)."""
+"""/api/v1/world: the tracked bodies in {G} and the registered objects."""
 
 from __future__ import annotations
 
@@ -14,7 +14,3 @@ router = APIRouter(prefix="/api/v1", tags=["world"])
 async def get_world(system: System = Depends(get_system)) -> dict:
     return system.world_dict()
 
-
-@router.get("/catheter")
-async def get_catheter(system: System = Depends(get_system)) -> dict:
-    return system.catheter_dict()

@@ -114,3 +114,35 @@ async def test_dashboard_draws_obstacles_and_the_closest_pair(config: ArmmConfig
             return n; }""")
         assert drawn > 20
         await page.screenshot(path=str(tmp_path / "obstacles.png"))
+
+
+async def test_dashboard_deflects_the_catheter_and_shows_the_coil_and_the_tip(config: ArmmConfig, browser) -> None:
+    async with served(config) as (address, system):
+        page = await browser.new_page()
+        await page.goto(f"http://{address}/")
+        await page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=10_000)
+        await page.fill("#deflect-angle", "150")
+        await page.click("#deflect")
+        await page.wait_for_function("document.getElementById('catheter-result').textContent.includes('422')")
+        assert "largest tip angle" in (await page.text_content("#catheter-result") or "")
+        await page.fill("#deflect-angle", "30")
+        await page.click("#deflect")
+        await page.wait_for_function("document.getElementById('catheter-result').textContent.includes('202')")
+        await page.wait_for_function("document.getElementById('catheter').textContent.includes('holding')",
+                                     timeout=60_000)
+        text = await page.text_content("#catheter") or ""
+        assert "30.0" in text and "mT" in text
+        # the coil axis is drawn in its colour on the top view
+        drawn = await page.evaluate("""() => {
+            const c = document.getElementById('topview');
+            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
+            for (let i = 0; i < d.length; i += 4) {
+                if (d[i] === 0xe1 && d[i + 1] === 0xa9 && d[i + 2] === 0x5f) return true;
+            }
+            return false; }""")
+        assert drawn
+        await page.fill("#insert-length", "10")
+        await page.fill("#insert-speed", "10")
+        await page.click("#insert")
+        await page.wait_for_function("document.getElementById('catheter-result').textContent.includes('202')")
+        assert system.cid.status().target_length_m > 0.009

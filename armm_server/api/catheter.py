@@ -1,0 +1,45 @@
+"""/api/v1/catheter: bend the tip (coil pose + current), feed the catheter (CID), their status."""
+
+from __future__ import annotations
+
+import numpy as np
+from fastapi import APIRouter, Depends, HTTPException
+
+from ..catheter import CatheterRefused
+from ..system import System
+from .deps import get_system, unprocessable
+from .models import DeflectBody, InsertBody
+
+router = APIRouter(prefix="/api/v1/catheter", tags=["catheter"])
+
+
+def _refused(refused: CatheterRefused) -> HTTPException:
+    if refused.status == 422:
+        return unprocessable(refused.field, str(refused))
+    return HTTPException(refused.status, str(refused))
+
+
+@router.get("")
+async def get_catheter(system: System = Depends(get_system)) -> dict:
+    return system.catheter.status()
+
+
+@router.post("/deflect", status_code=202)
+async def deflect(body: DeflectBody, system: System = Depends(get_system)) -> dict:
+    """Plan the coil pose and current for the tip angle, then move the UR10 there and ramp the
+    current. 422 (nothing changes) when a limit binds: the angle, the stand-off, the current."""
+    direction = None if body.direction is None else np.asarray(body.direction)
+    try:
+        plan = await system.catheter.deflect(body.angle_deg, direction, body.standoff_mm)
+    except CatheterRefused as refused:
+        raise _refused(refused) from None
+    return {"state": system.catheter.state, **plan.as_dict(), "predicted_angle_deg": round(body.angle_deg, 4)}
+
+
+@router.post("/insert", status_code=202)
+async def insert(body: InsertBody, system: System = Depends(get_system)) -> dict:
+    """Feed (positive) or retract (negative) the catheter by ``length_mm`` at ``speed_mm_s``."""
+    try:
+        return system.catheter.insert(body.length_mm, body.speed_mm_s)
+    except CatheterRefused as refused:
+        raise _refused(refused) from None

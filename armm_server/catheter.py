@@ -1,0 +1,362 @@
+"""Catheter steering: coil pose, coil current and insertion, coordinated (SPEC §9–§10; API:
+/api/v1/catheter).
+
+``deflect`` plans (pure: planner.magnetics) the current and the coil pose that bend the tip to the
+asked angle — the coil on the line through the predicted tip along the field direction, at the
+stand-off, its axis through the tip, rolled about that axis to keep the UR10 clear of its joint
+limits — and refuses (422, naming the binding limit) what it cannot do within the current limit,
+the stand-offs and the field map. Then, in a task: the current ramps to 0 (never move a live
+coil), the UR10 goes to the coil pose through the obstacle-aware planner, and the current ramps to
+the planned value through the amplifier driver. ``insert`` drives the CID by a length at a bounded
+speed and reports commanded vs actual length and the insertion error. Anything that stops the arm,
+an estop, an amplifier or CID fault ends a deflection with the current ramped to 0, reported.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import time
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from planner.magnetics import DeflectionModel, FieldFit, OutsideFieldMap, coil_pose, read_field_map
+
+from .config import CatheterConfig, CIDConfig, CoilConfig, resolve_data_file
+
+if TYPE_CHECKING:
+    from .system import System
+
+log = logging.getLogger("armm.catheter")
+COMPONENT = "catheter"
+ROLLS_DEG = (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 120.0, -120.0, 150.0, -150.0, 180.0)
+
+
+class CatheterRefused(Exception):
+    def __init__(self, status: int, field: str, message: str) -> None:
+        super().__init__(message)
+        self.status = status
+        self.field = field
+
+
+@dataclass(frozen=True)
+class DeflectionPlan:
+    angle: float  # rad, the tip angle asked for
+    current: float  # A, signed
+    standoff: float  # m
+    field_direction: float  # rad in the bending plane, from the base direction
+    tip: np.ndarray  # predicted magnet centre, {G}
+    tip_direction: np.ndarray  # predicted tip tangent, {G}
+    coil: np.ndarray  # 4×4 coil TCP pose in {G}
+    field: float  # T at the tip
+    force: np.ndarray  # N on the magnet, {G}
+    roll: float = 0.0
+
+    def as_dict(self) -> dict:
+        return {"angle_deg": round(math.degrees(self.angle), 4), "current_a": round(self.current, 4),
+                "standoff_mm": round(self.standoff * 1e3, 3),
+                "field_direction_deg": round(math.degrees(self.field_direction), 3),
+                "field_mt": round(self.field * 1e3, 3), "force_mn": (self.force * 1e3).round(3).tolist(),
+                "tip_mm": (self.tip * 1e3).round(3).tolist(), "tip_direction": self.tip_direction.round(6).tolist(),
+                "coil": {"position_mm": (self.coil[:3, 3] * 1e3).round(3).tolist(),
+                         "axis": self.coil[:3, 2].round(6).tolist(), "roll_deg": round(math.degrees(self.roll), 1)}}
+
+
+class CatheterService:
+    def __init__(self, config: CatheterConfig, coil: CoilConfig, cid: CIDConfig, system: System) -> None:
+        self.config = config
+        self.coil_config = coil
+        self.cid_config = cid
+        self.system = system
+        fm = config.field_map
+        x, z, bx, bz = read_field_map(str(resolve_data_file(fm.file)))
+        self.fit = FieldFit.fit(x, z, bx * fm.gain, bz * fm.gain, fm.representation, fm.order, fm.center_mm * 1e-3)
+        self.model = DeflectionModel(config.bending_stiffness_nm2, config.free_length_mm * 1e-3,
+                                     config.magnet_moment_am2, config.magnet_length_mm * 1e-3)
+        self.state = "idle"  # idle | positioning | energising | holding | fault
+        self.reason: str | None = None
+        self.plan: DeflectionPlan | None = None
+        self._task: asyncio.Task | None = None
+        self.insertion_start_m: float | None = None
+        self.insertion_error_pct: float | None = None
+        self._insertion_started = self._insertion_until = 0.0
+        log.info("field map %s fitted (%s, order %d): RMSE %.3f mT, mean relative error %.2f %%", fm.file,
+                 fm.representation, fm.order, self.fit.stats["rmse_mT"], self.fit.stats["mean_relative_error_pct"])
+
+    # ---- geometry ------------------------------------------------------------------------------
+
+    def frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The segment's base point and its bending plane (e1 along the catheter, e2 the +angle side), {G}."""
+        cfg = self.config
+        anchor = np.asarray(cfg.anchor_position_mm) * 1e-3
+        e1 = np.asarray(cfg.base_direction, dtype=float)
+        n = np.asarray(cfg.bending_normal, dtype=float)
+        if cfg.anchor_body is not None:
+            world = self.system.tracking.world.value
+            body = None if world is None else world.bodies.get(cfg.anchor_body)
+            if body is None or not body.valid:
+                raise CatheterRefused(409, "anchor_body", f"the catheter's body {cfg.anchor_body!r} is not tracked now")
+            anchor = body.rotation @ anchor + body.position
+            e1, n = body.rotation @ e1, body.rotation @ n
+        e1 = e1 / np.linalg.norm(e1)
+        n = n / np.linalg.norm(n)
+        return anchor, e1, np.cross(n, e1)
+
+    def _on_axis(self, standoff: float) -> tuple[np.ndarray, np.ndarray]:
+        return self.fit.field_and_gradient(np.array([0.0, 0.0, standoff]))
+
+    # ---- planning (pure) -----------------------------------------------------------------------
+
+    def plan_deflection(self, angle_deg: float, direction: np.ndarray | None = None,
+                        standoff_mm: float | None = None) -> DeflectionPlan:
+        cfg = self.config
+        if abs(angle_deg) > cfg.max_angle_deg:
+            raise CatheterRefused(422, "angle_deg", f"{angle_deg:g}° exceeds the largest tip angle "
+                                                    f"{cfg.max_angle_deg:g}°")
+        standoff_mm = cfg.standoff_mm if standoff_mm is None else standoff_mm
+        low = max(cfg.min_standoff_mm, self.fit.z_min * 1e3)
+        high = min(cfg.max_standoff_mm, self.fit.z_max * 1e3)
+        if not low <= standoff_mm <= high:
+            raise CatheterRefused(422, "standoff_mm", f"{standoff_mm:g} mm is outside [{low:g}, {high:g}] mm (the "
+                                                      f"stand-off limits and the field map)")
+        anchor, e1, e2 = self.frame()
+        angle = math.radians(angle_deg)
+        standoff = standoff_mm * 1e-3
+        try:
+            B1, G1 = self._on_axis(standoff)
+        except OutsideFieldMap as exc:
+            raise CatheterRefused(422, "standoff_mm", str(exc)) from None
+        limit = self.coil_config.current_limit_a
+        if direction is not None:
+            d = np.asarray(direction, dtype=float)
+            in_plane = np.array([d @ e1, d @ e2])
+            if np.linalg.norm(in_plane) < 1e-6 * max(np.linalg.norm(d), 1e-12):
+                raise CatheterRefused(422, "direction", "the direction is perpendicular to the bending plane")
+            betas = [math.atan2(in_plane[1], in_plane[0])]
+        else:
+            sign = 1.0 if angle >= 0 else -1.0
+            betas = [angle + sign * math.radians(lead) for lead in cfg.field_leads_deg]
+        best: tuple[float, float] | None = None
+        for beta in betas:
+            current = self.model.current_for(angle, beta, B1, G1, limit)
+            if current is not None and (best is None or abs(current) < abs(best[0])):
+                best = (current, beta)
+        if best is None:
+            reached = max((abs(self.model.tip_angle(s * limit, b, B1, G1)) for b in betas for s in (1, -1)),
+                          default=0.0)
+            raise CatheterRefused(422, "angle_deg", f"bending the tip to {angle_deg:g}° at a stand-off of "
+                                                    f"{standoff_mm:g} mm needs more than the current limit {limit:g} A "
+                                                    f"(at most {math.degrees(reached):.1f}° there); move the coil "
+                                                    f"closer (standoff_mm) or give another field direction")
+        current, beta = best
+        theta = self.model.tip_angle(current, beta, B1, G1)
+        tip_plane = self.model.magnet_position(theta)
+        tip = anchor + tip_plane[0] * e1 + tip_plane[1] * e2
+        tip_direction = math.cos(theta) * e1 + math.sin(theta) * e2
+        field_dir = math.cos(beta) * e1 + math.sin(beta) * e2
+        coil = coil_pose(tip, field_dir, standoff, reference_x=np.cross(e1, e2))
+        force_plane = self.model.force(theta, current, beta, B1, G1)
+        force = force_plane[0] * e1 + force_plane[1] * e2
+        return DeflectionPlan(angle, current, standoff, beta, tip, tip_direction, coil,
+                              abs(current * B1[2]), force)
+
+    # ---- doing it ------------------------------------------------------------------------------
+
+    async def deflect(self, angle_deg: float, direction: np.ndarray | None, standoff_mm: float | None
+                      ) -> DeflectionPlan:
+        if self.system.estop_latched:
+            raise CatheterRefused(409, "state", "estop is latched: reset it first")
+        fault = self.system.amplifier.status().fault
+        if fault:
+            raise CatheterRefused(409, "state", f"the coil amplifier is faulted: {fault}")
+        arm = self._arm()
+        plan = self.plan_deflection(angle_deg, direction, standoff_mm)
+        plan = await self._choose_roll(arm, plan)
+        try:
+            arm.check_target_allowed()
+        except Exception as refused:
+            raise CatheterRefused(409, "state", str(refused)) from None
+        self.cancel("a new deflection replaces it")
+        self.plan = plan
+        self.state, self.reason = "positioning", None
+        self._task = asyncio.get_running_loop().create_task(self._carry_out(arm, plan), name="catheter:deflect")
+        self.system.events.emit(COMPONENT, "catheter", f"deflect to {angle_deg:g}°: {plan.current:+.3f} A at "
+                                                       f"{plan.standoff * 1e3:.0f} mm", **plan.as_dict())
+        return plan
+
+    def _arm(self):
+        arm = self.system.arms.get("ur10") or next(
+            (a for a in self.system.arms.values() if a.config.tool.kind == "coil"), None)
+        if arm is None:
+            raise CatheterRefused(409, "state", "no arm carries the coil")
+        return arm
+
+    async def _choose_roll(self, arm, plan: DeflectionPlan) -> DeflectionPlan:
+        """The roll about the coil axis whose IK solution stays furthest from the joint limits."""
+        from planner.magnetics import _axis_angle
+
+        best, best_margin = None, -np.inf
+        lower, upper = arm.kin.q_lower, arm.kin.q_upper
+        for roll_deg in ROLLS_DEG:
+            roll = math.radians(roll_deg)
+            R = _axis_angle(plan.coil[:3, 2], roll) @ plan.coil[:3, :3]
+            q = await arm.solve_reachability(plan.coil[:3, 3], R)
+            if q is None:
+                continue
+            margin = float(np.min(np.minimum(q - lower, upper - q) / (upper - lower)))
+            if margin > best_margin:
+                best, best_margin = (roll, R), margin
+        if best is None:
+            p = plan.coil[:3, 3] * 1e3
+            raise CatheterRefused(422, "angle_deg", f"the coil pose at ({p[0]:.0f}, {p[1]:.0f}, {p[2]:.0f}) mm is not "
+                                                    f"reachable by {arm.name} at any roll about its axis")
+        roll, R = best
+        coil = plan.coil.copy()
+        coil[:3, :3] = R
+        return DeflectionPlan(plan.angle, plan.current, plan.standoff, plan.field_direction, plan.tip,
+                              plan.tip_direction, coil, plan.field, plan.force, roll)
+
+    async def _carry_out(self, arm, plan: DeflectionPlan) -> None:
+        from .arm import ArmState
+
+        amplifier = self.system.amplifier
+        try:
+            amplifier.set_current(0.0)  # never move a live coil over the patient
+            await self._until(lambda: abs(amplifier.status().current_a) < 0.05, 10.0, "the current did not fall to 0")
+            arm.set_target(plan.coil[:3, 3], plan.coil[:3, :3], self.config.coil_speed_mm_s * 1e-3)
+            deadline = asyncio.get_running_loop().time() + self.config.reach_timeout_s
+            while arm.state != ArmState.REACHED:
+                if arm.state not in (ArmState.MOVING, ArmState.IDLE):
+                    raise RuntimeError(f"{arm.name} is {arm.state} ({arm.reason}) on its way to the coil pose")
+                if asyncio.get_running_loop().time() > deadline:
+                    raise RuntimeError(f"{arm.name} did not reach the coil pose in {self.config.reach_timeout_s:g} s")
+                await asyncio.sleep(0.02)
+            self.state = "energising"
+            amplifier.set_current(plan.current)
+            await self._until(lambda: abs(amplifier.status().current_a - plan.current) < 0.05,
+                              abs(plan.current) / 0.5 + 10.0, "the current did not reach its target")
+            self.state = "holding"
+            self.system.events.emit(COMPONENT, "catheter", f"holding {plan.current:+.3f} A: tip predicted at "
+                                                           f"{self.predicted_angle_deg():.2f}°")
+        except asyncio.CancelledError:
+            amplifier.ramp_to_zero()
+            raise
+        except Exception as exc:  # whatever stopped it: current to 0, say why
+            amplifier.ramp_to_zero()
+            self.state, self.reason = "fault", str(exc)
+            self.system.events.emit(COMPONENT, "catheter", f"deflection failed: {exc}; coil current to 0 A",
+                                    logging.WARNING)
+
+    async def _until(self, condition, timeout_s: float, message: str) -> None:
+        deadline = asyncio.get_running_loop().time() + timeout_s
+        while not condition():
+            fault = self.system.amplifier.status().fault
+            if fault:
+                raise RuntimeError(f"coil amplifier fault: {fault}")
+            if self.system.estop_latched:
+                raise RuntimeError("estop")
+            if asyncio.get_running_loop().time() > deadline:
+                raise RuntimeError(message)
+            await asyncio.sleep(0.02)
+
+    def cancel(self, reason: str) -> None:
+        if self._task is not None and not self._task.done():
+            self._task.cancel()
+            self.system.events.emit(COMPONENT, "catheter", f"deflection cancelled: {reason}")
+        self._task = None
+
+    def stop(self, reason: str) -> None:
+        """Estop or shutdown: current to 0, CID still."""
+        self.cancel(reason)
+        self.system.amplifier.ramp_to_zero()
+        with contextlib.suppress(Exception):
+            self.system.cid.stop()
+        if self.plan is not None:
+            self.state, self.reason = "idle", reason
+
+    async def close(self) -> None:
+        if self._task is not None and not self._task.done():
+            self._task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await self._task
+
+    # ---- insertion -----------------------------------------------------------------------------
+
+    def insert(self, length_mm: float, speed_mm_s: float) -> dict:
+        if self.system.estop_latched:
+            raise CatheterRefused(409, "state", "estop is latched: reset it first")
+        limit = self.cid_config.max_speed_mm_s
+        if not 0 < speed_mm_s <= limit:
+            raise CatheterRefused(422, "speed_mm_s", f"{speed_mm_s:g} mm/s is outside (0, {limit:g}] mm/s")
+        status = self.system.cid.status()
+        if status.fault:
+            raise CatheterRefused(409, "state", f"the CID is faulted: {status.fault}")
+        target = status.target_length_m * 1e3 + length_mm
+        if not 0.0 <= target <= self.cid_config.max_length_mm:
+            raise CatheterRefused(422, "length_mm", f"the insertion would end at {target:g} mm, outside [0, "
+                                                    f"{self.cid_config.max_length_mm:g}] mm")
+        self.insertion_start_m = status.length_m
+        self.insertion_error_pct = None
+        self._insertion_until = time.monotonic() + abs(length_mm) / speed_mm_s + 3.0  # give up waiting then
+        self._insertion_started = time.monotonic()
+        self.system.cid.move_to(target * 1e-3, speed_mm_s * 1e-3)
+        self.system.events.emit(COMPONENT, "catheter", f"insert {length_mm:+g} mm at {speed_mm_s:g} mm/s → "
+                                                       f"{target:g} mm", length_mm=length_mm)
+        return {"commanded_length_mm": round(target, 3), "speed_mm_s": speed_mm_s,
+                "insertion_length_mm": round(status.length_m * 1e3, 3)}
+
+    # ---- status --------------------------------------------------------------------------------
+
+    def predicted_angle_deg(self) -> float | None:
+        """The tip angle the measured coil current gives, with the coil where the plan put it."""
+        if self.plan is None:
+            return None
+        B1, G1 = self._on_axis(self.plan.standoff)
+        current = self.system.amplifier.status().current_a
+        return math.degrees(self.model.tip_angle(current, self.plan.field_direction, B1, G1))
+
+    def status(self) -> dict:
+        amp = self.system.amplifier.status()
+        cid = self.system.cid.status()
+        plan = self.plan
+        field = force = None
+        if plan is not None:
+            B1, G1 = self._on_axis(plan.standoff)
+            field = round(abs(amp.current_a * B1[2]) * 1e3, 3)
+            theta = self.model.tip_angle(amp.current_a, plan.field_direction, B1, G1)
+            e1, e2 = self._frame_or_plan()
+            f = self.model.force(theta, amp.current_a, plan.field_direction, B1, G1)
+            force = ((f[0] * e1 + f[1] * e2) * 1e3).round(3).tolist()
+        if self.insertion_start_m is not None and self.insertion_error_pct is None and not cid.moving:
+            # done once it stands still at its target, or stands still after it should have arrived
+            arrived = abs(cid.length_m - cid.target_length_m) < 0.5e-3
+            now = time.monotonic()
+            if (arrived and now - self._insertion_started > 0.2) or now > self._insertion_until:
+                moved = cid.target_length_m - self.insertion_start_m
+                if moved:
+                    self.insertion_error_pct = abs(cid.length_m - cid.target_length_m) / abs(moved) * 100.0
+        error = self.insertion_error_pct
+        state = "fault" if (amp.fault or cid.fault) else self.state
+        return {"coil_current_a": round(amp.current_a, 4), "target_current_a": round(amp.target_current_a, 4),
+                "field_mt": field,
+                "predicted_angle_deg": None if plan is None else round(self.predicted_angle_deg(), 3),
+                "force_mn": force,
+                "insertion_length_mm": round(cid.length_m * 1e3, 3),
+                "commanded_length_mm": round(cid.target_length_m * 1e3, 3),
+                "insertion_error_pct": None if error is None else round(error, 3),
+                "cid_moving": cid.moving,
+                "state": state, "reason": self.reason, "fault": amp.fault or cid.fault,
+                "plan": None if plan is None else plan.as_dict()}
+
+    def _frame_or_plan(self) -> tuple[np.ndarray, np.ndarray]:
+        try:
+            _, e1, e2 = self.frame()
+        except CatheterRefused:
+            assert self.plan is not None
+            e1 = self.plan.tip_direction
+            e2 = np.cross(self.plan.coil[:3, 0], e1)
+        return e1, e2

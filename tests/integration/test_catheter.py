@@ -1,0 +1,111 @@
+"""Catheter steering end to end on the simulated hardware, over the real protocols (UR10 over
+RTDE, the coil drive over CANopen, the CID over Dynamixel 2.0): deflect, insert, every limit
+refused with nothing changed, an estop mid-deflection."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+
+import numpy as np
+import pytest
+
+from tests.conftest import config_with, lifespan_client
+
+
+async def arms_ready(system, timeout: float = 10.0) -> None:
+    deadline = asyncio.get_running_loop().time() + timeout
+    while not all(a.sample is not None for a in system.arms.values()):
+        assert asyncio.get_running_loop().time() < deadline
+        await asyncio.sleep(0.02)
+
+
+async def until(client, predicate, timeout: float = 60.0) -> dict:
+    deadline = asyncio.get_running_loop().time() + timeout
+    while True:
+        state = (await client.get("/api/v1/catheter")).json()
+        if predicate(state):
+            return state
+        assert asyncio.get_running_loop().time() < deadline, state
+        await asyncio.sleep(0.05)
+
+
+async def test_deflect_to_30_degrees_then_insert_20_mm(config) -> None:
+    async with lifespan_client(config) as (client, system):
+        await arms_ready(system)
+        response = await client.post("/api/v1/catheter/deflect", json={"angle_deg": 30.0})
+        assert response.status_code == 202, response.text
+        plan = response.json()
+        assert abs(plan["current_a"]) <= 6.0 and 20.0 <= plan["standoff_mm"] <= 200.0
+        currents: list[float] = []
+
+        async def record() -> None:  # the measured current, sampled much faster than it ramps
+            while True:
+                currents.append(system.amplifier.status().current_a)
+                await asyncio.sleep(0.002)
+
+        recorder = asyncio.create_task(record())
+        state = await until(client, lambda s: s["state"] in ("holding", "fault"))
+        recorder.cancel()
+        assert state["state"] == "holding", state
+        # the arm put the coil where the plan says: its TCP on the coil pose, the tip on its axis
+        tcp = system.arms["ur10"].kin.tcp_pose()
+        np.testing.assert_allclose(tcp[:3, 3] * 1e3, plan["coil"]["position_mm"], atol=1.5)
+        assert np.degrees(np.arccos(np.clip(tcp[:3, 2] @ np.array(plan["coil"]["axis"]), -1, 1))) < 0.6
+        # the current ramped (never stepped) to the plan and the tip is predicted at 30°
+        assert state["coil_current_a"] == pytest.approx(plan["current_a"], abs=0.05)
+        between = [c for c in currents if 0.05 < abs(c) < abs(plan["current_a"]) - 0.05]
+        assert len(between) >= 3  # it passed through intermediate values
+        assert np.abs(np.diff(currents)).max() < 0.25  # 10 A/s: no jump
+        assert state["predicted_angle_deg"] == pytest.approx(30.0, abs=0.5)
+        assert state["field_mt"] > 0 and len(state["force_mn"]) == 3
+        start = state["insertion_length_mm"]
+        response = await client.post("/api/v1/catheter/insert", json={"length_mm": 20.0, "speed_mm_s": 10.0})
+        assert response.status_code == 202, response.text
+        state = await until(client, lambda s: not s["cid_moving"] and s["insertion_error_pct"] is not None, 20.0)
+        assert state["insertion_length_mm"] - start == pytest.approx(20.0, abs=0.1)
+        assert state["commanded_length_mm"] == pytest.approx(start + 20.0, abs=1e-6)
+        assert state["insertion_error_pct"] < 0.5
+        frame = system.telemetry.frame() if hasattr(system.telemetry, "frame") else None
+        if frame is not None:
+            assert frame["catheter"]["predicted_angle_deg"] is not None
+
+
+@pytest.mark.parametrize(("path", "body", "field"), [
+    ("deflect", {"angle_deg": 150.0}, "angle_deg"),
+    ("deflect", {"angle_deg": 30.0, "standoff_mm": 250.0}, "standoff_mm"),
+    ("deflect", {"angle_deg": 30.0, "standoff_mm": 5.0}, "standoff_mm"),
+    ("deflect", {"angle_deg": 80.0, "standoff_mm": 190.0}, "current limit"),
+    ("deflect", {"angle_deg": float("nan")}, "angle_deg"),
+    ("deflect", {"angle_deg": 30.0, "direction": [1.0, 0.0, 0.0]}, "direction"),
+    ("insert", {"length_mm": 20.0, "speed_mm_s": 50.0}, "speed_mm_s"),
+    ("insert", {"length_mm": -20.0, "speed_mm_s": 5.0}, "length_mm"),
+    ("insert", {"length_mm": 20.0, "speed_mm_s": 0.0}, "speed_mm_s"),
+])
+async def test_every_limit_is_a_422_naming_it_and_changes_nothing(config, path: str, body: dict, field: str) -> None:
+    async with lifespan_client(config) as (client, _):
+        before = (await client.get("/api/v1/catheter")).json()
+        ur10 = (await client.get("/api/v1/arms/ur10")).json()
+        response = await client.post(f"/api/v1/catheter/{path}", content=json.dumps(body, allow_nan=True),
+                                     headers={"content-type": "application/json"})
+        assert response.status_code == 422, response.text
+        assert field in json.dumps(response.json())
+        await asyncio.sleep(0.1)
+        after = (await client.get("/api/v1/catheter")).json()
+        assert after["plan"] is None and after["state"] == before["state"]
+        assert after["target_current_a"] == 0.0 and after["commanded_length_mm"] == before["commanded_length_mm"]
+        assert (await client.get("/api/v1/arms/ur10")).json()["state"] == ur10["state"]
+
+
+async def test_an_estop_while_the_coil_is_live_ramps_the_current_to_zero() -> None:
+    config = config_with()
+    async with lifespan_client(config) as (client, system):
+        await arms_ready(system)
+        assert (await client.post("/api/v1/catheter/deflect", json={"angle_deg": 20.0})).status_code == 202
+        await until(client, lambda s: s["state"] in ("energising", "holding", "fault"))
+        await until(client, lambda s: abs(s["coil_current_a"]) > 0.2 or s["state"] == "fault")
+        assert (await client.post("/api/v1/estop")).status_code in (200, 202)
+        state = await until(client, lambda s: abs(s["coil_current_a"]) < 0.01, 10.0)
+        assert state["target_current_a"] == 0.0
+        refused = await client.post("/api/v1/catheter/deflect", json={"angle_deg": 20.0})
+        assert refused.status_code == 409 and "estop" in refused.json()["detail"]
