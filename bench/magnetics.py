@@ -67,7 +67,7 @@ def timing(fit: FieldFit, model: DeflectionModel) -> dict:
         current = model.current_for(angle, angle + math.radians(20), B1, G1, 6.0)
         plan.append(time.perf_counter_ns() - t)
         t = time.perf_counter_ns()
-        model.tip_angle(current, angle + math.radians(20), B1, G1)
+        model.tip_angle(-3.0 if current is None else current, angle + math.radians(20), B1, G1)
         forward.append(time.perf_counter_ns() - t)
     return {"field_and_gradient": percentiles_us(samples[100:]), "current_for_angle": percentiles_us(plan),
             "angle_for_current": percentiles_us(forward)}
