@@ -44,6 +44,7 @@ workspace:
 tracking:
   driver: {kind: natnet, server: 192.168.1.20, local_ip: 192.168.1.5, natnet_version: "4.1", rate_hz: 120.0}
   lost_after_s: 0.05
+  registration: {store: /var/lib/armm/registration.json}   # POST /api/v1/registration/workspace {"auto": true}
 
 coil:
   driver: {kind: cia402, transport: canopen, interface: socketcan, channel: can0, node_id: 1, mode: cst,
@@ -61,3 +62,8 @@ hand:
 
 simulation:
   ur_arms: []                 # real robots: the daemon simulates none of them
+
+catheter:                     # calibrate EI and the field map's gain against the catheter in use
+  field_map: {file: data/coil_field_map_1A.csv}   # replace with the lab's teslameter survey
+  bending_stiffness_nm2: 6.0e-4
+  free_length_mm: 50.0

@@ -242,6 +242,7 @@ class CatheterService:
             self.state = "holding"
             self.system.events.emit(COMPONENT, "catheter", f"holding {plan.current:+.3f} A: tip predicted at "
                                                            f"{self.predicted_angle_deg():.2f}°")
+            await self._hold(arm)
         except asyncio.CancelledError:
             amplifier.ramp_to_zero()
             raise
@@ -250,6 +251,23 @@ class CatheterService:
             self.state, self.reason = "fault", str(exc)
             self.system.events.emit(COMPONENT, "catheter", f"deflection failed: {exc}; coil current to 0 A",
                                     logging.WARNING)
+
+    async def _hold(self, arm) -> None:
+        """While the coil is live, the field at the tip is only what was planned if the coil stays
+        where it was put: the moment the UR10 leaves its pose (standby, the hand, a fault, an estop,
+        another target) or the amplifier or the CID faults, the current ramps to 0."""
+        from .arm import ArmState
+
+        while True:
+            await asyncio.sleep(0.01)
+            amp, cid = self.system.amplifier.status(), self.system.cid.status()
+            if arm.state != ArmState.REACHED:
+                raise RuntimeError(f"{arm.name} left the coil pose ({arm.state}: {arm.reason})")
+            if amp.fault:
+                raise RuntimeError(f"coil amplifier fault: {amp.fault}")
+            if cid.fault:
+                self.system.cid.stop()
+                raise RuntimeError(f"CID fault: {cid.fault}")
 
     async def _until(self, condition, timeout_s: float, message: str) -> None:
         deadline = asyncio.get_running_loop().time() + timeout_s

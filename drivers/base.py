@@ -216,6 +216,10 @@ class InsertionDeviceDriver(ABC):
     @abstractmethod
     def status(self) -> InsertionStatus: ...
 
+    @abstractmethod
+    def reboot(self) -> None:
+        """Clear a latched fault (the servo's reboot), keeping the length reference; holds still after."""
+
 
 @dataclass
 class DriverContext:

@@ -127,6 +127,7 @@ class MockInsertionDevice(InsertionDeviceDriver):
         self.link = LinkHealth()
         self.moves: list[tuple[float, float]] = []
         self.stops = 0
+        self.reboots = 0
         self.fault: str | None = None
 
     async def connect(self) -> None:
@@ -145,3 +146,7 @@ class MockInsertionDevice(InsertionDeviceDriver):
     def status(self) -> InsertionStatus:
         last = self.moves[-1][0] if self.moves else 0.0
         return InsertionStatus(length_m=last, target_length_m=last, moving=False, fault=self.fault)
+
+    def reboot(self) -> None:
+        self.reboots += 1
+        self.fault = None

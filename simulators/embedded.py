@@ -483,3 +483,6 @@ class SimInsertionDevice(InsertionDeviceDriver):
     def status(self) -> InsertionStatus:
         self._advance()
         return InsertionStatus(self._length, self._target, abs(self._target - self._length) > 1e-9)
+
+    def reboot(self) -> None:
+        self.stop()  # nothing latches in this model: a reboot only stops it

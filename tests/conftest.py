@@ -105,3 +105,11 @@ async def served(config: ArmmConfig) -> AsyncIterator[tuple[str, System]]:
     finally:
         server.should_exit = True
         await asyncio.wait_for(task, 10)
+
+
+async def cancel_tasks(tasks: list[asyncio.Task]) -> None:
+    """Cancel a test's helper tasks and wait until each has ended."""
+    for task in tasks:
+        task.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await task

@@ -43,3 +43,15 @@ async def insert(body: InsertBody, system: System = Depends(get_system)) -> dict
         return system.catheter.insert(body.length_mm, body.speed_mm_s)
     except CatheterRefused as refused:
         raise _refused(refused) from None
+
+
+@router.post("/cid/reboot", status_code=202)
+async def reboot_cid(system: System = Depends(get_system)) -> dict:
+    """Reboot the CID's servo: the only way out of its hardware errors (overload, overheating).
+    It holds still afterwards, the insertion length carried on; 409 while it moves."""
+    status = system.cid.status()
+    if status.moving:
+        raise HTTPException(409, "the CID is moving: stop it first")
+    system.cid.reboot()
+    system.events.emit("catheter", "catheter", f"CID servo reboot requested (fault: {status.fault})")
+    return {"rebooting": True, "fault": status.fault}

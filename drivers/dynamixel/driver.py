@@ -45,6 +45,7 @@ class DynamixelCIDDriver(InsertionDeviceDriver):
         self._zero_ticks = 0
         self._target_m = 0.0
         self._fault: str | None = None
+        self._reboot = False
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self._port = None
@@ -96,6 +97,13 @@ class DynamixelCIDDriver(InsertionDeviceDriver):
     def status(self) -> InsertionStatus:
         return self._status
 
+    def reboot(self) -> None:
+        """REBOOT the servo (its only way out of a hardware error), in the driver thread: torque
+        comes back on where it stands, the insertion length carries on from where it was (a
+        reboot may drop the multi-turn count, so the zero is re-based), and it holds still."""
+        with self._lock:
+            self._reboot = True
+
     # ---- the servo (driver thread) ---------------------------------------------------------------
 
     def _open(self) -> None:
@@ -143,6 +151,9 @@ class DynamixelCIDDriver(InsertionDeviceDriver):
         p, port = self._packets, self._port
         if what == "ping":
             value, comm, error = p.ping(port, sid)
+        elif what == "reboot":
+            comm, error = p.reboot(port, sid)
+            value = None
         elif what == "read":
             address, size = args
             method = {1: p.read1ByteTxRx, 2: p.read2ByteTxRx, 4: p.read4ByteTxRx}[size]
@@ -187,7 +198,34 @@ class DynamixelCIDDriver(InsertionDeviceDriver):
                 self._lost(f"{type(exc).__name__}: {exc}")
             time.sleep(max(0.0, period - (time.monotonic() - started)))
 
+    def _do_reboot(self) -> None:
+        length = self._status.length_m
+        self._call("reboot")
+        deadline = time.monotonic() + 2.0
+        while True:  # the servo is back when it answers a ping
+            try:
+                self._call("ping")
+                break
+            except ServoError:
+                if time.monotonic() > deadline:
+                    raise
+                time.sleep(0.05)
+        self._write(dx.TORQUE_ENABLE, 0)
+        self._write(dx.OPERATING_MODE, dx.EXTENDED_POSITION_MODE)
+        ticks = self._read(dx.PRESENT_POSITION)
+        self._zero_ticks = ticks - round(length / self._metres_per_tick)
+        self._write(dx.GOAL_POSITION, ticks)
+        self._write(dx.TORQUE_ENABLE, 1)
+        self._fault = None
+        self._target_m = length
+        self.link.last_error = None
+        log.info("CID servo rebooted; holding at %.3f mm", length * 1e3)
+
     def _poll(self) -> None:
+        with self._lock:
+            reboot, self._reboot = self._reboot, False
+        if reboot:
+            self._do_reboot()
         self._alert = False
         ticks = self._read(dx.PRESENT_POSITION)
         moving = bool(self._read(dx.MOVING))

@@ -31,6 +31,14 @@ async def browser():
             await instance.close()
 
 
+async def live_page(browser, address: str):
+    """The dashboard open in a new tab, once its telemetry is live."""
+    page = await browser.new_page()
+    await page.goto(f"http://{address}/")
+    await page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=10_000)
+    return page
+
+
 async def test_dashboard_goes_live_shows_both_arms_and_follows_a_target(config: ArmmConfig, tmp_path,
                                                                         browser) -> None:
     async with served(config) as (address, _system):
@@ -66,9 +74,7 @@ async def test_dashboard_goes_live_shows_both_arms_and_follows_a_target(config: 
 
 async def test_dashboard_form_sends_a_target_and_shows_refusals(config: ArmmConfig, browser) -> None:
     async with served(config) as (address, system):
-        page = await browser.new_page()
-        await page.goto(f"http://{address}/")
-        await page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=10_000)
+        page = await live_page(browser, address)
         await page.select_option("#target-arm", "ur5")
         for axis, value in zip("xyz", ["2000", "0", "300"], strict=True):
             await page.fill(f"#target-{axis}", value)
@@ -99,9 +105,7 @@ async def test_dashboard_draws_obstacles_and_the_closest_pair(config: ArmmConfig
             assert response.status_code == 201
             await client.post("/api/v1/arms/ur10/target", json={"position_mm": [38, 450, 467],
                                                                  "rotvec_rad": [3.14159265, 0, 0]})
-        page = await browser.new_page()
-        await page.goto(f"http://{address}/")
-        await page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=10_000)
+        page = await live_page(browser, address)
         await page.wait_for_function("document.getElementById('objects').textContent.includes('OBS (static')")
         await page.wait_for_function(
             "document.querySelector('#arm-ur10 .clearance').textContent.includes('OBS')", timeout=15_000)
@@ -118,9 +122,7 @@ async def test_dashboard_draws_obstacles_and_the_closest_pair(config: ArmmConfig
 
 async def test_dashboard_deflects_the_catheter_and_shows_the_coil_and_the_tip(config: ArmmConfig, browser) -> None:
     async with served(config) as (address, system):
-        page = await browser.new_page()
-        await page.goto(f"http://{address}/")
-        await page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=10_000)
+        page = await live_page(browser, address)
         await page.fill("#deflect-angle", "150")
         await page.click("#deflect")
         await page.wait_for_function("document.getElementById('catheter-result').textContent.includes('422')")

@@ -16,6 +16,7 @@ from drivers.ur.driver import URArmDriver
 from simulators.embedded import EmbeddedSimulation, SimArmDriver
 from simulators.ur import URSimulator
 from simulators.ur_controller import URControllerModel
+from tests.conftest import cancel_tasks
 
 Q0 = np.array([0.0, -1.5708, 1.5708, -1.5708, -1.5708, 0.0])
 EYE = tuple(tuple(row) for row in np.eye(4))
@@ -60,10 +61,7 @@ async def backend(kind: str):
         yield driver
     finally:
         await driver.close()
-        for task in tasks:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        await cancel_tasks(tasks)
 
 
 KINDS = pytest.mark.parametrize("kind", ["mock", "sim", "ur"])

@@ -109,3 +109,15 @@ async def test_an_estop_while_the_coil_is_live_ramps_the_current_to_zero() -> No
         assert state["target_current_a"] == 0.0
         refused = await client.post("/api/v1/catheter/deflect", json={"angle_deg": 20.0})
         assert refused.status_code == 409 and "estop" in refused.json()["detail"]
+
+
+async def test_the_coil_goes_dead_when_the_arm_leaves_its_pose() -> None:
+    async with lifespan_client(config_with()) as (client, system):
+        await arms_ready(system)
+        assert (await client.post("/api/v1/catheter/deflect", json={"angle_deg": 25.0})).status_code == 202
+        await until(client, lambda s: s["state"] in ("holding", "fault"))
+        assert abs(system.amplifier.status().current_a) > 0.5
+        assert (await client.post("/api/v1/arms/ur10/standby")).status_code == 202
+        state = await until(client, lambda s: abs(s["coil_current_a"]) < 0.01, 10.0)
+        assert state["state"] == "fault" and "left the coil pose" in state["reason"]
+        assert any("deflection failed" in e.message for e in system.events.recent())

@@ -103,5 +103,9 @@ async def test_insertion_device_contract(kind: str, tmp_path) -> None:
         driver.stop()
         await asyncio.sleep(0.1)
         assert not driver.status().moving
+        driver.reboot()  # no fault to clear: it holds still where it is, the length unchanged
+        await asyncio.sleep(0.3)
+        assert driver.status().fault is None and not driver.status().moving
+        assert driver.status().length_m == pytest.approx(0.012, abs=0.1e-3)
         await driver.close()
         assert driver.link.state == LinkState.DISCONNECTED

@@ -65,6 +65,15 @@ async def test_an_overload_is_reported_and_the_cid_stops() -> None:
         driver.move_to(0.060, 0.005)  # refused while the fault holds: nothing is written
         await asyncio.sleep(0.2)
         assert simulator.length_ticks == stopped_at
+        length = driver.status().length_m
+        driver.reboot()  # the only way out: the fault clears, the length carries on, it holds still
+        await wait(lambda: driver.status().fault is None)
+        assert driver.status().length_m == pytest.approx(length, abs=0.05e-3)
+        assert driver.status().target_length_m == pytest.approx(length, abs=0.05e-3)
+        await asyncio.sleep(0.2)
+        assert abs(simulator.length_ticks - stopped_at) <= 1
+        driver.move_to(length + 0.002, 0.010)
+        await wait(lambda: abs(driver.status().length_m - (length + 0.002)) < 0.1e-3 and not driver.status().moving)
 
 
 async def test_a_servo_that_stops_answering_is_reported_and_held_when_it_comes_back() -> None:

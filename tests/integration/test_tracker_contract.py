@@ -18,6 +18,7 @@ from drivers.natnet.driver import NatNetTrackerDriver
 from planner.se3 import matrix_to_rotvec, rotvec_to_matrix
 from simulators.embedded import EmbeddedSimulation, SimTrackerDriver
 from simulators.tracker import NatNetSimulator
+from tests.conftest import cancel_tasks
 
 ROTVEC = np.array([0.2, -0.1, 0.4])
 HOSTS = (f"127.0.0.{k}" for k in itertools.count(60))
@@ -77,10 +78,7 @@ async def backend(kind: str):
         yield driver, room
     finally:
         await driver.close()
-        for task in tasks:
-            task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await task
+        await cancel_tasks(tasks)
 
 
 KINDS = pytest.mark.parametrize("kind", ["mock", "sim", "natnet", "natnet-multicast"])

@@ -205,3 +205,24 @@ def test_the_occlusion_broadphase_changes_nothing() -> None:
                                       occ.seg_b) < occ.radius).any(axis=2)
     np.testing.assert_array_equal(fast, brute)
     assert brute.any() and not brute.all()
+
+
+def test_a_moving_body_gets_its_velocity_from_the_rigs_frames() -> None:
+    """The daemon's constant-velocity filter over the camera rig's noisy, late frames: the
+    feed-forward of a 200 mm/s obstacle is right to a few per cent."""
+    from simulators.world import Motion
+
+    mover = body("M", [-0.3, 0.0, 0.35])
+    mover.motion = Motion("path", waypoints=((-0.3, 0.0, 0.35), (0.3, 0.0, 0.35)), speed=0.2)
+    rig = CameraRigTracker(world_with(mover), error=ErrorModel(seed=3))
+    task = TrackingTask(MockTracker(), np.eye(4), 0.05, 5, EventLog(), Health())
+    period_ns = int(1e9 / 120)
+    velocities = []
+    for k in range(240):  # 2 s: 0.4 m of the 0.6 m path, one way
+        samples = rig.measure(k / 120)
+        task.world.publish(task.ingest(TrackerFrame(k + 1, rig.last_capture.time_s, k * period_ns, samples)))
+        if k > 20:
+            velocities.append(task.world.value.bodies["M"].velocity)
+    v = np.mean(velocities, axis=0)
+    np.testing.assert_allclose(v, [0.2, 0.0, 0.0], atol=0.006)
+    assert np.std(np.array(velocities)[:, 0]) < 0.05
