@@ -19,7 +19,7 @@ import contextlib
 import logging
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -55,6 +55,17 @@ class DeflectionPlan:
     field: float  # T at the tip
     force: np.ndarray  # N on the magnet, {G}
     roll: float = 0.0
+    e1: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0]))  # the bending plane, {G}
+    e2: np.ndarray = field(default_factory=lambda: np.array([0.0, 1.0, 0.0]))
+    ramp: np.ndarray = field(default_factory=lambda: np.zeros(1))  # A: the current ramp, 0 → current
+    path: np.ndarray = field(default_factory=lambda: np.zeros(1))  # rad: the tip angle along it, coil held
+    coil_plane: np.ndarray = field(default_factory=lambda: np.zeros(2))  # m: the coil face in the plane
+
+    def angle_at(self, current: float) -> float:
+        """The tip angle (rad) the held coil gives at a measured current (along the ramp's path)."""
+        if current * self.current < 0:
+            return 0.0  # the wrong sign: the plan does not know that side; report the tip as straight
+        return float(np.interp(abs(current), np.abs(self.ramp), self.path))
 
     def as_dict(self) -> dict:
         return {"angle_deg": round(math.degrees(self.angle), 4), "current_a": round(self.current, 4),
@@ -140,20 +151,35 @@ class CatheterService:
         else:
             sign = 1.0 if angle >= 0 else -1.0
             betas = [angle + sign * math.radians(lead) for lead in cfg.field_leads_deg]
-        best: tuple[float, float] | None = None
+        best: tuple[float, float, np.ndarray, np.ndarray] | None = None
+        within_limit: list[float] = []  # where the tip would really settle, for the refusal
         for beta in betas:
             current = self.model.current_for(angle, beta, B1, G1, limit)
-            if current is not None and (best is None or abs(current) < abs(best[0])):
-                best = (current, beta)
+            if current is None or (best is not None and abs(current) >= abs(best[0])):
+                continue
+            # the coil is held where this plan puts it while the current ramps from 0: does the tip,
+            # starting straight, follow to the planned equilibrium, and is it stable there?
+            coil_plane = self.model.magnet_position(angle) + standoff * np.array([math.cos(beta), math.sin(beta)])
+            ramp = np.linspace(0.0, current, 41)
+            path = self.model.fixed_coil_path(ramp, coil_plane, beta, self.fit)
+            settled = path[-1]
+            within_limit.append(settled)
+            if np.isfinite(settled) and abs(settled - angle) < math.radians(0.25):
+                best = (current, beta, ramp, path)
         if best is None:
-            reached = max((abs(self.model.tip_angle(s * limit, b, B1, G1)) for b in betas for s in (1, -1)),
-                          default=0.0)
-            raise CatheterRefused(422, "angle_deg", f"bending the tip to {angle_deg:g}° at a stand-off of "
-                                                    f"{standoff_mm:g} mm needs more than the current limit {limit:g} A "
-                                                    f"(at most {math.degrees(reached):.1f}° there); move the coil "
-                                                    f"closer (standoff_mm) or give another field direction")
-        current, beta = best
-        theta = self.model.tip_angle(current, beta, B1, G1)
+            if within_limit:
+                where = [f"{math.degrees(a):.1f}°" for a in within_limit if np.isfinite(a)]
+                raise CatheterRefused(
+                    422, "angle_deg", f"no field direction bends the tip stably to {angle_deg:g}° at a stand-off of "
+                                      f"{standoff_mm:g} mm within the current limit {limit:g} A (with the coil held, "
+                                      f"the tip would settle at {', '.join(where) or 'no equilibrium'}); move the "
+                                      f"coil closer (standoff_mm) or give another field direction")
+            raise CatheterRefused(
+                422, "angle_deg", f"bending the tip to {angle_deg:g}° at a stand-off of {standoff_mm:g} mm needs more "
+                                  f"than the current limit {limit:g} A; move the coil closer (standoff_mm) or give "
+                                  f"another field direction")
+        current, beta, ramp, path = best
+        theta = angle
         tip_plane = self.model.magnet_position(theta)
         tip = anchor + tip_plane[0] * e1 + tip_plane[1] * e2
         tip_direction = math.cos(theta) * e1 + math.sin(theta) * e2
@@ -162,7 +188,9 @@ class CatheterService:
         force_plane = self.model.force(theta, current, beta, B1, G1)
         force = force_plane[0] * e1 + force_plane[1] * e2
         return DeflectionPlan(angle, current, standoff, beta, tip, tip_direction, coil,
-                              abs(current * B1[2]), force)
+                              abs(current * B1[2]), force, e1=e1, e2=e2, ramp=ramp, path=path,
+                              coil_plane=self.model.magnet_position(angle)
+                              + standoff * np.array([math.cos(beta), math.sin(beta)]))
 
     # ---- doing it ------------------------------------------------------------------------------
 
@@ -174,7 +202,10 @@ class CatheterService:
         if fault:
             raise CatheterRefused(409, "state", f"the coil amplifier is faulted: {fault}")
         arm = self._arm()
-        plan = self.plan_deflection(angle_deg, direction, standoff_mm)
+        if self.system.registration.auto.state == "running":
+            raise CatheterRefused(409, "state", "an automatic registration is moving the UR10")
+        # the fixed-coil checks take tens of ms: off the event loop, so the control loops keep going
+        plan = await asyncio.to_thread(self.plan_deflection, angle_deg, direction, standoff_mm)
         plan = await self._choose_roll(arm, plan)
         try:
             arm.check_target_allowed()
@@ -187,6 +218,13 @@ class CatheterService:
         self.system.events.emit(COMPONENT, "catheter", f"deflect to {angle_deg:g}°: {plan.current:+.3f} A at "
                                                        f"{plan.standoff * 1e3:.0f} mm", **plan.as_dict())
         return plan
+
+    @property
+    def arm_name(self) -> str | None:
+        try:
+            return self._arm().name
+        except CatheterRefused:
+            return None
 
     def _arm(self):
         arm = self.system.arms.get("ur10") or next(
@@ -217,8 +255,7 @@ class CatheterService:
         roll, R = best
         coil = plan.coil.copy()
         coil[:3, :3] = R
-        return DeflectionPlan(plan.angle, plan.current, plan.standoff, plan.field_direction, plan.tip,
-                              plan.tip_direction, coil, plan.field, plan.force, roll)
+        return replace(plan, coil=coil, roll=roll)
 
     async def _carry_out(self, arm, plan: DeflectionPlan) -> None:
         from .arm import ArmState
@@ -228,21 +265,27 @@ class CatheterService:
             amplifier.set_current(0.0)  # never move a live coil over the patient
             await self._until(lambda: abs(amplifier.status().current_a) < 0.05, 10.0, "the current did not fall to 0")
             arm.set_target(plan.coil[:3, 3], plan.coil[:3, :3], self.config.coil_speed_mm_s * 1e-3)
+            target = arm.target  # ours: anyone else's target is a reason to stop
             deadline = asyncio.get_running_loop().time() + self.config.reach_timeout_s
             while arm.state != ArmState.REACHED:
                 if arm.state not in (ArmState.MOVING, ArmState.IDLE):
                     raise RuntimeError(f"{arm.name} is {arm.state} ({arm.reason}) on its way to the coil pose")
+                if arm.target is not target:
+                    raise RuntimeError(f"{arm.name} was given another target on its way to the coil pose")
                 if asyncio.get_running_loop().time() > deadline:
                     raise RuntimeError(f"{arm.name} did not reach the coil pose in {self.config.reach_timeout_s:g} s")
                 await asyncio.sleep(0.02)
             self.state = "energising"
             amplifier.set_current(plan.current)
             await self._until(lambda: abs(amplifier.status().current_a - plan.current) < 0.05,
-                              abs(plan.current) / 0.5 + 10.0, "the current did not reach its target")
+                              abs(plan.current) / 0.5 + 10.0, "the current did not reach its target",
+                              lambda: self._check_live(arm, target))
             self.state = "holding"
             self.system.events.emit(COMPONENT, "catheter", f"holding {plan.current:+.3f} A: tip predicted at "
                                                            f"{self.predicted_angle_deg():.2f}°")
-            await self._hold(arm)
+            while True:
+                await asyncio.sleep(0.01)
+                self._check_live(arm, target)
         except asyncio.CancelledError:
             amplifier.ramp_to_zero()
             raise
@@ -252,26 +295,32 @@ class CatheterService:
             self.system.events.emit(COMPONENT, "catheter", f"deflection failed: {exc}; coil current to 0 A",
                                     logging.WARNING)
 
-    async def _hold(self, arm) -> None:
+    def _check_live(self, arm, target) -> None:
         """While the coil is live, the field at the tip is only what was planned if the coil stays
         where it was put: the moment the UR10 leaves its pose (standby, the hand, a fault, an estop,
-        another target) or the amplifier or the CID faults, the current ramps to 0."""
+        another target) or the amplifier or the CID faults, this raises and the current ramps to 0."""
         from .arm import ArmState
 
-        while True:
-            await asyncio.sleep(0.01)
-            amp, cid = self.system.amplifier.status(), self.system.cid.status()
-            if arm.state != ArmState.REACHED:
-                raise RuntimeError(f"{arm.name} left the coil pose ({arm.state}: {arm.reason})")
-            if amp.fault:
-                raise RuntimeError(f"coil amplifier fault: {amp.fault}")
-            if cid.fault:
-                self.system.cid.stop()
-                raise RuntimeError(f"CID fault: {cid.fault}")
+        amp, cid = self.system.amplifier.status(), self.system.cid.status()
+        if arm.state != ArmState.REACHED or arm.target is not target:
+            raise RuntimeError(f"{arm.name} left the coil pose ({arm.state}: {arm.reason})")
+        if amp.fault:
+            raise RuntimeError(f"coil amplifier fault: {amp.fault}")
+        if cid.fault:
+            self.system.cid.stop()
+            raise RuntimeError(f"CID fault: {cid.fault}")
 
-    async def _until(self, condition, timeout_s: float, message: str) -> None:
+    @property
+    def live(self) -> bool:
+        """The coil is (about to be) energised over the patient: the UR10 is the catheter's."""
+        return self.state in ("positioning", "energising", "holding") and self._task is not None \
+            and not self._task.done()
+
+    async def _until(self, condition, timeout_s: float, message: str, check=None) -> None:
         deadline = asyncio.get_running_loop().time() + timeout_s
         while not condition():
+            if check is not None:
+                check()
             fault = self.system.amplifier.status().fault
             if fault:
                 raise RuntimeError(f"coil amplifier fault: {fault}")
@@ -313,7 +362,10 @@ class CatheterService:
         status = self.system.cid.status()
         if status.fault:
             raise CatheterRefused(409, "state", f"the CID is faulted: {status.fault}")
-        target = status.target_length_m * 1e3 + length_mm
+        base = status.target_length_m
+        if not status.moving and abs(status.length_m - status.target_length_m) > 0.5e-3:
+            base = status.length_m  # it stopped short (slip, a stall): go on from where it is
+        target = base * 1e3 + length_mm
         if not 0.0 <= target <= self.cid_config.max_length_mm:
             raise CatheterRefused(422, "length_mm", f"the insertion would end at {target:g} mm, outside [0, "
                                                     f"{self.cid_config.max_length_mm:g}] mm")
@@ -333,9 +385,7 @@ class CatheterService:
         """The tip angle the measured coil current gives, with the coil where the plan put it."""
         if self.plan is None:
             return None
-        B1, G1 = self._on_axis(self.plan.standoff)
-        current = self.system.amplifier.status().current_a
-        return math.degrees(self.model.tip_angle(current, self.plan.field_direction, B1, G1))
+        return math.degrees(self.plan.angle_at(self.system.amplifier.status().current_a))
 
     def status(self) -> dict:
         amp = self.system.amplifier.status()
@@ -343,12 +393,9 @@ class CatheterService:
         plan = self.plan
         field = force = None
         if plan is not None:
-            B1, G1 = self._on_axis(plan.standoff)
-            field = round(abs(amp.current_a * B1[2]) * 1e3, 3)
-            theta = self.model.tip_angle(amp.current_a, plan.field_direction, B1, G1)
-            e1, e2 = self._frame_or_plan()
-            f = self.model.force(theta, amp.current_a, plan.field_direction, B1, G1)
-            force = ((f[0] * e1 + f[1] * e2) * 1e3).round(3).tolist()
+            B, F = self._at_tip(plan, amp.current_a)
+            field = round(float(np.linalg.norm(B)) * 1e3, 3)
+            force = ((F[0] * plan.e1 + F[1] * plan.e2) * 1e3).round(3).tolist()
         if self.insertion_start_m is not None and self.insertion_error_pct is None and not cid.moving:
             # done once it stands still at its target, or stands still after it should have arrived
             arrived = abs(cid.length_m - cid.target_length_m) < 0.5e-3
@@ -370,11 +417,17 @@ class CatheterService:
                 "state": state, "reason": self.reason, "fault": amp.fault or cid.fault,
                 "plan": None if plan is None else plan.as_dict()}
 
-    def _frame_or_plan(self) -> tuple[np.ndarray, np.ndarray]:
+    def _at_tip(self, plan: DeflectionPlan, current: float) -> tuple[np.ndarray, np.ndarray]:
+        """Field (T, in the coil's frame) and force (N, in the bending plane) at the magnet, where
+        the held coil's current puts it."""
+        theta = plan.angle_at(current)
+        m = self.model.magnet_position(theta)
+        beta = plan.field_direction
+        z = -np.array([math.cos(beta), math.sin(beta)])
+        x = np.array([-z[1], z[0]])
+        r = m - plan.coil_plane
         try:
-            _, e1, e2 = self.frame()
-        except CatheterRefused:
-            assert self.plan is not None
-            e1 = self.plan.tip_direction
-            e2 = np.cross(self.plan.coil[:3, 0], e1)
-        return e1, e2
+            B1, G1 = self.fit.field_and_gradient(np.array([r @ x, 0.0, r @ z]))
+        except OutsideFieldMap:
+            return np.full(3, np.nan), np.full(2, np.nan)
+        return current * B1, self.model.force(theta, current, beta, B1, G1)

@@ -176,6 +176,8 @@ class RegistrationConfig(_Section):
 
     store: str | None = Field(None, description="file the accepted T_O^G is kept in across restarts (none: not kept)")
     max_rms_mm: Positive = Field(1.0, description="refuse a fit whose RMS residual (FRE) exceeds this")
+    min_pairs: int = Field(4, ge=3, le=200, description="fewest pairs accepted: one more than a fit needs, so a "
+                                                       "bad pair shows in the leave-one-out error")
     max_loo_mm: Positive = Field(2.0, description="refuse a fit whose leave-one-out error exceeds this")
     min_spread_mm: Positive = Field(10.0, description="refuse points closer than this (RMS) to a line")
     arm: str = Field("ur10", description="the arm that carries the calibration tool")

@@ -119,15 +119,25 @@ class WorkspaceRegistration:
         self.last = data.get("figures")
         log.info("workspace registration loaded from %s", path)
 
-    def _save(self) -> None:
+    def _save(self, T: np.ndarray, source: str, accepted_at: float, result: dict) -> None:
+        """Write the transform durably before it is used: temp file, fsync, atomic rename, fsync of
+        the directory — a crash or a power cut leaves the old file or the new one, never half."""
         path = self.store
         if path is None:
             return
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(path.suffix + ".tmp")
-        tmp.write_text(json.dumps({"T_O_G": self.T.tolist(), "source": self.source, "accepted_at": self.accepted_at,
-                                   "figures": self.last}, indent=1))
-        os.replace(tmp, path)  # atomic: a crash leaves the old file or the new one, never half
+        with open(tmp, "w") as file:
+            json.dump({"T_O_G": T.tolist(), "source": source, "accepted_at": accepted_at, "figures": result},
+                      file, indent=1)
+            file.flush()
+            os.fsync(file.fileno())
+        os.replace(tmp, path)
+        directory = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(directory)
+        finally:
+            os.close(directory)
 
     # ---- fitting -------------------------------------------------------------------------------
 
@@ -138,11 +148,19 @@ class WorkspaceRegistration:
 
     def fit(self, tracker_m: np.ndarray, global_m: np.ndarray, source: str) -> dict:
         """Fit, and apply if acceptable; raise :class:`RegistrationRefused` otherwise (nothing changes)."""
+        if source == "pairs" and self.auto.state == "running":
+            raise RegistrationRefused("pairs", "an automatic registration is running: wait for it or cancel it")
+        if len(tracker_m) < self.config.min_pairs:
+            self._refused("pairs", f"{len(tracker_m)} pairs: at least {self.config.min_pairs} are needed (one more "
+                                   f"than the 3 a fit needs, so that a bad pair shows)", {})
         try:
             fit = fit_registration(tracker_m, global_m, min_spread=self.config.min_spread_mm * 1e-3)
         except DegenerateError as exc:
             self._refused("pairs", f"degenerate point pairs: {exc}", {})
         result = figures(fit)
+        if fit.unchecked:
+            self._refused("pairs", f"degenerate point pairs: {fit.unchecked} of them are the only ones off a line, "
+                                   f"so nothing checks them; add points off that line", result)
         if fit.rms * 1e3 > self.config.max_rms_mm:
             self._refused("pairs", f"RMS residual {fit.rms * 1e3:.3f} mm exceeds the limit "
                                    f"{self.config.max_rms_mm:g} mm", result)
@@ -158,13 +176,14 @@ class WorkspaceRegistration:
         raise RegistrationRefused(field_name, message, result)
 
     def apply(self, T: np.ndarray, source: str, result: dict) -> None:
+        accepted_at = time.time()
+        self._save(np.asarray(T, dtype=float), source, accepted_at, result)  # kept first: then in force
         self.T = np.asarray(T, dtype=float)
         self.source = source
-        self.accepted_at = time.time()
+        self.accepted_at = accepted_at
         self.last = result
         self.last_refused = None
         self.system.tracking.set_registration(self.T)
-        self._save()
         self.system.events.emit(COMPONENT, "registration",
                                 f"workspace registration accepted ({source}): RMS {result.get('rms_mm')} mm, "
                                 f"max {result.get('max_mm')} mm", rms_mm=result.get("rms_mm"))
@@ -196,6 +215,8 @@ class WorkspaceRegistration:
         arm = self.system.arms.get(self.config.arm)
         if arm is None:
             raise RegistrationRefused("auto", f"registration.arm {self.config.arm!r} is not a configured arm")
+        if self.system.catheter.live and self.system.catheter.arm_name == arm.name:
+            raise RegistrationRefused("auto", f"{arm.name} holds the coil for a deflection: not now")
         self.auto = AutoRun("running", 0, len(self.config.reference_points_mm), started_at=time.time())
         self._task = asyncio.get_running_loop().create_task(self._run_auto(), name="registration:auto")
         self.system.events.emit(COMPONENT, "registration",
@@ -209,6 +230,8 @@ class WorkspaceRegistration:
         return True
 
     async def _run_auto(self) -> None:
+        from .arm import ArmState
+
         arm = self.system.arms[self.config.arm]
         cfg = self.config
         tracker_points, global_points = [], []
@@ -223,8 +246,12 @@ class WorkspaceRegistration:
                 arm.set_target(p_g, R_g, cfg.speed_mm_s * 1e-3)
                 await self._until_reached(arm, k, cfg.timeout_per_point_s)
                 await asyncio.sleep(cfg.settle_s)
+                p_tcp_before = arm.kin.tcp_position()
                 p_o = await self._tracked_position(cfg.body, cfg.samples)
                 p_tcp = arm.kin.tcp_position()
+                if arm.state != ArmState.REACHED or np.linalg.norm(p_tcp - p_tcp_before) > 0.2e-3:
+                    raise RegistrationRefused("auto", f"{arm.name} moved while reference point {k + 1} was sampled "
+                                                      f"({arm.state})")
                 tracker_points.append(p_o)
                 global_points.append(p_tcp)
                 self.auto.pairs.append({"tracker_mm": (p_o * 1e3).round(4).tolist(),

@@ -8,7 +8,8 @@ Two ways, as a motion-capture pipeline does it:
 2. **Recognition.** A body without a prediction (new, or lost) is found from its template's
    pairwise distances alone, which an asymmetric template makes unique: every pair of points whose
    distance matches a template pair seeds a candidate; the markers that fit both of its ends are
-   added; the candidate with most markers, then least residual, wins.
+   added; the first candidate with all the template's markers wins, else the one with most
+   markers and then least residual.
 
 Each body takes its points out of the pool before the next is labelled; points nobody takes are
 ghosts (false cross-camera correspondences) or stray reflections, and are reported as unlabelled.

@@ -431,10 +431,14 @@ class DeflectionModel:
     Pseudo-rigid-body model (Howell, *Compliant Mechanisms*, 2001; end-moment constants γ = 0.7346,
     c_θ = 1.5164, K_Θ = 2.0643, exact for a pure end moment): a pivot at (1 − γ)L, a torsion spring
     ``K = γ K_Θ EI / L``, tip angle ``θ = c_θ Θ``. Loads: the magnet's torque ``(μ × B)_z`` and the
-    gradient force acting at the magnet's centre. The coil is placed relative to the deflected tip
-    (on its axis at the stand-off, in the bending plane at field direction β), so the field and its
-    gradient at the tip follow from the fit on the axis alone. Not modelled: gravity on the magnet
-    (9 mN, a few degrees of sag for stiff shafts), contact with the vessel wall."""
+    gradient force acting at the magnet's centre. β is the direction from the tip to the coil, in
+    the plane; the field at the tip points along β for a negative current (the coil's z axis points
+    from the coil to the tip). Planning places the coil relative to the *deflected* tip (on its
+    axis at the stand-off), so :meth:`tip_angle` and :meth:`current_for` need the fit on the axis
+    only; :meth:`fixed_coil_path` then checks that the tip, starting straight with the coil held
+    there, really follows the current ramp to that equilibrium (and that it is stable). Not
+    modelled: gravity on the magnet (9 mN, a few degrees of sag for stiff shafts), contact with
+    the vessel wall."""
 
     bending_stiffness: float = 1.5e-4  # N·m², EI (4 Fr nylon-12; reference notes a6)
     free_length: float = 0.05  # m
@@ -503,6 +507,50 @@ class DeflectionModel:
                 return self.c_theta * brentq(residual, min(a, b), max(a, b), xtol=1e-13)
             a, fa = b, fb
         return self.c_theta * a
+
+    def fixed_coil_path(self, currents: np.ndarray, coil: np.ndarray, beta: float, fit: FieldFit
+                        ) -> np.ndarray:
+        """The tip angles (rad) as the current follows ``currents`` (from 0, one sign, rising) with
+        the coil held where the plan put it — its face centre at ``coil`` (plane coordinates, m),
+        its axis along −(cos β, sin β) — the field and gradient taken at the magnet wherever it is.
+        Quasi-static: each equilibrium is continued from the one before; NaN from the point where
+        the tip loses its equilibrium (it would jump) or leaves the field map."""
+        zx, zy = -math.cos(beta), -math.sin(beta)
+        xx, xy = -zy, zx  # the coil's in-plane x axis (any roll: the field is axisymmetric)
+
+        def residual(Theta: float, current: float) -> float:
+            theta = self.c_theta * Theta
+            m = self.magnet_position(theta)
+            rx, ry = m[0] - coil[0], m[1] - coil[1]
+            local = np.array([rx * xx + ry * xy, 0.0, rx * zx + ry * zy])
+            B1, G1 = fit.field_and_gradient(local)
+            return self.loads(theta, Theta, current, beta, B1, G1) - self.spring * Theta
+
+        out = np.full(len(currents), np.nan)
+        Theta = 0.0
+        step = math.radians(0.5) / self.c_theta
+        for k, current in enumerate(currents):
+            try:
+                f = residual(Theta, current)
+                if abs(f) > 1e-15:
+                    direction = math.copysign(step, f)
+                    a, fa = Theta, f
+                    for _ in range(240):  # at most 120° of travel for one current step: beyond, a jump
+                        b = a + direction
+                        fb = residual(b, current)
+                        if fa * fb <= 0:
+                            Theta = brentq(residual, min(a, b), max(a, b), args=(current,), xtol=1e-12)
+                            break
+                        a, fa = b, fb
+                    else:
+                        return out
+                h = 1e-4
+                if residual(Theta + h, current) - residual(Theta - h, current) > 0:
+                    return out  # an unstable equilibrium: the tip would not stay there
+            except OutsideFieldMap:
+                return out
+            out[k] = self.c_theta * Theta
+        return out
 
     def current_for(self, angle: float, beta: float, B1: np.ndarray, G1: np.ndarray, max_current: float
                     ) -> float | None:

@@ -103,6 +103,7 @@ class RegistrationFit:
     fle: float  # m, fiducial localisation error estimated from FRE
     tre_centroid: float  # m, Fitzpatrick's predicted TRE at the fiducials' centroid
     n: int
+    unchecked: int = 0  # pairs whose removal leaves a degenerate set: nothing checks them
 
     def predicted_tre(self, source_points: np.ndarray, target: np.ndarray) -> float:
         return predicted_tre(source_points, target, self.fle)
@@ -132,12 +133,14 @@ def fit_registration(source: np.ndarray, target: np.ndarray, min_spread: float =
     residuals = np.linalg.norm(a @ R.T + t - b, axis=1)
     n = len(a)
     loo, angles = [], []
+    unchecked = 0 if n >= 4 else n
     if n >= 4:
         for i in range(n):
             keep = np.arange(n) != i
             try:
                 Ri, ti = kabsch(a[keep], b[keep], min_spread=min_spread)
             except DegenerateError:
+                unchecked += 1
                 continue
             loo.append(float(np.linalg.norm(Ri @ a[i] + ti - b[i])))
             angles.append(rotation_angle(Ri @ R.T))
@@ -149,4 +152,4 @@ def fit_registration(source: np.ndarray, target: np.ndarray, min_spread: float =
     loo_arr = np.array(loo) if loo else np.array([np.nan])
     return RegistrationFit(transform(R, t), rms, float(residuals.max()), residuals,
                            float(np.sqrt((loo_arr ** 2).mean())), float(loo_arr.max()), rotation_se, fle,
-                           predicted_tre(a, a.mean(axis=0), fle), n)
+                           predicted_tre(a, a.mean(axis=0), fle), n, unchecked)

@@ -66,7 +66,7 @@ class Camera:
 
     def in_view(self, uv: np.ndarray, depth: np.ndarray) -> np.ndarray:
         """In front of the camera, inside the image and within range."""
-        distance = depth  # the range limit is on depth: a cheap, conservative stand-in for the ray length
+        distance = depth  # the range limit is on depth (≤ the ray's length: off-axis markers pass a little beyond)
         return ((depth > 0.0) & (distance <= self.max_range) & (uv[:, 0] >= 0.0) & (uv[:, 0] < self.width)
                 & (uv[:, 1] >= 0.0) & (uv[:, 1] < self.height))
 
@@ -144,7 +144,7 @@ def dlt(rig: CameraSet, uv: np.ndarray, seen: np.ndarray) -> np.ndarray:
     Pn = rig.Pn[None]
     rows_u = xn[..., 0:1] * Pn[:, :, 2, :] - Pn[:, :, 0, :]  # M×C×4
     rows_v = xn[..., 1:2] * Pn[:, :, 2, :] - Pn[:, :, 1, :]
-    A = np.concatenate([rows_u, rows_v], axis=1) * np.concatenate([seen, seen], axis=1)[..., None]
+    A = np.where(np.concatenate([seen, seen], axis=1)[..., None], np.concatenate([rows_u, rows_v], axis=1), 0.0)
     _, _, Vt = np.linalg.svd(A)
     Xh = Vt[:, -1, :]
     return rig.center + rig.scale * Xh[:, :3] / Xh[:, 3:4]
@@ -159,10 +159,10 @@ def _gauss_newton_step(P: np.ndarray, uv: np.ndarray, seen: np.ndarray, X: np.nd
     x = np.einsum("cij,mj->mci", P[:, :, :3], X) + P[None, :, :, 3]  # M×C×3
     w = x[..., 2:3]
     proj = x[..., :2] / w
-    r = (uv - proj) * seen[..., None]
+    r = np.where(seen[..., None], uv - proj, 0.0)  # where(): an unseen camera's garbage never leaks in
     # d(proj)/dX = (P_row − proj · P_3) / w, rows 0 and 1, the 3×3 block
     J = (P[None, :, :2, :3] - proj[..., None] * P[None, :, None, 2, :3]) / w[..., None]  # M×C×2×3
-    J = J * seen[..., None, None]
+    J = np.where(seen[..., None, None], J, 0.0)
     JtJ = np.einsum("mcij,mcik->mjk", J, J)
     Jtr = np.einsum("mcij,mci->mj", J, r)
     JtJ += 1e-12 * np.trace(JtJ, axis1=1, axis2=2)[:, None, None] * np.eye(3)

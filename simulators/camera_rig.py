@@ -178,9 +178,9 @@ class CameraRigTracker:
                 out.append((arm.tool_body, pose[:3, 3].copy(), pose[:3, :3].copy(), self.template(arm.tool_body)))
         return out
 
-    def _occluders(self) -> _Occluders:
+    def _occluders(self, t: float) -> _Occluders:
         occ = _Occluders()
-        boxes = [(b.position, b.rotation, b.box) for b in self.world.bodies.values() if b.box is not None]
+        boxes = [(b.position_at(t), b.rotation, b.box) for b in self.world.bodies.values() if b.box is not None]
         if boxes:
             occ.box_center = np.stack([p + R @ box[0] for p, R, box in boxes])
             occ.box_rotation = np.stack([R for _, R, _ in boxes])
@@ -226,7 +226,7 @@ class CameraRigTracker:
             counts.append(len(template))
             markers.append((template + self._offsets[name]) @ R.T + p)
         X = np.concatenate(markers)
-        uv, seen = self._observe(X)
+        uv, seen = self._observe(X, t)
         tri = triangulate(self.rig, uv, seen)
         points = tri.points[tri.views >= 2]
         ghosts = self._ghosts(uv, seen)
@@ -258,15 +258,15 @@ class CameraRigTracker:
                                           sample.mean_error))
             else:
                 self.stats["invalid"] += 1
-                previous = self._last.get(name)
-                self._last[name] = BodySample(name, previous.position if previous else p,
-                                              previous.rotation if previous else R, False, 0.0)
+                previous = self._last.get(name)  # Motive reports a lost body where it last saw it (or at 0)
+                self._last[name] = BodySample(name, previous.position if previous else np.zeros(3),
+                                              previous.rotation if previous else np.eye(3), False, 0.0)
                 self._velocity.pop(name, None)
                 last = self._last[name]
                 samples.append(BodySample(name, R_GO @ last.position + p_GO, R_GO @ last.rotation, False, 0.0))
         return Capture(t, tuple(samples), truth, len(points), seen_by)
 
-    def _observe(self, X: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _observe(self, X: np.ndarray, t: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
         """Pixels (M×C×2) with noise, and which camera saw which marker (M×C)."""
         M, C = len(X), len(self.cameras)
         uv = np.empty((M, C, 2))
@@ -274,15 +274,15 @@ class CameraRigTracker:
         for c, camera in enumerate(self.cameras):
             uv[:, c], depth = camera.project(X)
             seen[:, c] = camera.in_view(uv[:, c], depth)
-        seen &= ~self._occluded(X)
+        seen &= ~self._occluded(X, t)
         if self.error.dropout_rate > 0:
             seen &= self.rng.random(seen.shape) >= self.error.dropout_rate
         uv += self.rng.normal(0.0, self.error.centroid_noise_px, uv.shape)
         return uv, seen
 
-    def _occluded(self, X: np.ndarray) -> np.ndarray:
-        """M×C: the ray from camera c to marker m passes through an occluder."""
-        occ = self._occluders()
+    def _occluded(self, X: np.ndarray, t: float = 0.0) -> np.ndarray:
+        """M×C: the ray from camera c to marker m passes through an occluder at time t."""
+        occ = self._occluders(t)
         origin = self.centers[None, :, :]  # 1×C×3
         d = X[:, None, :] - origin  # M×C×3
         length = np.linalg.norm(d, axis=2, keepdims=True)

@@ -43,6 +43,9 @@ async def post_target(name: str, body: TargetBody, system: System = Depends(get_
     if body.max_speed_mm_s is not None and body.max_speed_mm_s > limit:
         raise unprocessable("max_speed_mm_s", f"{body.max_speed_mm_s:g} exceeds the TCP speed limit {limit:g} mm/s")
     check_workspace(system, body.position_mm)
+    if system.catheter.live and system.catheter.arm_name == name:
+        raise HTTPException(409, f"{name} holds the coil for a deflection ({system.catheter.state}): "
+                                 f"POST /api/v1/catheter/deflect again, or standby, to release it")
     try:
         arm.check_target_allowed()
     except CommandRefused as refused:

@@ -33,7 +33,8 @@ async def deflect(body: DeflectBody, system: System = Depends(get_system)) -> di
         plan = await system.catheter.deflect(body.angle_deg, direction, body.standoff_mm)
     except CatheterRefused as refused:
         raise _refused(refused) from None
-    return {"state": system.catheter.state, **plan.as_dict(), "predicted_angle_deg": round(body.angle_deg, 4)}
+    return {"state": system.catheter.state, **plan.as_dict(),
+            "predicted_angle_deg": round(float(np.degrees(plan.angle_at(plan.current))), 4)}
 
 
 @router.post("/insert", status_code=202)

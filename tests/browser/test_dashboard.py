@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import shutil
 
 import httpx
@@ -133,7 +134,9 @@ async def test_dashboard_deflects_the_catheter_and_shows_the_coil_and_the_tip(co
         await page.wait_for_function("document.getElementById('catheter').textContent.includes('holding')",
                                      timeout=60_000)
         text = await page.text_content("#catheter") or ""
-        assert "30.0" in text and "mT" in text
+        shown = re.search(r"predicted tip angle (-?[0-9.]+) °", text)
+        assert shown is not None and abs(float(shown.group(1)) - 30.0) < 0.5, text
+        assert "mT" in text
         # the coil axis is drawn in its colour on the top view
         drawn = await page.evaluate("""() => {
             const c = document.getElementById('topview');
@@ -145,6 +148,7 @@ async def test_dashboard_deflects_the_catheter_and_shows_the_coil_and_the_tip(co
         assert drawn
         await page.fill("#insert-length", "10")
         await page.fill("#insert-speed", "10")
+        await page.evaluate("document.getElementById('catheter-result').textContent = ''")
         await page.click("#insert")
         await page.wait_for_function("document.getElementById('catheter-result').textContent.includes('202')")
         assert system.cid.status().target_length_m > 0.009

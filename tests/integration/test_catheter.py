@@ -121,3 +121,18 @@ async def test_the_coil_goes_dead_when_the_arm_leaves_its_pose() -> None:
         state = await until(client, lambda s: abs(s["coil_current_a"]) < 0.01, 10.0)
         assert state["state"] == "fault" and "left the coil pose" in state["reason"]
         assert any("deflection failed" in e.message for e in system.events.recent())
+
+
+async def test_while_the_coil_is_live_the_ur10_takes_no_other_target_nor_a_registration() -> None:
+    async with lifespan_client(config_with()) as (client, system):
+        await arms_ready(system)
+        assert (await client.post("/api/v1/catheter/deflect", json={"angle_deg": 20.0})).status_code == 202
+        await until(client, lambda s: s["state"] in ("holding", "fault"))
+        target = await client.post("/api/v1/arms/ur10/target", json={"position_mm": [-300, 200, 400],
+                                                                      "rotvec_rad": [3.14159, 0, 0]})
+        assert target.status_code == 409 and "holds the coil" in target.json()["detail"]
+        auto = await client.post("/api/v1/registration/workspace", json={"auto": True})
+        assert auto.status_code == 409
+        assert (await client.get("/api/v1/catheter")).json()["state"] == "holding"
+        assert (await client.post("/api/v1/arms/ur5/target", json={"position_mm": [320, -260, 330],
+                                                                   "rotvec_rad": [3.14159, 0, 0]})).status_code == 202

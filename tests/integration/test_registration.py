@@ -54,6 +54,9 @@ async def test_pairs_are_fitted_applied_and_kept_across_a_restart(tmp_path) -> N
 @pytest.mark.parametrize(("body", "needle"), [
     ({"pairs": pairs(outlier_mm=15.0)}, "exceeds the limit"),
     ({"pairs": [{"tracker_mm": [k * 10.0, 0, 0], "global_mm": [k * 10.0, 0, 0]} for k in range(6)]}, "collinear"),
+    ({"pairs": pairs(3)}, "at least 4"),
+    ({"pairs": [{"tracker_mm": p, "global_mm": p} for p in ([0, 0, 0], [100, 0, 0], [200, 0, 0], [100, 80, 0])]},
+     "nothing checks them"),
 ])
 async def test_a_poor_or_degenerate_fit_is_refused_and_the_old_transform_kept(tmp_path, body, needle) -> None:
     async with lifespan_client(store_config(tmp_path)) as (client, system):

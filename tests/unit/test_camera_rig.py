@@ -197,7 +197,7 @@ def test_the_occlusion_broadphase_changes_nothing() -> None:
     rig = CameraRigTracker(world, error=EXACT)
     X = np.random.default_rng(3).uniform([-0.9, -0.5, 0.1], [0.9, 0.5, 0.9], (300, 3))
     fast = rig._occluded(X)
-    occ = rig._occluders()
+    occ = rig._occluders(0.0)
     origin = rig.centers[None]
     d = X[:, None] - origin
     E = origin + d * (1 - 0.015 / np.linalg.norm(d, axis=2, keepdims=True))

@@ -218,3 +218,23 @@ def test_synthetic_map_rows_are_what_the_model_gives_without_noise() -> None:
     rows = synthetic_field_map(MODEL, np.array([-20.0, 30.0]), np.array([40.0]), 0.0, 0.0)
     truth = MODEL.field(np.array([[-0.02, 0, 0.04], [0.03, 0, 0.04]])) * 1e3
     np.testing.assert_allclose(rows[:, 2:], truth, rtol=1e-12)
+
+
+def test_a_held_coil_brings_the_tip_to_the_planned_angle_only_when_the_plan_is_stable(fit: FieldFit) -> None:
+    """Planning puts the coil relative to the deflected tip; with the coil then held there and the
+    current ramped from 0, the tip must follow to that equilibrium. It does for a small field lead;
+    for 60° with a 45° lead at 30 mm it settles near straight instead (the plan would lie)."""
+    model = DeflectionModel(bending_stiffness=6e-4)
+    standoff = 0.03
+    B1, G1 = fit.field_and_gradient(np.array([0.0, 0.0, standoff]))
+    outcomes = {}
+    for lead_deg in (20.0, 45.0):
+        angle, beta = math.radians(60.0), math.radians(60.0 + lead_deg)
+        current = model.current_for(angle, beta, B1, G1, 6.0)
+        assert current is not None
+        coil = model.magnet_position(angle) + standoff * np.array([math.cos(beta), math.sin(beta)])
+        path = model.fixed_coil_path(np.linspace(0.0, current, 41), coil, beta, fit)
+        outcomes[lead_deg] = math.degrees(path[-1])
+        assert np.all(np.diff(path[np.isfinite(path)]) >= -1e-9)  # the tip bends further as the current rises
+    assert outcomes[20.0] == pytest.approx(60.0, abs=0.05)
+    assert outcomes[45.0] < 20.0
