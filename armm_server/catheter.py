@@ -24,7 +24,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from planner.magnetics import DeflectionModel, FieldFit, OutsideFieldMap, coil_pose, read_field_map
+from planner.magnetics import DeflectionModel, FieldFit, OutsideFieldMap, coil_pose, plan_current, read_field_map
 
 from .config import CatheterConfig, CIDConfig, CoilConfig, resolve_data_file
 
@@ -151,21 +151,7 @@ class CatheterService:
         else:
             sign = 1.0 if angle >= 0 else -1.0
             betas = [angle + sign * math.radians(lead) for lead in cfg.field_leads_deg]
-        best: tuple[float, float, np.ndarray, np.ndarray] | None = None
-        within_limit: list[float] = []  # where the tip would really settle, for the refusal
-        for beta in betas:
-            current = self.model.current_for(angle, beta, B1, G1, limit)
-            if current is None or (best is not None and abs(current) >= abs(best[0])):
-                continue
-            # the coil is held where this plan puts it while the current ramps from 0: does the tip,
-            # starting straight, follow to the planned equilibrium, and is it stable there?
-            coil_plane = self.model.magnet_position(angle) + standoff * np.array([math.cos(beta), math.sin(beta)])
-            ramp = np.linspace(0.0, current, 41)
-            path = self.model.fixed_coil_path(ramp, coil_plane, beta, self.fit)
-            settled = path[-1]
-            within_limit.append(settled)
-            if np.isfinite(settled) and abs(settled - angle) < math.radians(0.25):
-                best = (current, beta, ramp, path)
+        best, within_limit = plan_current(self.model, self.fit, angle, betas, standoff, limit)
         if best is None:
             if within_limit:
                 where = [f"{math.degrees(a):.1f}°" for a in within_limit if np.isfinite(a)]
@@ -178,7 +164,7 @@ class CatheterService:
                 422, "angle_deg", f"bending the tip to {angle_deg:g}° at a stand-off of {standoff_mm:g} mm needs more "
                                   f"than the current limit {limit:g} A; move the coil closer (standoff_mm) or give "
                                   f"another field direction")
-        current, beta, ramp, path = best
+        current, beta, ramp, path = best.current, best.field_direction, best.ramp, best.path
         theta = angle
         tip_plane = self.model.magnet_position(theta)
         tip = anchor + tip_plane[0] * e1 + tip_plane[1] * e2
@@ -189,8 +175,7 @@ class CatheterService:
         force = force_plane[0] * e1 + force_plane[1] * e2
         return DeflectionPlan(angle, current, standoff, beta, tip, tip_direction, coil,
                               abs(current * B1[2]), force, e1=e1, e2=e2, ramp=ramp, path=path,
-                              coil_plane=self.model.magnet_position(angle)
-                              + standoff * np.array([math.cos(beta), math.sin(beta)]))
+                              coil_plane=best.coil)
 
     # ---- doing it ------------------------------------------------------------------------------
 

@@ -20,11 +20,21 @@ import numpy as np
 
 from armm_server.config import CatheterConfig
 from bench.common import percentiles_us, save
-from planner.magnetics import REPRESENTATIONS, CoilModel, DeflectionModel, FieldFit, coil_pose, read_field_map
+from planner.magnetics import (
+    REPRESENTATIONS,
+    CoilModel,
+    DeflectionModel,
+    FieldFit,
+    coil_pose,
+    plan_current,
+    read_field_map,
+)
 
 MAP = "data/coil_field_map_1A.csv"
 BRANCH_ANGLES_DEG = (15.0, 25.0, 35.0, 45.0, 55.0, 65.0, 75.0)  # seven take-off angles of the mockup
 PAPER = {"rmse_mT": 1.35, "mean_relative_error_pct": 2.34}
+LEADS_DEG = (0.0, 10.0, 20.0, 30.0, 45.0)  # the daemon's default catheter.field_leads_deg
+STANDOFFS = (0.03, 0.025, 0.02)  # m: the default stand-off, then closer (≥ catheter.min_standoff_mm)
 
 
 def fit_quality() -> list[dict]:
@@ -73,38 +83,38 @@ def timing(fit: FieldFit, model: DeflectionModel) -> dict:
             "angle_for_current": percentiles_us(forward)}
 
 
-def branches(fit: FieldFit, model: DeflectionModel, standoff: float = 0.03, limit: float = 6.0) -> list[dict]:
+def branches(fit: FieldFit, model: DeflectionModel, limit: float = 6.0) -> list[dict]:
     """The default catheter frame of config.yaml: base at (-300, -100, 150) mm along +y, bending
     towards +z; for each angle the least-current field direction among the default leads."""
     anchor = np.array([-0.3, -0.1, 0.15])
     e1, e2 = np.array([0.0, 1.0, 0.0]), np.array([0.0, 0.0, 1.0])
-    B1, G1 = fit.field_and_gradient(np.array([0.0, 0.0, standoff]))
     out = []
     for angle_deg in BRANCH_ANGLES_DEG:
         angle = math.radians(angle_deg)
-        best = None
-        for lead in (0.0, 10.0, 20.0, 30.0, 45.0):
-            beta = angle + math.radians(lead)
-            current = model.current_for(angle, beta, B1, G1, limit)
-            if current is not None and (best is None or abs(current) < abs(best[0])):
-                best = (current, beta)
+        for standoff in STANDOFFS:  # the default first; closer when the current limit binds there
+            best, _ = plan_current(model, fit, angle, [angle + math.radians(lead) for lead in LEADS_DEG], standoff,
+                                   limit)
+            if best is not None:
+                break
         if best is None:
             out.append({"angle_deg": angle_deg, "reachable": False})
             continue
-        current, beta = best
-        theta = model.tip_angle(current, beta, B1, G1)
+        B1, G1 = fit.field_and_gradient(np.array([0.0, 0.0, standoff]))
+        current, beta = best.current, best.field_direction
+        theta = float(best.path[-1])
         tip = anchor + model.magnet_position(theta)[0] * e1 + model.magnet_position(theta)[1] * e2
         T = coil_pose(tip, math.cos(beta) * e1 + math.sin(beta) * e2, standoff)
         force = model.force(theta, current, beta, B1, G1)
-        out.append({"angle_deg": angle_deg, "reachable": True, "current_a": round(current, 4),
+        out.append({"angle_deg": angle_deg, "reachable": True, "standoff_mm": round(standoff * 1e3, 1),
+                    "current_a": round(current, 4),
                     "field_direction_deg": round(math.degrees(beta), 2),
                     "field_at_tip_mT": round(abs(current * B1[2]) * 1e3, 3),
                     "force_mN": round(float(np.hypot(*force)) * 1e3, 3),
                     "predicted_angle_deg": round(math.degrees(theta), 4),
                     "coil_position_mm": (T[:3, 3] * 1e3).round(2).tolist(), "coil_axis": T[:3, 2].round(4).tolist()})
-        print(f"branch {angle_deg:4.0f}°: {current:+.3f} A, field {out[-1]['field_at_tip_mT']:.2f} mT along "
-              f"{out[-1]['field_direction_deg']:.0f}°, coil at {out[-1]['coil_position_mm']} mm, predicted "
-              f"{out[-1]['predicted_angle_deg']:.3f}°")
+        print(f"branch {angle_deg:4.0f}° at {standoff * 1e3:.0f} mm: {current:+.3f} A, field "
+              f"{out[-1]['field_at_tip_mT']:.2f} mT along {out[-1]['field_direction_deg']:.0f}°, coil at "
+              f"{out[-1]['coil_position_mm']} mm, predicted {out[-1]['predicted_angle_deg']:.3f}°")
     return out
 
 
@@ -115,7 +125,7 @@ def main() -> None:
     model = DeflectionModel(catheter.bending_stiffness_nm2, catheter.free_length_mm * 1e-3,
                             catheter.magnet_moment_am2, catheter.magnet_length_mm * 1e-3)
     save("magnetics", {"map": MAP, "paper": PAPER, "fits": rows, "timing": timing(fit, model),
-                       "experiment1_branches": {"standoff_mm": 30.0, "model": {
+                       "experiment1_branches": {"standoffs_tried_mm": [s * 1e3 for s in STANDOFFS], "model": {
                            "bending_stiffness_nm2": model.bending_stiffness, "free_length_mm": model.free_length * 1e3,
                            "magnet_moment_am2": model.magnet_moment}, "rows": branches(fit, model)}})
 

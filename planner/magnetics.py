@@ -566,3 +566,34 @@ class DeflectionModel:
         if (hi < 0) if angle > 0 else (hi > 0):
             return None
         return sign * brentq(residual, 0.0, max_current, xtol=1e-9)
+
+
+@dataclass(frozen=True)
+class CurrentPlan:
+    current: float  # A, signed
+    field_direction: float  # rad, β: from the tip to the coil, in the bending plane
+    coil: np.ndarray  # m, the coil face centre in the plane
+    ramp: np.ndarray  # A, 0 → current
+    path: np.ndarray  # rad, the tip angle along the ramp with the coil held
+
+
+def plan_current(model: DeflectionModel, fit: FieldFit, angle: float, betas: list[float], standoff: float,
+                 max_current: float, tolerance: float = math.radians(0.25)
+                 ) -> tuple[CurrentPlan | None, list[float]]:
+    """The least-current plan over the field directions ``betas`` whose equilibrium the tip really
+    reaches, stably, with the coil held at its planned place while the current ramps from 0; and,
+    for a refusal, where the tip would settle for each direction that had a current."""
+    best: CurrentPlan | None = None
+    settled: list[float] = []
+    for beta in betas:
+        current = model.current_for(angle, beta, *fit.field_and_gradient(np.array([0.0, 0.0, standoff])),
+                                    max_current)
+        if current is None or (best is not None and abs(current) >= abs(best.current)):
+            continue
+        coil = model.magnet_position(angle) + standoff * np.array([math.cos(beta), math.sin(beta)])
+        ramp = np.linspace(0.0, current, 41)
+        path = model.fixed_coil_path(ramp, coil, beta, fit)
+        settled.append(float(path[-1]))
+        if np.isfinite(path[-1]) and abs(path[-1] - angle) < tolerance:
+            best = CurrentPlan(current, beta, coil, ramp, path)
+    return best, settled
