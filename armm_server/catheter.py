@@ -262,7 +262,8 @@ class CatheterService:
                 await asyncio.sleep(0.02)
             self.state = "energising"
             amplifier.set_current(plan.current)
-            await self._until(lambda: abs(amplifier.status().current_a - plan.current) < 0.05,
+            # settled within 20 mA (≈ 0.3° of tip angle; the drive's own resolution is 1 ‰ of its rating)
+            await self._until(lambda: abs(amplifier.status().current_a - plan.current) < 0.02,
                               abs(plan.current) / 0.5 + 10.0, "the current did not reach its target",
                               lambda: self._check_live(arm, target))
             self.state = "holding"

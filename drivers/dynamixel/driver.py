@@ -95,7 +95,11 @@ class DynamixelCIDDriver(InsertionDeviceDriver):
             self._target_m = self._status.length_m
 
     def status(self) -> InsertionStatus:
-        return self._status
+        """The last poll, with the commanded length as of now (a move asked for shows at once)."""
+        status = self._status
+        with self._lock:
+            target = self._target_m
+        return InsertionStatus(status.length_m, target, status.moving, status.fault)
 
     def reboot(self) -> None:
         """REBOOT the servo (its only way out of a hardware error), in the driver thread: torque
