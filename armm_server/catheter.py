@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from planner.magnetics import DeflectionModel, FieldFit, OutsideFieldMap, coil_pose, plan_current, read_field_map
+from planner.se3 import rotvec_to_matrix
 
 from .config import CatheterConfig, CIDConfig, CoilConfig, resolve_data_file
 
@@ -220,13 +221,11 @@ class CatheterService:
 
     async def _choose_roll(self, arm, plan: DeflectionPlan) -> DeflectionPlan:
         """The roll about the coil axis whose IK solution stays furthest from the joint limits."""
-        from planner.magnetics import _axis_angle
-
         best, best_margin = None, -np.inf
         lower, upper = arm.kin.q_lower, arm.kin.q_upper
         for roll_deg in ROLLS_DEG:
             roll = math.radians(roll_deg)
-            R = _axis_angle(plan.coil[:3, 2], roll) @ plan.coil[:3, :3]
+            R = rotvec_to_matrix(roll * plan.coil[:3, 2]) @ plan.coil[:3, :3]
             q = await arm.solve_reachability(plan.coil[:3, 3], R)
             if q is None:
                 continue

@@ -30,6 +30,8 @@ import numpy as np
 from scipy.optimize import brentq
 from scipy.special import ellipe, ellipk
 
+from planner.se3 import rotvec_to_matrix
+
 MU0 = 4e-7 * math.pi
 
 
@@ -409,16 +411,11 @@ def coil_pose(tip: np.ndarray, direction: np.ndarray, standoff: float, roll: flo
             x_ref /= np.linalg.norm(x_ref)
             R = np.column_stack([x_ref, np.cross(z_c, x_ref), z_c])
     if roll:
-        R = _axis_angle(z_c, roll) @ R
+        R = rotvec_to_matrix(roll * z_c) @ R
     T = np.eye(4)
     T[:3, :3] = R
     T[:3, 3] = np.asarray(tip, dtype=float) + standoff * d
     return T
-
-
-def _axis_angle(k: np.ndarray, angle: float) -> np.ndarray:
-    K = _skew(k / np.linalg.norm(k))
-    return np.eye(3) + math.sin(angle) * K + (1.0 - math.cos(angle)) * K @ K
 
 
 # ---- deflection ------------------------------------------------------------------------------

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner.se3 import make_transform, rotation_angle
+
 
 class DegenerateError(ValueError):
     """Too few points, or points too close to a line, for a rigid fit."""
@@ -60,17 +62,6 @@ def kabsch(source: np.ndarray, target: np.ndarray, weights: np.ndarray | None = 
     return R, b_mean - R @ a_mean
 
 
-def transform(R: np.ndarray, t: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = R, t
-    return T
-
-
-def rotation_angle(R: np.ndarray) -> float:
-    """The angle (rad) of a rotation matrix."""
-    return float(np.arccos(np.clip(0.5 * (np.trace(R) - 1.0), -1.0, 1.0)))
-
-
 # ---- the rigid body from its markers ---------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -104,9 +95,6 @@ class RegistrationFit:
     tre_centroid: float  # m, Fitzpatrick's predicted TRE at the fiducials' centroid
     n: int
     unchecked: int = 0  # pairs whose removal leaves a degenerate set: nothing checks them
-
-    def predicted_tre(self, source_points: np.ndarray, target: np.ndarray) -> float:
-        return predicted_tre(source_points, target, self.fle)
 
 
 def predicted_tre(fiducials: np.ndarray, target: np.ndarray, fle: float) -> float:
@@ -150,6 +138,6 @@ def fit_registration(source: np.ndarray, target: np.ndarray, min_spread: float =
     rotation_se = float(np.sqrt((len(angles_arr) - 1) / len(angles_arr) * (angles_arr ** 2).sum())) \
         if len(angles_arr) > 1 else float("nan")
     loo_arr = np.array(loo) if loo else np.array([np.nan])
-    return RegistrationFit(transform(R, t), rms, float(residuals.max()), residuals,
+    return RegistrationFit(make_transform(t, R), rms, float(residuals.max()), residuals,
                            float(np.sqrt((loo_arr ** 2).mean())), float(loo_arr.max()), rotation_se, fle,
                            predicted_tre(a, a.mean(axis=0), fle), n, unchecked)

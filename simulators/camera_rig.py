@@ -139,7 +139,6 @@ class CameraRigTracker:
         calibration_rng = np.random.default_rng(self.error.seed + 1)
         self.calibrated = [c.perturbed(calibration_rng, self.error.calibration_position_mm * 1e-3,
                                        math.radians(self.error.calibration_rotation_deg)) for c in self.cameras]
-        self.true_rig = CameraSet(self.cameras)
         self.rig = CameraSet(self.calibrated)
         self.centers = np.stack([c.center for c in self.cameras])
         T_O_G = np.eye(4) if tracker_to_global is None else np.asarray(tracker_to_global, dtype=float)
