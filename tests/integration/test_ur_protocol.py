@@ -62,9 +62,11 @@ async def test_connect_powers_up_streams_at_the_controller_rate_and_speedj_moves
             assert sim.robot_mode == rtde.ROBOT_MODE_RUNNING and sim.program is not None
             assert sim.program.watchdog_hz == pytest.approx(10.0)
             first = await samples(driver, 1)
+            skipped = driver.link.skipped
             last = await samples(driver, 250, np.array([0.2, 0, 0, 0, 0, -0.1]))
-            # 250 states of a 500 Hz controller: 0.5 s of controller time (none skipped here)
-            assert last.device_time_s - first.device_time_s == pytest.approx(0.5, abs=0.02)
+            # every state is 2 ms of controller time (500 Hz), those a busy reader skipped included
+            states = 250 + driver.link.skipped - skipped
+            assert last.device_time_s - first.device_time_s == pytest.approx(states * 0.002, abs=0.003)
             np.testing.assert_allclose(last.qd, [0.2, 0, 0, 0, 0, -0.1], atol=1e-9)
             assert last.q[0] > Q0[0] + 0.05
             driver.stop(4.0)
