@@ -2,9 +2,10 @@
 
 Each cycle: place the arm's collision parts, take the nearest pair of every (part, obstacle),
 build the TCP twist from the potential field — attraction (eq. 5b) plus, for each obstacle within
-``r_c`` that the attraction points into, the repulsion of its closest pair with the tangent of
-Algorithm 2b (an obstacle already passed no longer repels: with a goal inside r_c of an obstacle
-the paper's field has its equilibrium short of the goal) — clip it to the TCP
+``r_c`` that the straight way to the goal would come close to, the repulsion of its closest pair
+with the tangent of Algorithm 2b (an obstacle passed, or one the straight way clears by r2, no
+longer repels: with a goal inside r_c of an obstacle the paper's field has its equilibrium short
+of the goal, see :func:`planner.potential.detour_weight`) — clip it to the TCP
 speed limit, then turn it into joint velocities: by damped least squares when every pair is
 farther than ``rows_within`` (free space), otherwise by the collision QP with one damper row per
 close pair (eqs. 6–10, with the moving-obstacle feed-forward). A failed QP yields zero velocity
@@ -23,7 +24,7 @@ import numpy as np
 from planner.distance import ArmCollisionModel, Part, Proximity, Shape, box_shape, proximities, sphere_shape
 from planner.kinematics import ArmKinematics
 from planner.limits import JointLimits, velocity_bounds
-from planner.potential import clip_norm, repulsion, smoothing, tangent, turn_side
+from planner.potential import clip_norm, detour_weight, repulsion, smoothing, tangent, turn_side
 from planner.qp import QP_SOLVERS, QPResult, damper_bound
 from planner.step import FreeSpaceGains, Target, bounded, damped_least_squares, task_twist
 
@@ -190,12 +191,12 @@ class AvoidancePlanner:
             turn = self.turns.get(key)
             if turn is None:
                 turn = self.turns[key] = turn_side(p_e, target.p_g, o.centroid)
-            if float(p.normal @ v_a) >= 0.0:
-                # the goal lies away from this obstacle: no detour needed, and repelling would
-                # only leave the TCP short of a goal that sits within r_c of it (a local minimum)
+            # no detour when the straight way to the goal stays clear of this obstacle
+            weight = detour_weight(p.distance, p.normal, target.p_g - p_e, a.r1, a.r2)
+            if weight == 0.0:
                 continue
             u_t = tangent(p.normal, turn, above_top=p_e[2] >= o.z_max)
-            v_r = v_r + repulsion(p.normal, p.distance, u_t, a.K_n, a.K_t, a.r_c)
+            v_r = v_r + weight * repulsion(p.normal, p.distance, u_t, a.K_n, a.K_t, a.r_c)
         for key in [k for k in self.turns if k not in repelling]:
             del self.turns[key]
         v_max = self.gains.v_tcp_max if target.max_speed is None else min(self.gains.v_tcp_max, target.max_speed)

@@ -166,3 +166,37 @@ def test_reciprocal_rows_share_the_approach_and_others_feed_the_velocity_forward
     inside = Proximity("tool", 6, "ur5:tool", 0.02, pair.p_r, pair.p_r - 0.02 * normal, normal)
     _, bounds = planner._damper_rows([inside], [other])
     assert bounds[0] == pytest.approx(-0.5 * a.v_recover)  # half the separation each
+
+
+
+@pytest.mark.parametrize("start_offset_mm", [(31, 23, 34), (10, 40, 20), (50, 10, 45), (-20, 30, 30)])
+def test_a_goal_just_behind_a_box_and_below_its_top_is_reached_from_beyond_it(start_offset_mm) -> None:
+    """The stall the daemon met under a breathing box (the e2e scene): the goal 11 cm behind a box's
+    face (within r_c) and below its top, the TCP overshot past the goal. The attraction then points
+    at the box, and the paper's repulsion with its "go up" tangent balanced it short of the goal for
+    good; the straight way to the goal clears the box by more than r2, so the box must not repel."""
+    from planner.ik import inverse_kinematics
+
+    planner = make_planner()
+    kin = planner.kin
+    kin.update(Q0)
+    R = kin.forward(Q0)[:3, :3]
+    goal = np.array([0.038, 0.450, 0.467])
+    start = goal + np.array(start_offset_mm) * 1e-3
+    q = inverse_kinematics(kin, start, R, Q0)
+    assert q is not None
+    qd = np.zeros(6)
+    obstacle = box_input(np.array([0.048, 0.307, 0.400]), np.array([0.080, 0.030, 0.150]))  # top at z = 550 mm
+    target = Target(goal, R)
+    clearance, reached = np.inf, False
+    for _ in range(int(5.0 / DT)):
+        kin.update(q)
+        result = planner.step(target, [obstacle], qd, DT)
+        clearance = min(clearance, result.min_distance)
+        if result.reached:
+            reached = True
+            break
+        qd = result.qd
+        q = q + qd * DT
+    assert clearance >= R1 - 0.002
+    assert reached, f"stuck {result.position_error * 1e3:.1f} mm short, v_r = {result.v_r}"

@@ -1,5 +1,5 @@
 """Repulsion points away from obstacles, Algorithm 2b's tangents in all four cases, the turn rule,
-and the damper smoothing."""
+the detour weight's clearance bound, and the damper smoothing."""
 
 from __future__ import annotations
 
@@ -8,7 +8,7 @@ import itertools
 import numpy as np
 import pytest
 
-from planner.potential import repulsion, smoothing, tangent, turn_side
+from planner.potential import detour_weight, repulsion, smoothing, tangent, turn_side
 
 
 def test_repulsion_points_away_from_the_obstacle() -> None:
@@ -62,3 +62,46 @@ def test_smoothing_profile() -> None:
     assert smoothing(0.04, r1, r2) == pytest.approx(0.5)
     values = [smoothing(d, r1, r2) for d in np.linspace(r1, r2, 50)]
     assert all(b >= a for a, b in itertools.pairwise(values))
+
+
+def box_distance(points: np.ndarray, half: np.ndarray) -> np.ndarray:
+    """Distance of points to an axis-aligned box about the origin, in closed form."""
+    return np.linalg.norm(points - np.clip(points, -half, half), axis=-1)
+
+
+def test_detour_weight_bounds_the_clearance_of_the_straight_way() -> None:
+    """Against sampled truth: the straight move's clearance to a box is never below d − a, so a weight
+    of 0 means the straight way keeps r2 (or moves away); a move that cuts into the box weighs 1."""
+    rng = np.random.default_rng(7)
+    r1, r2 = 0.03, 0.05
+    along = np.linspace(0.0, 1.0, 401)[:, None]
+    cut, clear = 0, 0
+    for _ in range(2000):
+        half = rng.uniform(0.02, 0.15, size=3)
+        p = rng.uniform(-0.4, 0.4, size=3)
+        closest = np.clip(p, -half, half)
+        d = float(np.linalg.norm(p - closest))
+        if d < 1e-3:
+            continue
+        n_hat = (p - closest) / d
+        to_goal = rng.normal(size=3) * rng.uniform(0.01, 0.4)
+        weight = detour_weight(d, n_hat, to_goal, r1, r2)
+        true_min = float(box_distance(p + along * to_goal, half).min())
+        approach = -float(n_hat @ to_goal)
+        assert 0.0 <= weight <= 1.0
+        assert true_min >= d - max(approach, 0.0) - 1e-9  # the separating plane's bound
+        if weight == 0.0:
+            assert approach <= 0.0 or true_min >= r2 - 1e-9
+            clear += 1
+        if true_min == 0.0 and approach >= r1:
+            assert weight == 1.0
+            cut += 1
+    assert cut > 20 and clear > 200  # both cases were exercised
+
+
+def test_detour_weight_is_continuous() -> None:
+    n_hat = np.array([0.0, 1.0, 0.0])
+    for d in (0.02, 0.04, 0.06, 0.2):
+        values = [detour_weight(d, n_hat, np.array([0.1, y, 0.0]), 0.03, 0.05) for y in np.linspace(0.05, -0.4, 4501)]
+        assert max(abs(b - a) for a, b in itertools.pairwise(values)) < 0.02
+        assert values[0] == 0.0  # the goal lies away from the obstacle
