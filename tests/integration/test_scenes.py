@@ -31,9 +31,9 @@ def test_two_hundred_random_scenes() -> None:
     assert not too_close, too_close
     for r in by_kind["hand"]:
         assert r.hand_standby and r.standby_before_breach and not r.hand_breached, r
-    # Reach rate is a measured figure (SPEC §6: a potential field has local minima). Single-arm
-    # scenes must mostly reach; two arms swapping sides can block each other (reported, and
-    # reported as "stalled" by the daemon, never silently).
-    for kind in ("static", "moving", "breathing"):
+    # Reach rate is a measured figure (SPEC §6: a potential field has local minima). With the detour
+    # weighted by the straight way's clearance the 1000-scene bench reaches 0.985–1.0 of every kind
+    # (0.90–0.935 before): a drop below 0.95 here (40 scenes a kind) is a regression, not noise.
+    for kind in ("static", "moving", "breathing", "crossing"):
         rate = np.mean([r.reached for r in by_kind[kind]])
-        assert rate >= 0.8, f"{kind}: reach rate {rate:.2f}"
+        assert rate >= 0.95, f"{kind}: reach rate {rate:.2f}"
