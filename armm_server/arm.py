@@ -296,7 +296,8 @@ class Arm:
                     sample = await self.driver.next_sample()
             except TimeoutError:
                 self.health.beat(self.component)
-                self._on_silence()
+                if not self.driver.sample_waiting():  # not a loop that was late for a state that came
+                    self._on_silence()
                 continue
             self.health.beat(self.component)
             self.on_sample(sample)

@@ -227,8 +227,15 @@ class System:
     @contextlib.asynccontextmanager
     async def running(self) -> AsyncIterator[System]:
         """Start the simulation (if any) first — the real drivers of the default run connect to
-        it — then connect every device and start the tasks; on the way out, stop the arms, close
-        the devices while the simulation still answers, then end the tasks."""
+        it — then connect every device and start the tasks; on the way out, stop the arms, end the
+        tasks that watch the devices, close the devices while the simulation still answers, then
+        end the simulation."""
+        # Everything built so far lives as long as the daemon: move it out of the collector's sight,
+        # so that a full collection does not stall a 2 ms control cycle for ~10 ms. Done before any
+        # device thread runs (a collection of the whole heap holds the GIL for ≈ 0.1 s: long enough
+        # for a drive's reply to time out), and once more, briefly, for what connecting built.
+        gc.collect()
+        gc.freeze()
         async with asyncio.TaskGroup() as group:
             try:
                 if self.sim is not None:
@@ -237,9 +244,7 @@ class System:
                     await asyncio.wait_for(self.sim.wait_ready(), 10.0)  # type: ignore[attr-defined]
                 for device in self.devices().values():
                     await device.connect()  # type: ignore[attr-defined]
-                # Everything built so far lives as long as the daemon: move it out of the collector's
-                # sight, so that a full collection does not stall a 2 ms control cycle for ~10 ms.
-                gc.collect()
+                gc.collect()  # ≈ 2 ms: what connecting built
                 gc.freeze()
                 self.events.emit("system", "lifecycle", "daemon started")
                 self._spawn(group, "tracking", "tracking", self.tracking.run)
@@ -252,14 +257,22 @@ class System:
                     await self.catheter.close()
                     await self._stop_arms()
             finally:
+                # The loops that watch the devices end before the devices close, so a shutdown does
+                # not report the links it is closing as lost; the simulation ends last.
+                await self._cancel([t for t in self._tasks if t.get_name() != "sim"])
                 for name, device in self.devices().items():
                     try:
                         await device.close()  # type: ignore[attr-defined]
                     except Exception:
                         log.exception("closing %s failed", name)
-                for task in self._tasks:
-                    task.cancel()
+                await self._cancel(self._tasks)
                 self.events.emit("system", "lifecycle", "daemon stopped")
+
+    @staticmethod
+    async def _cancel(tasks: list[asyncio.Task]) -> None:
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
 
     async def _run_sim(self) -> None:
         sim = self.sim

@@ -111,7 +111,8 @@ class TrackingTask:
                     frame = await self.driver.next_frame()
             except TimeoutError:
                 self.health.beat(COMPONENT)
-                self._on_silence()
+                if not self.driver.frame_waiting():  # not a loop that was late for a frame that came
+                    self._on_silence()
                 continue
             self.health.beat(COMPONENT)
             if self._silent:

@@ -32,6 +32,7 @@ class LinkHealth:
     received: int = 0
     sent: int = 0
     skipped: int = 0  # samples overwritten by a newer one before anybody read them
+    missed: int = 0  # requests that got no (or a garbled) reply in time and were asked again
     _mark: tuple | None = field(default=None, init=False, repr=False)  # for rates(): (t, received, sent, rx, tx)
 
     def set(self, state: LinkState, error: str | None = None) -> bool:
@@ -63,7 +64,7 @@ class LinkHealth:
         rx, tx = self.rates()
         return {"state": str(self.state), "last_error": self.last_error,
                 "since_ns": self.since_ns, "received": self.received, "sent": self.sent, "skipped": self.skipped,
-                "received_per_s": round(rx, 1), "sent_per_s": round(tx, 1)}
+                "missed": self.missed, "received_per_s": round(rx, 1), "sent_per_s": round(tx, 1)}
 
 
 @dataclass(frozen=True)
@@ -110,6 +111,12 @@ class ArmDriver(ABC):
         """Wait for the controller's next state; the arm task's clock."""
 
     @abstractmethod
+    def sample_waiting(self) -> bool:
+        """A state has arrived that :meth:`next_sample` has not returned yet. A task whose wait
+        timed out asks this before calling the stream silent: after a stall of the event loop the
+        timeout and the state that did arrive come due together, and the timeout may run first."""
+
+    @abstractmethod
     def command_velocity(self, qd: np.ndarray, acceleration: float) -> None:
         """speedj: ramp the joints to ``qd`` (rad/s) at ``acceleration`` (rad/s²). Never blocks."""
 
@@ -152,6 +159,11 @@ class TrackerDriver(ABC):
     @abstractmethod
     async def next_frame(self) -> TrackerFrame:
         """Wait for the next frame of data."""
+
+    @abstractmethod
+    def frame_waiting(self) -> bool:
+        """A frame has arrived that :meth:`next_frame` has not returned yet (see
+        :meth:`ArmDriver.sample_waiting`)."""
 
 
 @dataclass(frozen=True, slots=True)

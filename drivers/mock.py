@@ -60,6 +60,9 @@ class MockArm(ArmDriver):
         self.link.received += 1
         return sample
 
+    def sample_waiting(self) -> bool:
+        return self._samples.version > self._read_version
+
     def command_velocity(self, qd: np.ndarray, acceleration: float) -> None:
         self.commands.append(VelocityCommand(np.array(qd, dtype=float), acceleration, False))
         self.link.sent += 1
@@ -92,6 +95,9 @@ class MockTracker(TrackerDriver):
         self._read_version, frame = await self._frames.wait_newer(self._read_version)
         self.link.received += 1
         return frame
+
+    def frame_waiting(self) -> bool:
+        return self._frames.version > self._read_version
 
 
 class MockAmplifier(CoilAmplifierDriver):

@@ -77,6 +77,7 @@ class CoilDriveSimulator:
         import canopen
 
         self._network = canopen.Network()
+        self._network.NOTIFIER_CYCLE = 0.05  # its notifier thread sees a disconnect this soon, not after 1 s
         self._network.connect(interface=self.interface, channel=self.channel, receive_own_messages=False)
         node = canopen.LocalNode(self.node_id, object_dictionary())
         node.add_read_callback(self._read)

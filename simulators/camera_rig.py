@@ -152,6 +152,9 @@ class CameraRigTracker:
         self._pending: deque[Capture] = deque()
         self.last_capture: Capture | None = None
         self.stats = {"frames": 0, "ghosts": 0, "invalid": 0}
+        # Drawn here, not on the first frame: the search takes ≈ 50 ms, which on the first frame
+        # stalled the event loop (and made the daemon report the tracker silent as it started).
+        _default_templates()
 
     # ---- the bodies' markers -------------------------------------------------------------------
 

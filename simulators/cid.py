@@ -40,6 +40,8 @@ class MX64Simulator:
         self._set(dx.OPERATING_MODE, 3)
         self.position = 0.0  # ticks (float: the motion is integrated)
         self.silent = False
+        self.lost_packets = 0  # the next this many instruction packets are lost on the line (no effect, no reply)
+        self.lost_writes = 0  # the same, for WRITE packets only
         self.requests = 0
         self._last = clock()
         self._lock = threading.Lock()
@@ -125,6 +127,12 @@ class MX64Simulator:
             except OSError:
                 return
             for servo_id, instruction, params in reader.feed(data):
+                if self.lost_packets > 0:
+                    self.lost_packets -= 1
+                    continue
+                if self.lost_writes > 0 and instruction == dx.WRITE:
+                    self.lost_writes -= 1
+                    continue
                 reply = self._handle(servo_id, instruction, params)
                 if reply and not self.silent:
                     os.write(self._master, reply)

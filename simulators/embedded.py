@@ -355,6 +355,9 @@ class SimArmDriver(ArmDriver):
         self.link.received += 1
         return sample
 
+    def sample_waiting(self) -> bool:
+        return self._handle.samples.version > self._read_version
+
     def command_velocity(self, qd: np.ndarray, acceleration: float) -> None:
         self.controller.speedj(qd, acceleration)
         self.link.sent += 1
@@ -383,6 +386,9 @@ class SimTrackerDriver(TrackerDriver):
         self._read_version = version
         self.link.received += 1
         return frame
+
+    def frame_waiting(self) -> bool:
+        return self._handle.frames.version > self._read_version
 
 
 class SimAmplifierDriver(CoilAmplifierDriver):

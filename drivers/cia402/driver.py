@@ -5,6 +5,10 @@ round trips; EtherCAT needs its process data exchanged on time). Each cycle it r
 state, writes the controlword one step towards operation enabled, and moves the current setpoint
 towards the target at the slew limit: a current is ramped, never stepped, up and down.
 
+A cycle whose exchange fails is counted in ``link.missed`` and tried again with the setpoint held;
+:data:`MISSES_BEFORE_LOST` failures in a row make the transport one that stops answering (a late
+SDO reply, or a thread denied the GIL for a moment, costs one or two cycles, not the coil current).
+
 Faults: a drive in fault, a transport that stops answering, ``ramp_to_zero`` (estop) or
 ``close`` (shutdown) all put the target at 0 A, and a fault also drops the setpoint to 0 (the
 drive's output stage is off). After a fault the drive is reset and re-enabled, but the current
@@ -25,6 +29,8 @@ from drivers.cia402.transport import ERRORS, CANopenTransport, Cia402Transport, 
 from drivers.config import Cia402AmplifierDriverConfig
 
 log = logging.getLogger("armm.drivers.cia402")
+
+MISSES_BEFORE_LOST = 3  # failed exchanges in a row (30 ms at 100 Hz) before the drive is not answering
 
 
 class Cia402AmplifierDriver(CoilAmplifierDriver):
@@ -110,16 +116,23 @@ class Cia402AmplifierDriver(CoilAmplifierDriver):
         period = 1.0 / self.config.cycle_hz
         deadline = time.monotonic()
         reading = None
+        misses = 0
         while not self._stop.is_set():
             deadline += period
+            held = self._setpoint_a
             try:
                 reading = self._cycle(reading, period)
+                misses = 0
                 if self.link.state == LinkState.LOST:
                     self.link.set(LinkState.CONNECTED)
                     log.info("coil amplifier answers again")
             except TransportError as exc:
-                self._lost(str(exc))
-                reading = None
+                self._setpoint_a = held  # the drive never got this cycle's step: the ramp goes on from there
+                misses += 1
+                self.link.missed += 1
+                if misses >= MISSES_BEFORE_LOST:
+                    self._lost(str(exc))
+                    reading = None
             except Exception as exc:  # never let the thread die silently: 0 A, report, keep trying
                 log.exception("coil amplifier cycle failed")
                 self._lost(f"{type(exc).__name__}: {exc}")

@@ -96,6 +96,9 @@ class CANopenTransport(Cia402Transport):
         import canopen
 
         network = canopen.Network()
+        # The notifier thread only notices a disconnect between reads: canopen's 1 s cycle held
+        # every shutdown for a second after the drive was already off.
+        network.NOTIFIER_CYCLE = 0.05
         try:
             kwargs = {"interface": self.interface, "channel": self.channel}
             if self.bitrate:

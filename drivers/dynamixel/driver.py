@@ -7,8 +7,10 @@ hardware error status at ``poll_hz``, and writes the goal position and the profi
 a move is asked for. Insertion length = (ticks − ticks at connect) / 4096 · 2πr.
 
 Faults: a hardware error (overload, overheating, electrical shock) is reported; the servo has
-already disabled its torque, and only a reboot clears it. A servo that stops answering makes the
-link ``lost`` and the status say so; the driver keeps asking and, when the servo answers again,
+already disabled its torque, and only a reboot clears it. A servo that stops answering (no reply to
+:data:`MISSES_BEFORE_LOST` polls in a row: a single reply lost to line noise, or to a simulator whose
+process was busy for a moment, is counted in ``link.missed`` and asked again) makes the link
+``lost`` and the status say so; the driver keeps asking and, when the servo answers again,
 commands it to hold where it is: a move interrupted by a fault is not resumed by itself.
 """
 
@@ -25,6 +27,8 @@ from drivers.config import DynamixelCIDDriverConfig
 from drivers.dynamixel import protocol as dx
 
 log = logging.getLogger("armm.drivers.dynamixel")
+
+MISSES_BEFORE_LOST = 2  # polls in a row without a reply (100 ms at the default 20 Hz) before it is lost
 
 HARDWARE_ERRORS = {dx.HW_OVERLOAD: "overload", dx.HW_OVERHEATING: "overheating",
                    dx.HW_ELECTRICAL_SHOCK: "electrical shock", 1: "input voltage", 1 << 3: "motor encoder"}
@@ -186,17 +190,22 @@ class DynamixelCIDDriver(InsertionDeviceDriver):
 
     def _run(self) -> None:
         period = 1.0 / self.config.poll_hz
+        misses = 0
         while not self._stop.is_set():
             started = time.monotonic()
             try:
                 self._poll()
+                misses = 0
                 if self.link.state == LinkState.LOST:
                     self.link.set(LinkState.CONNECTED)
                     log.info("CID servo answers again; holding where it is")
                     with self._lock:
                         self._request = (-1, 0)
             except ServoError as exc:
-                self._lost(str(exc))
+                misses += 1
+                self.link.missed += 1
+                if misses >= MISSES_BEFORE_LOST:
+                    self._lost(str(exc))
             except Exception as exc:  # never let the thread die silently: report, and keep trying
                 log.exception("CID driver cycle failed")
                 self._lost(f"{type(exc).__name__}: {exc}")
@@ -245,11 +254,17 @@ class DynamixelCIDDriver(InsertionDeviceDriver):
             request, self._request = self._request, None
         if request is not None and self._fault is None:
             goal, units = request
-            if goal == -1:
-                goal = ticks
-            else:
-                self._write(dx.PROFILE_VELOCITY, units)
-            self._write(dx.GOAL_POSITION, goal)
+            try:
+                if goal == -1:
+                    goal = ticks
+                else:
+                    self._write(dx.PROFILE_VELOCITY, units)
+                self._write(dx.GOAL_POSITION, goal)
+            except ServoError:
+                with self._lock:  # not lost: it goes out with the next poll, unless a newer one came
+                    if self._request is None:
+                        self._request = request
+                raise
         self.polls += 1
         self.link.received += 1
         length = (ticks - self._zero_ticks) * self._metres_per_tick

@@ -112,6 +112,9 @@ class NatNetTrackerDriver(TrackerDriver):
         self._read_version = version
         return frame
 
+    def frame_waiting(self) -> bool:
+        return self._frames.version > self._read_version
+
     # ---- wire ----------------------------------------------------------------------------------
 
     def _send(self, data: bytes) -> None:

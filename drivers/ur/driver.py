@@ -88,6 +88,9 @@ class URArmDriver(ArmDriver):
         self._read_version = version
         return sample
 
+    def sample_waiting(self) -> bool:
+        return self._samples.version > self._read_version
+
     def command_velocity(self, qd: np.ndarray, acceleration: float) -> None:
         self._write(SPEEDJ, [*np.asarray(qd, dtype=float).tolist(), float(acceleration), self._period])
 

@@ -92,6 +92,22 @@ async def test_a_servo_that_stops_answering_is_reported_and_held_when_it_comes_b
         assert simulator.length_ticks == held  # holding where it was: the move is not resumed
 
 
+async def test_a_lost_packet_is_asked_again_and_a_move_asked_meanwhile_goes_out() -> None:
+    """One packet lost on the line (noise, or a simulator starved for a moment) is a missed reply,
+    counted, not a lost servo; the goal that was being written is written on the next poll."""
+    async with cid() as (driver, simulator):
+        await driver.connect()
+        await wait(lambda: driver.polls > 2)
+        polls = driver.polls
+        simulator.lost_packets = 1
+        await wait(lambda: driver.link.missed == 1 and driver.polls > polls + 2)
+        assert driver.link.state == LinkState.CONNECTED and driver.status().fault is None
+        simulator.lost_writes = 1  # the move's first write is lost: the move must still go out
+        driver.move_to(0.004, 0.010)
+        await wait(lambda: not driver.status().moving and abs(driver.status().length_m - 0.004) < 0.1e-3)
+        assert driver.link.missed == 2 and driver.link.state == LinkState.CONNECTED
+
+
 async def test_a_wrong_id_is_a_clear_connect_error() -> None:
     link = next(LINKS)
     simulator = MX64Simulator(3, link)

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 
 import httpx
 import numpy as np
@@ -148,3 +149,27 @@ async def test_shutdown_stops_the_arms_before_the_tasks(config: ArmmConfig) -> N
     assert np.all(controller.qd == 0.0)
     assert system.arms["ur10"].state == ArmState.STANDBY and system.arms["ur10"].reason == "daemon shutting down"
     assert system.events.recent(1)[0].message == "daemon stopped"
+
+
+async def test_a_clean_shutdown_reports_nothing_lost_and_ends_every_link_in_order(config: ArmmConfig,
+                                                                                  caplog) -> None:
+    """Shutting down is not a fault: the loops that watch the links end before the links close, so
+    no tracker, robot state stream or servo is reported lost; each UR program is stopped by the
+    driver's stop-script command (not by the controller's watchdog) and its stream paused first."""
+    caplog.set_level(logging.INFO, logger="armm")
+    # the client first: building one (its TLS context) blocks this loop for ≈ 80 ms, which the daemon
+    # and its embedded simulation, sharing the loop here, would rightly see as a silent tracker
+    async with httpx.AsyncClient() as client, served(config) as (address, system):
+        await client.post(f"http://{address}/api/v1/arms/ur10/target",
+                          json={"position_mm": TARGETS["ur10"], "rotvec_rad": DOWN})
+        await asyncio.sleep(0.5)
+        started = system.events.last_seq
+    after = system.events.since(started)[0]
+    assert [e.message for e in after if e.kind != "transition"] == ["daemon stopped"], [e.message for e in after]
+    warnings = [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+    assert not warnings, warnings
+    messages = [r.getMessage() for r in caplog.records]
+    for name in ("UR10", "UR5"):
+        assert any(m.startswith(name) and m.endswith("stopped (stop script)") for m in messages), messages
+    assert not any("watchdog" in m and "stopped" in m for m in messages)
+    assert not any("dropped" in m for m in messages), [m for m in messages if "dropped" in m]

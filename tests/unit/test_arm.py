@@ -148,3 +148,29 @@ async def test_silent_state_stream_puts_a_moving_arm_in_standby(config: ArmmConf
     finally:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
+
+
+async def test_a_stalled_event_loop_is_not_a_silent_state_stream(config: ArmmConfig) -> None:
+    """The state that came while the loop was blocked past the silence timeout is read, not taken
+    for silence (the tracking task's test has the mechanism): the moving arm carries on."""
+    arm, driver = make_arm(config)
+    await driver.connect()
+    loop = asyncio.get_running_loop()
+    q = np.array(arm.config.initial_q_rad)
+    driver.push_sample(q)
+    arm.set_target(*reachable_target(arm), None)
+    task = asyncio.create_task(arm.run(), name="arm:test")
+    try:
+        await asyncio.sleep(0.01)
+        for _ in range(3):
+            await asyncio.sleep(0)
+            loop.call_later(0.5 * arm.silence_s, driver.push_sample, q)
+            loop.call_soon(time.sleep, 2 * arm.silence_s)
+            await asyncio.sleep(2.2 * arm.silence_s)
+            driver.push_sample(q)
+            await asyncio.sleep(0.01)
+        assert arm.state == ArmState.MOVING, arm.reason
+        assert driver.link.state == LinkState.CONNECTED
+    finally:
+        task.cancel()
+        await asyncio.gather(task, return_exceptions=True)

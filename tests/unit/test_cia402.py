@@ -3,6 +3,7 @@ fake pysoem master (no EtherCAT slave can be simulated on loopback)."""
 
 from __future__ import annotations
 
+import itertools
 import struct
 
 import pytest
@@ -129,3 +130,56 @@ def test_map_pdos_order_disables_the_assignment_while_it_is_changed() -> None:
     first = slave.sdo[0]
     assert first == (0x1C12, 0, b"\x00")  # assignment off before the PDO's entries change
     assert slave.sdo[-1] == (0x1C13, 0, b"\x01")
+
+
+class FlakyMaster(FakeMaster):
+    """A master whose next ``fail_next`` exchanges come back with a short working counter."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.fail_next = 0
+        self.failed = 0
+
+    def receive_processdata(self, timeout_us: int) -> int:
+        if self.fail_next > 0:
+            self.fail_next -= 1
+            self.failed += 1
+            return 1
+        return self.wkc
+
+
+async def test_a_missed_exchange_is_retried_with_the_setpoint_held_and_a_run_of_them_is_a_lost_drive() -> None:
+    import asyncio
+
+    from drivers.base import LinkState
+    from drivers.cia402.driver import MISSES_BEFORE_LOST, Cia402AmplifierDriver
+    from drivers.config import Cia402AmplifierDriverConfig
+
+    master = FlakyMaster()
+    driver = Cia402AmplifierDriver(Cia402AmplifierDriverConfig(kind="cia402", transport="ethercat"),
+                                   transport=EtherCATTransport("eth0", master=master))
+
+    async def until(predicate) -> None:
+        for _ in range(300):
+            if predicate():
+                return
+            await asyncio.sleep(0.01)
+        raise AssertionError("condition not met in time")
+
+    await driver.connect()
+    try:
+        driver.set_current(1.0)
+        await until(lambda: driver._setpoint_a > 0.3)
+        master.fail_next = MISSES_BEFORE_LOST - 1
+        await until(lambda: master.failed == MISSES_BEFORE_LOST - 1 and len(master.sent) > 5)
+        assert driver.link.state == LinkState.CONNECTED and driver.link.missed == MISSES_BEFORE_LOST - 1
+        assert driver.status().target_current_a == 1.0 and driver.status().fault is None
+        # the ramp never jumped: consecutive setpoints sent differ by at most one cycle's step
+        step = driver.config.slew_a_s / driver.config.cycle_hz
+        sent = [struct.unpack("<Hhb", s)[1] / 1000 * 15.0 for s in master.sent if len(s) == 5]
+        assert max(abs(b - a) for a, b in itertools.pairwise(sent)) <= step + 0.015 + 1e-9  # ‰ rounding
+        master.fail_next = MISSES_BEFORE_LOST
+        await until(lambda: driver.link.state == LinkState.LOST)
+        assert driver.status().target_current_a == 0.0 and "not answering" in driver.status().fault
+    finally:
+        await driver.close()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import time
 
 import numpy as np
 
@@ -60,6 +61,35 @@ async def test_unseen_body_becomes_lost_then_recovers() -> None:
         await asyncio.sleep(0.12)  # the tracker goes silent: everything is lost
         assert all(b.lost for b in task.world.value.bodies.values())  # type: ignore[union-attr]
         assert any("tracker silent" in e.message for e in events.recent())
+    finally:
+        runner.cancel()
+        await asyncio.gather(runner, return_exceptions=True)
+
+
+async def test_a_stalled_event_loop_is_not_a_silent_tracker() -> None:
+    """After the loop stalls past the silence timeout, the frame that came during the stall and the
+    timeout are due together and the timeout may run first: that is the loop's lateness, not the
+    tracker's silence. (A stall with no frame behind it is silence: the last test above.)"""
+    events = EventLog()
+    tracker = MockTracker()
+    task = TrackingTask(tracker, np.eye(4), 0.05, 5, events, Health())
+    runner = asyncio.create_task(task.run(), name="tracking:test")
+    loop = asyncio.get_running_loop()
+    obs = [BodySample("OBS", np.ones(3), np.eye(3), True)]
+    try:
+        for _ in range(5):
+            tracker.push_frame(obs)
+            await asyncio.sleep(1 / 120)
+        for _ in range(3):
+            await asyncio.sleep(0)  # the task has read the frame and waits again, its timeout armed
+            loop.call_later(0.04, tracker.push_frame, obs)  # a frame well within the 50 ms
+            loop.call_soon(time.sleep, 0.1)  # ... but the loop is blocked past both
+            await asyncio.sleep(0.12)
+            tracker.push_frame(obs)
+            await asyncio.sleep(1 / 120)
+        assert not any("silent" in e.message or "lost" in e.message for e in events.recent()), \
+            [e.message for e in events.recent()]
+        assert task.world.value.frame_number == tracker._frame_number  # type: ignore[union-attr]
     finally:
         runner.cancel()
         await asyncio.gather(runner, return_exceptions=True)
