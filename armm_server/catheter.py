@@ -261,9 +261,17 @@ class CatheterService:
                 await asyncio.sleep(0.02)
             self.state = "energising"
             amplifier.set_current(plan.current)
-            # settled within 20 mA (≈ 0.3° of tip angle; the drive's own resolution is 1 ‰ of its rating)
-            await self._until(lambda: abs(amplifier.status().current_a - plan.current) < 0.02,
-                              abs(plan.current) / 0.5 + 10.0, "the current did not reach its target",
+            # Settled: within 20 mA for 3 readings in a row (40 ms; the ramp crosses 20 mA in ≈ 2 ms,
+            # so it is over, and the reading is the drive's final one — its resolution is 1 ‰ of
+            # its rating, 15 mA: ≈ 0.2° of tip angle at 2 A, where 20 mA is ≈ 1°).
+            settled = [0]
+
+            def steady() -> bool:
+                near = abs(amplifier.status().current_a - plan.current) < 0.02
+                settled[0] = settled[0] + 1 if near else 0
+                return settled[0] >= 3
+
+            await self._until(steady, abs(plan.current) / 0.5 + 10.0, "the current did not reach its target",
                               lambda: self._check_live(arm, target))
             self.state = "holding"
             self.system.events.emit(COMPONENT, "catheter", f"holding {plan.current:+.3f} A: tip predicted at "

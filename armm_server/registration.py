@@ -91,7 +91,8 @@ class WorkspaceRegistration:
         self.last: dict | None = None  # figures of the transform in force
         self.last_refused: dict | None = None
         self.auto = AutoRun()
-        self._task: asyncio.Task | None = None
+        self._task: asyncio.Task | None = None  # the automatic run
+        self._objects_task: asyncio.Task | None = None  # static objects placed again after a new fit
         self._load()
 
     # ---- persistence ---------------------------------------------------------------------------
@@ -187,7 +188,18 @@ class WorkspaceRegistration:
         self.system.events.emit(COMPONENT, "registration",
                                 f"workspace registration accepted ({source}): RMS {result.get('rms_mm')} mm, "
                                 f"max {result.get('max_mm')} mm", rms_mm=result.get("rms_mm"))
-        asyncio.get_running_loop().create_task(self._replace_static_objects(), name="registration:objects")
+        if self._objects_task is not None:
+            self._objects_task.cancel()  # a newer registration: its own placement supersedes it
+        self._objects_task = asyncio.get_running_loop().create_task(self._replace_static_objects(),
+                                                                    name="registration:objects")
+
+    async def close(self) -> None:
+        """Shutdown: an automatic run stops its arm (as cancelling it does) and ends, and so does a
+        placement of the static objects still waiting for its frame."""
+        tasks = [t for t in (self._task, self._objects_task) if t is not None and not t.done()]
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
 
     async def _replace_static_objects(self) -> None:
         """Static objects were fixed in the old {G}: place them again from the first frame in the new one."""

@@ -255,6 +255,7 @@ class System:
                     yield self
                 finally:
                     await self.catheter.close()
+                    await self.registration.close()
                     await self._stop_arms()
             finally:
                 # The loops that watch the devices end before the devices close, so a shutdown does

@@ -418,7 +418,11 @@ class SimAmplifierDriver(CoilAmplifierDriver):
         self.link.set(LinkState.CONNECTED)
 
     async def close(self) -> None:
+        """Ramp to 0 A and wait (bounded) until the coil carries it, as the CiA 402 driver does."""
         self.ramp_to_zero()
+        deadline = time.monotonic() + abs(self._setpoint) / self.slew + 1.0
+        while abs(self.status().current_a) > 0.02 and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
         self.link.set(LinkState.DISCONNECTED)
 
     def _advance(self) -> None:

@@ -30,6 +30,7 @@ from drivers.config import Cia402AmplifierDriverConfig
 
 log = logging.getLogger("armm.drivers.cia402")
 
+CLOSED_BELOW_A = 0.02  # close() disables the drive once the measured current is below this
 MISSES_BEFORE_LOST = 3  # failed exchanges in a row (30 ms at 100 Hz) before the drive is not answering
 
 
@@ -79,12 +80,13 @@ class Cia402AmplifierDriver(CoilAmplifierDriver):
         self.link.set(LinkState.CONNECTED)
 
     async def close(self) -> None:
-        """Ramp to 0 A, disable the drive, disconnect."""
+        """Ramp to 0 A, wait (bounded) until the drive measures it, disable the drive, disconnect."""
         import asyncio
 
         self.ramp_to_zero()
         deadline = time.monotonic() + abs(self._setpoint_a) / self.config.slew_a_s + 1.0
-        while abs(self._setpoint_a) > 0.0 and time.monotonic() < deadline and self._alive():
+        while ((abs(self._setpoint_a) > 0.0 or abs(self._status.current_a) > CLOSED_BELOW_A)
+               and time.monotonic() < deadline and self._alive()):
             await asyncio.sleep(0.01)
         self._stop.set()
         if self._thread is not None:

@@ -88,8 +88,9 @@ async def test_amplifier_contract(kind: str) -> None:
         await eventually(lambda: driver.status().current_a > 0.98)
         await driver.close()
         assert driver.link.state == LinkState.DISCONNECTED
-        # closing asks for 0 A (the CiA 402 driver also waits for the ramp: test_cia402_protocol)
+        # closing ramps to 0 A and returns once the coil carries it (test_cia402_protocol: never a step)
         assert driver.status().target_current_a == 0.0
+        assert abs(driver.status().current_a) < 0.05
 
 
 @pytest.mark.parametrize("kind", ["mock", "sim", "dynamixel"])

@@ -137,6 +137,14 @@ def test_a_standard_natnet_client_works_against_the_simulator() -> None:
         np.testing.assert_allclose(body.pos[:2], [0.1, 0.2], atol=1e-6)
         assert any("UR10" in str(description) for description in names)
     finally:
-        running.cancel()
+        async def shutdown() -> None:  # in the simulator's loop: cancel it and let it close its sockets
+            others = [t for t in asyncio.all_tasks() if t is not asyncio.current_task()]
+            for task in others:
+                task.cancel()
+            await asyncio.gather(*others, return_exceptions=True)
+
+        asyncio.run_coroutine_threadsafe(shutdown(), loop).result(2)
+        assert running.cancelled()
         loop.call_soon_threadsafe(loop.stop)
         thread.join(2)
+        loop.close()

@@ -121,6 +121,17 @@ async def test_automatic_registration_with_the_ur10_recovers_the_rooms_transform
         assert arm["state"] == "standby"  # it stops where it is; nothing moves by itself afterwards
 
 
+async def test_a_shutdown_during_an_automatic_run_ends_it_and_leaves_the_arm_stopped(tmp_path) -> None:
+    """The run is cancelled as by the clinician (the test's task-leak check fails one left behind);
+    what had not been fitted is not applied."""
+    async with lifespan_client(store_config(tmp_path)) as (client, system):
+        assert (await client.post("/api/v1/registration/workspace", json={"auto": True})).status_code == 202
+        await asyncio.sleep(0.3)
+    assert system.registration.auto.state == "cancelled" and system.registration.source == "config"
+    assert system.arms["ur10"].state.value == "standby"
+    assert not (tmp_path / "registration.json").exists()
+
+
 async def test_an_automatic_run_can_be_cancelled_and_stops_the_arm(tmp_path) -> None:
     async with lifespan_client(store_config(tmp_path)) as (client, _):
         assert (await client.delete("/api/v1/registration/workspace/auto")).status_code == 409
