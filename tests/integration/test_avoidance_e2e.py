@@ -189,3 +189,22 @@ async def test_explicit_resume_mode_waits_for_the_clinician() -> None:
         assert arm.state == ArmState.EMERGENCY_STANDBY  # no automatic resume in this mode
         resumed = await client.post("/api/v1/arms/ur5/resume")
         assert resumed.status_code == 202 and resumed.json()["state"] == "idle"
+
+
+async def test_the_ur10_reaches_the_middle_of_the_table_beside_the_ur5(config: ArmmConfig) -> None:
+    """Targets within r_c of the other arm, with the straight way clear of it: the planner of the
+    previous issues stalled 33–45 mm short of six of seven such targets (the other arm's repulsion
+    balanced the attraction); the detour is weighted by the straight way's clearance now."""
+    async with lifespan_client(config) as (client, system):
+        clearance = track_clearance(system, "ur10")
+        for position_mm in ([-100, -100, 200], [-80, -60, 160]):
+            target = {"position_mm": position_mm, "rotvec_rad": DOWN}
+            assert (await client.post("/api/v1/arms/ur10/target", json=target)).status_code == 202
+
+            async def settled():
+                return (await client.get("/api/v1/arms/ur10")).json()["state"] in ("reached", "stalled")
+
+            await wait_for(settled, timeout=30)
+            arm = system.arms["ur10"]
+            assert arm.state == ArmState.REACHED, (position_mm, arm.reason)
+        assert clearance["min"] >= R1_MM - 2.0, clearance
