@@ -262,8 +262,10 @@ class CatheterService:
             self.state = "energising"
             amplifier.set_current(plan.current)
             # Settled: within 20 mA for 3 readings in a row (40 ms; the ramp crosses 20 mA in ≈ 2 ms,
-            # so it is over, and the reading is the drive's final one — its resolution is 1 ‰ of
-            # its rating, 15 mA: ≈ 0.2° of tip angle at 2 A, where 20 mA is ≈ 1°).
+            # so it is over, and the reading is the drive's final one). The drive's resolution is 1 ‰
+            # of its rating (15 mA, ≈ 0.75° of tip angle at 2 A): the setpoint is rounded to it, so a
+            # settled current is within 7.5 mA of the plan (≈ 0.4°); a reading during the ramp's
+            # last 20 mA was ≈ 1° short.
             settled = [0]
 
             def steady() -> bool:

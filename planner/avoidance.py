@@ -3,9 +3,10 @@
 Each cycle: place the arm's collision parts, take the nearest pair of every (part, obstacle),
 build the TCP twist from the potential field — attraction (eq. 5b) plus, for each obstacle within
 ``r_c`` that the straight way to the goal would come close to, the repulsion of its closest pair
-with the tangent of Algorithm 2b (an obstacle passed, or one the straight way clears by r2, no
-longer repels: with a goal inside r_c of an obstacle the paper's field has its equilibrium short
-of the goal, see :func:`planner.potential.detour_weight`) — clip it to the TCP
+with the tangent of Algorithm 2b (an obstacle passed, or one the straight way clears by r2 — every
+pair of it, with what a moving one closes in meanwhile — no longer repels: with a goal inside r_c
+of an obstacle the paper's field has its equilibrium short of the goal, see
+:func:`planner.potential.detour_weight`) — clip it to the TCP
 speed limit, then turn it into joint velocities: by damped least squares when every pair is
 farther than ``rows_within`` (free space), otherwise by the collision QP with one damper row per
 close pair (eqs. 6–10, with the moving-obstacle feed-forward). A failed QP yields zero velocity
@@ -181,6 +182,8 @@ class AvoidancePlanner:
         obstacles = as_set(obstacles)
         v_a, omega, position_error, angle_error = task_twist(self.kin, target, self.gains)
         p_e = self.kin.data.oMf[self.kin.tcp_frame].translation
+        v_max = self.gains.v_tcp_max if target.max_speed is None else min(self.gains.v_tcp_max, target.max_speed)
+        weights = self._detour_weights(pairs, obstacles.by_name, target.p_g - p_e, v_max)
         v_r = np.zeros(3)
         repelling = set()
         for key, p in closest_by_obstacle(pairs, obstacles.by_name).items():
@@ -191,15 +194,13 @@ class AvoidancePlanner:
             turn = self.turns.get(key)
             if turn is None:
                 turn = self.turns[key] = turn_side(p_e, target.p_g, o.centroid)
-            # no detour when the straight way to the goal stays clear of this obstacle
-            weight = detour_weight(p.distance, p.normal, target.p_g - p_e, a.r1, a.r2)
+            weight = weights.get(key, 0.0)  # none when the straight way to the goal stays clear of it
             if weight == 0.0:
                 continue
             u_t = tangent(p.normal, turn, above_top=p_e[2] >= o.z_max)
             v_r = v_r + weight * repulsion(p.normal, p.distance, u_t, a.K_n, a.K_t, a.r_c)
         for key in [k for k in self.turns if k not in repelling]:
             del self.turns[key]
-        v_max = self.gains.v_tcp_max if target.max_speed is None else min(self.gains.v_tcp_max, target.max_speed)
         v_e = clip_norm(v_a + v_r, v_max)
         qd, rows, active, ok, status, solve_time = self._joint_velocities(v_e, omega, pairs, obstacles, qd_prev, dt)
         reached = position_error <= self.gains.reached_position and angle_error <= self.gains.reached_angle
@@ -207,6 +208,25 @@ class AvoidancePlanner:
         return AvoidanceResult(qd, v_a, v_r, v_e, omega, position_error, angle_error, reached,
                                closest.distance if closest is not None else float("inf"), closest, rows, active,
                                ok, status, solve_time, dict(self.turns))
+
+    def _detour_weights(self, pairs: list[Proximity], inputs: dict[str, ObstacleInput], to_goal: np.ndarray,
+                        v_max: float) -> dict[str, float]:
+        """Per obstacle (per group), :func:`detour_weight` at its most cautious over every pair it
+        has within r_c — every part of the arm near it, every part of the other arm — with what a
+        moving obstacle closes in along n̂ while the arm takes at least ‖to_goal‖ / v_max to arrive."""
+        a = self.avoid
+        horizon = float(np.linalg.norm(to_goal)) / v_max if v_max > 0 else 0.0
+        weights: dict[str, float] = {}
+        for p in pairs:
+            if p.distance > a.r_c:
+                continue
+            o = inputs.get(p.other)
+            key = p.other if o is None else o.key
+            closing = 0.0 if o is None else max(0.0, float(p.normal @ o.velocity)) * horizon
+            w = detour_weight(p.distance, p.normal, to_goal, a.r1, a.r2, closing)
+            if w > weights.get(key, 0.0):
+                weights[key] = w
+        return weights
 
     def retreat(self, away_from: set[str], obstacles: Sequence[ObstacleInput], qd_prev: np.ndarray, dt: float,
                 pairs: list[Proximity]) -> AvoidanceResult:

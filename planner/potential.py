@@ -83,13 +83,17 @@ def repulsion(n_hat: np.ndarray, d: float, u_t: np.ndarray, K_n: float, K_t: flo
     return (K_n * n_hat + K_t * u_t) * math.exp(-max(d, 0.0) / r_c)
 
 
-def detour_weight(d: float, n_hat: np.ndarray, to_goal: np.ndarray, r1: float, r2: float) -> float:
-    """How much one obstacle's repulsion counts, in [0, 1]: by how close the straight remaining
-    move ``to_goal`` (``p_g − p_e``) would bring the arm part to it.
+def detour_weight(d: float, n_hat: np.ndarray, to_goal: np.ndarray, r1: float, r2: float,
+                  closing: float = 0.0) -> float:
+    """How much one pair's repulsion counts, in [0, 1]: by how close the straight remaining move
+    ``to_goal`` (``p_g − p_e``) would bring the arm part to the obstacle, ``closing`` being how far
+    a moving obstacle comes towards the part (along n̂) meanwhile.
 
     The plane through the closest pair, normal ``n̂`` (obstacle → arm), separates the two convex
     shapes, so a translation ``t`` of the part leaves at least ``d + n̂·t`` between them; along the
-    straight move the clearance is at least ``d − a`` with ``a = −n̂·to_goal`` the approach.
+    straight move the clearance is at least ``d − a`` with ``a = −n̂·to_goal + closing`` the approach
+    (exact for a part that translates with the TCP and a static convex obstacle; for a link that
+    turns as the arm moves, an estimate — the damper rows keep r1 regardless).
     Weight 1 while that bound is below r1 (the move would cut into the margin: detour), 0 once
     it is beyond r2 (the way is clear: repelling would only hold the TCP short of a goal that lies
     within r_c of the obstacle, below its top — the "go up" tangent against the attraction is an
@@ -97,7 +101,7 @@ def detour_weight(d: float, n_hat: np.ndarray, to_goal: np.ndarray, r1: float, r
     everywhere (the factor ``min(1, a/r1)`` brings it in from a = 0), so noise on ``n̂`` or on a
     breathing obstacle cannot switch the full repulsion on and off.
     """
-    approach = -float(n_hat @ to_goal)
+    approach = closing - float(n_hat @ to_goal)
     if approach <= 0.0:
         return 0.0
     return (1.0 - smoothing(d - approach, r1, r2)) * min(1.0, approach / r1)

@@ -5,9 +5,11 @@ round trips; EtherCAT needs its process data exchanged on time). Each cycle it r
 state, writes the controlword one step towards operation enabled, and moves the current setpoint
 towards the target at the slew limit: a current is ramped, never stepped, up and down.
 
-A cycle whose exchange fails is counted in ``link.missed`` and tried again with the setpoint held;
-:data:`MISSES_BEFORE_LOST` failures in a row make the transport one that stops answering (a late
-SDO reply, or a thread denied the GIL for a moment, costs one or two cycles, not the coil current).
+A cycle whose exchange fails is counted in ``link.missed`` (and logged, at most every 10 s) and
+tried again with the setpoint held; no exchange for :data:`LOST_AFTER_S` and at least two failures in
+a row make the transport one that stops answering (a late SDO reply, or a thread denied the GIL for a
+moment, costs a cycle, not the coil current; over CANopen each failure waits out its 0.1 s SDO
+timeout, so a silent drive is lost on the second, 0.2 s after its last answer).
 
 Faults: a drive in fault, a transport that stops answering, ``ramp_to_zero`` (estop) or
 ``close`` (shutdown) all put the target at 0 A, and a fault also drops the setpoint to 0 (the
@@ -31,7 +33,8 @@ from drivers.config import Cia402AmplifierDriverConfig
 log = logging.getLogger("armm.drivers.cia402")
 
 CLOSED_BELOW_A = 0.02  # close() disables the drive once the measured current is below this
-MISSES_BEFORE_LOST = 3  # failed exchanges in a row (30 ms at 100 Hz) before the drive is not answering
+LOST_AFTER_S = 0.05  # without a successful exchange (and two failures in a row): the drive is not answering
+MISS_LOG_INTERVAL_S = 10.0
 
 
 class Cia402AmplifierDriver(CoilAmplifierDriver):
@@ -85,7 +88,8 @@ class Cia402AmplifierDriver(CoilAmplifierDriver):
 
         self.ramp_to_zero()
         deadline = time.monotonic() + abs(self._setpoint_a) / self.config.slew_a_s + 1.0
-        while ((abs(self._setpoint_a) > 0.0 or abs(self._status.current_a) > CLOSED_BELOW_A)
+        while ((abs(self._setpoint_a) > 0.0
+                or (abs(self._status.current_a) > CLOSED_BELOW_A and self.link.state == LinkState.CONNECTED))
                and time.monotonic() < deadline and self._alive()):
             await asyncio.sleep(0.01)
         self._stop.set()
@@ -119,12 +123,15 @@ class Cia402AmplifierDriver(CoilAmplifierDriver):
         deadline = time.monotonic()
         reading = None
         misses = 0
+        last_ok = time.monotonic()
+        logged_miss = -MISS_LOG_INTERVAL_S
         while not self._stop.is_set():
             deadline += period
             held = self._setpoint_a
             try:
                 reading = self._cycle(reading, period)
                 misses = 0
+                last_ok = time.monotonic()
                 if self.link.state == LinkState.LOST:
                     self.link.set(LinkState.CONNECTED)
                     log.info("coil amplifier answers again")
@@ -132,9 +139,14 @@ class Cia402AmplifierDriver(CoilAmplifierDriver):
                 self._setpoint_a = held  # the drive never got this cycle's step: the ramp goes on from there
                 misses += 1
                 self.link.missed += 1
-                if misses >= MISSES_BEFORE_LOST:
+                now = time.monotonic()
+                if misses >= 2 and now - last_ok >= LOST_AFTER_S:
                     self._lost(str(exc))
                     reading = None
+                elif self.link.state == LinkState.CONNECTED and now - logged_miss >= MISS_LOG_INTERVAL_S:
+                    logged_miss = now
+                    log.info("coil amplifier: an exchange failed (%s); trying again (%d missed so far)", exc,
+                             self.link.missed)
             except Exception as exc:  # never let the thread die silently: 0 A, report, keep trying
                 log.exception("coil amplifier cycle failed")
                 self._lost(f"{type(exc).__name__}: {exc}")

@@ -273,5 +273,8 @@ class DynamixelCIDDriver(InsertionDeviceDriver):
     def _lost(self, error: str) -> None:
         if self.link.set(LinkState.LOST, error):
             log.warning("CID servo not answering: %s", error)
+        with self._lock:  # a move pending when the link went is void: it holds where it is when it answers
+            self._request = (-1, 0)
+            self._target_m = self._status.length_m
         s = self._status
-        self._status = InsertionStatus(s.length_m, s.target_length_m, False, f"not answering: {error}")
+        self._status = InsertionStatus(s.length_m, s.length_m, False, f"not answering: {error}")

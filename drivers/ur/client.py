@@ -60,13 +60,17 @@ class RTDEClient:
     async def close(self, pause_timeout_s: float = 0.2) -> None:
         """Pause the stream, then close: a socket closed with the controller's packages unread
         would be reset, not closed. Call it with no other reader of the stream left."""
-        if self._writer is not None and self.output is not None and not self._writer.is_closing():
-            timeout, self.timeout_s = self.timeout_s, pause_timeout_s
-            with contextlib.suppress(URConnectionError, ConnectionError, rtde.ProtocolError):
-                await self._request(rtde.packet(rtde.CONTROL_PACKAGE_PAUSE), rtde.CONTROL_PACKAGE_PAUSE)
-            self.timeout_s = timeout
-        await _close(self._writer)
-        self._writer = self._reader = None
+        try:
+            if self._writer is not None and self.output is not None and not self._writer.is_closing():
+                timeout, self.timeout_s = self.timeout_s, pause_timeout_s
+                try:
+                    with contextlib.suppress(URConnectionError, ConnectionError, rtde.ProtocolError):
+                        await self._request(rtde.packet(rtde.CONTROL_PACKAGE_PAUSE), rtde.CONTROL_PACKAGE_PAUSE)
+                finally:
+                    self.timeout_s = timeout
+        finally:  # cancelled or not, the socket is closed
+            await _close(self._writer)
+            self._writer = self._reader = None
 
     # ---- setup ---------------------------------------------------------------------------------
 

@@ -108,6 +108,23 @@ async def test_a_lost_packet_is_asked_again_and_a_move_asked_meanwhile_goes_out(
         assert driver.link.missed == 2 and driver.link.state == LinkState.CONNECTED
 
 
+async def test_a_move_pending_when_the_servo_went_silent_is_void_when_it_answers_again() -> None:
+    """Asked while the line was failing (accepted: no fault shows before the link is lost), the move
+    never went out; when the servo answers again it holds where it stood, as after any loss."""
+    async with cid() as (driver, simulator):
+        await driver.connect()
+        await wait(lambda: driver.polls > 2)
+        held = simulator.length_ticks
+        simulator.lost_packets = 10_000  # from now on every packet is lost: the move cannot go out
+        driver.move_to(0.010, 0.010)
+        await wait(lambda: driver.link.state == LinkState.LOST)
+        assert driver.status().target_length_m == pytest.approx(driver.status().length_m)
+        simulator.lost_packets = 0
+        await wait(lambda: driver.link.state == LinkState.CONNECTED)
+        await asyncio.sleep(0.3)
+        assert abs(simulator.length_ticks - held) <= 1  # the stale move was not resumed
+
+
 async def test_a_wrong_id_is_a_clear_connect_error() -> None:
     link = next(LINKS)
     simulator = MX64Simulator(3, link)

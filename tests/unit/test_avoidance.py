@@ -200,3 +200,25 @@ def test_a_goal_just_behind_a_box_and_below_its_top_is_reached_from_beyond_it(st
         q = q + qd * DT
     assert clearance >= R1 - 0.002
     assert reached, f"stuck {result.position_error * 1e3:.1f} mm short, v_r = {result.v_r}"
+
+
+def test_the_detour_weight_of_a_group_is_its_most_cautious_pair_and_counts_a_closing_obstacle() -> None:
+    """The other arm repels as one obstacle through its nearest part; whether the straight way is
+    clear is judged over all of its parts (its nearest may be clear while another is in the way)."""
+    from planner.distance import Proximity
+
+    planner = make_planner()
+    kin = planner.kin
+    kin.update(Q0)
+    p = kin.tcp_position()
+    to_goal = np.array([0.0, -0.3, 0.0])
+    shape = make_box("X", np.zeros(3), np.eye(3), np.full(3, 0.01)).geometry
+    wrist = ObstacleInput("ur5:wrist", shape, np.zeros(3), 0.0, np.zeros(3), 0.05, group="ur5")
+    upper = ObstacleInput("ur5:upper_arm", shape, np.zeros(3), 0.0, np.zeros(3), 0.05, group="ur5")
+    inputs = {o.name: o for o in (wrist, upper)}
+    beside = Proximity("tool", 6, "ur5:wrist", 0.08, p, p - 0.08 * np.array([1.0, 0, 0]), np.array([1.0, 0, 0]))
+    ahead = Proximity("tool", 6, "ur5:upper_arm", 0.12, p, p - 0.12 * np.array([0, 1.0, 0]), np.array([0, 1.0, 0]))
+    assert planner._detour_weights([beside], inputs, to_goal, 0.25).get("ur5", 0.0) == 0.0  # the nearest part is clear
+    assert planner._detour_weights([beside, ahead], inputs, to_goal, 0.25) == {"ur5": 1.0}  # another is in the way
+    wrist.velocity = np.array([0.25, 0.0, 0.0])  # the clear part coming at the arm: there before the arm is past
+    assert planner._detour_weights([beside], inputs, to_goal, 0.25)["ur5"] == 1.0

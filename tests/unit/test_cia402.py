@@ -3,7 +3,6 @@ fake pysoem master (no EtherCAT slave can be simulated on loopback)."""
 
 from __future__ import annotations
 
-import itertools
 import struct
 
 import pytest
@@ -138,12 +137,12 @@ class FlakyMaster(FakeMaster):
     def __init__(self) -> None:
         super().__init__()
         self.fail_next = 0
-        self.failed = 0
+        self.failed_sends: list[int] = []  # indices into ``sent`` of the frames whose exchange failed
 
     def receive_processdata(self, timeout_us: int) -> int:
         if self.fail_next > 0:
             self.fail_next -= 1
-            self.failed += 1
+            self.failed_sends.append(len(self.sent) - 1)
             return 1
         return self.wkc
 
@@ -152,12 +151,12 @@ async def test_a_missed_exchange_is_retried_with_the_setpoint_held_and_a_run_of_
     import asyncio
 
     from drivers.base import LinkState
-    from drivers.cia402.driver import MISSES_BEFORE_LOST, Cia402AmplifierDriver
+    from drivers.cia402.driver import LOST_AFTER_S, Cia402AmplifierDriver
     from drivers.config import Cia402AmplifierDriverConfig
 
     master = FlakyMaster()
-    driver = Cia402AmplifierDriver(Cia402AmplifierDriverConfig(kind="cia402", transport="ethercat"),
-                                   transport=EtherCATTransport("eth0", master=master))
+    config = Cia402AmplifierDriverConfig(kind="cia402", transport="ethercat", slew_a_s=5.0)  # 50 mA a cycle
+    driver = Cia402AmplifierDriver(config, transport=EtherCATTransport("eth0", master=master))
 
     async def until(predicate) -> None:
         for _ in range(300):
@@ -168,17 +167,17 @@ async def test_a_missed_exchange_is_retried_with_the_setpoint_held_and_a_run_of_
 
     await driver.connect()
     try:
-        driver.set_current(1.0)
-        await until(lambda: driver._setpoint_a > 0.3)
-        master.fail_next = MISSES_BEFORE_LOST - 1
-        await until(lambda: master.failed == MISSES_BEFORE_LOST - 1 and len(master.sent) > 5)
-        assert driver.link.state == LinkState.CONNECTED and driver.link.missed == MISSES_BEFORE_LOST - 1
-        assert driver.status().target_current_a == 1.0 and driver.status().fault is None
-        # the ramp never jumped: consecutive setpoints sent differ by at most one cycle's step
-        step = driver.config.slew_a_s / driver.config.cycle_hz
-        sent = [struct.unpack("<Hhb", s)[1] / 1000 * 15.0 for s in master.sent if len(s) == 5]
-        assert max(abs(b - a) for a, b in itertools.pairwise(sent)) <= step + 0.015 + 1e-9  # ‰ rounding
-        master.fail_next = MISSES_BEFORE_LOST
+        driver.set_current(5.0)  # a 1 s ramp
+        await until(lambda: driver._setpoint_a > 0.5)
+        master.fail_next = 1
+        await until(lambda: master.failed_sends and len(master.sent) > master.failed_sends[-1] + 3)
+        assert driver.link.state == LinkState.CONNECTED and driver.link.missed == 1
+        assert driver.status().target_current_a == 5.0 and driver.status().fault is None
+        # the cycle after a failed one sends the same setpoint again: the drive never got the step
+        i = master.failed_sends[-1]
+        torque = [struct.unpack("<Hhb", s)[1] if len(s) == 5 else None for s in master.sent]
+        assert 0 < torque[i] < 333 and torque[i + 1] == torque[i] and torque[i + 2] > torque[i], torque[i - 2:i + 4]
+        master.fail_next = round(3 * LOST_AFTER_S * config.cycle_hz)
         await until(lambda: driver.link.state == LinkState.LOST)
         assert driver.status().target_current_a == 0.0 and "not answering" in driver.status().fault
     finally:

@@ -105,3 +105,9 @@ def test_detour_weight_is_continuous() -> None:
         values = [detour_weight(d, n_hat, np.array([0.1, y, 0.0]), 0.03, 0.05) for y in np.linspace(0.05, -0.4, 4501)]
         assert max(abs(b - a) for a, b in itertools.pairwise(values)) < 0.02
         assert values[0] == 0.0  # the goal lies away from the obstacle
+
+
+def test_a_moving_obstacle_closing_in_on_a_clear_way_still_repels() -> None:
+    n_hat, to_goal = np.array([0.0, 1.0, 0.0]), np.array([0.3, 0.0, 0.0])  # moving past it, 20 cm clear
+    assert detour_weight(0.2, n_hat, to_goal, 0.03, 0.05) == 0.0
+    assert detour_weight(0.2, n_hat, to_goal, 0.03, 0.05, closing=0.19) == 1.0  # it will be there first
