@@ -285,20 +285,23 @@ def _multipole_field_and_gradient(a: np.ndarray, center: float, x: float, y: flo
     for n in range(1, N + 1):
         P.append(((2 * n + 1) * c * P[n] - n * P[n - 1]) / (n + 1))
         dP.append(dP[n - 1] + (2 * n + 1) * P[n])
+    # the unit n-pole fields (ρ, z) for n = 1 … N+1, each once: term n uses pole n for B and, as
+    # ∂/∂z of term n = −(n+1) × the (n+1)-pole field, pole n+1 for the gradient
+    poles = []
+    for n in range(1, N + 2):
+        inv = r ** -(n + 2)
+        br, bt = (n + 1) * P[n] * inv, dP[n] * s * inv
+        poles.append((br * s + bt * c, br * c - bt * s))
     b_rho = b_z = d_rho = d_z = 0.0
     for k, coefficient in enumerate(a):
         n = k + 1  # dipole first
         coefficient = float(coefficient)
-        inv = r ** -(n + 2)
-        br, bt = (n + 1) * P[n] * inv, dP[n] * s * inv
-        b_rho += coefficient * (br * s + bt * c)
-        b_z += coefficient * (br * c - bt * s)
-        # ∂/∂z of term n = −(n+1) × the (n+1)-pole field
-        m = n + 1
-        inv = r ** -(m + 2)
-        br, bt = (m + 1) * P[m] * inv, dP[m] * s * inv
-        d_rho -= coefficient * (n + 1) * (br * s + bt * c)
-        d_z -= coefficient * (n + 1) * (br * c - bt * s)
+        f_rho, f_z = poles[k]
+        b_rho += coefficient * f_rho
+        b_z += coefficient * f_z
+        g_rho, g_z = poles[k + 1]
+        d_rho -= coefficient * (n + 1) * g_rho
+        d_z -= coefficient * (n + 1) * g_z
     if rho > 1e-12:
         cos, sin = x / rho, y / rho
         ratio = b_rho / rho  # B_ρ/ρ
