@@ -28,6 +28,7 @@ from planner.magnetics import DeflectionModel, FieldFit, OutsideFieldMap, coil_p
 from planner.se3 import rotvec_to_matrix
 
 from .config import CatheterConfig, CIDConfig, CoilConfig, resolve_data_file
+from .tasks import cancel_and_wait
 
 if TYPE_CHECKING:
     from .system import System
@@ -341,10 +342,7 @@ class CatheterService:
             self.state, self.reason = "idle", reason
 
     async def close(self) -> None:
-        if self._task is not None and not self._task.done():
-            self._task.cancel()
-            with contextlib.suppress(asyncio.CancelledError):
-                await self._task
+        await cancel_and_wait([self._task])
 
     # ---- insertion -----------------------------------------------------------------------------
 

@@ -35,6 +35,7 @@ from planner.registration import DegenerateError, RegistrationFit, fit_registrat
 from planner.se3 import invert_transform
 
 from .config import RegistrationConfig
+from .tasks import cancel_and_wait
 
 if TYPE_CHECKING:
     from .system import System
@@ -196,10 +197,7 @@ class WorkspaceRegistration:
     async def close(self) -> None:
         """Shutdown: an automatic run stops its arm (as cancelling it does) and ends, and so does a
         placement of the static objects still waiting for its frame."""
-        tasks = [t for t in (self._task, self._objects_task) if t is not None and not t.done()]
-        for task in tasks:
-            task.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
+        await cancel_and_wait((self._task, self._objects_task))
 
     async def _replace_static_objects(self) -> None:
         """Static objects were fixed in the old {G}: place them again from the first frame in the new one."""

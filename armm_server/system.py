@@ -39,6 +39,7 @@ from .events import EventLog
 from .health import Health
 from .objects import ObjectRegistry
 from .registration import WorkspaceRegistration
+from .tasks import cancel_and_wait
 from .telemetry import Telemetry
 from .tracking import TrackingTask
 
@@ -260,20 +261,14 @@ class System:
             finally:
                 # The loops that watch the devices end before the devices close, so a shutdown does
                 # not report the links it is closing as lost; the simulation ends last.
-                await self._cancel([t for t in self._tasks if t.get_name() != "sim"])
+                await cancel_and_wait(t for t in self._tasks if t.get_name() != "sim")
                 for name, device in self.devices().items():
                     try:
                         await device.close()  # type: ignore[attr-defined]
                     except Exception:
                         log.exception("closing %s failed", name)
-                await self._cancel(self._tasks)
+                await cancel_and_wait(self._tasks)
                 self.events.emit("system", "lifecycle", "daemon stopped")
-
-    @staticmethod
-    async def _cancel(tasks: list[asyncio.Task]) -> None:
-        for task in tasks:
-            task.cancel()
-        await asyncio.gather(*tasks, return_exceptions=True)
 
     async def _run_sim(self) -> None:
         sim = self.sim
