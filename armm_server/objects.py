@@ -21,6 +21,7 @@ from planner.avoidance import ObstacleInput, ObstacleSet, box_input, sphere_inpu
 from planner.distance import Shape
 from planner.obstacles import Obstacle, PlacedObstacle
 
+from .arms.shm import ObstacleRecord
 from .tracking import WorldModel
 
 
@@ -55,6 +56,7 @@ class ObjectRegistry:
         self.objects: dict[str, RegisteredObject] = {}
         # keyed by the WorldModel object itself (held, so its id cannot be reused by a newer frame)
         self._cache: tuple[WorldModel, ObstacleSet, dict[str, bool]] | None = None
+        self.version = 0  # counts changes of the set of objects (the shared world republishes on them)
 
     def register(self, label: str, body: str, dims_m: np.ndarray, dynamic: bool, world: WorldModel,
                  safety_radius_m: float | None = None) -> RegisteredObject:
@@ -77,6 +79,7 @@ class ObjectRegistry:
             registered.box = coal.Box(*(2.0 * obstacle.half_extents).tolist())
         self.objects[label] = registered
         self._cache = None
+        self.version += 1
         return registered
 
     def replace_static(self, world: WorldModel) -> list[str]:
@@ -94,6 +97,7 @@ class ObjectRegistry:
             obj.fixed = obj.obstacle.place(state.position, state.rotation)
             obj.fixed_input = box_input(label, obj.fixed.center, obj.fixed.rotation, obj.fixed.half_extents)
         self._cache = None
+        self.version += 1
         return stale
 
     def remove(self, label: str) -> RegisteredObject:
@@ -102,6 +106,7 @@ class ObjectRegistry:
         except KeyError:
             raise ObjectError(404, f"unknown object {label!r}") from None
         self._cache = None
+        self.version += 1
         return removed
 
     def inputs(self, world: WorldModel) -> tuple[ObstacleSet, dict[str, bool]]:
@@ -130,6 +135,23 @@ class ObjectRegistry:
         obstacles = ObstacleSet(inputs)
         self._cache = (world, obstacles, lost)
         return obstacles, lost
+
+    def records(self, world: WorldModel) -> list[ObstacleRecord]:
+        """Every object at this world frame in numbers, for the arm processes' shared world
+        (armm_server/arms/shm.py turns each back into the same input as :meth:`inputs`)."""
+        out: list[ObstacleRecord] = []
+        for label, obj in self.objects.items():
+            try:
+                placed, is_lost, velocity = obj.placed(world)
+            except KeyError:
+                continue
+            if placed.is_hand:
+                out.append(ObstacleRecord(label, True, True, is_lost, placed.sphere_center, np.eye(3),
+                                          np.array([placed.sphere_radius, 0.0, 0.0]), velocity))
+            else:
+                out.append(ObstacleRecord(label, False, False, is_lost, placed.center, placed.rotation,
+                                          placed.half_extents, velocity))
+        return out
 
     def describe(self, label: str, world: WorldModel) -> dict:
         obj = self.objects[label]
