@@ -133,6 +133,9 @@ class PlannerConfig(_Section):
     recovery_speed_mm_s: Positive = Field(20.0, description="separation speed demanded inside r1")
     qp_solver: Literal["daqp", "osqp"] = Field(
         "daqp", description="collision QP solver: daqp (exact active set, the default) or osqp (ADMM, SPEC §7)")
+    distance_backend: Literal["coal", "fcl"] = Field(
+        "coal", description="signed distances: coal (GJK/EPA, the default) or fcl (python-fcl; depths of contacts "
+                            "computed, see planner/distance.py)")
 
     @model_validator(mode="after")
     def _margins(self) -> PlannerConfig:

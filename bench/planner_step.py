@@ -4,10 +4,10 @@ The daemon's own per-cycle work — both arms' ``Arm.on_sample`` (kinematics, di
 object and to the other arm, potential field, DLS or the collision QP, state machine) — timed on
 a seeded scene where both arms move near 6 boxes, so damper rows are active; beside it the
 planner's share alone (``AvoidancePlanner.pairs`` + ``step``, both arms). Each QP solver the
-daemon can be configured with runs the same scene in the same process, so the two can be
-compared as a ratio. Then the step time as the number of obstacles grows (1, 10, 100), and, on
-the QP problems recorded from the scene, DAQP and OSQP against a naive baseline: the same QP
-solved from scratch by scipy.optimize (SLSQP) each step.
+daemon can be configured with, and each distance backend (coal, python-fcl), runs the same scene
+in the same process, so they can be compared as ratios. Then the step time as the number of
+obstacles grows (1, 10, 100), and, on the QP problems recorded from the scene, DAQP and OSQP
+against a naive baseline: the same QP solved from scratch by scipy.optimize (SLSQP) each step.
 
     python -m bench.planner_step [--cycles 3000]
 """
@@ -27,8 +27,8 @@ from simulators.world import Motion
 from tests.scenes import Scene
 
 
-def scene_with_boxes(count: int, seed: int = 7, qp_solver: str = "daqp") -> Scene:
-    scene = Scene(seed, "static", rate_hz=500, qp_solver=qp_solver)
+def scene_with_boxes(count: int, seed: int = 7, qp_solver: str = "daqp", distance_backend: str = "coal") -> Scene:
+    scene = Scene(seed, "static", rate_hz=500, qp_solver=qp_solver, distance_backend=distance_backend)
     rng = scene.rng
     p10 = scene.tcp("ur10")[:3, 3]
     p5 = scene.tcp("ur5")[:3, 3]
@@ -167,6 +167,13 @@ def main() -> None:
     daqp, osqp = figures["two_arm_step_6_obstacles_daqp"], figures["two_arm_step_6_obstacles_osqp"]
     figures["median_ratio_osqp_over_daqp"] = round(osqp["control_cycle"]["median_us"]
                                                    / daqp["control_cycle"]["median_us"], 2)
+    # the same scene (DAQP) with python-fcl answering the distances instead of coal
+    planner_ns = []
+    times, info = time_steps(scene_with_boxes(6, distance_backend="fcl"), args.cycles, planner_ns)
+    fcl_run = figures["two_arm_step_6_obstacles_daqp_fcl"] = {
+        "control_cycle": percentiles_us(times[200:]), "planner_only": percentiles_us(planner_ns[200:]), **info}
+    figures["median_ratio_fcl_over_coal"] = {part: round(fcl_run[part]["median_us"] / daqp[part]["median_us"], 2)
+                                             for part in ("control_cycle", "planner_only")}
     scaling = {}
     for count in (1, 10, 100):
         t, info = time_steps(scene_with_boxes(count), max(600, args.cycles // 5))

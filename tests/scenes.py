@@ -43,7 +43,7 @@ class SceneResult:
     qp_failures: int
 
 
-def scene_config(rate_hz: int, qp_solver: str | None = None) -> ArmmConfig:
+def scene_config(rate_hz: int, qp_solver: str | None = None, distance_backend: str | None = None) -> ArmmConfig:
     data = load_config(ROOT / "config.yaml").model_dump()
     mock = {"kind": "mock"}
     for arm in data["arms"].values():
@@ -57,14 +57,20 @@ def scene_config(rate_hz: int, qp_solver: str | None = None) -> ArmmConfig:
     data["planner"]["stall_time_s"] = 2.0
     if qp_solver is not None:
         data["planner"]["qp_solver"] = qp_solver
+    if distance_backend is not None:
+        data["planner"]["distance_backend"] = distance_backend
     return ArmmConfig.model_validate(data)
 
 
 class Scene:
-    def __init__(self, seed: int, kind: str, rate_hz: int = 125, qp_solver: str | None = None) -> None:
+    def __init__(self, seed: int, kind: str, rate_hz: int = 125, qp_solver: str | None = None,
+                 distance_backend: str | None = None) -> None:
         self.seed, self.kind = seed, kind
         self.rng = np.random.default_rng(seed)
-        self.system = System(scene_config(rate_hz, qp_solver))
+        self.system = System(scene_config(rate_hz, qp_solver, distance_backend))
+        if distance_backend is not None:  # whether or not the arm passes the setting on itself
+            for arm in self.system.arms.values():
+                arm.collision.set_backend(distance_backend)
         self.dt = 1.0 / rate_hz
         self.models = {name: URControllerModel(arm.config.model, np.array(arm.config.initial_q_rad), rate_hz,
                                                watchdog_s=10.0)
@@ -194,5 +200,7 @@ class Scene:
                            sum(a.qp_failures for a in arms.values()))
 
 
-def run_batch(count: int, first_seed: int = 0, rate_hz: int = 125) -> list[SceneResult]:
-    return [Scene(first_seed + i, KINDS[i % len(KINDS)], rate_hz).run() for i in range(count)]
+def run_batch(count: int, first_seed: int = 0, rate_hz: int = 125, distance_backend: str | None = None
+              ) -> list[SceneResult]:
+    return [Scene(first_seed + i, KINDS[i % len(KINDS)], rate_hz, distance_backend=distance_backend).run()
+            for i in range(count)]

@@ -1,19 +1,21 @@
 """200 seeded randomised closed-loop scenes on the simulated hardware (tests/scenes.py): static
 boxes between TCP and target, boxes crossing at up to 0.3 m/s, 5 mm breathing, the other arm
 crossing, the hand intruding. Zero collisions; clearance to static obstacles ≥ r1 − 2 mm; every
-hand intrusion ends in emergency standby before its sphere is breached."""
+hand intrusion ends in emergency standby before its sphere is breached. The same, on fewer
+scenes, with the fcl distance backend."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from tests.scenes import KINDS, run_batch
+from tests.scenes import KINDS, SceneResult, run_batch
 
 R1 = 0.030
 
 
-def test_two_hundred_random_scenes() -> None:
-    results = run_batch(200, first_seed=1000)
+def check_safety(results: list[SceneResult]) -> dict[str, list[SceneResult]]:
+    """Zero collisions, static clearance ≥ r1 − 2 mm, every hand intrusion met by standby in time;
+    the results by kind."""
     by_kind = {kind: [r for r in results if r.kind == kind] for kind in KINDS}
     report = []
     for kind, rs in by_kind.items():
@@ -31,9 +33,22 @@ def test_two_hundred_random_scenes() -> None:
     assert not too_close, too_close
     for r in by_kind["hand"]:
         assert r.hand_standby and r.standby_before_breach and not r.hand_breached, r
+    return by_kind
+
+
+def test_two_hundred_random_scenes() -> None:
+    by_kind = check_safety(run_batch(200, first_seed=1000))
     # Reach rate is a measured figure (SPEC §6: a potential field has local minima). With the detour
     # weighted by the straight way's clearance the 1000-scene bench reaches 0.985–1.0 of every kind
     # (0.90–0.935 before): a drop below 0.95 here (40 scenes a kind) is a regression, not noise.
     for kind in ("static", "moving", "breathing", "crossing"):
         rate = np.mean([r.reached for r in by_kind[kind]])
         assert rate >= 0.95, f"{kind}: reach rate {rate:.2f}"
+
+
+def test_scenes_with_the_fcl_distance_backend() -> None:
+    """The same closed loop with python-fcl answering the distances (25 of the scenes above, 5 a
+    kind: the fcl backend is the second opinion, not the one the daemon runs by default)."""
+    by_kind = check_safety(run_batch(25, first_seed=1000, distance_backend="fcl"))
+    for kind in ("static", "moving", "breathing", "crossing"):
+        assert all(r.reached for r in by_kind[kind]), [(r.seed, r.final_error_m) for r in by_kind[kind]]
