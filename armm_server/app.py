@@ -1,4 +1,5 @@
-"""The FastAPI application: its lifespan owns the System (drivers + tasks), the routers serve API.md."""
+"""The FastAPI application: its lifespan owns the System (drivers + tasks), the routers serve the
+API of docs/api.md, and its exception handlers give every refusal the one shape of api/errors.py."""
 
 from __future__ import annotations
 
@@ -12,20 +13,36 @@ from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
 
 from .api import arms, catheter, objects, registration, sim, system, world, ws
+from .api.errors import SERVICE_REFUSALS, Refusal, refusal_from, refusal_from_validation
 from .config import ArmmConfig
 from .system import System
 
 API_VERSION = "1"
 
 
-def _describe_validation(error: RequestValidationError) -> tuple[str, list[dict]]:
-    parts, details = [], []
-    for item in error.errors():
-        loc = [str(p) for p in item.get("loc", ()) if p != "body"]
-        field = ".".join(loc) or "body"
-        parts.append(f"{field}: {item.get('msg')}")
-        details.append({"field": field, "message": item.get("msg"), "type": item.get("type")})
-    return "; ".join(parts), details
+def install_refusal_handlers(app: FastAPI) -> None:
+    """Render every refusal as ``Refusal.body()``: those the routes raise, pydantic's validation
+    errors, and any service refusal a route lets through (mapped by ``refusal_from``, the one
+    mapping), so no route can answer in another shape."""
+
+    def respond(refusal: Refusal) -> JSONResponse:
+        return JSONResponse(refusal.body(), status_code=refusal.status_code, headers=refusal.headers)
+
+    async def refused(request: Request, error: Exception) -> JSONResponse:
+        assert isinstance(error, Refusal)
+        return respond(error)
+
+    async def invalid(request: Request, error: Exception) -> JSONResponse:
+        assert isinstance(error, RequestValidationError)
+        return respond(refusal_from_validation(error.errors()))
+
+    async def service_refused(request: Request, error: Exception) -> JSONResponse:
+        return respond(refusal_from(error))
+
+    app.add_exception_handler(Refusal, refused)
+    app.add_exception_handler(RequestValidationError, invalid)
+    for kind in SERVICE_REFUSALS:
+        app.add_exception_handler(kind, service_refused)
 
 
 def web_root() -> Path:
@@ -50,11 +67,7 @@ def create_app(config: ArmmConfig) -> FastAPI:
         lifespan=lifespan,
     )
 
-    @app.exception_handler(RequestValidationError)
-    async def _invalid(request: Request, error: RequestValidationError) -> JSONResponse:
-        message, details = _describe_validation(error)
-        return JSONResponse({"detail": message, "errors": details}, status_code=422)
-
+    install_refusal_handlers(app)
     for module in (arms, catheter, objects, registration, system, world, sim, ws):
         app.include_router(module.router)
     app.mount("/", StaticFiles(directory=web_root(), html=True), name="web")

@@ -1,1 +1,2 @@
-"""The public REST + WebSocket interface of API.md, one module per resource."""
+"""The public REST + WebSocket interface of docs/api.md, one module per resource; errors.py gives
+every refusal its one shape."""

@@ -3,13 +3,14 @@
 from __future__ import annotations
 
 import numpy as np
-from fastapi import APIRouter, Depends, HTTPException
+from fastapi import APIRouter, Depends
 
 from planner.se3 import quat_wxyz_to_matrix, rotvec_to_matrix
 
 from ..arm import CommandRefused
 from ..system import System
-from .deps import get_arm, get_system, unprocessable
+from .deps import get_arm, get_system
+from .errors import Refusal, refusal_from, refusals, unprocessable
 from .models import TargetBody
 
 router = APIRouter(prefix="/api/v1/arms", tags=["arms"])
@@ -17,39 +18,49 @@ router = APIRouter(prefix="/api/v1/arms", tags=["arms"])
 
 @router.get("")
 async def list_arms(system: System = Depends(get_system)) -> list[dict]:
+    """Every configured arm: state, reason, joints, TCP pose in {G}, target, nearest obstacle."""
     return [arm.as_dict() for arm in system.arms.values()]
 
 
-@router.get("/{name}")
+@router.get("/{name}", responses=refusals(404, 422))
 async def get_arm_state(name: str, system: System = Depends(get_system)) -> dict:
+    """One arm, as in the list; 404 naming the known arms."""
     return get_arm(system, name).as_dict()
 
 
 def check_workspace(system: System, position_mm: tuple[float, float, float]) -> None:
+    """Refuse (422, with the bound as ``limit``) a point outside the configured hemisphere: the
+    planner never gets a target the room does not allow."""
     ws = system.config.workspace
     p = np.asarray(position_mm)
     distance = float(np.linalg.norm(p - np.asarray(ws.center_mm)))
     if distance > ws.radius_mm:
         raise unprocessable("position_mm", f"{list(position_mm)} is {distance:.1f} mm from the workspace centre "
-                                           f"{list(ws.center_mm)}, beyond the workspace radius {ws.radius_mm:g} mm")
+                                           f"{list(ws.center_mm)}, beyond the workspace radius {ws.radius_mm:g} mm",
+                            limit=ws.radius_mm)
     if p[2] < ws.floor_z_mm:
-        raise unprocessable("position_mm", f"z = {p[2]:g} mm is below the workspace floor {ws.floor_z_mm:g} mm")
+        raise unprocessable("position_mm", f"z = {p[2]:g} mm is below the workspace floor {ws.floor_z_mm:g} mm",
+                            limit=ws.floor_z_mm)
 
 
-@router.post("/{name}/target", status_code=202)
+@router.post("/{name}/target", status_code=202, responses=refusals(404, 409, 422))
 async def post_target(name: str, body: TargetBody, system: System = Depends(get_system)) -> dict:
+    """Accept a pose (mm, rad) and start moving. Every check runs before the arm is touched, so a
+    refusal (422 a limit, 409 the arm's or the coil's state) leaves the arm as it was."""
     arm = get_arm(system, name)
     limit = system.config.planner.max_tcp_speed_mm_s
     if body.max_speed_mm_s is not None and body.max_speed_mm_s > limit:
-        raise unprocessable("max_speed_mm_s", f"{body.max_speed_mm_s:g} exceeds the TCP speed limit {limit:g} mm/s")
+        raise unprocessable("max_speed_mm_s", f"{body.max_speed_mm_s:g} exceeds the TCP speed limit {limit:g} mm/s",
+                            limit=limit)
     check_workspace(system, body.position_mm)
     if system.catheter.live and system.catheter.arm_name == name:
-        raise HTTPException(409, f"{name} holds the coil for a deflection ({system.catheter.state}): "
-                                 f"POST /api/v1/catheter/deflect again, or standby, to release it")
+        raise Refusal(409, f"{name} holds the coil for a deflection ({system.catheter.state}): "
+                           f"POST /api/v1/catheter/deflect again, or standby, to release it",
+                      state=system.catheter.state)
     try:
         arm.check_target_allowed()
     except CommandRefused as refused:
-        raise HTTPException(409, str(refused)) from None
+        raise refusal_from(refused, state=str(arm.state)) from None
     R_g = quat_wxyz_to_matrix(np.array(body.quat_wxyz)) if body.quat_wxyz is not None \
         else rotvec_to_matrix(np.array(body.rotvec_rad))
     p_g = np.asarray(body.position_mm) * 1e-3
@@ -60,27 +71,29 @@ async def post_target(name: str, body: TargetBody, system: System = Depends(get_
     try:
         arm.set_target(p_g, R_g, max_speed)  # re-checks the state: it may have changed during IK
     except CommandRefused as refused:
-        raise HTTPException(409, str(refused)) from None
+        raise refusal_from(refused, state=str(arm.state)) from None
     return {"arm": name, "state": str(arm.state), "target": arm.target_request.as_dict()}  # type: ignore[union-attr]
 
 
-@router.post("/{name}/standby", status_code=202)
+@router.post("/{name}/standby", status_code=202, responses=refusals(404, 409, 422))
 async def post_standby(name: str, system: System = Depends(get_system)) -> dict:
+    """Hold still, keeping the target; 409 in estop or fault (nothing to hold)."""
     arm = get_arm(system, name)
     try:
         arm.standby()
     except CommandRefused as refused:
-        raise HTTPException(409, str(refused)) from None
+        raise refusal_from(refused, state=str(arm.state)) from None
     return arm.as_dict()
 
 
-@router.post("/{name}/resume", status_code=202)
+@router.post("/{name}/resume", status_code=202, responses=refusals(404, 409, 422))
 async def post_resume(name: str, system: System = Depends(get_system)) -> dict:
+    """Carry on to the target from standby, stalled or a cleared emergency standby; 409 otherwise."""
     arm = get_arm(system, name)
     if system.estop_latched:
-        raise HTTPException(409, "estop is latched: reset it first")
+        raise Refusal(409, "estop is latched: reset it first", state="estop")
     try:
         arm.resume()
     except CommandRefused as refused:
-        raise HTTPException(409, str(refused)) from None
+        raise refusal_from(refused, state=str(arm.state)) from None
     return arm.as_dict()

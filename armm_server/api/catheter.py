@@ -3,28 +3,24 @@
 from __future__ import annotations
 
 import numpy as np
-from fastapi import APIRouter, Depends, HTTPException
+from fastapi import APIRouter, Depends
 
 from ..catheter import CatheterRefused
 from ..system import System
-from .deps import get_system, unprocessable
+from .deps import get_system
+from .errors import Refusal, refusal_from, refusals
 from .models import DeflectBody, InsertBody
 
 router = APIRouter(prefix="/api/v1/catheter", tags=["catheter"])
 
 
-def _refused(refused: CatheterRefused) -> HTTPException:
-    if refused.status == 422:
-        return unprocessable(refused.field, str(refused))
-    return HTTPException(refused.status, str(refused))
-
-
 @router.get("")
 async def get_catheter(system: System = Depends(get_system)) -> dict:
+    """Coil current, field and predicted tip angle, insertion length, state and the plan in force."""
     return system.catheter.status()
 
 
-@router.post("/deflect", status_code=202)
+@router.post("/deflect", status_code=202, responses=refusals(409, 422))
 async def deflect(body: DeflectBody, system: System = Depends(get_system)) -> dict:
     """Plan the coil pose and current for the tip angle, then move the UR10 there and ramp the
     current. 422 (nothing changes) when a limit binds: the angle, the stand-off, the current."""
@@ -32,27 +28,27 @@ async def deflect(body: DeflectBody, system: System = Depends(get_system)) -> di
     try:
         plan = await system.catheter.deflect(body.angle_deg, direction, body.standoff_mm)
     except CatheterRefused as refused:
-        raise _refused(refused) from None
+        raise refusal_from(refused) from None
     return {"state": system.catheter.state, **plan.as_dict(),
             "predicted_angle_deg": round(float(np.degrees(plan.angle_at(plan.current))), 4)}
 
 
-@router.post("/insert", status_code=202)
+@router.post("/insert", status_code=202, responses=refusals(409, 422))
 async def insert(body: InsertBody, system: System = Depends(get_system)) -> dict:
     """Feed (positive) or retract (negative) the catheter by ``length_mm`` at ``speed_mm_s``."""
     try:
         return system.catheter.insert(body.length_mm, body.speed_mm_s)
     except CatheterRefused as refused:
-        raise _refused(refused) from None
+        raise refusal_from(refused) from None
 
 
-@router.post("/cid/reboot", status_code=202)
+@router.post("/cid/reboot", status_code=202, responses=refusals(409))
 async def reboot_cid(system: System = Depends(get_system)) -> dict:
     """Reboot the CID's servo: the only way out of its hardware errors (overload, overheating).
     It holds still afterwards, the insertion length carried on; 409 while it moves."""
     status = system.cid.status()
     if status.moving:
-        raise HTTPException(409, "the CID is moving: stop it first")
+        raise Refusal(409, "the CID is moving: stop it first", state="moving")
     system.cid.reboot()
     system.events.emit("catheter", "catheter", f"CID servo reboot requested (fault: {status.fault})")
     return {"rebooting": True, "fault": status.fault}

@@ -1,14 +1,40 @@
-"""Request bodies of the API, validated before a handler runs: finite numbers, shapes, ranges."""
+"""Request bodies of the API, validated before a handler runs: finite numbers, shapes, ranges.
+
+A failed check becomes a 422 refusal naming the field path and the constraint (errors.py); the
+constraints are written so that pydantic's error carries the bound (``ctx``), which the refusal
+reports as its ``limit``.
+"""
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Annotated, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
+from pydantic_core import PydanticCustomError
+
+QUATERNION_NORM_TOLERANCE = 1e-3
+
+
+def exactly(n: int) -> Callable[[object], object]:
+    """A check that a vector has ``n`` numbers, before its items are checked.
+
+    Without it a short vector fails as "item 2: Field required" and a long one as "at most 3
+    items": the constraint (``n``) is then neither in one sentence nor in the refusal's ``limit``.
+    """
+
+    def check(value: object) -> object:
+        if isinstance(value, list | tuple) and len(value) != n:
+            raise PydanticCustomError("wrong_length", "should have exactly {limit} numbers, not {actual_length}",
+                                      {"limit": n, "actual_length": len(value)})
+        return value
+
+    return check
+
 
 Finite = Annotated[float, Field(allow_inf_nan=False)]
-Vec3 = tuple[Finite, Finite, Finite]
-Quat = tuple[Finite, Finite, Finite, Finite]
+Vec3 = Annotated[tuple[Finite, Finite, Finite], BeforeValidator(exactly(3))]
+Quat = Annotated[tuple[Finite, Finite, Finite, Finite], BeforeValidator(exactly(4))]
 
 
 class Body(BaseModel):
@@ -21,14 +47,21 @@ class TargetBody(Body):
     quat_wxyz: Quat | None = None
     max_speed_mm_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
 
+    @field_validator("quat_wxyz")
+    @classmethod
+    def _unit(cls, q: tuple[float, float, float, float] | None) -> tuple[float, float, float, float] | None:
+        """A field check (not a whole-body one) so that the refusal names ``quat_wxyz`` as its field."""
+        if q is not None:
+            norm = sum(c * c for c in q) ** 0.5
+            if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
+                raise PydanticCustomError("unit_quaternion", "must be a unit quaternion (norm {norm}, allowed {limit})",
+                                          {"norm": f"{norm:.6f}", "limit": f"1 ± {QUATERNION_NORM_TOLERANCE:g}"})
+        return q
+
     @model_validator(mode="after")
     def _one_orientation(self) -> TargetBody:
         if (self.rotvec_rad is None) == (self.quat_wxyz is None):
             raise ValueError("give exactly one of rotvec_rad or quat_wxyz")
-        if self.quat_wxyz is not None:
-            norm = sum(c * c for c in self.quat_wxyz) ** 0.5
-            if abs(norm - 1.0) > 1e-3:
-                raise ValueError(f"quat_wxyz must be a unit quaternion (norm {norm:.6f}, allowed 1 ± 0.001)")
         return self
 
 
@@ -56,7 +89,7 @@ class BoxBody(Body):
     """A simulated body's solid: what the cameras cannot see through (body frame, mm)."""
 
     center_mm: Vec3 = (0.0, 0.0, 0.0)
-    size_mm: tuple[SizeMm, SizeMm, SizeMm]
+    size_mm: Annotated[tuple[SizeMm, SizeMm, SizeMm], BeforeValidator(exactly(3))]
 
 
 class SimBodyBody(Body):

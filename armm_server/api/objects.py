@@ -6,13 +6,14 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import numpy as np
-from fastapi import APIRouter, Depends, HTTPException
-from pydantic import Field
+from fastapi import APIRouter, Depends
+from pydantic import BeforeValidator, Field
 
 from ..objects import ObjectError
 from ..system import System
 from .deps import get_system
-from .models import Body
+from .errors import Refusal, refusal_from, refusals
+from .models import Body, exactly
 
 router = APIRouter(prefix="/api/v1", tags=["objects"])
 
@@ -22,25 +23,28 @@ Length = Annotated[float, Field(gt=0, le=3000, allow_inf_nan=False)]
 class ObjectBody(Body):
     label: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
     body: Annotated[str, Field(min_length=1, max_length=64)]
-    dims_mm: tuple[Length, Length, Length]
+    dims_mm: Annotated[tuple[Length, Length, Length], BeforeValidator(exactly(3))]
     kind: Literal["static", "dynamic"]
     safety_radius_mm: Annotated[float, Field(gt=0, le=3000, allow_inf_nan=False)] | None = None
 
 
 def _world(system: System):
+    """The latest tracker frame (the tracking task publishes an empty one before the first)."""
     world = system.tracking.world.value
     assert world is not None
     return world
 
 
-@router.post("/objects", status_code=201)
+@router.post("/objects", status_code=201, responses=refusals(404, 409, 422))
 async def post_object(body: ObjectBody, system: System = Depends(get_system)) -> dict:
+    """Register tracked body ``body`` as obstacle ``label`` (Algorithm 1: OBB + safety sphere).
+    404 an unknown body, 409 a label taken or a body not seen now; nothing is registered then."""
     radius = None if body.safety_radius_mm is None else body.safety_radius_mm * 1e-3
     try:
         system.objects.register(body.label, body.body, np.asarray(body.dims_mm) * 1e-3, body.kind == "dynamic",
                                 _world(system), radius)
     except ObjectError as error:
-        raise HTTPException(error.status, str(error)) from None
+        raise refusal_from(error) from None
     system.events.emit("objects", "objects", f"object {body.label} registered ({body.kind}, body {body.body})",
                        label=body.label)
     return system.objects.describe(body.label, _world(system))
@@ -48,24 +52,27 @@ async def post_object(body: ObjectBody, system: System = Depends(get_system)) ->
 
 @router.get("/objects")
 async def list_objects(system: System = Depends(get_system)) -> list[dict]:
+    """Every registered object, placed at the latest frame."""
     world = _world(system)
     return [system.objects.describe(label, world) for label in system.objects.objects]
 
 
-@router.get("/objects/{label}")
+@router.get("/objects/{label}", responses=refusals(404, 422))
 async def get_object(label: str, system: System = Depends(get_system)) -> dict:
+    """One registered object; 404 an unknown label."""
     if label not in system.objects.objects:
-        raise HTTPException(404, f"unknown object {label!r}")
+        raise Refusal(404, f"unknown object {label!r}", field="label")
     return system.objects.describe(label, _world(system))
 
 
-@router.delete("/objects/{label}")
+@router.delete("/objects/{label}", responses=refusals(404, 422))
 async def delete_object(label: str, system: System = Depends(get_system)) -> dict:
+    """Stop avoiding an object; 404 an unknown label. Returns what was removed."""
     try:
         description = system.objects.describe(label, _world(system)) if label in system.objects.objects else None
         system.objects.remove(label)
     except ObjectError as error:
-        raise HTTPException(error.status, str(error)) from None
+        raise refusal_from(error) from None
     system.events.emit("objects", "objects", f"object {label} removed", label=label)
     return description or {"label": label}
 

@@ -3,12 +3,13 @@
 from __future__ import annotations
 
 import numpy as np
-from fastapi import APIRouter, Depends, HTTPException
+from fastapi import APIRouter, Depends
 from fastapi.responses import JSONResponse
 
 from ..registration import RegistrationRefused
 from ..system import System
 from .deps import get_system
+from .errors import Refusal, refusal_from, refusals
 from .models import RegistrationBody
 
 router = APIRouter(prefix="/api/v1/registration", tags=["registration"])
@@ -20,18 +21,19 @@ async def get_workspace(system: System = Depends(get_system)) -> dict:
     return system.registration.as_dict()
 
 
-@router.post("/workspace", response_model=None)
+@router.post("/workspace", response_model=None, responses={202: {"description": "The automatic run started"},
+                                                            **refusals(409, 422)})
 async def post_workspace(body: RegistrationBody, system: System = Depends(get_system)) -> dict | JSONResponse:
     """From ``pairs`` (200 with the fit, or 422 with the reason and the figures; the old transform
     stays), or ``{"auto": true}`` (202: the UR10 visits the reference points; poll GET)."""
     registration = system.registration
     if body.auto:
         if system.estop_latched:
-            raise HTTPException(409, "estop is latched: reset it first")
+            raise Refusal(409, "estop is latched: reset it first", state="estop")
         try:
             run = registration.start_auto()
         except RegistrationRefused as refused:
-            raise HTTPException(409, str(refused)) from None
+            raise refusal_from(refused) from None
         return JSONResponse(run.as_dict(), status_code=202)
     assert body.pairs is not None
     tracker = np.array([p.tracker_mm for p in body.pairs]) * 1e-3
@@ -39,13 +41,13 @@ async def post_workspace(body: RegistrationBody, system: System = Depends(get_sy
     try:
         return registration.fit(tracker, world, "pairs")
     except RegistrationRefused as refused:
-        return JSONResponse({"detail": f"{refused.field}: {refused}", "figures": refused.figures,
-                             "T_O_G_in_force": registration.T.round(9).tolist()}, status_code=422)
+        # the transform still in force rides along, so a console shows what the arms use now
+        raise refusal_from(refused, extra={"T_O_G_in_force": registration.T.round(9).tolist()}) from None
 
 
-@router.delete("/workspace/auto")
+@router.delete("/workspace/auto", responses=refusals(409))
 async def cancel_auto(system: System = Depends(get_system)) -> dict:
     """Stop a running automatic registration (the arm goes to standby where it is)."""
     if not system.registration.cancel_auto():
-        raise HTTPException(409, "no automatic registration is running")
+        raise Refusal(409, "no automatic registration is running", state=system.registration.auto.state)
     return {"cancelled": True}

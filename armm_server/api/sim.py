@@ -5,18 +5,20 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
-from fastapi import APIRouter, Depends, HTTPException
+from fastapi import APIRouter, Depends
 
 from ..system import System
 from .deps import get_system
+from .errors import Refusal, refusals
 from .models import SimBodyBody
 
 router = APIRouter(prefix="/api/v1/sim", tags=["simulation"])
 
 
 def _simulation(system: System) -> Any:
+    """The embedded simulation; 404 when the daemon drives real devices (there is no room to edit)."""
     if system.sim is None:
-        raise HTTPException(404, "the daemon is not running its embedded simulators")
+        raise Refusal(404, "the daemon is not running its embedded simulators")
     return system.sim
 
 
@@ -33,13 +35,14 @@ def _body_dict(body: Any) -> dict:
     }
 
 
-@router.post("/bodies", status_code=201)
+@router.post("/bodies", status_code=201, responses=refusals(404, 409, 422))
 async def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> dict:
+    """Put a tracked rigid body into the simulated room (mm, rad); 409 a name taken."""
     sim = _simulation(system)
     if body.name in sim.reserved_body_names():
-        raise HTTPException(409, f"body {body.name!r} is an arm's tool body")
+        raise Refusal(409, f"body {body.name!r} is an arm's tool body", field="name")
     if any(b.name == body.name for b in sim.bodies()):
-        raise HTTPException(409, f"body {body.name!r} already exists; DELETE it first")
+        raise Refusal(409, f"body {body.name!r} already exists; DELETE it first", field="name")
     m = body.motion
     motion = None if m is None else dict(
         kind=m.kind, axis=tuple(m.axis), amplitude=m.amplitude_mm * 1e-3, period=m.period_s,
@@ -53,17 +56,19 @@ async def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> 
     return _body_dict(created)
 
 
-@router.get("/bodies")
+@router.get("/bodies", responses=refusals(404))
 async def list_bodies(system: System = Depends(get_system)) -> list[dict]:
+    """The bodies put into the simulated room (not the arms' tool bodies)."""
     return [_body_dict(b) for b in _simulation(system).bodies()]
 
 
-@router.delete("/bodies/{name}")
+@router.delete("/bodies/{name}", responses=refusals(404, 422))
 async def delete_body(name: str, system: System = Depends(get_system)) -> dict:
+    """Take a body out of the simulated room; 404 an unknown name."""
     sim = _simulation(system)
     try:
         removed = sim.remove_body(name)
     except KeyError:
-        raise HTTPException(404, f"unknown simulated body {name!r}") from None
+        raise Refusal(404, f"unknown simulated body {name!r}", field="name") from None
     system.events.emit("sim", "sim", f"simulated body {name} removed", body=name)
     return _body_dict(removed)

@@ -4,51 +4,74 @@ from __future__ import annotations
 
 import json
 
-from fastapi import APIRouter, Depends, HTTPException, Query
+from fastapi import APIRouter, Depends, Query
 from fastapi.responses import JSONResponse
 
 from ..config import ArmmConfig
 from ..system import System
 from .deps import get_system
+from .errors import Refusal, refusals
 
 router = APIRouter(tags=["system"])
 
 
-@router.get("/health")
+_HEALTH_503 = {503: {"description": "A task is silent or faulted: the same body, with a `detail` naming it"}}
+_READY_503 = {503: {"description": "A device link is not connected (or the daemon is unhealthy): the same body, "
+                                   "with a `detail` naming it"}}
+
+
+@router.get("/health", responses=_HEALTH_503)
 async def health(system: System = Depends(get_system)) -> JSONResponse:
+    """Liveness: 200 while every task heartbeats. A 503 keeps the per-component report and adds
+    the ``detail`` sentence every non-2xx answer of the API has, naming what is wrong."""
     healthy, components = system.health.report()
-    return JSONResponse({"healthy": healthy, "components": components}, status_code=200 if healthy else 503)
+    body: dict = {"healthy": healthy, "components": components}
+    if not healthy:
+        body["detail"] = "unhealthy: " + ", ".join(
+            f"{name} ({c['status']}{': ' + c['error'] if c['error'] else ''})"
+            for name, c in components.items() if not c["healthy"])
+    return JSONResponse(body, status_code=200 if healthy else 503)
 
 
-@router.get("/ready")
+@router.get("/ready", responses=_READY_503)
 async def ready(system: System = Depends(get_system)) -> JSONResponse:
+    """Readiness: 200 once every device link is connected and the daemon is healthy; a 503 adds
+    a ``detail`` naming the links that are not."""
     is_ready, devices = system.readiness()
     healthy, _ = system.health.report()
     ok = is_ready and healthy
-    return JSONResponse({"ready": ok, "devices": devices}, status_code=200 if ok else 503)
+    body: dict = {"ready": ok, "devices": devices}
+    if not ok:
+        waiting = [f"{name} ({link['state']})" for name, link in devices.items() if link["state"] != "connected"]
+        body["detail"] = "not ready: " + ", ".join(waiting or ["the daemon is unhealthy (see /health)"])
+    return JSONResponse(body, status_code=200 if ok else 503)
 
 
 @router.post("/api/v1/estop")
 async def estop(system: System = Depends(get_system)) -> dict:
+    """Every arm stops now, the coil ramps to 0 A, the CID stops; latched until reset. Never refused."""
     system.estop("estop requested over the API")
     return {"estop": True, "arms": {name: str(arm.state) for name, arm in system.arms.items()}}
 
 
-@router.post("/api/v1/estop/reset")
+@router.post("/api/v1/estop/reset", responses=refusals(409))
 async def estop_reset(system: System = Depends(get_system)) -> dict:
+    """Clear a latched estop; the arms stay still (standby) until a new target or a resume."""
     if not system.estop_latched:
-        raise HTTPException(409, "estop is not latched")
+        raise Refusal(409, "estop is not latched", state="released")
     system.reset_estop()
     return {"estop": False, "arms": {name: str(arm.state) for name, arm in system.arms.items()}}
 
 
 @router.get("/api/v1/config/schema")
 async def config_schema() -> dict:
+    """The configuration's JSON schema, as the daemon validates config.yaml against it."""
     return json.loads(json.dumps(ArmmConfig.model_json_schema()))
 
 
-@router.get("/api/v1/events")
+@router.get("/api/v1/events", responses=refusals(422))
 async def events(since: int = Query(0, ge=0), system: System = Depends(get_system)) -> dict:
+    """The events after sequence number ``since`` still in the history, and how many were missed."""
     items, missed = system.events.since(since)
     return {"events": [e.as_dict() for e in items], "missed": missed, "last_seq": system.events.last_seq}
 
@@ -72,6 +95,7 @@ async def loop_diagnostics(system: System = Depends(get_system)) -> dict:
 
 @router.post("/api/v1/diagnostics/loops/reset")
 async def reset_loop_diagnostics(system: System = Depends(get_system)) -> dict:
+    """Start the loop statistics afresh (e.g. before a benchmark run)."""
     for arm in system.arms.values():
         arm.stats.reset()
         arm.driver.link.skipped = 0

@@ -1,4 +1,4 @@
-"""Every endpoint of API.md with httpx against the app with its lifespan running (embedded sim)."""
+"""Every endpoint of docs/api.md with httpx against the app with its lifespan running (embedded sim)."""
 
 from __future__ import annotations
 
@@ -41,7 +41,7 @@ async def test_list_and_get_arms(api) -> None:
     one = (await client.get("/api/v1/arms/ur5")).json()
     assert one["model"] == "ur5" and one["tool"] == "us_probe"
     missing = await client.get("/api/v1/arms/ur3")
-    assert missing.status_code == 404 and "ur3" in missing.json()["detail"]
+    assert missing.status_code == 404 and "ur3" in missing.json()["detail"] and missing.json()["field"] == "name"
 
 
 async def test_target_is_accepted_and_followed(api) -> None:
@@ -68,31 +68,39 @@ async def test_quaternion_target_and_speed_limit_accepted(api) -> None:
 
 
 @pytest.mark.parametrize(
-    ("body", "field", "words"),
+    ("body", "field", "limit", "words"),
     [
-        (b'{"position_mm": [300, -250, NaN], "rotvec_rad": [3.14, 0, 0]}', "position_mm", "finite"),
-        (b'{"position_mm": [300, -250, Infinity], "rotvec_rad": [3.14, 0, 0]}', "position_mm", "finite"),
-        (b'{"position_mm": [300, -250], "rotvec_rad": [3.14, 0, 0]}', "position_mm", ""),
-        (b'{"position_mm": [1400, 0, 100], "rotvec_rad": [3.14, 0, 0]}', "position_mm", "workspace radius 1300"),
-        (b'{"position_mm": [300, 0, -50], "rotvec_rad": [3.14, 0, 0]}', "position_mm", "floor"),
-        (b'{"position_mm": [-1000, 0, 300], "rotvec_rad": [3.14, 0, 0]}', "position_mm", "not reachable"),
-        (b'{"position_mm": [300, 0, 300]}', "rotvec_rad", "exactly one"),
-        (b'{"position_mm": [300, 0, 300], "rotvec_rad": [3.14, 0, 0], "quat_wxyz": [1, 0, 0, 0]}', "", "exactly one"),
-        (b'{"position_mm": [300, 0, 300], "quat_wxyz": [2, 0, 0, 0]}', "", "unit quaternion"),
-        (b'{"position_mm": [300, 0, 300], "rotvec_rad": [3.14, 0, 0], "max_speed_mm_s": 900}', "max_speed_mm_s",
+        (b'{"position_mm": [300, -250, NaN], "rotvec_rad": [3.14, 0, 0]}', "position_mm", None, "finite"),
+        (b'{"position_mm": [300, -250, Infinity], "rotvec_rad": [3.14, 0, 0]}', "position_mm", None, "finite"),
+        (b'{"position_mm": [300, -250], "rotvec_rad": [3.14, 0, 0]}', "position_mm", 3, "exactly 3 numbers, not 2"),
+        (b'{"position_mm": [1400, 0, 100], "rotvec_rad": [3.14, 0, 0]}', "position_mm", 1300,
+         "workspace radius 1300"),
+        (b'{"position_mm": [300, 0, -50], "rotvec_rad": [3.14, 0, 0]}', "position_mm", 0, "floor"),
+        (b'{"position_mm": [-1000, 0, 300], "rotvec_rad": [3.14, 0, 0]}', "position_mm", None, "not reachable"),
+        (b'{"position_mm": [300, 0, 300]}', None, None, "exactly one of rotvec_rad or quat_wxyz"),
+        (b'{"position_mm": [300, 0, 300], "rotvec_rad": [3.14, 0, 0], "quat_wxyz": [1, 0, 0, 0]}', None, None,
+         "exactly one"),
+        (b'{"position_mm": [300, 0, 300], "quat_wxyz": [2, 0, 0, 0]}', "quat_wxyz", "1 ± 0.001", "unit quaternion"),
+        (b'{"position_mm": [300, 0, 300], "rotvec_rad": [3.14, 0, 0], "max_speed_mm_s": 900}', "max_speed_mm_s", 250,
          "limit 250"),
-        (b'{"position_mm": [300, 0, 300], "rotvec_rad": [3.14, 0, 0], "max_speed_mm_s": -1}', "max_speed_mm_s", ""),
-        (b'{"position_mm": [300, 0, 300], "rotvec_rad": [3.14, 0, 0], "colour": "red"}', "colour", ""),
-        (b'not json', "", ""),
+        (b'{"position_mm": [300, 0, 300], "rotvec_rad": [3.14, 0, 0], "max_speed_mm_s": -1}', "max_speed_mm_s", 0,
+         "greater than 0"),
+        (b'{"position_mm": [300, 0, 300], "rotvec_rad": [3.14, 0, 0], "colour": "red"}', "colour", None,
+         "not permitted"),
+        (b'not json', None, None, "JSON"),
     ],
 )
-async def test_invalid_targets_are_refused_and_change_nothing(api, body: bytes, field: str, words: str) -> None:
+async def test_invalid_targets_are_refused_and_change_nothing(api, body: bytes, field: str | None, limit,
+                                                              words: str) -> None:
     client, system = api
     before = (await client.get("/api/v1/arms/ur5")).json()
     response = await client.post("/api/v1/arms/ur5/target", content=body, headers={"content-type": "application/json"})
     assert response.status_code == 422, response.text
-    detail = response.json()["detail"]
-    assert isinstance(detail, str) and field in detail and words in detail
+    refusal = response.json()
+    detail = refusal["detail"]
+    assert isinstance(detail, str) and words in detail
+    assert refusal.get("field") == field and refusal.get("limit") == limit  # the docs/api.md error shape
+    assert field is None or detail.startswith(field)  # the sentence names the field first
     after = (await client.get("/api/v1/arms/ur5")).json()
     assert after["state"] == before["state"] == "idle" and after["target"] is None
     assert system.arms["ur5"].target is None
@@ -102,6 +110,7 @@ async def test_target_for_an_unknown_arm_is_404(api) -> None:
     client, _ = api
     response = await client.post("/api/v1/arms/ur3/target", json={"position_mm": [0, 0, 300], "rotvec_rad": DOWN})
     assert response.status_code == 404
+    assert response.json() == {"detail": "unknown arm 'ur3'; known arms: ur10, ur5", "field": "name"}
 
 
 async def test_standby_resume_cycle(api) -> None:
@@ -127,6 +136,7 @@ async def test_estop_latches_refuses_and_resets(api) -> None:
         target = {"position_mm": [0, 0, 500], "rotvec_rad": DOWN}
         refused = await client.post(f"/api/v1/arms/{name}/target", json=target)
         assert refused.status_code == 409 and "estop" in refused.json()["detail"]
+        assert refused.json()["state"] == "estop"
         assert (await client.post(f"/api/v1/arms/{name}/standby")).status_code == 409
         assert (await client.post(f"/api/v1/arms/{name}/resume")).status_code == 409
     assert system.amplifier.status().target_current_a == 0.0
@@ -163,7 +173,7 @@ async def test_sim_bodies_lifecycle(api) -> None:
     assert reserved.status_code == 409
     bad = await client.post("/api/v1/sim/bodies", json={"name": "X", "position_mm": [0, 0, 0],
                                                         "motion": {"kind": "sine", "axis": [0, 0, 0]}})
-    assert bad.status_code == 422 and "axis" in bad.json()["detail"]
+    assert bad.status_code == 422 and "axis" in bad.json()["detail"] and bad.json()["field"] == "motion"
     bad = await client.post("/api/v1/sim/bodies", content=b'{"name": "X", "position_mm": [0, 0, Infinity]}',
                             headers={"content-type": "application/json"})
     assert bad.status_code == 422
@@ -225,7 +235,8 @@ async def test_sim_endpoints_are_404_without_the_embedded_simulation() -> None:
     async with lifespan_client(config) as (client, system):
         assert system.sim is None
         response = await client.get("/api/v1/sim/bodies")
-        assert response.status_code == 404 and "embedded simulators" in response.json()["detail"]
+        assert response.status_code == 404
+        assert response.json() == {"detail": "the daemon is not running its embedded simulators"}
         assert isinstance(client, httpx.AsyncClient)
 
 

@@ -63,7 +63,9 @@ async def test_a_poor_or_degenerate_fit_is_refused_and_the_old_transform_kept(tm
         before = system.tracking.T_O_G.copy()
         response = await client.post("/api/v1/registration/workspace", json=body)
         assert response.status_code == 422
-        assert needle in response.json()["detail"] and response.json()["detail"].startswith("pairs")
+        refusal = response.json()
+        assert needle in refusal["detail"] and refusal["detail"].startswith("pairs: ") and refusal["field"] == "pairs"
+        assert refusal["T_O_G_in_force"] == before.round(9).tolist() and isinstance(refusal["figures"], dict)
         np.testing.assert_array_equal(system.tracking.T_O_G, before)
         assert not (tmp_path / "registration.json").exists()
         state = (await client.get("/api/v1/registration/workspace")).json()
