@@ -10,6 +10,12 @@ coil), the UR10 goes to the coil pose through the obstacle-aware planner, and th
 the planned value through the amplifier driver. ``insert`` drives the CID by a length at a bounded
 speed and reports commanded vs actual length and the insertion error. Anything that stops the arm,
 an estop, an amplifier or CID fault ends a deflection with the current ramped to 0, reported.
+
+Planning is tens of milliseconds of Python (the current search, then an IK per coil roll): it runs
+in the daemon's planning worker process (armm_server/worker.py), so the event loop — the arms'
+control tasks — is not held meanwhile; the checks, the frame and the plan's assembly stay here. A
+worker that crashes or times out refuses the deflection with 503 (nothing moved); without a
+worker (``system.worker`` unset) the search runs in a thread and the roll search here, as before.
 """
 
 from __future__ import annotations
@@ -24,18 +30,38 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from planner.magnetics import DeflectionModel, FieldFit, OutsideFieldMap, coil_pose, plan_current, read_field_map
+from planner.magnetics import CurrentPlan, DeflectionModel, OutsideFieldMap, coil_pose, plan_current
 from planner.se3 import rotvec_to_matrix
 
-from .config import CatheterConfig, CIDConfig, CoilConfig, resolve_data_file
+from .config import CatheterConfig, CIDConfig, CoilConfig
 from .tasks import cancel_and_wait
+from .worker import WorkerError, field_map_spec, joint_margin, kinematics_spec
 
 if TYPE_CHECKING:
     from .system import System
+    from .worker import Worker
 
 log = logging.getLogger("armm.catheter")
 COMPONENT = "catheter"
 ROLLS_DEG = (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 120.0, -120.0, 150.0, -150.0, 180.0)
+ROLLS_RAD = tuple(math.radians(r) for r in ROLLS_DEG)
+
+
+@dataclass(frozen=True)
+class _Ask:
+    """A deflection as asked, checked, in SI and in the frame of the moment."""
+
+    angle_deg: float
+    standoff_mm: float
+    angle: float  # rad
+    standoff: float  # m
+    anchor: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    B1: np.ndarray  # T/A on the coil axis at the stand-off
+    G1: np.ndarray
+    betas: list[float]
+    limit: float  # A
 
 
 class CatheterRefused(Exception):
@@ -86,8 +112,8 @@ class CatheterService:
         self.cid_config = cid
         self.system = system
         fm = config.field_map
-        x, z, bx, bz = read_field_map(str(resolve_data_file(fm.file)))
-        self.fit = FieldFit.fit(x, z, bx * fm.gain, bz * fm.gain, fm.representation, fm.order, fm.center_mm * 1e-3)
+        self.field_spec = field_map_spec(fm)  # the same fit, built once in the planning worker's process
+        self.fit = self.field_spec.build()
         self.model = DeflectionModel(config.bending_stiffness_nm2, config.free_length_mm * 1e-3,
                                      config.magnet_moment_am2, config.magnet_length_mm * 1e-3)
         self.state = "idle"  # idle | positioning | energising | holding | fault
@@ -99,6 +125,16 @@ class CatheterService:
         self._insertion_started = self._insertion_until = 0.0
         log.info("field map %s fitted (%s, order %d): RMSE %.3f mT, mean relative error %.2f %%", fm.file,
                  fm.representation, fm.order, self.fit.stats["rmse_mT"], self.fit.stats["mean_relative_error_pct"])
+        worker = self.worker
+        if worker is not None:  # built when the worker starts, not at the first deflection
+            worker.preload(self.field_spec)
+            with contextlib.suppress(CatheterRefused, AttributeError):
+                worker.preload(kinematics_spec(self._arm().config))
+
+    @property
+    def worker(self) -> Worker | None:
+        """The daemon's planning worker; None (plan here) until the System has one."""
+        return getattr(self.system, "worker", None)
 
     # ---- geometry ------------------------------------------------------------------------------
 
@@ -126,6 +162,31 @@ class CatheterService:
 
     def plan_deflection(self, angle_deg: float, direction: np.ndarray | None = None,
                         standoff_mm: float | None = None) -> DeflectionPlan:
+        """The plan, computed here (≈ 40 ms holding the GIL): for tests and tools, not the event loop."""
+        ask = self._request(angle_deg, direction, standoff_mm)
+        best, within_limit = plan_current(self.model, self.fit, ask.angle, ask.betas, ask.standoff, ask.limit)
+        return self._plan_from(ask, best, within_limit)
+
+    async def plan_deflection_off_loop(self, angle_deg: float, direction: np.ndarray | None = None,
+                                       standoff_mm: float | None = None) -> DeflectionPlan:
+        """The same plan, its search (plan_current) in the planning worker's process; the checks and
+        the frame (the tracked anchor) here, on the loop. Without a worker (``system.worker`` unset),
+        in a thread as before — which still holds the GIL against the loop."""
+        ask = self._request(angle_deg, direction, standoff_mm)
+        worker = self.worker
+        if worker is None:
+            best, within_limit = await asyncio.to_thread(plan_current, self.model, self.fit, ask.angle, ask.betas,
+                                                         ask.standoff, ask.limit)
+        else:
+            try:
+                best, within_limit = await worker.plan_deflection(self.field_spec, self.model, ask.angle, ask.betas,
+                                                                  ask.standoff, ask.limit)
+            except WorkerError as exc:
+                raise CatheterRefused(503, "state", f"the deflection could not be planned now: {exc}") from None
+        return self._plan_from(ask, best, within_limit)
+
+    def _request(self, angle_deg: float, direction: np.ndarray | None, standoff_mm: float | None) -> _Ask:
+        """What a plan is asked (checked against the limits, in SI, in the current frame)."""
         cfg = self.config
         if abs(angle_deg) > cfg.max_angle_deg:
             raise CatheterRefused(422, "angle_deg", f"{angle_deg:g}° exceeds the largest tip angle "
@@ -143,7 +204,6 @@ class CatheterService:
             B1, G1 = self._on_axis(standoff)
         except OutsideFieldMap as exc:
             raise CatheterRefused(422, "standoff_mm", str(exc)) from None
-        limit = self.coil_config.current_limit_a
         if direction is not None:
             d = np.asarray(direction, dtype=float)
             in_plane = np.array([d @ e1, d @ e2])
@@ -153,7 +213,12 @@ class CatheterService:
         else:
             sign = 1.0 if angle >= 0 else -1.0
             betas = [angle + sign * math.radians(lead) for lead in cfg.field_leads_deg]
-        best, within_limit = plan_current(self.model, self.fit, angle, betas, standoff, limit)
+        return _Ask(angle_deg, standoff_mm, angle, standoff, anchor, e1, e2, B1, G1, betas,
+                    self.coil_config.current_limit_a)
+
+    def _plan_from(self, ask: _Ask, best: CurrentPlan | None, within_limit: list[float]) -> DeflectionPlan:
+        """The plan from the current search's answer, or the refusal that names what binds."""
+        angle_deg, standoff_mm, limit = ask.angle_deg, ask.standoff_mm, ask.limit
         if best is None:
             if within_limit:
                 where = [f"{math.degrees(a):.1f}°" for a in within_limit if np.isfinite(a)]
@@ -167,16 +232,16 @@ class CatheterService:
                                   f"than the current limit {limit:g} A; move the coil closer (standoff_mm) or give "
                                   f"another field direction")
         current, beta, ramp, path = best.current, best.field_direction, best.ramp, best.path
-        theta = angle
+        theta, standoff, e1, e2 = ask.angle, ask.standoff, ask.e1, ask.e2
         tip_plane = self.model.magnet_position(theta)
-        tip = anchor + tip_plane[0] * e1 + tip_plane[1] * e2
+        tip = ask.anchor + tip_plane[0] * e1 + tip_plane[1] * e2
         tip_direction = math.cos(theta) * e1 + math.sin(theta) * e2
         field_dir = math.cos(beta) * e1 + math.sin(beta) * e2
         coil = coil_pose(tip, field_dir, standoff, reference_x=np.cross(e1, e2))
-        force_plane = self.model.force(theta, current, beta, B1, G1)
+        force_plane = self.model.force(theta, current, beta, ask.B1, ask.G1)
         force = force_plane[0] * e1 + force_plane[1] * e2
-        return DeflectionPlan(angle, current, standoff, beta, tip, tip_direction, coil,
-                              abs(current * B1[2]), force, e1=e1, e2=e2, ramp=ramp, path=path,
+        return DeflectionPlan(theta, current, standoff, beta, tip, tip_direction, coil,
+                              abs(current * ask.B1[2]), force, e1=e1, e2=e2, ramp=ramp, path=path,
                               coil_plane=best.coil)
 
     # ---- doing it ------------------------------------------------------------------------------
@@ -191,8 +256,9 @@ class CatheterService:
         arm = self._arm()
         if self.system.registration.auto.state == "running":
             raise CatheterRefused(409, "state", "an automatic registration is moving the UR10")
-        # the fixed-coil checks take tens of ms: off the event loop, so the control loops keep going
-        plan = await asyncio.to_thread(self.plan_deflection, angle_deg, direction, standoff_mm)
+        # the fixed-coil checks take tens of ms, the roll search as long: off the event loop (in the
+        # planning worker), so the control loops keep going
+        plan = await self.plan_deflection_off_loop(angle_deg, direction, standoff_mm)
         plan = await self._choose_roll(arm, plan)
         try:
             arm.check_target_allowed()
@@ -221,18 +287,19 @@ class CatheterService:
         return arm
 
     async def _choose_roll(self, arm, plan: DeflectionPlan) -> DeflectionPlan:
-        """The roll about the coil axis whose IK solution stays furthest from the joint limits."""
-        best, best_margin = None, -np.inf
-        lower, upper = arm.kin.q_lower, arm.kin.q_upper
-        for roll_deg in ROLLS_DEG:
-            roll = math.radians(roll_deg)
-            R = rotvec_to_matrix(roll * plan.coil[:3, 2]) @ plan.coil[:3, :3]
-            q = await arm.solve_reachability(plan.coil[:3, 3], R)
-            if q is None:
-                continue
-            margin = float(np.min(np.minimum(q - lower, upper - q) / (upper - lower)))
-            if margin > best_margin:
-                best, best_margin = (roll, R), margin
+        """The roll about the coil axis whose IK solution stays furthest from the joint limits: the
+        whole search in one call of the planning worker, or here (one IK per roll, yielding between
+        seeds) without one."""
+        worker = self.worker
+        if worker is None:
+            best = await self._roll_search_here(arm, plan)
+        else:
+            q_current = arm.sample.q if arm.sample is not None else arm.kin.q
+            try:
+                found = await worker.roll_search(kinematics_spec(arm.config), q_current, plan.coil, ROLLS_RAD)
+            except WorkerError as exc:
+                raise CatheterRefused(503, "state", f"the coil pose could not be checked now: {exc}") from None
+            best = None if found is None else found[:2]
         if best is None:
             p = plan.coil[:3, 3] * 1e3
             raise CatheterRefused(422, "angle_deg", f"the coil pose at ({p[0]:.0f}, {p[1]:.0f}, {p[2]:.0f}) mm is not "
@@ -241,6 +308,20 @@ class CatheterService:
         coil = plan.coil.copy()
         coil[:3, :3] = R
         return replace(plan, coil=coil, roll=roll)
+
+    @staticmethod
+    async def _roll_search_here(arm, plan: DeflectionPlan) -> tuple[float, np.ndarray] | None:
+        best, best_margin = None, -np.inf
+        lower, upper = arm.kin.q_lower, arm.kin.q_upper
+        for roll in ROLLS_RAD:
+            R = rotvec_to_matrix(roll * plan.coil[:3, 2]) @ plan.coil[:3, :3]
+            q = await arm.solve_reachability(plan.coil[:3, 3], R)
+            if q is None:
+                continue
+            margin = joint_margin(q, lower, upper)
+            if margin > best_margin:
+                best, best_margin = (roll, R), margin
+        return best
 
     async def _carry_out(self, arm, plan: DeflectionPlan) -> None:
         from .arm import ArmState

@@ -15,6 +15,10 @@ it settle, then averages ``samples`` valid tracker frames of the body (in {O}) a
 position of the measured joints (in {G}). Anything that stops the arm (standby, fault, a refused
 target, a lost body, a timeout) ends the run as failed, with the arm stopped where it is and the
 reason reported; nothing moves by itself afterwards.
+
+The fit (with its leave-one-out refits: N + 1 Kabsch fits) and the reachability checks of the
+automatic run go to the daemon's planning worker process (armm_server/worker.py) when there is one,
+so that they do not hold the event loop the arms' control tasks run on.
 """
 
 from __future__ import annotations
@@ -36,9 +40,11 @@ from planner.se3 import invert_transform
 
 from .config import RegistrationConfig
 from .tasks import cancel_and_wait
+from .worker import kinematics_spec
 
 if TYPE_CHECKING:
     from .system import System
+    from .worker import Worker
 
 log = logging.getLogger("armm.registration")
 COMPONENT = "registration"
@@ -95,6 +101,10 @@ class WorkspaceRegistration:
         self._task: asyncio.Task | None = None  # the automatic run
         self._objects_task: asyncio.Task | None = None  # static objects placed again after a new fit
         self._load()
+        worker = self.worker
+        if worker is not None:  # the calibration arm's model, built when the worker starts
+            with contextlib.suppress(KeyError, AttributeError):
+                worker.preload(kinematics_spec(system.arms[config.arm].config))
 
     # ---- persistence ---------------------------------------------------------------------------
 
@@ -149,16 +159,44 @@ class WorkspaceRegistration:
                 "limits": {"max_rms_mm": self.config.max_rms_mm, "max_loo_mm": self.config.max_loo_mm}}
 
     def fit(self, tracker_m: np.ndarray, global_m: np.ndarray, source: str) -> dict:
-        """Fit, and apply if acceptable; raise :class:`RegistrationRefused` otherwise (nothing changes)."""
+        """Fit here, and apply if acceptable; raise :class:`RegistrationRefused` otherwise (nothing
+        changes). The event loop's callers use :meth:`fit_off_loop`."""
+        self._check_pairs(tracker_m, source)
+        try:
+            fit = fit_registration(tracker_m, global_m, min_spread=self.config.min_spread_mm * 1e-3)
+        except DegenerateError as exc:
+            self._refused("pairs", f"degenerate point pairs: {exc}", {})
+        return self._accept(fit, source)
+
+    async def fit_off_loop(self, tracker_m: np.ndarray, global_m: np.ndarray, source: str) -> dict:
+        """:meth:`fit`, the fit (its leave-one-out refits) in the planning worker's process; here
+        without a worker (``system.worker`` unset). A worker that crashes or times out raises
+        :class:`armm_server.worker.WorkerError` (nothing changes)."""
+        self._check_pairs(tracker_m, source)
+        worker = self.worker
+        try:
+            if worker is None:
+                fit = fit_registration(tracker_m, global_m, min_spread=self.config.min_spread_mm * 1e-3)
+            else:
+                fit = await worker.fit_registration(tracker_m, global_m, self.config.min_spread_mm * 1e-3)
+        except DegenerateError as exc:
+            self._refused("pairs", f"degenerate point pairs: {exc}", {})
+        self._check_pairs(tracker_m, source)  # again: an automatic run may have started meanwhile
+        return self._accept(fit, source)
+
+    @property
+    def worker(self) -> Worker | None:
+        """The daemon's planning worker; None (compute here) until the System has one."""
+        return getattr(self.system, "worker", None)
+
+    def _check_pairs(self, tracker_m: np.ndarray, source: str) -> None:
         if source == "pairs" and self.auto.state == "running":
             raise RegistrationRefused("pairs", "an automatic registration is running: wait for it or cancel it")
         if len(tracker_m) < self.config.min_pairs:
             self._refused("pairs", f"{len(tracker_m)} pairs: at least {self.config.min_pairs} are needed (one more "
                                    f"than the 3 a fit needs, so that a bad pair shows)", {})
-        try:
-            fit = fit_registration(tracker_m, global_m, min_spread=self.config.min_spread_mm * 1e-3)
-        except DegenerateError as exc:
-            self._refused("pairs", f"degenerate point pairs: {exc}", {})
+
+    def _accept(self, fit: RegistrationFit, source: str) -> dict:
         result = figures(fit)
         if fit.unchecked:
             self._refused("pairs", f"degenerate point pairs: {fit.unchecked} of them are the only ones off a line, "
@@ -250,7 +288,7 @@ class WorkspaceRegistration:
                 self.auto.point = k + 1
                 p_g = np.asarray(point_mm, dtype=float) * 1e-3
                 R_g = _rotvec(cfg.tool_rotvec_rad)
-                if await arm.solve_reachability(p_g, R_g) is None:
+                if await self._reachable(arm, p_g, R_g) is None:
                     raise RegistrationRefused("auto", f"reference point {k + 1} {list(point_mm)} mm is not reachable "
                                                       f"by {cfg.arm}")
                 arm.set_target(p_g, R_g, cfg.speed_mm_s * 1e-3)
@@ -267,7 +305,7 @@ class WorkspaceRegistration:
                 self.auto.pairs.append({"tracker_mm": (p_o * 1e3).round(4).tolist(),
                                         "global_mm": (p_tcp * 1e3).round(4).tolist()})
             arm.standby()
-            self.fit(np.array(tracker_points), np.array(global_points), "auto")
+            await self.fit_off_loop(np.array(tracker_points), np.array(global_points), "auto")
             self.auto.state = "done"
         except asyncio.CancelledError:
             self.auto.state = "cancelled"
@@ -277,6 +315,14 @@ class WorkspaceRegistration:
             self.auto.state = "failed"
             self.auto.error = str(exc)
             self._stop(arm, f"automatic registration failed: {exc}")
+
+    async def _reachable(self, arm, p_g: np.ndarray, R_g: np.ndarray) -> np.ndarray | None:
+        """The arm's IK for a reference point: in the planning worker, or the arm's own without one."""
+        worker = self.worker
+        if worker is None:
+            return await arm.solve_reachability(p_g, R_g)
+        q_current = arm.sample.q if arm.sample is not None else arm.kin.q
+        return await worker.reachability_of(kinematics_spec(arm.config), q_current, p_g, R_g)
 
     def _stop(self, arm, message: str) -> None:
         with contextlib.suppress(Exception):  # already stopped (estop, fault): nothing to add
