@@ -248,9 +248,9 @@ class Worker:
         self.start_timeout_s = start_timeout_s
         self.close_timeout_s = close_timeout_s
         self.nice = nice
+        # 'forkserver': restarts fork a warm server if its preload lists "armm_server.worker"; that
+        # list is global to the process (the arm processes' too), so the daemon sets it, not this
         self._context = multiprocessing.get_context(start_method)
-        if start_method == "forkserver":  # its server imports the planner once: a restart forks it warm
-            self._context.set_forkserver_preload(["armm_server.worker"])
         self._preload: dict[Spec, None] = dict.fromkeys(preload)  # an ordered set
         self._executor: ProcessPoolExecutor | None = None
         self._processes: list[BaseProcess] = []
