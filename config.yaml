@@ -1,6 +1,6 @@
 # ARMM daemon configuration: the embedded simulated hardware, as `armm-server` runs by default.
 # Every device is reached through its real driver (UR RTDE, NatNet, CiA 402 over CANopen,
-# Dynamixel 2.0) on loopback, python-can's virtual bus and a pty;
+# Dynamixel 2.0) on loopback, python-can's udp_multicast bus and a pty;
 # `simulation` below makes the daemon serve the simulated devices at those addresses. For real
 # hardware, see config.hardware.yaml: point the drivers at it and drop `simulation`.
 # Schema: config.schema.json (regenerate with `armm-server --print-config-schema`).
@@ -50,7 +50,8 @@ tracking:
   registration: {store: ~/.local/state/armm/registration.json}   # T_O^G once registered; max_rms_mm 1.0
 
 coil:
-  driver: {kind: cia402, transport: canopen, interface: virtual, channel: armm-coil, node_id: 1, slew_a_s: 10.0}
+  # udp_multicast: a CAN bus that reaches the simulation process (python-can's virtual bus stays in one process)
+  driver: {kind: cia402, transport: canopen, interface: udp_multicast, channel: 239.74.163.1, node_id: 1, slew_a_s: 10.0}
   current_limit_a: 6.0
   hard_limit_a: 15.0
 
@@ -62,6 +63,7 @@ telemetry:
   rate_hz: 30.0
 
 simulation:
+  process: separate           # the simulators in a child process of the daemon (in_daemon: on its event loop)
   ur_arms: [ur10, ur5]        # serve simulated UR controllers at these arms' driver hosts
   tracker: {model: cameras}   # a NatNet tracker at tracking.driver.server: the 8-camera rig, reconstructed as Motive would
   amplifier: {resistance_ohm: 3.4, inductance_h: 0.15}   # a CiA 402 coil drive on coil.driver's CAN bus

@@ -360,8 +360,19 @@ class SimulationConfig(_Section):
     """Simulated hardware the daemon starts with itself, behind its real drivers (the default run).
 
     ``ur_arms`` names arms whose driver is ``kind: ur``: the daemon serves a simulated UR controller
-    (RTDE, secondary interface, dashboard) at that driver's host, a loopback address of its own."""
+    (RTDE, secondary interface, dashboard) at that driver's host, a loopback address of its own.
 
+    ``process``: where the simulators run. ``separate`` (default): in a child process the daemon
+    starts, supervises and ends after its devices — a real room costs the daemon no CPU, and the
+    simulated one should not either; the coil drive then needs a bus that crosses processes
+    (``coil.driver.interface: udp_multicast``). ``in_daemon``: on the daemon's event loop, where a
+    test can reach the models themselves; ``kind: sim`` drivers (which call their models directly)
+    always run there."""
+
+    process: Literal["separate", "in_daemon"] = Field(
+        "separate", description="separate: the simulators in a child process of the daemon (coil.driver on "
+                                "udp_multicast); in_daemon: on the daemon's loop (always, with kind: sim drivers)")
+    startup_timeout_s: Positive = Field(30.0, description="every simulated server listens by then, or the start fails")
     ur_arms: list[str] = Field(default_factory=list, description="arms whose UR controllers the daemon simulates")
     tracker: SimulatedTrackerConfig | None = Field(
         None, description="serve a simulated NatNet tracker at tracking.driver.server (driver kind natnet)")

@@ -29,7 +29,7 @@ from drivers.base import (
     LinkState,
     TrackerDriver,
 )
-from drivers.registry import SIMULATION, driver_class, load
+from drivers.registry import SIMULATION, SIMULATION_PROCESS, driver_class, load
 from planner.avoidance import ObstacleInput, ObstacleSet
 
 from .arm import Arm, ArmState, pose_transform
@@ -56,7 +56,11 @@ class System:
         self.context = DriverContext()
         if self._uses_simulation():
             truth = config.simulation.tracker_to_global or config.tracking.tracker_to_global
-            self.context.sim = load(SIMULATION)(tracker_to_global=np.array(truth))
+            # apart, unless a kind: sim driver calls its model directly (it needs the model on this loop)
+            kinds = {a.driver.kind for a in config.arms.values()}
+            kinds |= {config.tracking.driver.kind, config.coil.driver.kind, config.cid.driver.kind}
+            apart = config.simulation.process == "separate" and "sim" not in kinds
+            self.context.sim = load(SIMULATION_PROCESS if apart else SIMULATION)(tracker_to_global=np.array(truth))
             for name in config.simulation.ur_arms:
                 d = config.arms[name].driver
                 self.context.sim.serve_ur(self._arm_spec(name), d.host,  # type: ignore[attr-defined, union-attr]
@@ -242,7 +246,8 @@ class System:
                 if self.sim is not None:
                     self.health.register("sim")
                     self._spawn(group, "sim", "sim", self._run_sim)
-                    await asyncio.wait_for(self.sim.wait_ready(), 10.0)  # type: ignore[attr-defined]
+                    await asyncio.wait_for(self.sim.wait_ready(),  # type: ignore[attr-defined]
+                                           self.config.simulation.startup_timeout_s)
                 for device in self.devices().values():
                     await device.connect()  # type: ignore[attr-defined]
                 gc.collect()  # ≈ 2 ms: what connecting built
@@ -271,17 +276,24 @@ class System:
                 self.events.emit("system", "lifecycle", "daemon stopped")
 
     async def _run_sim(self) -> None:
+        """The simulation, and the ``sim`` component's heartbeat. A simulation in a process of its
+        own beats only while that process is heard from (``responsive``), so a stuck one goes silent;
+        one that dies ends ``run()`` with why, raised as itself (not in an ExceptionGroup), for the
+        supervisor's fault and event."""
         sim = self.sim
         assert sim is not None
 
         async def beat() -> None:
             while True:
-                self.health.beat("sim")
+                if getattr(sim, "responsive", True):
+                    self.health.beat("sim")
                 await asyncio.sleep(0.1)
 
-        async with asyncio.TaskGroup() as group:
-            group.create_task(sim.run(), name="sim:devices")  # type: ignore[attr-defined]
-            group.create_task(beat(), name="sim:heartbeat")
+        heartbeat = asyncio.create_task(beat(), name="sim:heartbeat")
+        try:
+            await sim.run()  # type: ignore[attr-defined]
+        finally:
+            await cancel_and_wait([heartbeat])
 
     async def _stop_arms(self, timeout_s: float = 2.0) -> None:
         """Shutdown step 1: decelerate every arm and wait (bounded) until they stand still."""

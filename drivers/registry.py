@@ -21,7 +21,10 @@ DRIVERS: dict[str, dict[str, str]] = {
             "dynamixel": "drivers.dynamixel.driver:DynamixelCIDDriver"},
 }
 
+#: the simulation on the daemon's event loop (``simulation.process: in_daemon``; ``kind: sim`` drivers need it)
 SIMULATION = "simulators.embedded:EmbeddedSimulation"
+#: the daemon's stand-in for the same simulation run in a child process (``simulation.process: separate``)
+SIMULATION_PROCESS = "simulators.remote:RemoteSimulation"
 
 
 def load(target: str) -> Any:

@@ -3,7 +3,9 @@
 The daemon builds one :class:`EmbeddedSimulation` (by import string) when its configuration asks
 for ``kind: sim`` devices; each simulated driver registers its device with it. ``run()`` then ticks
 every arm's controller model at its control rate and the tracker at its frame rate, on absolute
-schedules so that late ticks do not accumulate drift (overruns are counted, not hidden).
+schedules so that late ticks do not accumulate drift (overruns are counted, not hidden). With
+``simulation.process: separate`` (the default run, no ``kind: sim`` driver) it runs in a child
+process instead, behind the daemon's stand-in of simulators/remote.py.
 
 Each arm's controller ticks either on the event loop (``clock: loop``, the default) or in a thread
 of its own (``clock: thread``). On the loop, every state is answered before the next one (the
@@ -25,6 +27,7 @@ from __future__ import annotations
 
 import asyncio
 import math
+import os
 import threading
 import time
 from dataclasses import dataclass, field, fields
@@ -91,6 +94,9 @@ class _TrackerHandle:
 
 
 class EmbeddedSimulation:
+    #: where it runs, for the loop statistics: ``in_daemon``, or ``separate`` (simulators/remote.py's child)
+    process = "in_daemon"
+
     def __init__(self, tracker_to_global: np.ndarray | None = None) -> None:
         self.world = SimWorld()
         self.arms: dict[str, _ArmHandle] = {}
@@ -205,13 +211,16 @@ class EmbeddedSimulation:
         return self.world.reserved_names()
 
     def loop_stats(self) -> dict[str, dict]:
+        """Each simulated loop's pacing, with the ``pid`` and ``process`` it runs in (the daemon's
+        own, or the simulation process's)."""
         out = {f"arm:{n}": vars(h.stats).copy() for n, h in self.arms.items()}
         out.update({f"arm:{n}": {"protocol": "ur", **s.stats} for n, s in self.ur_servers.items()})
         if self.natnet is not None:
             out["tracker"] = {"protocol": "natnet", **self.natnet.stats}
         if self.tracker is not None:
             out["tracker"] = vars(self.tracker.stats).copy()
-        return out
+        where = {"pid": os.getpid(), "process": self.process}
+        return {name: {**stats, **where} for name, stats in out.items()}
 
     # ---- time ----------------------------------------------------------------------------------
 
@@ -237,6 +246,7 @@ class EmbeddedSimulation:
                     group.create_task(self._run_tracker(self.tracker), name="sim:tracker")
                 if self.natnet is not None:
                     group.create_task(self.natnet.tick_forever(), name="sim:natnet")
+                await asyncio.Future()  # until cancelled, also with nothing to tick (a drive, a pty: threads)
         finally:
             self.running = False
             self.ready.clear()

@@ -93,7 +93,8 @@ async def served(config: ArmmConfig) -> AsyncIterator[tuple[str, System]]:
                                            lifespan="on", ws="websockets-sansio"))
     task = asyncio.create_task(server.serve(), name="test:uvicorn")
     try:
-        for _ in range(500):
+        # the lifespan starts the simulation process and the arm processes first: seconds, on a busy machine
+        for _ in range(6000):
             if server.started:
                 break
             if task.done():

@@ -30,6 +30,13 @@ async def api(config: ArmmConfig):
         yield client, system
 
 
+@pytest.fixture
+async def api_in_daemon():
+    """The simulators on the daemon's loop: for a test that reads a controller model itself."""
+    async with lifespan_client(config_with(simulation={"process": "in_daemon"})) as (client, system):
+        yield client, system
+
+
 async def test_list_and_get_arms(api) -> None:
     client, _ = api
     arms = (await client.get("/api/v1/arms")).json()
@@ -113,8 +120,8 @@ async def test_target_for_an_unknown_arm_is_404(api) -> None:
     assert response.json() == {"detail": "unknown arm 'ur3'; known arms: ur10, ur5", "field": "name"}
 
 
-async def test_standby_resume_cycle(api) -> None:
-    client, system = api
+async def test_standby_resume_cycle(api_in_daemon) -> None:
+    client, system = api_in_daemon
     assert (await client.post("/api/v1/arms/ur5/resume")).status_code == 409  # idle: nothing to resume
     await client.post("/api/v1/arms/ur5/target", json={"position_mm": [250, -250, 350], "rotvec_rad": DOWN})
     response = await client.post("/api/v1/arms/ur5/standby")

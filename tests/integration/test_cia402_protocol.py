@@ -128,7 +128,7 @@ async def test_estop_ramp_and_shutdown_ramp_to_zero_before_disabling() -> None:
 async def test_in_the_daemon_an_amplifier_fault_shows_in_the_catheter_status_and_estop_ramps_to_zero() -> None:
     from tests.conftest import config_with, lifespan_client
 
-    async with lifespan_client(config_with()) as (client, system):
+    async with lifespan_client(config_with(simulation={"process": "in_daemon"})) as (client, system):  # injects
         system.amplifier.set_current(2.0)
         await settle(system.amplifier, lambda s: s.current_a > 1.95)
         assert (await client.get("/api/v1/catheter")).json()["coil_current_a"] > 1.9

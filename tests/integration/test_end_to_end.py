@@ -9,11 +9,12 @@ import logging
 
 import httpx
 import numpy as np
+import pytest
 import websockets
 
 from armm_server.arm import ArmState
 from armm_server.config import ArmmConfig
-from tests.conftest import served
+from tests.conftest import config_with, served
 
 DOWN = [3.14159265, 0.0, 0.0]
 TARGETS = {"ur10": [-300.0, 280.0, 420.0], "ur5": [320.0, -260.0, 330.0]}
@@ -59,8 +60,14 @@ def controller_of(system, name: str):
     return system.sim.world.arms[name].controller
 
 
-async def test_estop_mid_motion_stops_both_arms_within_one_cycle_and_latches(config: ArmmConfig) -> None:
-    async with served(config) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
+@pytest.fixture
+def in_daemon() -> ArmmConfig:
+    """The simulators on the daemon's loop: for the tests that read the controller models themselves."""
+    return config_with(simulation={"process": "in_daemon"})
+
+
+async def test_estop_mid_motion_stops_both_arms_within_one_cycle_and_latches(in_daemon: ArmmConfig) -> None:
+    async with served(in_daemon) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
         for name, position in TARGETS.items():
             await client.post(f"/api/v1/arms/{name}/target", json={"position_mm": position, "rotvec_rad": DOWN})
         await asyncio.sleep(0.4)
@@ -88,8 +95,8 @@ async def test_estop_mid_motion_stops_both_arms_within_one_cycle_and_latches(con
             assert system.arms[name].state == ArmState.STANDBY
 
 
-async def test_a_crashed_task_fails_health_and_leaves_the_arms_safe(config: ArmmConfig) -> None:
-    async with served(config) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
+async def test_a_crashed_task_fails_health_and_leaves_the_arms_safe(in_daemon: ArmmConfig) -> None:
+    async with served(in_daemon) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
         await asyncio.sleep(0.3)
         assert (await client.get("/health")).status_code == 200
         await client.post("/api/v1/arms/ur10/target", json={"position_mm": TARGETS["ur10"], "rotvec_rad": DOWN})
@@ -139,8 +146,8 @@ async def test_a_client_that_never_reads_costs_the_others_nothing(config: ArmmCo
             await stalled.close()
 
 
-async def test_shutdown_stops_the_arms_before_the_tasks(config: ArmmConfig) -> None:
-    async with served(config) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
+async def test_shutdown_stops_the_arms_before_the_tasks(in_daemon: ArmmConfig) -> None:
+    async with served(in_daemon) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
         await client.post("/api/v1/arms/ur10/target", json={"position_mm": TARGETS["ur10"], "rotvec_rad": DOWN})
         await asyncio.sleep(0.3)
         controller = controller_of(system, "ur10")

@@ -32,10 +32,13 @@ async def test_every_device_served_apart_answers_its_driver(tmp_path) -> None:
                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         assert process.stdout is not None
-        lines = [process.stdout.readline(), process.stdout.readline()]
-        served = next(json.loads(line)["serving"] for line in lines if '"serving"' in line)
+        line = process.stdout.readline()
+        while line and '"serving"' not in line:  # notes first, if any
+            line = process.stdout.readline()
+        served = json.loads(line)["serving"]
         assert served["arm:ur10"] == "127.0.0.61" and served["tracker"] == "127.0.0.63"
-        assert served["cid"] == str(tmp_path / "cid") and "amplifier" not in served  # virtual CAN stays in-process
+        assert served["cid"] == str(tmp_path / "cid")
+        assert served["amplifier"] == "udp_multicast:239.74.163.1"  # a bus that reaches other processes
         arm = URArmDriver(ArmSpec("ur5", "ur5", 500.0, tuple(data["arms"]["ur5"]["initial_q_rad"]), EYE, EYE,
                                   (3.0,) * 6), URArmDriverConfig(kind="ur", host="127.0.0.62"))
         await arm.connect()
