@@ -19,7 +19,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from drivers.base import ArmDriver, ArmSample, LinkState
+from drivers.base import ArmDriver, ArmSample, ArmSpec
 from planner.arm_geometry import coil_tool, probe_tool, ur_capsules
 from planner.avoidance import AvoidanceGains, AvoidancePlanner, AvoidanceResult, ObstacleSet
 from planner.distance import ArmCollisionModel, Proximity
@@ -29,7 +29,7 @@ from planner.limits import JointLimits
 from planner.se3 import matrix_to_rotvec, transform_from_rotvec
 from planner.step import FreeSpaceGains, ProgressMonitor, Target
 
-from .config import ArmConfig, HandConfig, PlannerConfig
+from .config import ArmConfig, ArmmConfig, HandConfig, PlannerConfig
 from .events import EventLog
 from .health import Health
 from .safety import SeparationDistance, protective_separation
@@ -55,7 +55,17 @@ TRACKING_STATES = frozenset({ArmState.MOVING, ArmState.REACHED})
 
 
 class CommandRefused(Exception):
-    """The arm's state does not allow this command (HTTP 409)."""
+    """The arm's state, or its holder, does not allow this command (HTTP 409)."""
+
+    def __init__(self, message: str, state: str | None = None, holder: str | None = None) -> None:
+        super().__init__(message)
+        self.state = state
+        self.holder = holder
+
+
+# Who moves an arm when nobody holds it: the operator at a console (one identity until access
+# control tells operators apart). Services hold an arm by name for as long as they move it.
+OPERATOR = "operator"
 
 
 @dataclass(frozen=True)
@@ -124,6 +134,38 @@ def pose_transform(position_mm: tuple[float, ...], rotvec_rad: tuple[float, ...]
     return transform_from_rotvec(np.asarray(position_mm, dtype=float) * 1e-3, np.asarray(rotvec_rad, dtype=float))
 
 
+def build_kinematics(config: ArmConfig) -> ArmKinematics:
+    base = pose_transform(config.base.position_mm, config.base.rotvec_rad)
+    tool = pose_transform(config.tool.offset_mm, config.tool.rotvec_rad)
+    return ArmKinematics(config.model, base, tool, np.array(config.joint_lower_limits_rad),
+                         np.array(config.joint_upper_limits_rad))
+
+
+def build_collision_model(config: ArmConfig, kin: ArmKinematics) -> ArmCollisionModel:
+    """The arm's convex parts: link capsules and its tool (also built, as a replica, by the other
+    arm's process, which places it from shared memory)."""
+    tool_shape = None
+    if config.tool.kind == "coil":
+        tool_shape = coil_tool(config.tool.radius_mm * 1e-3, max(config.tool.offset_mm[2], 1.0) * 1e-3)
+    elif config.tool.kind == "us_probe":
+        tool_shape = probe_tool(np.array(config.tool.size_mm) * 1e-3)
+    flange = kin.model.frames[kin.model.getFrameId("flange")].placement.homogeneous
+    return ArmCollisionModel(ur_capsules(config.model), tool_shape, flange)
+
+
+def arm_spec(config: ArmmConfig, name: str) -> ArmSpec:
+    """What the arm's driver needs of the daemon's configuration."""
+    c = config.arms[name]
+    return ArmSpec(
+        name=name, model=c.model, control_rate_hz=float(c.control_rate_hz),
+        initial_q=tuple(c.initial_q_rad),
+        base=tuple(map(tuple, pose_transform(c.base.position_mm, c.base.rotvec_rad).tolist())),
+        tool=tuple(map(tuple, pose_transform(c.tool.offset_mm, c.tool.rotvec_rad).tolist())),
+        acceleration_limits=tuple(c.joint_acceleration_limits_rad_s2),
+        tool_body=c.tool.body,
+    )
+
+
 class Arm:
     def __init__(self, name: str, config: ArmConfig, planner: PlannerConfig, driver: ArmDriver,
                  events: EventLog, health: Health, hand: HandConfig | None = None,
@@ -135,11 +177,9 @@ class Arm:
         self.health = health
         self.component = f"arm:{name}"
         self.dt = 1.0 / config.control_rate_hz
-        base = pose_transform(config.base.position_mm, config.base.rotvec_rad)
-        tool = pose_transform(config.tool.offset_mm, config.tool.rotvec_rad)
+        self.kin = build_kinematics(config)
         lower = np.array(config.joint_lower_limits_rad)
         upper = np.array(config.joint_upper_limits_rad)
-        self.kin = ArmKinematics(config.model, base, tool, lower, upper)
         self.limits = JointLimits(np.array(config.joint_velocity_limits_rad_s),
                                   np.array(config.joint_acceleration_limits_rad_s2), lower, upper)
         self.gains = FreeSpaceGains(
@@ -159,13 +199,7 @@ class Arm:
             r2=planner.outer_margin_mm * 1e-3, rows_within=planner.damper_range_mm * 1e-3,
             v_approach_max=planner.max_approach_speed_mm_s * 1e-3, v_recover=planner.recovery_speed_mm_s * 1e-3,
             qp_solver=planner.qp_solver)
-        tool_shape = None
-        if config.tool.kind == "coil":
-            tool_shape = coil_tool(config.tool.radius_mm * 1e-3, max(config.tool.offset_mm[2], 1.0) * 1e-3)
-        elif config.tool.kind == "us_probe":
-            tool_shape = probe_tool(np.array(config.tool.size_mm) * 1e-3)
-        flange = self.kin.model.frames[self.kin.model.getFrameId("flange")].placement.homogeneous
-        self.collision = ArmCollisionModel(ur_capsules(config.model), tool_shape, flange)
+        self.collision = build_collision_model(config, self.kin)
         self.planner = AvoidancePlanner(self.kin, self.collision, self.limits, self.gains, self.avoid)
         self.obstacle_source: ObstacleSource = lambda arm: (ObstacleSet([]), {}, time.monotonic_ns())
         self.pairs: list[Proximity] = []
@@ -190,11 +224,17 @@ class Arm:
         self.max_acceleration = float(np.max(config.joint_acceleration_limits_rad_s2))
         self.state = ArmState.IDLE
         self.reason = "started"
+        self.owner: str | None = None  # a service holding the arm: only it may move the arm
+        self.owner_purpose = ""
+        self.target_seq = 0  # counts accepted targets: a service knows whether the target is still its own
+        self.on_transition: Callable[[], None] | None = None  # the handle's wake-up for waiters
+        self.on_stepped: Callable[[ArmSample], None] | None = None  # after each cycle's command
         self.target: Target | None = None
         self.target_request: TargetRequest | None = None
         self.sample: ArmSample | None = None
         self.qd_command = np.zeros(6)
         self.stats = LoopStats(self.dt)
+        self.min_clearance_m = float("inf")  # the nearest any pair came, since the statistics were reset
         self.silence_s = max(0.1, 20 * self.dt)
         self.kin.update(np.array(config.initial_q_rad))
         health.register(self.component, max_silence_s=max(0.5, 50 * self.dt))
@@ -209,10 +249,40 @@ class Arm:
         self.reason = reason
         self.events.emit(self.component, "transition", f"{self.name}: {previous} → {state} ({reason})", level,
                          arm=self.name, previous=str(previous), state=str(state), reason=reason)
+        if self.on_transition is not None:
+            self.on_transition()
 
     def _refuse_in(self, command: str, *states: ArmState) -> None:
         if self.state in states:
-            raise CommandRefused(f"arm {self.name} is in state {self.state} ({self.reason}): {command} refused")
+            raise CommandRefused(f"arm {self.name} is in state {self.state} ({self.reason}): {command} refused",
+                                 state=str(self.state))
+
+    # ---- who moves the arm --------------------------------------------------------------------
+
+    def _refuse_unless_holder(self, command: str, requester: str) -> None:
+        if self.owner is not None and requester != self.owner:
+            raise CommandRefused(
+                f"arm {self.name} is held by {self.owner} ({self.owner_purpose}): {command} from {requester} "
+                f"refused; wait until {self.owner} is done, cancel it, or POST /api/v1/arms/{self.name}/standby "
+                "(which ends its run)", state=str(self.state), holder=self.owner)
+
+    def acquire(self, owner: str, purpose: str) -> None:
+        """``owner`` (a service) alone moves the arm until it releases it; an estop releases every hold."""
+        self._refuse_unless_holder("hold", owner)
+        self._refuse_in("hold", ArmState.ESTOP, ArmState.FAULT, ArmState.EMERGENCY_STANDBY)
+        if self.owner != owner:
+            self.owner, self.owner_purpose = owner, purpose
+            self.events.emit(self.component, "owner", f"{self.name}: held by {owner} ({purpose})", owner=owner)
+
+    def release(self, owner: str) -> None:
+        if self.owner == owner:
+            self.owner, self.owner_purpose = None, ""
+            self.events.emit(self.component, "owner", f"{self.name}: released by {owner}", owner=owner)
+
+    def _release_all(self, reason: str) -> None:
+        if self.owner is not None:
+            owner, self.owner, self.owner_purpose = self.owner, None, ""
+            self.events.emit(self.component, "owner", f"{self.name}: hold of {owner} ended ({reason})", owner=owner)
 
     def _halt(self) -> None:
         self.honours_rows = False
@@ -220,7 +290,8 @@ class Arm:
 
     # ---- commands (API) -----------------------------------------------------------------------
 
-    def check_target_allowed(self) -> None:
+    def check_target_allowed(self, requester: str = OPERATOR) -> None:
+        self._refuse_unless_holder("target", requester)
         self._refuse_in("target", ArmState.ESTOP, ArmState.FAULT, ArmState.EMERGENCY_STANDBY)
 
     async def solve_reachability(self, p_g: np.ndarray, R_g: np.ndarray) -> np.ndarray | None:
@@ -234,9 +305,11 @@ class Arm:
             await asyncio.sleep(0)
         return None
 
-    def set_target(self, p_g: np.ndarray, R_g: np.ndarray, max_speed: float | None) -> None:
-        """Accept a validated, reachable target and start moving towards it."""
-        self.check_target_allowed()
+    def set_target(self, p_g: np.ndarray, R_g: np.ndarray, max_speed: float | None,
+                   requester: str = OPERATOR) -> int:
+        """Accept a validated, reachable target and start moving towards it; returns its number."""
+        self.check_target_allowed(requester)
+        self.target_seq += 1
         self.target = Target(np.asarray(p_g, dtype=float), np.asarray(R_g, dtype=float), max_speed)
         self.target_request = TargetRequest(
             tuple((self.target.p_g * 1e3).round(3).tolist()),
@@ -245,6 +318,7 @@ class Arm:
             time.monotonic_ns(),
         )
         self._start_motion("new target")
+        return self.target_seq
 
     def _start_motion(self, reason: str) -> None:
         self.progress.reset(time.monotonic())
@@ -257,24 +331,28 @@ class Arm:
         self._halt()
         self._transition(ArmState.STANDBY, reason)
 
-    def resume(self) -> None:
+    def resume(self, requester: str = OPERATOR) -> None:
+        self._refuse_unless_holder("resume", requester)
         if self.state == ArmState.EMERGENCY_STANDBY:
             if not self._hand_is_clear():
                 raise CommandRefused(f"arm {self.name} is in state {self.state}: the hand is "
                                      f"{self.hand_distance * 1e3:.0f} mm away, inside "
-                                     f"{(self.separation.total_m + self.hand.hysteresis_mm * 1e-3) * 1e3:.0f} mm")
+                                     f"{(self.separation.total_m + self.hand.hysteresis_mm * 1e-3) * 1e3:.0f} mm",
+                                     state=str(self.state))
             self._leave_emergency("resumed, hand clear")
             return
         if self.state not in (ArmState.STANDBY, ArmState.STALLED):
             raise CommandRefused(f"arm {self.name} is in state {self.state} ({self.reason}): "
-                                 "resume needs standby, stalled or emergency_standby")
+                                 "resume needs standby, stalled or emergency_standby", state=str(self.state))
         if self.target is None:
             self._transition(ArmState.IDLE, "resumed without a target")
             return
         self._start_motion("resumed")
 
     def estop(self, reason: str) -> None:
+        """Overrides every holder: the arm stops, and whoever held it holds it no more."""
         self._halt()
+        self._release_all("estop")
         if self.state != ArmState.FAULT:
             self._transition(ArmState.ESTOP, reason, logging.WARNING)
 
@@ -284,6 +362,7 @@ class Arm:
 
     def fault(self, reason: str) -> None:
         self._halt()
+        self._release_all("fault")
         self._transition(ArmState.FAULT, reason, logging.ERROR)
 
     # ---- control ------------------------------------------------------------------------------
@@ -303,9 +382,12 @@ class Arm:
             self.on_sample(sample)
 
     def _on_silence(self) -> None:
-        self._silenced = True
-        if self.driver.link.set(LinkState.LOST, f"no state for {self.silence_s * 1e3:.0f} ms"):
-            self.events.emit(self.component, "link", f"{self.name}: robot state stream silent", logging.WARNING)
+        """This task found the stream silent: it says so itself (an event, ``stream_silent``);
+        the link state is the driver's alone to write."""
+        if not self._silenced:
+            self._silenced = True
+            self.events.emit(self.component, "link", f"{self.name}: robot state stream silent for "
+                             f"{self.silence_s * 1e3:.0f} ms", logging.WARNING)
         if self.state in TRACKING_STATES:
             self._halt()
             self._transition(ArmState.STANDBY, "link lost", logging.WARNING)
@@ -314,10 +396,8 @@ class Arm:
         """Step the controller for one robot state and send the command (synchronous, no I/O wait)."""
         started = time.perf_counter_ns()
         period = sample.arrival_ns - self.sample.arrival_ns if self.sample is not None else 0
-        if self._silenced:  # the stream this task found silent is back (a driver may also have said so)
+        if self._silenced:  # the stream this task found silent is back
             self._silenced = False
-            if self.driver.link.state == LinkState.LOST:
-                self.driver.link.set(LinkState.CONNECTED)
             self.events.emit(self.component, "link", f"{self.name}: robot state stream back")
         self.sample = sample
         self.kin.update(sample.q)
@@ -333,6 +413,9 @@ class Arm:
         else:
             obstacles, lost, world_stamp_ns = self.obstacle_source(self)
             self.pairs = self.planner.pairs(obstacles, sample.arrival_ns)
+            for p in self.pairs:
+                if p.distance < self.min_clearance_m:
+                    self.min_clearance_m = p.distance
             self._watch_hand(obstacles)
             self._watch_tracking(lost, obstacles)
             if self.state == ArmState.EMERGENCY_STANDBY:
@@ -345,6 +428,8 @@ class Arm:
                 self._halt()
             self._record_latency(time.monotonic_ns() - world_stamp_ns)
         self.stats.record(period, time.perf_counter_ns() - started)
+        if self.on_stepped is not None:
+            self.on_stepped(sample)
 
     def _record_latency(self, latency_ns: int) -> None:
         self._latencies[self._latency_count % self._latencies.size] = latency_ns * 1e-9
@@ -475,9 +560,12 @@ class Arm:
             "tcp": {"position_mm": (pose[:3, 3] * 1e3).round(3).tolist(),
                     "rotvec_rad": matrix_to_rotvec(pose[:3, :3]).round(6).tolist()},
             "target": None if self.target_request is None else self.target_request.as_dict(),
+            "target_seq": self.target_seq,
+            "owner": None if self.owner is None else {"holder": self.owner, "purpose": self.owner_purpose},
             "min_distance_mm": None if not self.pairs else round(min(p.distance for p in self.pairs) * 1e3, 2),
             "control_rate_hz": self.config.control_rate_hz,
             "link": self.driver.link.as_dict(),
+            "stream_silent": self._silenced,
         }
 
     def telemetry(self) -> dict:
@@ -490,6 +578,8 @@ class Arm:
             "part": closest.part, "other": closest.other, "distance_mm": round(closest.distance * 1e3, 2),
             "p_r_mm": (closest.p_r * 1e3).round(2).tolist(), "p_n_mm": (closest.p_n * 1e3).round(2).tolist()}
         hand_mm = None if not np.isfinite(self.hand_distance) else round(self.hand_distance * 1e3, 1)
+        clearance = self.min_clearance_m
+        out["min_clearance_mm"] = None if not np.isfinite(clearance) else round(clearance * 1e3, 2)
         out["hand"] = {"distance_mm": hand_mm, "trigger_mm": round(self.separation.total_m * 1e3, 1)}
         out["planner"] = None if step is None else {
             "v_a_mm_s": (step.v_a * 1e3).round(3).tolist(),

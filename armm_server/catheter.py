@@ -33,6 +33,8 @@ import numpy as np
 from planner.magnetics import CurrentPlan, DeflectionModel, OutsideFieldMap, coil_pose, plan_current
 from planner.se3 import rotvec_to_matrix
 
+from .arm import ArmState
+from .arms.handle import ArmLeft
 from .config import CatheterConfig, CIDConfig, CoilConfig
 from .tasks import cancel_and_wait
 from .worker import WorkerError, field_map_spec, joint_margin, kinematics_spec
@@ -43,6 +45,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("armm.catheter")
 COMPONENT = "catheter"
+OWNER = "catheter"  # the holder's name on the UR10 while a deflection moves it or keeps the coil live
 ROLLS_DEG = (0.0, 30.0, -30.0, 60.0, -60.0, 90.0, -90.0, 120.0, -120.0, 150.0, -150.0, 180.0)
 ROLLS_RAD = tuple(math.radians(r) for r in ROLLS_DEG)
 
@@ -261,10 +264,12 @@ class CatheterService:
         plan = await self.plan_deflection_off_loop(angle_deg, direction, standoff_mm)
         plan = await self._choose_roll(arm, plan)
         try:
-            arm.check_target_allowed()
+            await arm.check_target_allowed(OWNER)
         except Exception as refused:
             raise CatheterRefused(409, "state", str(refused)) from None
+        previous = self._task
         self.cancel("a new deflection replaces it")
+        await cancel_and_wait([previous])  # its hold of the arm ends before this one's begins
         self.plan = plan
         self.state, self.reason = "positioning", None
         self._task = asyncio.get_running_loop().create_task(self._carry_out(arm, plan), name="catheter:deflect")
@@ -324,23 +329,20 @@ class CatheterService:
         return best
 
     async def _carry_out(self, arm, plan: DeflectionPlan) -> None:
-        from .arm import ArmState
-
         amplifier = self.system.amplifier
         try:
+            await arm.acquire(OWNER, f"holds the coil for a deflection to {math.degrees(plan.angle):.1f}°")
             amplifier.set_current(0.0)  # never move a live coil over the patient
             await self._until(lambda: abs(amplifier.status().current_a) < 0.05, 10.0, "the current did not fall to 0")
-            arm.set_target(plan.coil[:3, 3], plan.coil[:3, :3], self.config.coil_speed_mm_s * 1e-3)
-            target = arm.target  # ours: anyone else's target is a reason to stop
-            deadline = asyncio.get_running_loop().time() + self.config.reach_timeout_s
-            while arm.state != ArmState.REACHED:
-                if arm.state not in (ArmState.MOVING, ArmState.IDLE):
-                    raise RuntimeError(f"{arm.name} is {arm.state} ({arm.reason}) on its way to the coil pose")
-                if arm.target is not target:
-                    raise RuntimeError(f"{arm.name} was given another target on its way to the coil pose")
-                if asyncio.get_running_loop().time() > deadline:
-                    raise RuntimeError(f"{arm.name} did not reach the coil pose in {self.config.reach_timeout_s:g} s")
-                await asyncio.sleep(0.02)
+            target = await arm.set_target(plan.coil[:3, 3], plan.coil[:3, :3], self.config.coil_speed_mm_s * 1e-3,
+                                          OWNER)
+            try:
+                await arm.wait_reached(target, self.config.reach_timeout_s, self._check_devices)
+            except ArmLeft as left:
+                raise RuntimeError(f"{left} on its way to the coil pose") from None
+            except TimeoutError:
+                raise RuntimeError(f"{arm.name} did not reach the coil pose in {self.config.reach_timeout_s:g} s"
+                                   ) from None
             self.state = "energising"
             amplifier.set_current(plan.current)
             # Settled: within 20 mA for 3 readings in a row (40 ms; the ramp crosses 20 mA in ≈ 2 ms,
@@ -365,21 +367,30 @@ class CatheterService:
                 self._check_live(arm, target)
         except asyncio.CancelledError:
             amplifier.ramp_to_zero()
+            with contextlib.suppress(Exception):
+                await arm.release(OWNER)
             raise
         except Exception as exc:  # whatever stopped it: current to 0, say why
             amplifier.ramp_to_zero()
             self.state, self.reason = "fault", str(exc)
             self.system.events.emit(COMPONENT, "catheter", f"deflection failed: {exc}; coil current to 0 A",
                                     logging.WARNING)
+        with contextlib.suppress(Exception):
+            await arm.release(OWNER)
+
+    def _check_devices(self) -> None:
+        amp = self.system.amplifier.status()
+        if amp.fault:
+            raise RuntimeError(f"coil amplifier fault: {amp.fault}")
+        if self.system.estop_latched:
+            raise RuntimeError("estop")
 
     def _check_live(self, arm, target) -> None:
         """While the coil is live, the field at the tip is only what was planned if the coil stays
         where it was put: the moment the UR10 leaves its pose (standby, the hand, a fault, an estop,
         another target) or the amplifier or the CID faults, this raises and the current ramps to 0."""
-        from .arm import ArmState
-
         amp, cid = self.system.amplifier.status(), self.system.cid.status()
-        if arm.state != ArmState.REACHED or arm.target is not target:
+        if arm.state != ArmState.REACHED or arm.target_seq != target:
             raise RuntimeError(f"{arm.name} left the coil pose ({arm.state}: {arm.reason})")
         if amp.fault:
             raise RuntimeError(f"coil amplifier fault: {amp.fault}")

@@ -389,6 +389,26 @@ class SimulationConfig(_Section):
         return None if value is None else _check_rigid(value)
 
 
+class RealtimeConfig(_Section):
+    """Real-time scheduling of each arm's control process (see README: granting it)."""
+
+    enabled: bool = Field(True, description="ask for SCHED_FIFO; refused → normal priority, reported in /ready")
+    priority: int = Field(80, ge=1, le=99, description="SCHED_FIFO priority of the arm processes")
+    cpus: dict[str, list[int]] = Field(default_factory=dict,
+                                       description="optional CPU affinity per arm, e.g. {ur10: [1]}")
+    lock_memory: bool = Field(True, description="mlockall: no page faults in the loop")
+
+
+class ControlConfig(_Section):
+    """Where each arm's control loop runs."""
+
+    arm_process: Literal["separate", "in_process"] = Field(
+        "separate", description="separate: each arm with a ur driver in a control process of its own; in_process: "
+                                "every arm on the daemon's event loop (mock and sim drivers always are)")
+    realtime: RealtimeConfig = RealtimeConfig()
+    startup_timeout_s: Positive = Field(30.0, description="an arm process not connected by then fails the start")
+
+
 class ArmmConfig(BaseSettings):
     """The whole daemon configuration (config.yaml)."""
 
@@ -406,6 +426,7 @@ class ArmmConfig(BaseSettings):
     health: HealthConfig = HealthConfig()
     hand: HandConfig = HandConfig()
     simulation: SimulationConfig = SimulationConfig()
+    control: ControlConfig = ControlConfig()
 
     @model_validator(mode="after")
     def _simulated_arms(self) -> ArmmConfig:

@@ -53,6 +53,14 @@ class Health:
         component.status = ComponentStatus.FAULT
         component.error = error
 
+    def restore(self, name: str) -> None:
+        """A component brought back by an explicit request (a restarted arm process): it starts
+        again, healthy once it beats. Only such a restart clears a fault."""
+        component = self.components[name]
+        component.status = ComponentStatus.STARTING
+        component.error = None
+        component.last_beat_ns = 0
+
     def stopped(self, name: str) -> None:
         component = self.components[name]
         if component.status != ComponentStatus.FAULT:

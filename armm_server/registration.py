@@ -38,6 +38,8 @@ import numpy as np
 from planner.registration import DegenerateError, RegistrationFit, fit_registration
 from planner.se3 import invert_transform
 
+from .arm import ArmState
+from .arms.handle import ArmLeft
 from .config import RegistrationConfig
 from .tasks import cancel_and_wait
 from .worker import kinematics_spec
@@ -48,6 +50,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger("armm.registration")
 COMPONENT = "registration"
+OWNER = "registration"  # the holder's name on the arm during an automatic run
 
 
 class RegistrationRefused(Exception):
@@ -265,6 +268,8 @@ class WorkspaceRegistration:
             raise RegistrationRefused("auto", f"registration.arm {self.config.arm!r} is not a configured arm")
         if self.system.catheter.live and self.system.catheter.arm_name == arm.name:
             raise RegistrationRefused("auto", f"{arm.name} holds the coil for a deflection: not now")
+        if arm.owner is not None and arm.owner != OWNER:
+            raise RegistrationRefused("auto", f"{arm.name} is held by {arm.owner}: not now")
         self.auto = AutoRun("running", 0, len(self.config.reference_points_mm), started_at=time.time())
         self._task = asyncio.get_running_loop().create_task(self._run_auto(), name="registration:auto")
         self.system.events.emit(COMPONENT, "registration",
@@ -278,12 +283,11 @@ class WorkspaceRegistration:
         return True
 
     async def _run_auto(self) -> None:
-        from .arm import ArmState
-
         arm = self.system.arms[self.config.arm]
         cfg = self.config
         tracker_points, global_points = [], []
         try:
+            await arm.acquire(OWNER, "automatic registration")
             for k, point_mm in enumerate(cfg.reference_points_mm):
                 self.auto.point = k + 1
                 p_g = np.asarray(point_mm, dtype=float) * 1e-3
@@ -291,8 +295,14 @@ class WorkspaceRegistration:
                 if await self._reachable(arm, p_g, R_g) is None:
                     raise RegistrationRefused("auto", f"reference point {k + 1} {list(point_mm)} mm is not reachable "
                                                       f"by {cfg.arm}")
-                arm.set_target(p_g, R_g, cfg.speed_mm_s * 1e-3)
-                await self._until_reached(arm, k, cfg.timeout_per_point_s)
+                target = await arm.set_target(p_g, R_g, cfg.speed_mm_s * 1e-3, OWNER)
+                try:
+                    await arm.wait_reached(target, cfg.timeout_per_point_s)
+                except ArmLeft as left:
+                    raise RegistrationRefused("auto", f"{left} at reference point {k + 1}") from None
+                except TimeoutError:
+                    raise RegistrationRefused("auto", f"{arm.name} did not reach reference point {k + 1} in "
+                                                      f"{cfg.timeout_per_point_s:g} s") from None
                 await asyncio.sleep(cfg.settle_s)
                 p_tcp_before = arm.kin.tcp_position()
                 p_o = await self._tracked_position(cfg.body, cfg.samples)
@@ -328,21 +338,6 @@ class WorkspaceRegistration:
         with contextlib.suppress(Exception):  # already stopped (estop, fault): nothing to add
             arm.standby()
         self.system.events.emit(COMPONENT, "registration", message, logging.WARNING)
-
-    async def _until_reached(self, arm, k: int, timeout_s: float) -> None:
-        from .arm import ArmState
-
-        deadline = time.monotonic() + timeout_s
-        while True:
-            state = arm.state
-            if state == ArmState.REACHED:
-                return
-            if state not in (ArmState.MOVING, ArmState.IDLE):
-                raise RegistrationRefused("auto", f"{arm.name} is {state} at reference point {k + 1}")
-            if time.monotonic() > deadline:
-                raise RegistrationRefused("auto", f"{arm.name} did not reach reference point {k + 1} in "
-                                                  f"{timeout_s:g} s")
-            await asyncio.sleep(0.02)
 
     async def _tracked_position(self, body: str, samples: int) -> np.ndarray:
         """The mean of ``samples`` valid frames of ``body``, in {O} (undoing the transform in force)."""

@@ -30,18 +30,24 @@ from drivers.base import (
     TrackerDriver,
 )
 from drivers.registry import SIMULATION, SIMULATION_PROCESS, driver_class, load
-from planner.avoidance import ObstacleInput, ObstacleSet
+from planner.avoidance import ObstacleSet
 
-from .arm import Arm, ArmState, pose_transform
+from .arm import Arm, arm_spec, build_collision_model, build_kinematics
+from .arms.handle import ArmHandle, LocalArmHandle, ProcessArmHandle, process_context
+from .arms.others import OtherArmParts
+from .arms.process import ArmProcessSpec
+from .arms.shm import ArmGeometryReader, ArmGeometryWriter, WorldWriter
 from .catheter import CatheterService
 from .config import ArmmConfig
 from .events import EventLog
 from .health import Health
+from .lag import LagProbe
 from .objects import ObjectRegistry
 from .registration import WorkspaceRegistration
 from .tasks import cancel_and_wait
 from .telemetry import Telemetry
 from .tracking import TrackingTask
+from .worker import Worker, kinematics_spec
 
 log = logging.getLogger("armm.system")
 
@@ -81,12 +87,49 @@ class System:
             if config.simulation.cid:
                 d = config.cid.driver
                 self.context.sim.serve_cid(d.port, d.servo_id)  # type: ignore[attr-defined, union-attr]
-        self.arms: dict[str, Arm] = {}
+        self.arms: dict[str, ArmHandle] = {}
+        self.local_arms: dict[str, Arm] = {}  # the arms whose loop runs on this event loop
+        apart = [name for name, c in config.arms.items()
+                 if config.control.arm_process == "separate" and c.driver.kind == "ur"]
+        self.world_block: WorldWriter | None = None
+        self.geometry_blocks: dict[str, ArmGeometryWriter] = {}
+        self._replicas: dict[str, tuple[ArmGeometryReader, OtherArmParts]] = {}  # process arms, seen from here
+        if apart:  # the blocks belong to the daemon: they outlive a restarted arm process
+            self.world_block = WorldWriter()
+            for name, arm_config in config.arms.items():
+                parts = len(build_collision_model(arm_config, build_kinematics(arm_config)).parts)
+                self.geometry_blocks[name] = ArmGeometryWriter(parts)
+        rt = config.control.realtime
+        level = logging.getLogger("armm").level
         for name, arm_config in config.arms.items():
+            if name in apart:
+                assert self.world_block is not None
+                spec = ArmProcessSpec(
+                    name, config.model_dump_json(), self.world_block.name, self.geometry_blocks[name].name,
+                    {other: block.name for other, block in self.geometry_blocks.items() if other != name},
+                    status_rate_hz=max(30.0, config.telemetry.rate_hz),
+                    realtime={"enabled": rt.enabled, "priority": rt.priority, "cpus": rt.cpus.get(name),
+                              "lock_memory": rt.lock_memory},
+                    log_level=logging.getLevelName(level) if level else "WARNING")
+                self.arms[name] = ProcessArmHandle(name, config, self.events, self.health, spec,
+                                                   config.control.startup_timeout_s)
+                continue
             driver: ArmDriver = driver_class("arm", arm_config.driver.kind)(
-                self._arm_spec(name), arm_config.driver, self.context)
-            self.arms[name] = Arm(name, arm_config, config.planner, driver, self.events, self.health, config.hand,
-                                  getattr(config.tracking.driver, "rate_hz", 120.0))
+                arm_spec(config, name), arm_config.driver, self.context)
+            arm = Arm(name, arm_config, config.planner, driver, self.events, self.health, config.hand,
+                      getattr(config.tracking.driver, "rate_hz", 120.0))
+            self.local_arms[name] = arm
+            self.arms[name] = LocalArmHandle(arm)
+        self._local_parts = {name: OtherArmParts(name, arm.collision) for name, arm in self.local_arms.items()}
+        for name in apart:
+            replica = build_collision_model(config.arms[name], build_kinematics(config.arms[name]))
+            self._replicas[name] = (ArmGeometryReader(self.geometry_blocks[name].name, replica),
+                                    OtherArmParts(name, replica))
+        for name, arm in self.local_arms.items():
+            if name in self.geometry_blocks:  # an arm process avoids this one too
+                block = self.geometry_blocks[name]
+                arm.on_stepped = lambda sample, arm=arm, block=block: block.write(
+                    arm.collision, arm.honours_rows, sample.arrival_ns)
         self.tracker: TrackerDriver = driver_class("tracker", config.tracking.driver.kind)(
             config.tracking.driver, self.context)
         self.tracking = TrackingTask(self.tracker, np.array(config.tracking.tracker_to_global),
@@ -96,16 +139,23 @@ class System:
             config.coil.driver, self.context)
         self.cid: InsertionDeviceDriver = driver_class("cid", config.cid.driver.kind)(
             config.cid.driver, self.context)
+        # heavy planning (deflection plans, IK, registration fits) in a process of its own, off this loop
+        process_context()  # the forkserver's preload is set before anyone starts it
+        self.worker = Worker(self.events, start_method="forkserver")
+        for arm_config in config.arms.values():
+            self.worker.preload(kinematics_spec(arm_config))
+        for handle in self.arms.values():
+            handle.worker = self.worker
         self.objects = ObjectRegistry(config.hand.label, hand_radius_m=config.hand.radius_mm * 1e-3)
         self.catheter = CatheterService(config.catheter, config.coil, config.cid, self)
         self.registration = WorkspaceRegistration(config.tracking.registration,
                                                   np.array(config.tracking.tracker_to_global), self)
         self.tracking.set_registration(self.registration.T)  # a stored registration outranks the config's
-        self._other_parts: dict[str, list] = {}  # arm → [centers it was refreshed from, its ObstacleSet]
-        for arm in self.arms.values():
+        for arm in self.local_arms.values():
             arm.obstacle_source = self._obstacles_for
         self.telemetry = Telemetry(self, config.telemetry.rate_hz)
         self.started_ns = time.monotonic_ns()
+        self.lag = LagProbe()
         self._tasks: list[asyncio.Task] = []
 
     def _uses_simulation(self) -> bool:
@@ -116,15 +166,7 @@ class System:
                 or simulation.amplifier is not None or simulation.cid)
 
     def _arm_spec(self, name: str) -> ArmSpec:
-        c = self.config.arms[name]
-        return ArmSpec(
-            name=name, model=c.model, control_rate_hz=float(c.control_rate_hz),
-            initial_q=tuple(c.initial_q_rad),
-            base=tuple(map(tuple, pose_transform(c.base.position_mm, c.base.rotvec_rad).tolist())),
-            tool=tuple(map(tuple, pose_transform(c.tool.offset_mm, c.tool.rotvec_rad).tolist())),
-            acceleration_limits=tuple(c.joint_acceleration_limits_rad_s2),
-            tool_body=c.tool.body,
-        )
+        return arm_spec(self.config, name)
 
     @property
     def sim(self) -> object | None:
@@ -133,15 +175,28 @@ class System:
     # ---- devices ------------------------------------------------------------------------------
 
     def devices(self) -> dict[str, object]:
-        out: dict[str, object] = {f"arm:{n}": a.driver for n, a in self.arms.items()}
+        """The drivers this process owns (an arm process owns its arm's)."""
+        out: dict[str, object] = {f"arm:{n}": a.driver for n, a in self.local_arms.items()}
         out["tracker"] = self.tracker
         out["amplifier"] = self.amplifier
         out["cid"] = self.cid
         return out
 
     def readiness(self) -> tuple[bool, dict[str, dict]]:
-        links = {name: d.link.as_dict() for name, d in self.devices().items()}  # type: ignore[attr-defined]
+        links = {f"arm:{name}": arm.link() for name, arm in self.arms.items()}
+        links.update({name: d.link.as_dict() for name, d in self.devices().items()  # type: ignore[attr-defined]
+                      if not name.startswith("arm:")})
         ready = all(link["state"] == LinkState.CONNECTED for link in links.values())
+        # a stream its reader found silent is not ready either, whatever the driver's link says
+        links["tracker"] = {**links["tracker"], "stream_silent": self.tracking.silent}
+        ready = ready and not self.tracking.silent
+        for name, arm in self.arms.items():
+            view = arm.as_dict()
+            entry = links[f"arm:{name}"] = {**links[f"arm:{name}"], "stream_silent": bool(view.get("stream_silent"))}
+            ready = ready and not entry["stream_silent"]
+            realtime = view.get("process", {}).get("realtime")
+            if realtime is not None:
+                entry["realtime"] = realtime
         return ready, links
 
     # ---- what each arm must avoid ------------------------------------------------------------
@@ -149,57 +204,56 @@ class System:
     def _obstacles_for(self, arm: Arm) -> tuple[ObstacleSet, dict[str, bool], int]:
         """The registered objects at the latest tracker frame, plus the other arms' parts as
         moving obstacles (their latest placed geometry, and their velocity from the last two
-        placements)."""
+        placements): those of an arm on this loop directly, those of an arm process from its block."""
         world = self.tracking.world.value
         assert world is not None
         objects, lost = self.objects.inputs(world)
-        others = [self._parts_of(name, other) for name, other in self.arms.items()
-                  if other is not arm and other.sample is not None]
+        others = []
+        for name, other in self.local_arms.items():
+            if other is not arm and other.sample is not None:
+                others.append(self._local_parts[name].current(other.honours_rows))
+        for reader, parts in self._replicas.values():
+            if reader.read():
+                others.append(parts.current(reader.honours_rows))
         return ObstacleSet.join(objects, *others), lost, world.stamp_ns
 
-    def _parts_of(self, name: str, arm: Arm) -> ObstacleSet:
-        """The parts of arm ``name`` as obstacles. The inputs are built once and refreshed in place
-        when that arm has placed its parts from a new robot state; their geometry is the part
-        itself, so its pose is always the latest placement."""
-        cached = self._other_parts.get(name)
-        model = arm.collision
-        if cached is None:
-            inputs = [ObstacleInput(f"{name}:{part.name}", part, model.centers[i], 0.0, model.velocities[i],
-                                    part.bound_radius, group=name) for i, part in enumerate(model.parts)]
-            cached = self._other_parts[name] = [None, ObstacleSet(inputs, model.centers, model.bound_radii)]
-        if cached[0] is not model.centers:  # placed again since (place() replaces the array, never writes it)
-            centers, velocities = model.centers, model.velocities
-            tops = (centers[:, 2] + model.bound_radii).tolist()
-            parts = cached[1]
-            for i, o in enumerate(parts.inputs):
-                o.centroid = centers[i]
-                o.velocity = velocities[i]
-                o.z_max = tops[i]
-            parts.centers = centers
-            cached[0] = centers
-        honours = arm.honours_rows
-        for o in cached[1].inputs:
-            o.reciprocal = honours
-        return cached[1]
+    async def _publish_world(self) -> None:
+        """The arm processes' world: written once per tracker frame, and when the objects change."""
+        block = self.world_block
+        assert block is not None
+        latest = self.tracking.world
+        version, objects_version, written = 0, -1, None
+        while True:
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(0.02):
+                    version, _ = await latest.wait_newer(version)
+            world = latest.value
+            self.health.beat("world")
+            if world is None or (world is written and self.objects.version == objects_version):
+                continue
+            block.write(self.objects.records(world), world.stamp_ns)
+            written, objects_version = world, self.objects.version
 
     # ---- safety -------------------------------------------------------------------------------
 
-    def estop(self, reason: str = "estop requested") -> None:
-        """Every arm stops now, the coil current ramps to zero, the CID stops; latched."""
+    def estop(self, reason: str = "estop requested", requested_ns: int | None = None) -> None:
+        """Every arm stops now, the coil current ramps to zero, the CID stops; latched.
+        ``requested_ns``: when the request arrived (the arms measure how soon their stop went out)."""
         self.estop_latched = True
         self.estop_reason = reason
+        requested_ns = time.monotonic_ns() if requested_ns is None else requested_ns
         for arm in self.arms.values():
-            arm.estop(reason)
+            arm.estop(reason, requested_ns)
         self.catheter.stop(reason)  # the coil current ramps to 0, the CID stops, a deflection in progress ends
         self.amplifier.ramp_to_zero()
         self.cid.stop()
         self.events.emit("system", "estop", f"estop latched: {reason}", logging.WARNING, reason=reason)
 
-    def reset_estop(self) -> None:
+    async def reset_estop(self) -> None:
         self.estop_latched = False
         self.estop_reason = None
         for arm in self.arms.values():
-            arm.reset_estop()
+            await arm.reset_estop()
         self.events.emit("system", "estop", "estop reset")
 
     def safe_state(self, reason: str) -> None:
@@ -243,6 +297,7 @@ class System:
         gc.freeze()
         async with asyncio.TaskGroup() as group:
             try:
+                await self.worker.start()
                 if self.sim is not None:
                     self.health.register("sim")
                     self._spawn(group, "sim", "sim", self._run_sim)
@@ -250,13 +305,22 @@ class System:
                                            self.config.simulation.startup_timeout_s)
                 for device in self.devices().values():
                     await device.connect()  # type: ignore[attr-defined]
+                self._spawn(group, "tracking", "tracking", self.tracking.run)
+                if self.world_block is not None:  # before any arm process reads it
+                    world = self.tracking.world.value
+                    assert world is not None
+                    self.world_block.write(self.objects.records(world), world.stamp_ns)
+                    self.health.register("world", max_silence_s=0.5)
+                    self._spawn(group, "world", "world", self._publish_world)
+                # each arm process connects its own driver; their world is live meanwhile
+                await asyncio.gather(*(arm.start() for arm in self.arms.values() if arm.mode == "process"))
                 gc.collect()  # ≈ 2 ms: what connecting built
                 gc.freeze()
                 self.events.emit("system", "lifecycle", "daemon started")
-                self._spawn(group, "tracking", "tracking", self.tracking.run)
-                for name, arm in self.arms.items():
+                for name, arm in self.local_arms.items():
                     self._spawn(group, f"arm:{name}:control", arm.component, arm.run)
                 self._spawn(group, "telemetry", "telemetry", self.telemetry.run)
+                self._spawn(group, "lag", None, self.lag.run)
                 try:
                     yield self
                 finally:
@@ -267,12 +331,17 @@ class System:
                 # The loops that watch the devices end before the devices close, so a shutdown does
                 # not report the links it is closing as lost; the simulation ends last.
                 await cancel_and_wait(t for t in self._tasks if t.get_name() != "sim")
+                for arm in self.arms.values():
+                    if arm.mode == "process":  # it closes its own driver, while the simulation still answers
+                        await arm.close()
                 for name, device in self.devices().items():
                     try:
                         await device.close()  # type: ignore[attr-defined]
                     except Exception:
                         log.exception("closing %s failed", name)
                 await cancel_and_wait(self._tasks)
+                await self.worker.close()
+                self._close_blocks()
                 self.events.emit("system", "lifecycle", "daemon stopped")
 
     async def _run_sim(self) -> None:
@@ -297,21 +366,26 @@ class System:
 
     async def _stop_arms(self, timeout_s: float = 2.0) -> None:
         """Shutdown step 1: decelerate every arm and wait (bounded) until they stand still."""
-        for arm in self.arms.values():
-            if arm.state in (ArmState.MOVING, ArmState.REACHED):
-                arm.standby("daemon shutting down")
-            else:
-                arm.driver.stop(arm.stop_acceleration)
         self.amplifier.ramp_to_zero()
         self.cid.stop()
+        await asyncio.gather(*(arm.stop("daemon shutting down", timeout_s) for arm in self.arms.values()))
         deadline = time.monotonic() + timeout_s
         while time.monotonic() < deadline:
-            moving = [a for a in self.arms.values()
-                      if a.sample is not None and float(np.max(np.abs(a.sample.qd))) > 1e-4]
-            if not moving:
+            if all(arm.is_still for arm in self.arms.values() if arm.mode == "in_process"):
                 return
             await asyncio.sleep(0.01)
         log.warning("arms still moving %.1f s after the shutdown stop", timeout_s)
+
+    def _close_blocks(self) -> None:
+        for reader, _ in self._replicas.values():
+            reader.close()
+        for block in self.geometry_blocks.values():
+            block.close()
+        if self.world_block is not None:
+            self.world_block.close()
+        self._replicas.clear()
+        self.geometry_blocks.clear()
+        self.world_block = None
 
     # ---- views --------------------------------------------------------------------------------
 

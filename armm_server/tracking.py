@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.base import LinkState, TrackerDriver, TrackerFrame
+from drivers.base import TrackerDriver, TrackerFrame
 from drivers.latest import Latest
 from planner.se3 import matrix_to_rotvec
 
@@ -99,6 +99,11 @@ class TrackingTask:
         self._silent = False
         health.register(COMPONENT)
 
+    @property
+    def silent(self) -> bool:
+        """No tracker frame for ``lost_after_s``: every body is lost (the driver may not know)."""
+        return self._silent
+
     def set_registration(self, T_O_G: np.ndarray) -> None:
         self.T_O_G = np.asarray(T_O_G, dtype=float)
         for f in self._filters.values():
@@ -117,17 +122,16 @@ class TrackingTask:
             self.health.beat(COMPONENT)
             if self._silent:
                 self._silent = False
-                self.driver.link.set(LinkState.CONNECTED)
                 self.events.emit(COMPONENT, "link", "tracker frames resumed")
             self.world.publish(self.ingest(frame))
 
     def _on_silence(self) -> None:
         if self.world.value is None or self.world.value.frame_number == 0:
             return  # no frame yet: still connecting, nothing can be lost
-        if not self._silent:
+        if not self._silent:  # said here, not in the driver's link: that is the driver's to write
             self._silent = True
-            self.driver.link.set(LinkState.LOST, f"no frame for {self.lost_after_s * 1e3:.0f} ms")
-            self.events.emit(COMPONENT, "link", "tracker silent: every body is lost", logging.WARNING)
+            self.events.emit(COMPONENT, "link", f"tracker silent for {self.lost_after_s * 1e3:.0f} ms: every body "
+                             "is lost", logging.WARNING)
         previous = self.world.value
         if previous is not None:
             self.world.publish(self._age(previous, time.monotonic_ns()))

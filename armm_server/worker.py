@@ -307,7 +307,7 @@ class Worker:
         self.state = "closed"
         if executor is not None:
             await self._dispose(executor, processes, grace_s=self.close_timeout_s)
-            self._emit(f"planning worker stopped (pid {', '.join(str(p.pid) for p in processes)})", kind="lifecycle")
+            log.info("planning worker stopped (pid %s)", ", ".join(str(p.pid) for p in processes))
 
     async def __aenter__(self) -> Worker:
         await self.start()
@@ -536,7 +536,9 @@ class Worker:
     # ---- events ------------------------------------------------------------------------------
 
     def _emit(self, message: str, level: int = logging.INFO, kind: str = "lifecycle", **data: Any) -> None:
-        if self.events is not None:
+        """Restarts, failures and refusals are events; the ordinary first start is the log's alone (the
+        daemon's own "daemon started" / "daemon stopped" bracket its lifetime in the events)."""
+        if self.events is not None and not (kind == "lifecycle" and level <= logging.INFO):
             self.events.emit(COMPONENT, kind, message, level, **data)
         else:
             log.log(level, message)

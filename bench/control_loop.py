@@ -1,21 +1,27 @@
-"""Control loops under load: deadline misses, the loop period's p99, the latency from a tracker
-frame to the command that used it, per arm (SPEC §12; issue: wire protocols).
+"""Control loops under load, per shape of the daemon (issue: one real-time process per arm; SPEC §12).
 
-Starts ``armm-server`` in a child process (so the load generator does not share its event loop),
-connects 20 telemetry WebSocket clients that read every frame, keeps both arms moving between
-targets and polls the REST API, then reads the daemon's own loop diagnostics. One run per control
-rate and per way of reaching the arms, in the same session so the variants compare as ratios:
+Starts ``armm-server`` in a child process (so the load generator does not share its event loop)
+and loads it as a lab would: 20 telemetry WebSocket clients that read every frame, REST polling of
+the arms at 50 Hz, the UR5 moving between targets, the UR10 taken by a deflection every 5 s (a
+≈ 40 ms plan, the coil pose, the current) — then reads the daemon's own loop diagnostics. In the
+same session, one run per variant and control rate, so they compare as ratios:
 
-- ``rtde``: the default run — real UR drivers over RTDE to simulated controllers the daemon
-  serves on its own event loop (127.0.0.2/.3);
-- ``rtde-apart``: the same drivers, the controllers simulated by ``armm-sim ur`` processes of
-  their own (as real robots would be: they cost the daemon nothing);
-- ``all-apart``: every device simulated by one ``armm-sim all`` process (both controllers, the
-  NatNet tracker, the CiA 402 coil drive on python-can's ``udp_multicast`` bus, the CID's pty):
-  the daemon runs only its drivers, as it would against the lab;
-- ``sim``: the in-process simulated driver (no protocol), its model ticked on the event loop.
+- shape ``single`` (``control.arm_process: in_process``: both loops on the daemon's event loop)
+  or ``per-arm`` (each arm's loop in a control process of its own, the default);
+- ``rt`` or ``nort``: real-time scheduling of the arm processes (SCHED_FIFO, mlockall) or not;
+- simulators ``in`` the daemon's process (embedded, the default run) or ``apart``: every device
+  simulated by one ``armm-sim all`` process (the coil drive on python-can's ``udp_multicast``
+  bus), so the daemon runs only its drivers, as against the lab's hardware.
 
-    python -m bench.control_loop [--seconds 60] [--clients 20] [--rates 500 125] [--variants rtde rtde-apart sim]
+Per run: deadline misses (a robot state with no fresh command before the next), the period's p99,
+frame → command p50/p99, estop → stop command (20 estops at the end, from the request's arrival
+to the stop written in the arm's loop), CPU per process (daemon, each arm process, simulators),
+the daemon's event-loop lag. Beside them, the machine's floor: a bare loop of the same shape (a
+process of its own, 2 ms period, ≈ 200 µs of numpy work, at the variant's priority) under the same
+load, and the fraction of its periods it overran.
+
+    python -m bench.control_loop [--seconds 30] [--clients 20] [--rates 500 125]
+                                 [--variants per-arm:rt:apart single:nort:in ...]
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import json
 import os
 import signal
 import socket
@@ -33,6 +40,7 @@ import time
 from pathlib import Path
 
 import httpx
+import numpy as np
 import websockets
 import yaml
 
@@ -52,21 +60,26 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+VARIANTS = ["single:nort:in", "single:nort:apart", "per-arm:nort:in", "per-arm:rt:in", "per-arm:nort:apart",
+            "per-arm:rt:apart"]
+
+
 def config_for(rate: int, variant: str) -> tuple[Path, list[list[str]]]:
-    """The daemon's config for a variant, and the simulator processes it needs started first."""
+    """The daemon's config for a variant ``shape:rt:sims``, and the simulator processes it needs
+    started first."""
+    shape, rt, sims = variant.split(":")
     data = yaml.safe_load((ROOT / "config.yaml").read_text())
-    apart: list[list[str]] = []
+    data["tracking"]["registration"]["store"] = None
     for arm in data["arms"].values():
         arm["control_rate_hz"] = rate
-        if variant == "sim":
-            arm["driver"] = {"kind": "sim", "clock": "loop"}
-        elif variant == "rtde-apart":
-            apart.append([sys.executable, "-m", "simulators.cli", "ur", "--model", arm["model"], "--host",
-                          arm["driver"]["host"], "--rate", str(rate), "--q0", *map(str, arm["initial_q_rad"])])
-    if variant != "rtde":
-        data["simulation"]["ur_arms"] = []
-    path = Path(tempfile.mkdtemp()) / f"config-{rate}-{variant}.yaml"
-    if variant == "all-apart":
+    data["control"] = {"arm_process": "in_process" if shape == "single" else "separate",
+                       "realtime": {"enabled": rt == "rt"}}
+    apart: list[list[str]] = []
+    path = Path(tempfile.mkdtemp()) / f"config-{rate}-{variant.replace(':', '-')}.yaml"
+    if sims == "in":  # every simulator on the daemon's own event loop, the coil on the in-process bus
+        data["simulation"]["process"] = "in_daemon"
+        data["coil"]["driver"].update(interface="virtual", channel="armm-coil")
+    if sims == "apart":
         data["coil"]["driver"].update(interface="udp_multicast", channel="239.74.163.2")
         data["cid"]["driver"]["port"] = str(path.with_suffix(".cid"))
         data.pop("simulation")
@@ -86,10 +99,13 @@ async def reader(url: str, counts: list[int], index: int, stop: asyncio.Event) -
 
 
 async def mover(client: httpx.AsyncClient, stop: asyncio.Event) -> int:
+    """The UR5 between two targets (the UR10 is the deflector's)."""
     sent = 0
     leg = 0
     while not stop.is_set():
         for name, (a, b) in TARGETS.items():
+            if name != "ur5":
+                continue
             position = a if leg % 2 == 0 else b
             response = await client.post(f"/api/v1/arms/{name}/target", json={"position_mm": position,
                                                                                  "rotvec_rad": DOWN})
@@ -98,6 +114,32 @@ async def mover(client: httpx.AsyncClient, stop: asyncio.Event) -> int:
         with contextlib.suppress(TimeoutError):
             await asyncio.wait_for(stop.wait(), 3.0)
     return sent
+
+
+async def deflector(client: httpx.AsyncClient, stop: asyncio.Event) -> dict[int, int]:
+    """A deflection every 5 s, alternating ±20°: the plan, the UR10 to the coil pose, the current."""
+    statuses: dict[int, int] = {}
+    k = 0
+    while not stop.is_set():
+        response = await client.post("/api/v1/catheter/deflect", json={"angle_deg": 20.0 if k % 2 == 0 else -20.0})
+        statuses[response.status_code] = statuses.get(response.status_code, 0) + 1
+        k += 1
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), 5.0)
+    return statuses
+
+
+async def estops(client: httpx.AsyncClient, count: int) -> list[float]:
+    """Estop and reset ``count`` times; the HTTP round trips (ms). The arms measure their own share."""
+    trips = []
+    for _ in range(count):
+        t = time.perf_counter()
+        await client.post("/api/v1/estop")
+        trips.append((time.perf_counter() - t) * 1e3)
+        await asyncio.sleep(0.1)
+        await client.post("/api/v1/estop/reset")
+        await asyncio.sleep(0.05)
+    return trips
 
 
 async def poller(client: httpx.AsyncClient, stop: asyncio.Event) -> int:
@@ -114,7 +156,9 @@ def cpu_seconds(pid: int) -> float:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def run(rate: int, variant: str, seconds: float, clients: int) -> dict:
+async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool = False) -> dict:
+    """One variant under load; with ``floor``, the bare loop (bench/floor_loop.py) runs beside it
+    at the variant's priority and the arms stay still (the deflector and mover are off)."""
     port = free_port()
     config, apart = config_for(rate, variant)
     simulators = [subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -124,36 +168,53 @@ async def run(rate: int, variant: str, seconds: float, clients: int) -> dict:
     process = subprocess.Popen([sys.executable, "-m", "armm_server.cli", "--config", str(config),
                                 "--port", str(port), "--log-level", "warning"], cwd=ROOT)
     base = f"http://127.0.0.1:{port}"
+    floor_result = None
     try:
         async with httpx.AsyncClient(base_url=base, timeout=10) as client:
-            for _ in range(200):
+            for _ in range(1200):
                 try:
-                    if (await client.get("/health")).status_code == 200:
+                    if (await client.get("/ready")).status_code == 200:
                         break
                 except httpx.TransportError:
                     pass
                 await asyncio.sleep(0.05)
+            else:
+                raise RuntimeError(f"{variant}: the daemon was not ready in 60 s")
+            arm_pids = {a["name"]: a["process"].get("pid") for a in (await client.get("/api/v1/arms")).json()
+                        if a["process"]["mode"] == "process"}
             stop = asyncio.Event()
             counts = [0] * clients
             readers = [asyncio.create_task(reader(f"ws://127.0.0.1:{port}/ws/telemetry", counts, i, stop))
                        for i in range(clients)]
             await asyncio.sleep(1.0)
             await client.post("/api/v1/diagnostics/loops/reset")
-            cpu0, wall0 = cpu_seconds(process.pid), time.monotonic()
-            sim_cpu0 = [cpu_seconds(sim.pid) for sim in simulators]
-            move = asyncio.create_task(mover(client, stop))
-            poll = asyncio.create_task(poller(client, stop))
+            pids = {"daemon": process.pid, **{f"arm:{n}": p for n, p in arm_pids.items()},
+                    **{f"simulators:{i}": sim.pid for i, sim in enumerate(simulators)}}
+            cpu0, wall0 = {k: cpu_seconds(p) for k, p in pids.items()}, time.monotonic()
+            tasks = [asyncio.create_task(poller(client, stop))]
+            floor_process = None
+            if floor:
+                priority = "80" if ":rt:" in variant else "0"
+                floor_process = await asyncio.create_subprocess_exec(
+                    sys.executable, "-m", "bench.floor_loop", "--seconds", str(seconds), "--fifo", priority,
+                    cwd=ROOT, stdout=asyncio.subprocess.PIPE)
+            else:
+                tasks += [asyncio.create_task(mover(client, stop)), asyncio.create_task(deflector(client, stop))]
             await asyncio.sleep(seconds)
             diagnostics = (await client.get("/api/v1/diagnostics/loops")).json()
             wall = time.monotonic() - wall0
-            cpu = (cpu_seconds(process.pid) - cpu0) / wall
-            sim_cpu = [(cpu_seconds(sim.pid) - c0) / wall for sim, c0 in zip(simulators, sim_cpu0, strict=True)]
+            cpu = {k: round((cpu_seconds(p) - cpu0[k]) / wall, 3) for k, p in pids.items()}
             stop.set()
-            targets_sent, polls = await move, await poll
+            results = await asyncio.gather(*tasks)
+            if floor_process is not None:
+                out, _ = await floor_process.communicate()
+                floor_result = json.loads(out.decode().strip().splitlines()[-1])
+            trips = await estops(client, 20)
+            stops = (await client.get("/api/v1/diagnostics/loops")).json()["arms"]
             await asyncio.gather(*readers, return_exceptions=True)
     finally:
         process.send_signal(signal.SIGINT)
-        process.wait(10)
+        process.wait(20)
         for sim in simulators:
             sim.send_signal(signal.SIGINT)
             try:
@@ -167,27 +228,65 @@ async def run(rate: int, variant: str, seconds: float, clients: int) -> dict:
         arms[name] = {"cycles": d["cycles"], "deadline_misses": d["deadline_misses"],
                       "skipped_samples": d["skipped_samples"], "late_periods": d["late_periods"],
                       "miss_rate": round(d["deadline_misses"] / max(d["cycles"], 1), 6),
-                      "period_ms": d["period_ms"], "step_us": d["step_us"],
+                      "period_ms": d.get("period_ms"), "step_us": d.get("step_us"),
                       "frame_to_command_ms": d["frame_to_command_ms"],
+                      "estop_to_stop_ms": stops[name]["estop_to_stop_ms"],
+                      "realtime": (d["process"]["realtime"] or {}).get("policy"),
                       "states_per_s": d["link"]["received_per_s"], "commands_per_s": d["link"]["sent_per_s"]}
     frames = sorted(counts)
-    return {"rate_hz": rate, "variant": variant, "seconds": seconds, "telemetry_clients": clients, "arms": arms,
-            "simulator_overruns": {k: v["overruns"] for k, v in diagnostics["simulators"].items()},
-            "simulator_processes_cpu_share": [round(c, 3) for c in sim_cpu],
-            "frames_per_client": {"min": frames[0], "max": frames[-1]} if frames else None,
-            "targets_sent": targets_sent, "rest_polls": polls, "daemon_cpu_share_of_one_core": round(cpu, 3)}
+    out = {"rate_hz": rate, "variant": variant, "seconds": seconds, "telemetry_clients": clients, "arms": arms,
+           "event_loop_lag_ms": diagnostics["event_loop_lag_ms"],
+           "simulator_overruns": {k: v["overruns"] for k, v in diagnostics["simulators"].items()},
+           "cpu_share_of_one_core": cpu,
+           "frames_per_client": {"min": frames[0], "max": frames[-1]} if frames else None,
+           "rest_polls": results[0], "estop_http_round_trip_ms": {
+               "p50": round(float(np.percentile(trips, 50)), 3), "p99": round(float(np.percentile(trips, 99)), 3)}}
+    if floor:
+        out["floor"] = floor_result
+    else:
+        out["targets_sent"], out["deflections"] = results[1], results[2]
+    return out
+
+
+def table(runs: list[dict]) -> str:
+    """The README's table: one row per run."""
+    lines = ["| rate | variant | arm | misses | period p99 ms | frame→cmd p50/p99 ms | estop→stop p99 ms | "
+             "CPU daemon / arm | loop lag p99 ms |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in runs:
+        if "floor" in r:
+            f = r["floor"]
+            lines.append(f"| {r['rate_hz']} | floor ({f['policy']}) | bare loop | {100 * f['overrun_rate']:.3f} % "
+                         f"| | | | | |")
+            continue
+        for name, a in r["arms"].items():
+            f2c = a["frame_to_command_ms"] or {}
+            stop = a["estop_to_stop_ms"] or {}
+            cpu = r["cpu_share_of_one_core"]
+            lines.append(f"| {r['rate_hz']} | {r['variant']} | {name} | {100 * a['miss_rate']:.3f} % | "
+                         f"{(a['period_ms'] or {}).get('p99')} | {f2c.get('p50')} / {f2c.get('p99')} | "
+                         f"{stop.get('p99')} | {cpu['daemon']} / {cpu.get('arm:' + name, '—')} | "
+                         f"{r['event_loop_lag_ms']['p99']} |")
+    return "\n".join(lines)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--seconds", type=float, default=60.0)
+    parser.add_argument("--seconds", type=float, default=30.0)
     parser.add_argument("--clients", type=int, default=20)
     parser.add_argument("--rates", type=int, nargs="+", default=[500, 125])
-    parser.add_argument("--variants", nargs="+", default=["rtde", "rtde-apart", "sim"],
-                        choices=["rtde", "rtde-apart", "all-apart", "sim"])
+    parser.add_argument("--variants", nargs="+", default=VARIANTS)
+    parser.add_argument("--no-floor", action="store_true", help="skip the bare-loop floor runs")
     args = parser.parse_args()
-    runs = [asyncio.run(run(rate, variant, args.seconds, args.clients))
-            for rate in args.rates for variant in args.variants]
+    runs = []
+    for rate in args.rates:
+        for variant in args.variants:
+            runs.append(asyncio.run(run(rate, variant, args.seconds, args.clients)))
+            print(table(runs[-1:]).splitlines()[-1], flush=True)
+    if not args.no_floor:
+        for variant in ("per-arm:nort:apart", "per-arm:rt:apart"):
+            runs.append(asyncio.run(run(500, variant, args.seconds, args.clients, floor=True)))
+            print(table(runs[-1:]).splitlines()[-1], flush=True)
+    print(table(runs))
     save("control_loop", {"runs": runs})
 
 

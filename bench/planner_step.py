@@ -48,7 +48,7 @@ class PlannerClock:
 
     def __init__(self, scene: Scene) -> None:
         self.ns = 0
-        for arm in scene.system.arms.values():
+        for arm in scene.system.local_arms.values():
             planner = arm.planner
             for name in ("pairs", "step"):
                 setattr(planner, name, self._timed(getattr(planner, name)))
@@ -64,7 +64,7 @@ class PlannerClock:
 
 
 def time_steps(scene: Scene, cycles: int, planner_times: list[int] | None = None) -> tuple[list[int], dict]:
-    arms = scene.system.arms
+    arms = scene.system.local_arms
     times, rows, qp_cycles = [], 0, 0
     clock = PlannerClock(scene) if planner_times is not None else None
     frame = -1
@@ -103,7 +103,7 @@ def record_qp_problems(cycles: int) -> list[tuple]:
     """The QP problems the scene's arms actually solved (those past the inactive-rows fast path)."""
     scene = scene_with_boxes(6)
     problems: list[tuple] = []
-    for arm in scene.system.arms.values():
+    for arm in scene.system.local_arms.values():
         qp = arm.planner.qp
         solve = qp.solve
 
@@ -158,7 +158,7 @@ def main() -> None:
     parser.add_argument("--cycles", type=int, default=3000)
     args = parser.parse_args()
     logging.getLogger("armm").setLevel(logging.ERROR)  # the scenes' transitions are counted, not printed
-    figures: dict = {"goal": "two-arm step with 6 obstacles: median ≤ 250 µs, p99 ≤ 1000 µs"}
+    figures: dict = {"goal": "two-arm step with 6 obstacles: median ≤ 250 µs, p99 ≤ 500 µs"}
     for solver in QP_SOLVERS:  # the same scene with each solver, in this one run
         planner_ns: list[int] = []
         times, info = time_steps(scene_with_boxes(6, qp_solver=solver), args.cycles, planner_ns)

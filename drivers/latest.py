@@ -38,3 +38,26 @@ class Latest(Generic[T]):
         while self._version <= version:
             await self._changed.wait()
         return self._version, self._value  # type: ignore[return-value]
+
+
+class LatestReader(Generic[T]):
+    """The one reader of a device's latest-value holder (an arm's states, a tracker's frames):
+    each read returns the newest value and counts the ones it never saw into ``link.skipped``
+    (robot states that got no command of their own). One class for every driver and stand-in,
+    so the deadline-miss figure means the same everywhere."""
+
+    def __init__(self, source: Latest[T], link: object) -> None:
+        self.source = source
+        self.link = link
+        self._read_version = 0
+
+    async def next(self) -> T:
+        version, value = await self.source.wait_newer(self._read_version)
+        if self._read_version:
+            self.link.skipped += version - self._read_version - 1  # type: ignore[attr-defined]
+        self._read_version = version
+        return value
+
+    def waiting(self) -> bool:
+        """A value arrived that :meth:`next` has not returned yet."""
+        return self.source.version > self._read_version

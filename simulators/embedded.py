@@ -54,7 +54,7 @@ from drivers.config import (
     SimCIDDriverConfig,
     SimTrackerDriverConfig,
 )
-from drivers.latest import Latest
+from drivers.latest import Latest, LatestReader
 from planner.kinematics import ArmKinematics
 from planner.se3 import rotvec_to_matrix
 from simulators.amplifier import CoilDriveSimulator
@@ -345,7 +345,7 @@ class SimArmDriver(ArmDriver):
         self.link = LinkHealth()
         self._sim = _simulation(context)
         self._handle = self._sim.add_arm(spec, config)
-        self._read_version = 0
+        self._reader = LatestReader(self._handle.samples, self.link)
 
     @property
     def controller(self) -> URControllerModel:
@@ -359,14 +359,12 @@ class SimArmDriver(ArmDriver):
         self.link.set(LinkState.DISCONNECTED)
 
     async def next_sample(self) -> ArmSample:
-        version, sample = await self._handle.samples.wait_newer(self._read_version)
-        self.link.skipped += version - self._read_version - 1 if self._read_version else 0
-        self._read_version = version
+        sample = await self._reader.next()
         self.link.received += 1
         return sample
 
     def sample_waiting(self) -> bool:
-        return self._handle.samples.version > self._read_version
+        return self._reader.waiting()
 
     def command_velocity(self, qd: np.ndarray, acceleration: float) -> None:
         self.controller.speedj(qd, acceleration)
@@ -382,7 +380,7 @@ class SimTrackerDriver(TrackerDriver):
         self.link = LinkHealth()
         self.rate_hz = config.rate_hz
         self._handle = _simulation(context).add_tracker(config)
-        self._read_version = 0
+        self._reader = LatestReader(self._handle.frames, self.link)
 
     async def connect(self) -> None:
         self.link.set(LinkState.CONNECTED)
@@ -391,14 +389,12 @@ class SimTrackerDriver(TrackerDriver):
         self.link.set(LinkState.DISCONNECTED)
 
     async def next_frame(self) -> TrackerFrame:
-        version, frame = await self._handle.frames.wait_newer(self._read_version)
-        self.link.skipped += version - self._read_version - 1 if self._read_version else 0
-        self._read_version = version
+        frame = await self._reader.next()
         self.link.received += 1
         return frame
 
     def frame_waiting(self) -> bool:
-        return self._handle.frames.version > self._read_version
+        return self._reader.waiting()
 
 
 class SimAmplifierDriver(CoilAmplifierDriver):

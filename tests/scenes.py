@@ -69,12 +69,12 @@ class Scene:
         self.rng = np.random.default_rng(seed)
         self.system = System(scene_config(rate_hz, qp_solver, distance_backend))
         if distance_backend is not None:  # whether or not the arm passes the setting on itself
-            for arm in self.system.arms.values():
+            for arm in self.system.local_arms.values():
                 arm.collision.set_backend(distance_backend)
         self.dt = 1.0 / rate_hz
         self.models = {name: URControllerModel(arm.config.model, np.array(arm.config.initial_q_rad), rate_hz,
                                                watchdog_s=10.0)
-                       for name, arm in self.system.arms.items()}
+                       for name, arm in self.system.local_arms.items()}
         self.bodies: dict[str, tuple[np.ndarray, Motion]] = {}
         self.static_labels: set[str] = set()
         self.t = 0.0
@@ -97,11 +97,11 @@ class Scene:
             self.static_labels.add(label)
 
     def tcp(self, name: str) -> np.ndarray:
-        arm = self.system.arms[name]
+        arm = self.system.local_arms[name]
         return arm.kin.forward(self.models[name].q)
 
     def set_target(self, name: str, position: np.ndarray) -> bool:
-        arm = self.system.arms[name]
+        arm = self.system.local_arms[name]
         R = self.tcp(name)[:3, :3]
         from planner.ik import inverse_kinematics
 
@@ -154,7 +154,7 @@ class Scene:
 
     def run(self, duration_s: float = 5.0) -> SceneResult:
         self.build()
-        arms = self.system.arms
+        arms = self.system.local_arms
         min_distance = np.inf
         min_static = np.inf
         hand_breached = False

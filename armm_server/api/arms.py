@@ -1,4 +1,4 @@
-"""/api/v1/arms: list, get, target, standby, resume."""
+"""/api/v1/arms: list, get, target, standby, resume, restart."""
 
 from __future__ import annotations
 
@@ -58,7 +58,7 @@ async def post_target(name: str, body: TargetBody, system: System = Depends(get_
                            f"POST /api/v1/catheter/deflect again, or standby, to release it",
                       state=system.catheter.state)
     try:
-        arm.check_target_allowed()
+        await arm.check_target_allowed()
     except CommandRefused as refused:
         raise refusal_from(refused, state=str(arm.state)) from None
     R_g = quat_wxyz_to_matrix(np.array(body.quat_wxyz)) if body.quat_wxyz is not None \
@@ -69,10 +69,10 @@ async def post_target(name: str, body: TargetBody, system: System = Depends(get_
                                            f"{arm.kin.params.reach * 1e3:.0f} mm) within its joint limits")
     max_speed = None if body.max_speed_mm_s is None else body.max_speed_mm_s * 1e-3
     try:
-        arm.set_target(p_g, R_g, max_speed)  # re-checks the state: it may have changed during IK
+        await arm.set_target(p_g, R_g, max_speed)  # re-checks the state: it may have changed during IK
     except CommandRefused as refused:
         raise refusal_from(refused, state=str(arm.state)) from None
-    return {"arm": name, "state": str(arm.state), "target": arm.target_request.as_dict()}  # type: ignore[union-attr]
+    return {"arm": name, "state": str(arm.state), "target": arm.as_dict()["target"]}
 
 
 @router.post("/{name}/standby", status_code=202, responses=refusals(404, 409, 422))
@@ -80,9 +80,24 @@ async def post_standby(name: str, system: System = Depends(get_system)) -> dict:
     """Hold still, keeping the target; 409 in estop or fault (nothing to hold)."""
     arm = get_arm(system, name)
     try:
-        arm.standby()
+        await arm.standby()
     except CommandRefused as refused:
         raise refusal_from(refused, state=str(arm.state)) from None
+    return arm.as_dict()
+
+
+@router.post("/{name}/restart", status_code=202, responses=refusals(404, 409, 422))
+async def post_restart(name: str, system: System = Depends(get_system)) -> dict:
+    """Bring a faulted arm's control process back (idle, no target: nothing resumes by itself);
+    409 for an arm that is not faulted, or one whose loop runs in the daemon's process."""
+    arm = get_arm(system, name)
+    try:
+        await arm.restart()
+    except CommandRefused as refused:
+        raise refusal_from(refused, state=str(arm.state)) from None
+    except Exception as exc:
+        raise Refusal(503, f"arm {name}: the control process did not start again: {exc}",
+                      state=str(arm.state)) from None
     return arm.as_dict()
 
 
@@ -93,7 +108,7 @@ async def post_resume(name: str, system: System = Depends(get_system)) -> dict:
     if system.estop_latched:
         raise Refusal(409, "estop is latched: reset it first", state="estop")
     try:
-        arm.resume()
+        await arm.resume()
     except CommandRefused as refused:
         raise refusal_from(refused, state=str(arm.state)) from None
     return arm.as_dict()

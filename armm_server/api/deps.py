@@ -12,7 +12,7 @@ from __future__ import annotations
 
 from fastapi import Request
 
-from ..arm import Arm
+from ..arms.handle import ArmHandle
 from ..system import System
 from .errors import Refusal, unprocessable
 
@@ -23,7 +23,7 @@ async def get_system(request: Request) -> System:
     return request.app.state.system
 
 
-def get_arm(system: System, name: str) -> Arm:
+def get_arm(system: System, name: str) -> ArmHandle:
     """The arm called ``name``, or a 404 naming the arms there are (a typo shows at once)."""
     arm = system.arms.get(name)
     if arm is None:

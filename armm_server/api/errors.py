@@ -27,11 +27,13 @@ from ..arm import CommandRefused
 from ..catheter import CatheterRefused
 from ..objects import ObjectError
 from ..registration import RegistrationRefused
+from ..worker import WorkerError
 
 Limit = str | int | float
 
 #: The service exceptions that are refusals (the app installs one handler for all of them).
-SERVICE_REFUSALS: tuple[type[Exception], ...] = (CommandRefused, CatheterRefused, RegistrationRefused, ObjectError)
+SERVICE_REFUSALS: tuple[type[Exception], ...] = (CommandRefused, CatheterRefused, RegistrationRefused, ObjectError,
+                                                WorkerError)
 
 # Where pydantic keeps a constraint's bound in an error's ``ctx`` (our own custom errors use
 # ``limit``); the first one present is the limit the value broke.
@@ -148,6 +150,8 @@ def refusal_from(error: Exception, *, state: str | None = None,
             extra = {"figures": error.figures, **(extra or {})}
     elif isinstance(error, ObjectError):
         status = error.status
+    elif isinstance(error, WorkerError):  # the planning worker crashed or ran out of time: try again
+        status = 503
     else:
         raise TypeError(f"{type(error).__name__} is not a refusal the API knows") from error
     detail = f"{field}: {message}" if status == 422 and field else message  # 422s name their field first

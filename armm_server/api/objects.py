@@ -81,7 +81,7 @@ async def delete_object(label: str, system: System = Depends(get_system)) -> dic
 async def safety(system: System = Depends(get_system)) -> dict:
     """The protective separation distance S_p (ISO/TS 15066) each arm uses for the hand, term by term."""
     return {"hand_label": system.config.hand.label,
-            "arms": {name: {"separation": arm.separation.as_dict(),
+            "arms": {name: {"separation": arm.separation_dict(),
                             "hand_distance_mm": None if not np.isfinite(arm.hand_distance)
                             else round(arm.hand_distance * 1e3, 1)}
                      for name, arm in system.arms.items()}}

@@ -39,7 +39,7 @@ async def post_workspace(body: RegistrationBody, system: System = Depends(get_sy
     tracker = np.array([p.tracker_mm for p in body.pairs]) * 1e-3
     world = np.array([p.global_mm for p in body.pairs]) * 1e-3
     try:
-        return registration.fit(tracker, world, "pairs")
+        return await registration.fit_off_loop(tracker, world, "pairs")
     except RegistrationRefused as refused:
         # the transform still in force rides along, so a console shows what the arms use now
         raise refusal_from(refused, extra={"T_O_G_in_force": registration.T.round(9).tolist()}) from None

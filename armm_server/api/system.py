@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 from fastapi import APIRouter, Depends, Query
 from fastapi.responses import JSONResponse
@@ -50,7 +51,7 @@ async def ready(system: System = Depends(get_system)) -> JSONResponse:
 @router.post("/api/v1/estop")
 async def estop(system: System = Depends(get_system)) -> dict:
     """Every arm stops now, the coil ramps to 0 A, the CID stops; latched until reset. Never refused."""
-    system.estop("estop requested over the API")
+    system.estop("estop requested over the API", requested_ns=time.monotonic_ns())
     return {"estop": True, "arms": {name: str(arm.state) for name, arm in system.arms.items()}}
 
 
@@ -59,7 +60,7 @@ async def estop_reset(system: System = Depends(get_system)) -> dict:
     """Clear a latched estop; the arms stay still (standby) until a new target or a resume."""
     if not system.estop_latched:
         raise Refusal(409, "estop is not latched", state="released")
-    system.reset_estop()
+    await system.reset_estop()
     return {"estop": False, "arms": {name: str(arm.state) for name, arm in system.arms.items()}}
 
 
@@ -81,22 +82,25 @@ async def loop_diagnostics(system: System = Depends(get_system)) -> dict:
     """Control-loop pacing per arm (periods, step times, deadline misses) and the simulators' own."""
     arms = {}
     for name, arm in system.arms.items():
-        summary = arm.stats.summary()
-        summary["skipped_samples"] = arm.driver.link.skipped
+        diagnostics = await arm.diagnostics()
+        summary = dict(diagnostics["stats"] or {"cycles": 0, "late_periods": 0})
+        summary["skipped_samples"] = diagnostics["skipped_samples"]
         summary["deadline_misses"] = summary["skipped_samples"] + summary["late_periods"]
-        summary["frame_to_command_ms"] = arm.latency_summary()
-        summary["link"] = arm.driver.link.as_dict()
+        summary["frame_to_command_ms"] = diagnostics["frame_to_command_ms"]
+        summary["link"] = diagnostics["link"]
+        summary["estop_to_stop_ms"] = diagnostics["estop_to_stop_ms"]  # estop request → stop sent (arm processes)
+        summary["process"] = {"mode": arm.mode, "pid": diagnostics["pid"], "realtime": diagnostics["realtime"]}
         arms[name] = summary
     sim = system.sim
     simulators = {} if sim is None else sim.loop_stats()  # type: ignore[attr-defined]
-    return {"arms": arms, "simulators": simulators, "telemetry": {"clients": system.telemetry.clients,
-                                                                 "frames_built": system.telemetry.frames_built}}
+    telemetry = {"clients": system.telemetry.clients, "frames_built": system.telemetry.frames_built}
+    return {"arms": arms, "simulators": simulators, "event_loop_lag_ms": system.lag.summary(), "telemetry": telemetry}
 
 
 @router.post("/api/v1/diagnostics/loops/reset")
 async def reset_loop_diagnostics(system: System = Depends(get_system)) -> dict:
     """Start the loop statistics afresh (e.g. before a benchmark run)."""
     for arm in system.arms.values():
-        arm.stats.reset()
-        arm.driver.link.skipped = 0
+        await arm.reset_diagnostics()
+    system.lag.reset()
     return {"reset": True}

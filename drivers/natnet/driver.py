@@ -25,7 +25,7 @@ import numpy as np
 
 from drivers.base import BodySample, DriverContext, LinkHealth, LinkState, TrackerDriver, TrackerFrame
 from drivers.config import NatNetTrackerDriverConfig
-from drivers.latest import Latest
+from drivers.latest import Latest, LatestReader
 from drivers.natnet import protocol as nn
 from planner.se3 import quat_wxyz_to_matrix
 
@@ -56,7 +56,7 @@ class NatNetTrackerDriver(TrackerDriver):
         self.server_info: nn.ServerInfo | None = None
         self.names: dict[int, str] = {}
         self._frames: Latest[TrackerFrame] = Latest()
-        self._read_version = 0
+        self._reader = LatestReader(self._frames, self.link)
         self._command: asyncio.DatagramTransport | None = None
         self._data: asyncio.DatagramTransport | None = None
         self._info = asyncio.Event()
@@ -107,13 +107,10 @@ class NatNetTrackerDriver(TrackerDriver):
         self.link.set(LinkState.DISCONNECTED)
 
     async def next_frame(self) -> TrackerFrame:
-        version, frame = await self._frames.wait_newer(self._read_version)
-        self.link.skipped += version - self._read_version - 1 if self._read_version else 0
-        self._read_version = version
-        return frame
+        return await self._reader.next()
 
     def frame_waiting(self) -> bool:
-        return self._frames.version > self._read_version
+        return self._reader.waiting()
 
     # ---- wire ----------------------------------------------------------------------------------
 

@@ -28,7 +28,8 @@ import numpy as np
 
 from drivers.base import ArmDriver, ArmSample, ArmSpec, DriverContext, LinkHealth, LinkState
 from drivers.config import URArmDriverConfig
-from drivers.latest import Latest
+from drivers.latest import Latest, LatestReader
+from drivers.reconnect import Backoff
 from drivers.ur import rtde
 from drivers.ur.client import DashboardClient, RTDEClient, URConnectionError, send_program
 from drivers.ur.script import INPUT_RECIPE, READY, SPEED_STOP, SPEEDJ, STOP_SCRIPT, control_program
@@ -45,7 +46,7 @@ class URArmDriver(ArmDriver):
         self.config = config
         self.link = LinkHealth()
         self._samples: Latest[ArmSample] = Latest()
-        self._read_version = 0
+        self._reader = LatestReader(self._samples, self.link)
         self._rtde: RTDEClient | None = None
         self._input: rtde.Recipe | None = None
         self._task: asyncio.Task | None = None
@@ -83,13 +84,10 @@ class URArmDriver(ArmDriver):
         self.link.set(LinkState.DISCONNECTED)
 
     async def next_sample(self) -> ArmSample:
-        version, sample = await self._samples.wait_newer(self._read_version)
-        self.link.skipped += version - self._read_version - 1 if self._read_version else 0
-        self._read_version = version
-        return sample
+        return await self._reader.next()
 
     def sample_waiting(self) -> bool:
-        return self._samples.version > self._read_version
+        return self._reader.waiting()
 
     def command_velocity(self, qd: np.ndarray, acceleration: float) -> None:
         self._write(SPEEDJ, [*np.asarray(qd, dtype=float).tolist(), float(acceleration), self._period])
@@ -168,35 +166,53 @@ class URArmDriver(ArmDriver):
                                         float(state["speed_scaling"]), controllable))  # type: ignore[arg-type]
 
     async def _keep(self) -> None:
-        """Read states while the link holds; reconnect with capped backoff when it breaks."""
-        backoff = self.config.reconnect_min_s
+        """Read states while the link holds; reconnect with capped backoff when it breaks. An
+        unexpected exception does not end the task silently: the link is lost with it as the
+        reason, it is logged, and reconnecting goes on."""
+        backoff = Backoff(self.config.reconnect_min_s, self.config.reconnect_max_s)
         while True:
-            client = self._rtde
-            if client is not None:
-                try:
-                    while True:
-                        for state in await client.receive():
-                            running = state["runtime_state"] == rtde.RUNTIME_PLAYING
-                            self._publish(state, controllable=running)
-                            if not running:
-                                raise URConnectionError("control program stopped (RTDE watchdog, protective "
-                                                        "stop or a program stop on the controller)")
-                        self._stop_if_idle()
-                        backoff = self.config.reconnect_min_s
-                except (URConnectionError, rtde.ProtocolError, OSError) as exc:
-                    if self._closing:
-                        return
-                    self.link.set(LinkState.LOST, str(exc))
-                    log.warning("%s: RTDE link lost: %s", self.spec.name, exc)
-                await self._drop_rtde()
-            await asyncio.sleep(backoff)
-            backoff = min(2 * backoff, self.config.reconnect_max_s)
             try:
-                await self._connect_once()
-                self.reconnects += 1
-                log.info("%s: reconnected", self.spec.name)
+                if not await self._keep_once(backoff):
+                    return
+            except asyncio.CancelledError:
+                raise
+            except Exception as exc:
+                if self._closing:
+                    return
+                log.exception("%s: RTDE reader failed", self.spec.name)
+                self.link.set(LinkState.LOST, f"{type(exc).__name__}: {exc}")
+                await self._drop_rtde()
+                await asyncio.sleep(backoff.next())
+
+    async def _keep_once(self, backoff: Backoff) -> bool:
+        """One reading of the link until it breaks, then one reconnect attempt after the wait;
+        False once the driver is closing."""
+        client = self._rtde
+        if client is not None:
+            try:
+                while True:
+                    for state in await client.receive():
+                        running = state["runtime_state"] == rtde.RUNTIME_PLAYING
+                        self._publish(state, controllable=running)
+                        if not running:
+                            raise URConnectionError("control program stopped (RTDE watchdog, protective "
+                                                    "stop or a program stop on the controller)")
+                    self._stop_if_idle()
+                    backoff.reset()
             except (URConnectionError, rtde.ProtocolError, OSError) as exc:
-                self.link.set(LinkState.RECONNECTING, str(exc))
+                if self._closing:
+                    return False
+                self.link.set(LinkState.LOST, str(exc))
+                log.warning("%s: RTDE link lost: %s", self.spec.name, exc)
+            await self._drop_rtde()
+        await asyncio.sleep(backoff.next())
+        try:
+            await self._connect_once()
+            self.reconnects += 1
+            log.info("%s: reconnected", self.spec.name)
+        except (URConnectionError, rtde.ProtocolError, OSError) as exc:
+            self.link.set(LinkState.RECONNECTING, str(exc))
+        return True
 
     def _stop_if_idle(self) -> None:
         """No command from the daemon for half the watchdog period (before its control task runs,

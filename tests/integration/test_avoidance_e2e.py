@@ -4,6 +4,7 @@ bodies (Algorithm 1), a static box between TCP and target, a breathing box, the 
 from __future__ import annotations
 
 import asyncio
+import re
 
 import numpy as np
 import pytest
@@ -16,20 +17,29 @@ from tests.integration.test_api import DOWN, wait_for
 R1_MM = 30.0
 
 
-def track_clearance(system, name: str) -> dict[str, float]:
-    """Record the smallest distance any pair of arm ``name`` reached, every control cycle."""
-    arm = system.arms[name]
-    record = {"min": float("inf")}
-    original = arm.planner.pairs
+class Clearance:
+    """The smallest distance any pair of arm ``name`` reached, every control cycle, as its loop
+    records it (``min_clearance_mm`` of its telemetry, from the diagnostics reset on)."""
 
-    def pairs(obstacles, stamp_ns=None):
-        out = original(obstacles, stamp_ns)
-        for p in out:
-            record["min"] = min(record["min"], p.distance * 1e3)
-        return out
+    def __init__(self, system, name: str) -> None:
+        self.system, self.name = system, name
 
-    arm.planner.pairs = pairs
-    return record
+    async def reset(self) -> None:
+        await self.system.arms[self.name].reset_diagnostics()
+
+    def __getitem__(self, key: str) -> float:
+        assert key == "min"
+        value = self.system.arms[self.name].telemetry()["min_clearance_mm"]
+        return float("inf") if value is None else value
+
+    def __repr__(self) -> str:
+        return f"Clearance(min={self['min']} mm)"
+
+
+async def track_clearance(system, name: str) -> Clearance:
+    clearance = Clearance(system, name)
+    await clearance.reset()
+    return clearance
 
 
 async def add_body(client, name: str, position_mm, motion=None) -> None:
@@ -95,7 +105,7 @@ async def test_arm_goes_around_an_obstacle_and_reaches_its_target(config: ArmmCo
         await add_body(client, "OBS", [128, 337, 550], motion=motion)
         obstacle = {"label": "OBS", "body": "OBS", "dims_mm": [160, 60, 300], "kind": kind}
         assert (await client.post("/api/v1/objects", json=obstacle)).status_code == 201
-        clearance = track_clearance(system, "ur10")
+        clearance = await track_clearance(system, "ur10")
         target = {"position_mm": [38, 450, 467], "rotvec_rad": DOWN}
         assert (await client.post("/api/v1/arms/ur10/target", json=target)).status_code == 202
 
@@ -118,22 +128,16 @@ async def test_hand_intrusion_triggers_emergency_standby_then_auto_resume() -> N
                                "speed_mm_s": 500})
         assert (await client.post("/api/v1/objects", json={"label": "HAND", "body": "HAND", "dims_mm": [100, 100, 100],
                                                             "kind": "dynamic"})).status_code == 201
-        transitions = []
-        original = arm._transition
-
-        def spy(state, reason, level=20):
-            transitions.append((state, reason, arm.hand_distance))
-            original(state, reason, level)
-
-        arm._transition = spy  # type: ignore[method-assign]
-
         async def emergency():
             return arm.state == ArmState.EMERGENCY_STANDBY
 
         await wait_for(emergency, timeout=10)
-        entered = next(t for t in transitions if t[0] == ArmState.EMERGENCY_STANDBY)
-        assert entered[2] > 0.0, "the hand's sphere was breached before emergency standby"
-        assert "hand" in entered[1]
+        entered = next(e for e in system.events.recent(500)
+                       if e.kind == "transition" and e.data.get("arm") == "ur5"
+                       and e.data.get("state") == ArmState.EMERGENCY_STANDBY)
+        distance = re.match(r"hand (-?\d+) mm from the arm", entered.data["reason"])
+        assert distance is not None and int(distance.group(1)) > 0, \
+            "the hand's sphere was breached before emergency standby"
         assert (await client.post("/api/v1/arms/ur5/target", json={"position_mm": [300, -250, 300],
                                                                     "rotvec_rad": DOWN})).status_code == 409
         await asyncio.sleep(0.5)
@@ -196,7 +200,7 @@ async def test_the_ur10_reaches_the_middle_of_the_table_beside_the_ur5(config: A
     previous issues stalled 33–45 mm short of six of seven such targets (the other arm's repulsion
     balanced the attraction); the detour is weighted by the straight way's clearance now."""
     async with lifespan_client(config) as (client, system):
-        clearance = track_clearance(system, "ur10")
+        clearance = await track_clearance(system, "ur10")
         for position_mm in ([-100, -100, 200], [-80, -60, 160]):
             target = {"position_mm": position_mm, "rotvec_rad": DOWN}
             assert (await client.post("/api/v1/arms/ur10/target", json=target)).status_code == 202

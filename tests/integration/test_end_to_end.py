@@ -95,8 +95,11 @@ async def test_estop_mid_motion_stops_both_arms_within_one_cycle_and_latches(in_
             assert system.arms[name].state == ArmState.STANDBY
 
 
-async def test_a_crashed_task_fails_health_and_leaves_the_arms_safe(in_daemon: ArmmConfig) -> None:
-    async with served(in_daemon) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
+async def test_a_crashed_task_fails_health_and_leaves_the_arms_safe() -> None:
+    # a task of the daemon's own: the arms' loops on its event loop (an arm process's crash is
+    # tests/integration/test_arm_process.py's)
+    in_process = config_with(simulation={"process": "in_daemon"}, control={"arm_process": "in_process"})
+    async with served(in_process) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
         await asyncio.sleep(0.3)
         assert (await client.get("/health")).status_code == 200
         await client.post("/api/v1/arms/ur10/target", json={"position_mm": TARGETS["ur10"], "rotvec_rad": DOWN})

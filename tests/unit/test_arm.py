@@ -139,11 +139,12 @@ async def test_silent_state_stream_puts_a_moving_arm_in_standby(config: ArmmConf
     try:
         await asyncio.sleep(arm.silence_s * 2.5)
         assert arm.state == ArmState.STANDBY and arm.reason == "link lost"
-        assert driver.link.state == LinkState.LOST
+        assert arm.as_dict()["stream_silent"] and driver.link.state == LinkState.CONNECTED  # the driver's to say
+        assert any("stream silent" in e.message for e in arm.events.recent())
         assert driver.commands and driver.commands[-1].stop
         driver.push_sample(np.array(arm.config.initial_q_rad))
         await asyncio.sleep(0.01)
-        assert driver.link.state == LinkState.CONNECTED
+        assert not arm.as_dict()["stream_silent"]
         assert arm.state == ArmState.STANDBY  # never resumes by itself
     finally:
         task.cancel()
@@ -174,3 +175,33 @@ async def test_a_stalled_event_loop_is_not_a_silent_state_stream(config: ArmmCon
     finally:
         task.cancel()
         await asyncio.gather(task, return_exceptions=True)
+
+
+def test_one_owner_moves_the_arm_until_it_releases_it_and_an_estop_releases_every_hold(config: ArmmConfig) -> None:
+    arm, driver = make_arm(config)
+    driver.push_sample(np.array(arm.config.initial_q_rad))
+    arm.on_sample(driver._samples.value)  # type: ignore[arg-type]
+    p_g, R_g = reachable_target(arm)
+    first = arm.set_target(p_g, R_g, None)  # nobody holds it: the operator moves it
+    arm.acquire("catheter", "holds the coil for a deflection")
+    assert arm.as_dict()["owner"] == {"holder": "catheter", "purpose": "holds the coil for a deflection"}
+    with pytest.raises(CommandRefused) as refused:
+        arm.set_target(p_g, R_g, None)
+    assert refused.value.holder == "catheter" and "held by catheter" in str(refused.value)
+    assert arm.target_seq == first  # the refused target changed nothing
+    with pytest.raises(CommandRefused):
+        arm.acquire("registration", "automatic registration")
+    with pytest.raises(CommandRefused):
+        arm.resume("operator")
+    second = arm.set_target(p_g, R_g, None, "catheter")
+    assert second == first + 1
+    arm.standby()  # anyone may stop an arm
+    assert arm.state == ArmState.STANDBY
+    arm.release("registration")  # not the holder: nothing happens
+    assert arm.owner == "catheter"
+    arm.release("catheter")
+    assert arm.owner is None
+    arm.acquire("registration", "automatic registration")
+    arm.estop("estop requested")
+    assert arm.owner is None and arm.state == ArmState.ESTOP
+    assert any(e.kind == "owner" and "ended (estop)" in e.message for e in arm.events.recent())

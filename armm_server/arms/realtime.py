@@ -1,0 +1,95 @@
+"""Real-time scheduling of an arm's control process, where the operating system allows it.
+
+The arm loop must answer each robot state within its 2 ms period whatever the daemon, the
+telemetry clients or the simulators are doing. On Linux that takes: SCHED_FIFO (the loop runs
+before every normal task the moment its state arrives), optionally a CPU of its own, its memory
+locked (no page fault in the middle of a step) and the garbage collector out of the loop (the
+process freezes what it built at start and collects young objects only between cycles).
+
+Each of those needs a privilege a container or an unprivileged user may lack (CAP_SYS_NICE or an
+``rtprio`` limit for SCHED_FIFO, CAP_IPC_LOCK or ``memlock`` for mlockall). A refusal is not an
+error: the loop carries on at normal priority, and what was and was not granted is reported
+once — in the log, in the arm's events and in ``/ready`` — with how to grant it (README).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import ctypes.util
+import gc
+import os
+import sys
+from dataclasses import asdict, dataclass, field
+
+_MCL_CURRENT, _MCL_FUTURE = 1, 2
+
+
+@dataclass
+class RealtimeStatus:
+    """What the arm process asked of the OS and what it got."""
+
+    requested: bool
+    policy: str = "SCHED_OTHER"
+    priority: int = 0
+    cpus: list[int] | None = None
+    memory_locked: bool = False
+    gc_frozen: bool = False
+    refused: list[str] = field(default_factory=list)  # one sentence per refusal, with the fix
+
+    @property
+    def granted(self) -> bool:
+        return self.requested and not self.refused
+
+    def as_dict(self) -> dict:
+        out = asdict(self)
+        out["granted"] = self.granted
+        return out
+
+
+def apply(enabled: bool, priority: int, cpus: list[int] | None, lock_memory: bool) -> RealtimeStatus:
+    """Ask for SCHED_FIFO at ``priority``, the CPUs, locked memory; freeze the heap. Never raises."""
+    status = RealtimeStatus(requested=enabled)
+    if cpus:
+        try:
+            os.sched_setaffinity(0, cpus)
+            status.cpus = sorted(os.sched_getaffinity(0))
+        except (OSError, ValueError) as exc:
+            status.refused.append(f"CPU affinity {cpus}: {exc}")
+    if enabled:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            status.policy, status.priority = "SCHED_FIFO", priority
+        except (OSError, AttributeError) as exc:
+            status.refused.append(
+                f"SCHED_FIFO priority {priority}: {exc} (grant CAP_SYS_NICE, e.g. docker run --cap-add SYS_NICE "
+                "--ulimit rtprio=99, or an rtprio limit in /etc/security/limits.conf)")
+        if lock_memory:
+            status.memory_locked = _mlockall(status)
+    # The collector is kept out of the cycle: everything built so far lives as long as the process.
+    gc.collect()
+    gc.freeze()
+    status.gc_frozen = True
+    # A thread of the process (the outbox) must not hold the GIL for the default 5 ms.
+    sys.setswitchinterval(0.0005)
+    return status
+
+
+def _mlockall(status: RealtimeStatus) -> bool:
+    try:
+        libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)
+    except OSError as exc:
+        status.refused.append(f"mlockall: {exc}")
+        return False
+    if libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) != 0:
+        err = ctypes.get_errno()
+        status.refused.append(f"mlockall: {os.strerror(err)} (grant CAP_IPC_LOCK or raise the memlock limit, "
+                              "e.g. docker run --cap-add IPC_LOCK --ulimit memlock=-1)")
+        return False
+    return True
+
+
+def normal_priority() -> None:
+    """For a helper thread of an RT process (threads inherit the policy): back to SCHED_OTHER."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
