@@ -13,10 +13,18 @@ close pair (eqs. 6–10, with the moving-obstacle feed-forward). A failed QP yie
 and says so in the result; the caller reports the event.
 
 The obstacles of one arm include the other arm's parts, given as obstacles with their velocity.
+
+This runs for both arms every control cycle (bench/planner_step.py times it), and on 3-vectors
+and 6-vectors a numpy call costs about as much as the whole expression in floats: the twist, the
+detour weights, the repulsion and the damper bounds are float arithmetic (elementwise the same
+operations, so the same values), the damper rows are one product with the world Jacobian for all
+of them (:meth:`ArmKinematics.normal_rows`), and whether the DLS is undamped is decided without
+an SVD (:func:`planner.step.undamped_solution`).
 """
 
 from __future__ import annotations
 
+import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 
@@ -24,10 +32,10 @@ import numpy as np
 
 from planner.distance import ArmCollisionModel, Part, Proximity, Shape, box_shape, proximities, sphere_shape
 from planner.kinematics import ArmKinematics
-from planner.limits import JointLimits, velocity_bounds
-from planner.potential import clip_norm, detour_weight, repulsion, smoothing, tangent, turn_side
+from planner.limits import JointLimits, velocity_bound_lists, velocity_bounds
+from planner.potential import clip_norm, smoothing, tangent, turn_side
 from planner.qp import QP_SOLVERS, QPResult, damper_bound
-from planner.step import FreeSpaceGains, Target, bounded, damped_least_squares, task_twist
+from planner.step import FreeSpaceGains, Target, bounded, damped_least_squares, tcp_twist, undamped_solution
 
 
 @dataclass(frozen=True)
@@ -80,17 +88,25 @@ class ObstacleSet(Sequence[ObstacleInput]):
     """The obstacles of one step, with their bounding spheres as arrays for the broadphase (built
     once per tracker frame or robot state by whoever builds the inputs, not once per arm cycle)."""
 
-    __slots__ = ("by_name", "centers", "inputs", "keys", "radii")
+    __slots__ = ("_named", "by_name", "centers", "inputs", "keys", "radii")
 
     def __init__(self, inputs: list[ObstacleInput], centers: np.ndarray | None = None,
                  radii: np.ndarray | None = None, by_name: dict[str, ObstacleInput] | None = None,
-                 keys: list[str] | None = None) -> None:
+                 keys: list[str] | None = None, named: list[tuple[str, Shape | Part]] | None = None) -> None:
         self.inputs = inputs
         self.centers = (np.array([o.centroid for o in inputs], dtype=float).reshape(-1, 3)
                         if centers is None else centers)
         self.radii = np.array([o.bound_radius for o in inputs], dtype=float) if radii is None else radii
         self.by_name = {o.name: o for o in inputs} if by_name is None else by_name
         self.keys = [o.key for o in inputs] if keys is None else keys
+        self._named = named
+
+    @property
+    def named(self) -> list[tuple[str, Shape | Part]]:
+        """(name, geometry) of every input, as the distance queries take them (built once per set)."""
+        if self._named is None:
+            self._named = [(o.name, o.geometry) for o in self.inputs]
+        return self._named
 
     @staticmethod
     def join(*sets: ObstacleSet) -> ObstacleSet:
@@ -115,7 +131,7 @@ class ObstacleSet(Sequence[ObstacleInput]):
             return joined
         joined = cached[1]
         return ObstacleSet(joined.inputs, np.concatenate([s.centers for s in sets]), joined.radii, joined.by_name,
-                           joined.keys)
+                           joined.keys, joined.named)
 
     def __len__(self) -> int:
         return len(self.inputs)
@@ -169,8 +185,7 @@ class AvoidancePlanner:
         if not obstacles:
             return []
         obstacles = as_set(obstacles)
-        return proximities(self.model, [(o.name, o.geometry) for o in obstacles.inputs], self.avoid.rows_within,
-                           (obstacles.centers, obstacles.radii),
+        return proximities(self.model, obstacles.named, self.avoid.rows_within, (obstacles.centers, obstacles.radii),
                            end_effector_cutoff=max(self.avoid.r_c, self.avoid.rows_within), groups=obstacles.keys)
 
     def step(self, target: Target, obstacles: Sequence[ObstacleInput], qd_prev: np.ndarray, dt: float,
@@ -180,15 +195,14 @@ class AvoidancePlanner:
         if pairs is None:
             pairs = self.pairs(obstacles)
         obstacles = as_set(obstacles)
-        v_a, omega, position_error, angle_error = task_twist(self.kin, target, self.gains)
-        p_e = self.kin.data.oMf[self.kin.tcp_frame].translation
+        v_a, omega, position_error, angle_error, p_e = tcp_twist(self.kin, target, self.gains)
         v_max = self.gains.v_tcp_max if target.max_speed is None else min(self.gains.v_tcp_max, target.max_speed)
-        weights = self._detour_weights(pairs, obstacles.by_name, target.p_g - p_e, v_max)
-        v_r = np.zeros(3)
+        rx = ry = rz = 0.0  # v_r, summed in floats (elementwise: the same arithmetic as on arrays)
         repelling = set()
-        for key, p in closest_by_obstacle(pairs, obstacles.by_name).items():
-            if p.distance > a.r_c:
-                continue
+        r_c, K_n, K_t = a.r_c, a.K_n, a.K_t
+        near = [p for p in pairs if p.distance <= r_c]  # what the repulsion and its weights look at
+        weights = self._detour_weights(near, obstacles.by_name, target.p_g - p_e, v_max) if near else {}
+        for key, p in closest_by_obstacle(near, obstacles.by_name).items():
             repelling.add(key)
             o = obstacles.by_name[p.other]  # for a group: the part nearest to the arm
             turn = self.turns.get(key)
@@ -197,11 +211,23 @@ class AvoidancePlanner:
             weight = weights.get(key, 0.0)  # none when the straight way to the goal stays clear of it
             if weight == 0.0:
                 continue
-            u_t = tangent(p.normal, turn, above_top=p_e[2] >= o.z_max)
-            v_r = v_r + weight * repulsion(p.normal, p.distance, u_t, a.K_n, a.K_t, a.r_c)
+            tx, ty, tz = tangent(p.normal, turn, above_top=p_e[2] >= o.z_max).tolist()
+            # planner.potential.repulsion (d ≤ r_c here), weighted
+            fade = math.exp(-max(p.distance, 0.0) / r_c)
+            n0, n1, n2 = p.normal.tolist()
+            rx += weight * ((K_n * n0 + K_t * tx) * fade)
+            ry += weight * ((K_n * n1 + K_t * ty) * fade)
+            rz += weight * ((K_n * n2 + K_t * tz) * fade)
         for key in [k for k in self.turns if k not in repelling]:
             del self.turns[key]
-        v_e = clip_norm(v_a + v_r, v_max)
+        v_r = np.array([rx, ry, rz])
+        ax, ay, az = v_a.tolist()  # v_e = clip_norm(v_a + v_r, v_max), in floats
+        ex, ey, ez = ax + rx, ay + ry, az + rz
+        speed = math.sqrt(ex * ex + ey * ey + ez * ez)
+        if speed > v_max > 0.0:
+            clip = v_max / speed
+            ex, ey, ez = ex * clip, ey * clip, ez * clip
+        v_e = np.array([ex, ey, ez])
         qd, rows, active, ok, status, solve_time = self._joint_velocities(v_e, omega, pairs, obstacles, qd_prev, dt)
         reached = position_error <= self.gains.reached_position and angle_error <= self.gains.reached_angle
         closest = min(pairs, key=lambda p: p.distance) if pairs else None
@@ -215,15 +241,25 @@ class AvoidancePlanner:
         has within r_c — every part of the arm near it, every part of the other arm — with what a
         moving obstacle closes in along n̂ while the arm takes at least ‖to_goal‖ / v_max to arrive."""
         a = self.avoid
-        horizon = float(np.linalg.norm(to_goal)) / v_max if v_max > 0 else 0.0
+        r_c, r1, r2 = a.r_c, a.r1, a.r2
+        tx, ty, tz = to_goal.tolist()
+        horizon = math.sqrt(tx * tx + ty * ty + tz * tz) / v_max if v_max > 0 else 0.0
         weights: dict[str, float] = {}
         for p in pairs:
-            if p.distance > a.r_c:
+            if p.distance > r_c:
                 continue
             o = inputs.get(p.other)
-            key = p.other if o is None else o.key
-            closing = 0.0 if o is None else max(0.0, float(p.normal @ o.velocity)) * horizon
-            w = detour_weight(p.distance, p.normal, to_goal, a.r1, a.r2, closing)
+            n0, n1, n2 = p.normal.tolist()
+            if o is None:
+                key, closing = p.other, 0.0
+            else:
+                u0, u1, u2 = o.velocity.tolist()
+                key, closing = o.key, max(0.0, n0 * u0 + n1 * u1 + n2 * u2) * horizon
+            # planner.potential.detour_weight, in floats
+            approach = closing - (n0 * tx + n1 * ty + n2 * tz)
+            if approach <= 0.0:
+                continue
+            w = (1.0 - smoothing(p.distance - approach, r1, r2)) * min(1.0, approach / r1)
             if w > weights.get(key, 0.0):
                 weights[key] = w
         return weights
@@ -257,10 +293,14 @@ class AvoidancePlanner:
         """DLS in free space, the collision QP when any pair is within ``rows_within``."""
         a = self.avoid
         twist = np.concatenate([v_e, omega])
-        lower, upper = velocity_bounds(self.kin.q, qd_prev, dt, self.limits)
+        lower, upper = velocity_bound_lists(self.kin.q, qd_prev, dt, self.limits)
         J = self.kin.tcp_jacobian()
-        unconstrained, sigma_min, _ = damped_least_squares(J, twist, self.gains.sigma_0, self.gains.lambda_max)
-        close = [p for p in pairs if p.distance < a.rows_within]
+        unconstrained = undamped_solution(J, twist, self.gains.sigma_0)
+        undamped = unconstrained is not None
+        if unconstrained is None:
+            unconstrained, _, _ = damped_least_squares(J, twist, self.gains.sigma_0, self.gains.lambda_max)
+        rows_within = a.rows_within
+        close = [p for p in pairs if p.distance < rows_within]
         if not close:
             return bounded(unconstrained, qd_prev, lower, upper, self.limits), 0, 0, True, "free space", 0.0
         if len(close) > a.max_rows:
@@ -268,10 +308,12 @@ class AvoidancePlanner:
         rows, bounds = self._damper_rows(close, obstacles)
         # Fast path: when the exact task solution already satisfies every row and the box, it is
         # the QP's optimum (the task term is zero there; only ε would move it), so no QP is solved.
-        if (sigma_min >= self.gains.sigma_0 and (unconstrained >= lower).all() and (unconstrained <= upper).all()
-                and (rows @ unconstrained <= bounds).all()):
-            return unconstrained, len(close), 0, True, "rows inactive", 0.0
-        result = self.qp.solve(J, twist, rows, bounds, lower, upper)
+        if undamped:
+            wanted = unconstrained.tolist()
+            if (all(map(float.__ge__, wanted, lower)) and all(map(float.__le__, wanted, upper))
+                    and all(map(float.__le__, (rows @ unconstrained).tolist(), bounds.tolist()))):
+                return unconstrained, len(close), 0, True, "rows inactive", 0.0
+        result = self.qp.solve(J, twist, rows, bounds, np.array(lower), np.array(upper))
         if not result.ok:
             # Clearance before smoothness: when the damper rows cannot be met within one cycle's
             # acceleration, retry with the velocity and position limits only (the robot's own
@@ -288,21 +330,28 @@ class AvoidancePlanner:
                      ) -> tuple[np.ndarray, np.ndarray]:
         """One row of A q̇ ≤ b per close pair (SPEC §7), with the moving-obstacle feed-forward."""
         a = self.avoid
+        r1, r2, v_approach_max, v_recover = a.r1, a.r2, a.v_approach_max, a.v_recover
         by_name = as_set(obstacles).by_name
-        rows = np.empty((len(close), 6))
-        bounds = np.empty(len(close))
-        for i, p in enumerate(close):
-            rows[i] = -self.kin.normal_row(p.link, p.p_r, p.normal)  # −n̂ᵀ J_c,v, as damper_row
+        links, points, escapes, bounds = [], [], [], []
+        for p in close:
+            n0, n1, n2 = p.normal.tolist()
+            links.append(p.link)
+            points.append(p.p_r.tolist())
+            escapes.append([-n0, -n1, -n2])  # the row is −n̂ᵀ J_c,v, as damper_row
             o = by_name.get(p.other)
+            d = p.distance
             if o is not None and o.reciprocal:
-                d = p.distance
-                bounds[i] = 0.5 * damper_bound(d, 0.0, smoothing(d, a.r1, a.r2), a.v_approach_max, a.v_recover, a.r1)
+                bounds.append(0.5 * damper_bound(d, 0.0, smoothing(d, r1, r2), v_approach_max, v_recover, r1))
                 continue
-            closing = float(p.normal @ o.velocity) if o is not None else 0.0
-            # an obstacle closing in along n̂ is nearer by now than when it was seen
-            d = p.distance - closing * self.latency_s if closing > 0.0 else p.distance
-            bounds[i] = damper_bound(d, closing, smoothing(d, a.r1, a.r2), a.v_approach_max, a.v_recover, a.r1)
-        return rows, bounds
+            if o is None:
+                closing = 0.0
+            else:
+                u0, u1, u2 = o.velocity.tolist()
+                closing = n0 * u0 + n1 * u1 + n2 * u2
+            if closing > 0.0:  # an obstacle closing in along n̂ is nearer by now than when it was seen
+                d -= closing * self.latency_s
+            bounds.append(damper_bound(d, closing, smoothing(d, r1, r2), v_approach_max, v_recover, r1))
+        return self.kin.normal_rows(links, points, escapes), np.array(bounds)
 
 
 def closest_by_obstacle(pairs: list[Proximity], inputs: dict[str, ObstacleInput] | None = None

@@ -44,7 +44,8 @@ obstacle towards the arm — for a penetration, the direction the arm must move 
 
 Broadphase: before any GJK, one distance matrix between bounding spheres (parts × obstacles)
 discards every pair that cannot be within its cutoff, so the cost grows with the pairs that
-matter, not with parts × obstacles.
+matter, not with parts × obstacles. Of the pairs computed, only those kept fetch their nearest
+points (:meth:`DistanceBackend.last`), and coal keeps one solver per geometry pair.
 """
 
 from __future__ import annotations
@@ -163,9 +164,16 @@ class Proximity:
 
 
 class DistanceBackend(Protocol):
-    """What the planner asks of a distance backend (one instance per arm: it keeps scratch state)."""
+    """What the planner asks of a distance backend (one instance per arm: it keeps scratch state).
+
+    ``distance`` answers one pair and keeps it; ``last`` then gives that pair's nearest points as a
+    :class:`Proximity` — fetched only for the pairs the caller keeps."""
 
     name: str
+
+    def distance(self, part: Part, other: Shape | Part) -> float: ...
+
+    def last(self, part: Part, other_name: str) -> Proximity: ...
 
     def signed_distance(self, part: Part, other: Shape | Part) -> float: ...
 
@@ -174,30 +182,58 @@ class DistanceBackend(Protocol):
 
 
 class CoalDistance:
-    """coal's GJK, and its EPA for penetrations (depth and escape normal)."""
+    """coal's GJK, and its EPA for penetrations (depth and escape normal).
+
+    Each (part, obstacle) geometry pair keeps its ``coal.ComputeDistance``: the shape pair's solver
+    looked up once instead of at every call (≈ 1.7 µs a query against ≈ 2.9 µs through
+    ``coal.distance``, answers bitwise the same). The functors hold raw pointers to the two
+    geometries, so the cache holds the geometries too (its keys).
+    """
 
     name = "coal"
 
     def __init__(self) -> None:
         self._result = coal.DistanceResult()
+        self._functors: dict[coal.CollisionGeometry, dict[coal.CollisionGeometry, coal.ComputeDistance]] = {}
 
-    def signed_distance(self, part: Part, other: Shape | Part) -> float:
-        result = self._result
-        result.clear()
-        return coal.distance(part.geometry, part.pose, other.geometry, other.pose, _REQUEST, result)
+    def _functor(self, a: coal.CollisionGeometry, b: coal.CollisionGeometry) -> coal.ComputeDistance:
+        per_part = self._functors.get(a)
+        if per_part is None:
+            if len(self._functors) >= 64:  # an arm has a dozen parts; a caller of nearest() may make many
+                self._functors.clear()
+            per_part = self._functors[a] = {}
+        functor = per_part.get(b)
+        if functor is None:
+            if len(per_part) >= 256:  # the hand's sphere is built anew every frame
+                per_part.clear()
+            functor = per_part[b] = coal.ComputeDistance(a, b)
+        return functor
+
+    def distance(self, part: Part, other: Shape | Part) -> float:
+        """The signed distance of the pair; :meth:`last` has its points until the next query."""
+        res = self._result
+        res.clear()  # a DistanceResult keeps the minimum over the calls it has seen: start afresh
+        per_part = self._functors.get(part.geometry)
+        functor = None if per_part is None else per_part.get(other.geometry)
+        if functor is None:
+            functor = self._functor(part.geometry, other.geometry)
+        d = functor(part.pose, other.pose, _REQUEST, res)
+        if not math.isfinite(d):
+            raise ArithmeticError(f"non-finite distance between {part.name} and {other.geometry}")
+        return d
+
+    def last(self, part: Part, other_name: str) -> Proximity:
+        res = self._result
+        # coal: p2 − p1 = d · normal, normal from the first shape (the arm) towards the second. (res.normal
+        # is a view of the result, which the next query overwrites: the negation is the copy kept.)
+        return Proximity(part.name, part.link, other_name, res.min_distance, res.getNearestPoint1(),
+                         res.getNearestPoint2(), -res.normal)
+
+    signed_distance = distance
 
     def nearest_within(self, part: Part, other: Shape | Part, other_name: str, within: float) -> Proximity | None:
         """The pair's Proximity, or None when the distance is ``within`` or more (no points fetched then)."""
-        res = self._result
-        res.clear()  # a DistanceResult keeps the minimum over the calls it has seen: start afresh
-        d = coal.distance(part.geometry, part.pose, other.geometry, other.pose, _REQUEST, res)
-        if not math.isfinite(d):
-            raise ArithmeticError(f"non-finite distance between {part.name} and {other_name}")
-        if d >= within:
-            return None
-        # coal: p2 − p1 = d · normal, normal from the first shape (the arm) towards the second
-        return Proximity(part.name, part.link, other_name, d, res.getNearestPoint1(), res.getNearestPoint2(),
-                         -res.normal)
+        return None if self.distance(part, other) >= within else self.last(part, other_name)
 
 
 # ---- python-fcl ----------------------------------------------------------------------------------
@@ -316,6 +352,7 @@ class FclDistance:
 
     def __init__(self) -> None:
         self._shapes: dict[int, _FclShape] = {}
+        self._last: tuple[float, np.ndarray, np.ndarray, np.ndarray] = (math.inf, _Z[0], _Z[0], _Z[0])
 
     def _shape(self, geometry: coal.ShapeBase) -> _FclShape:
         shape = self._shapes.get(id(geometry))
@@ -325,16 +362,22 @@ class FclDistance:
             shape = self._shapes[id(geometry)] = _fcl_shape(geometry)
         return shape
 
-    def signed_distance(self, part: Part, other: Shape | Part) -> float:
-        return self._query(part, other, part.name, math.inf)[0]
+    def distance(self, part: Part, other: Shape | Part) -> float:
+        self._last = self._query(part, other, math.inf)
+        return self._last[0]
+
+    def last(self, part: Part, other_name: str) -> Proximity:
+        return Proximity(part.name, part.link, other_name, *self._last)
+
+    signed_distance = distance
 
     def nearest_within(self, part: Part, other: Shape | Part, other_name: str, within: float) -> Proximity | None:
-        d, p_r, p_n, n = self._query(part, other, other_name, within)
+        d, p_r, p_n, n = self._query(part, other, within)
         if d >= within:
             return None
         return Proximity(part.name, part.link, other_name, d, p_r, p_n, n)
 
-    def _query(self, part: Part, other: Shape | Part, other_name: str, within: float
+    def _query(self, part: Part, other: Shape | Part, within: float
                ) -> tuple[float, np.ndarray, np.ndarray, np.ndarray]:
         a, b = self._shape(part.geometry), self._shape(other.geometry)
         A, B = part.pose, other.pose
@@ -343,7 +386,7 @@ class FclDistance:
         result = fcl.DistanceResult()  # python-fcl keeps the minimum over the calls a result has seen
         gap = fcl.distance(a.core, b.core, _FCL_REQUEST, result)
         if not math.isfinite(gap):
-            raise ArithmeticError(f"non-finite distance between {part.name} and {other_name}")
+            raise ArithmeticError(f"non-finite distance between {part.name} and {other.geometry}")
         rounding = a.radius + b.radius
         if gap > _FCL_CONTACT:
             if gap - rounding >= within:
@@ -421,7 +464,9 @@ class ArmCollisionModel:
         self.bound_radii = np.array([part.bound_radius for part in self.parts])
         self.end_effector = np.array([part.name in self.END_EFFECTOR for part in self.parts])
         self._end_effector_flags = self.end_effector.tolist()  # the same, for the pair loop
-        self._placement = [(part, part.link, part.local) for part in self.parts]
+        # the distinct joints carrying parts, and per part (index into them, local placement)
+        self._links = sorted({part.link for part in self.parts})
+        self._placement = [(self._links.index(part.link), part.local) for part in self.parts]
         self.distance: DistanceBackend = distance_backend(backend)
         self._cutoffs: dict[tuple[float, float], np.ndarray] = {}
 
@@ -433,10 +478,12 @@ class ArmCollisionModel:
         """Move every part to where the kinematics (already updated) put its link; with a
         monotonic ``stamp_ns``, also estimate the parts' velocities from the previous placement."""
         oMi = kin.data.oMi
-        for part, link, local in self._placement:
-            part.pose = oMi[link] * local
+        frames = [oMi[link] for link in self._links]
+        poses = [frames[k].act(local) for k, local in self._placement]  # act ≡ oMi · local, a little cheaper
+        for part, pose in zip(self.parts, poses, strict=True):
+            part.pose = pose
         previous = self.centers
-        self.centers = np.array([part.pose.translation for part in self.parts]).reshape(-1, 3)
+        self.centers = np.array([pose.translation for pose in poses]).reshape(-1, 3)
         if stamp_ns is not None:
             if self._placed_ns and stamp_ns > self._placed_ns:
                 self.velocities = (self.centers - previous) * (1e9 / (stamp_ns - self._placed_ns))
@@ -511,9 +558,9 @@ def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, Shape | Par
     visited by increasing gap), which is all the potential field's repulsion needs of it.
     """
     parts = model.parts
-    nearest_within = model.distance.nearest_within
+    backend = model.distance
     if bounds is None or not len(obstacles):
-        found = (nearest_within(part, shape, name, cutoff) for part in parts for name, shape in obstacles)
+        found = (backend.nearest_within(part, shape, name, cutoff) for part in parts for name, shape in obstacles)
         return [p for p in found if p is not None]
     centers, radii = bounds
     n = len(obstacles)
@@ -525,6 +572,7 @@ def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, Shape | Par
     candidate_gaps = gaps.ravel()[candidates]
     order = candidate_gaps.argsort()
     end_effector = model._end_effector_flags
+    distance, last = backend.distance, backend.last
     group = list(range(len(obstacles))) if groups is None else groups
     best: dict = {}
     out = []
@@ -534,11 +582,13 @@ def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, Shape | Par
         if gap >= cutoff and gap >= best.get(g, math.inf):
             continue  # an end-effector pair that cannot be this obstacle's (group's) nearest
         name, shape = obstacles[j]
-        p = nearest_within(parts[i], shape, name, far if end_effector[i] else cutoff)
-        if p is None:
+        part = parts[i]
+        d = distance(part, shape)
+        if d >= (far if end_effector[i] else cutoff):
             continue
-        if p.distance < best.get(g, math.inf):
-            best[g] = p.distance
-        if p.distance < cutoff or p.distance <= best[g]:
-            out.append(p)
+        nearest_so_far = best.get(g, math.inf)
+        if d < nearest_so_far:
+            best[g] = nearest_so_far = d
+        if d < cutoff or d <= nearest_so_far:  # the points are fetched for the pairs kept only
+            out.append(last(part, name))
     return out

@@ -16,6 +16,8 @@ import numpy as np
 import pinocchio as pin
 
 LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+# Row l: which of the six joints move a point fixed to link l (joints 1..l of the serial chain).
+_SUPPORT = np.tril(np.ones((7, 6)), -1)
 
 
 @dataclass(frozen=True)
@@ -171,6 +173,18 @@ class ArmKinematics:
         r0, r1, r2 = (point - self.data.oMi[link].translation).tolist()
         n0, n1, n2 = n_hat.tolist()
         return np.array([n0, n1, n2, r1 * n2 - r2 * n1, r2 * n0 - r0 * n2, r0 * n1 - r1 * n0]) @ J
+
+    def normal_rows(self, links: list[int], points: list[list[float]], normals: list[list[float]]) -> np.ndarray:
+        """:meth:`normal_row` for m (link, point, n̂) at once, as an m×6 array, from the one world
+        Jacobian ``data.J`` that :meth:`update` computed: the velocity of a point p fixed to link
+        l is, per joint i ≤ l, ``v_i + ω_i × p`` (WORLD terms), so n̂ · it = [n̂; p × n̂] · (v_i, ω_i);
+        the joints after l do not move it. One matrix product for every row, where a row at a
+        time costs a Jacobian lookup and a product each."""
+        if not links:
+            return np.zeros((0, 6))
+        weights = [[n0, n1, n2, p1 * n2 - p2 * n1, p2 * n0 - p0 * n2, p0 * n1 - p1 * n0]
+                   for (p0, p1, p2), (n0, n1, n2) in zip(points, normals, strict=True)]
+        return (np.array(weights) @ self.data.J) * _SUPPORT[links]
 
     def forward(self, q: np.ndarray) -> np.ndarray:
         """TCP pose at ``q`` without touching the cached state (for IK and checks)."""

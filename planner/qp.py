@@ -28,6 +28,7 @@ not finite, or is not "solved", is reported as a failure and the caller commands
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass
 
@@ -35,6 +36,7 @@ import daqp
 import numpy as np
 import osqp
 import scipy.sparse as sp
+from scipy.linalg.blas import dgemm, dgemv
 
 N = 6
 SOLVED = 1  # OSQP_SOLVED
@@ -83,7 +85,9 @@ class _TaskQP:
         if m > self.max_rows:
             raise ValueError(f"{m} constraint rows exceed the {self.max_rows} allocated")
         JW = J.T * self.W
-        return JW @ J + self._eps_I, -(JW @ twist)
+        # BLAS directly: the same products as JW @ J + εI and −(JW @ twist), bit for bit, in two calls
+        # (H is symmetric: its transpose is the C-ordered view of the Fortran-ordered result)
+        return dgemm(1.0, JW, J, beta=1.0, c=self._eps_I).T, dgemv(-1.0, JW, twist)
 
 
 class CollisionQP(_TaskQP):
@@ -139,13 +143,25 @@ class CollisionQP(_TaskQP):
 
 def checked(qd: np.ndarray, optimal: bool, status: str, iterations: int, solve_time_s: float, rows: np.ndarray,
             bounds: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> QPResult:
-    """The result of one solve after the checks every solver gets: finite, optimal, feasible."""
-    if not np.isfinite(qd).all():
+    """The result of one solve after the checks every solver gets: finite, optimal, feasible.
+    (Over floats: on a handful of rows each numpy reduction would cost more than the whole check.)"""
+    values = qd.tolist()
+    if not all(map(math.isfinite, values)):
         return QPResult(np.zeros(N), False, f"{status} (non-finite)", iterations, solve_time_s, np.inf, 0)
-    slack_rows = rows @ qd - bounds
-    violation = float(max(slack_rows.max(initial=0.0), (qd - upper).max(), (lower - qd).max(), 0.0))
+    violation = 0.0
+    active = 0
+    if len(bounds):
+        for slack in map(float.__sub__, (rows @ qd).tolist(), bounds.tolist()):
+            if slack > violation:
+                violation = slack
+            if slack > -ACTIVE_TOLERANCE:
+                active += 1
+    for x, lo, hi in zip(values, lower.tolist(), upper.tolist(), strict=True):
+        if x - hi > violation:
+            violation = x - hi
+        if lo - x > violation:
+            violation = lo - x
     ok = optimal and violation <= VIOLATION_TOLERANCE
-    active = int(np.count_nonzero(slack_rows > -ACTIVE_TOLERANCE))
     return QPResult(qd if ok else np.zeros(N), ok, status, iterations, solve_time_s, violation, active)
 
 
@@ -158,8 +174,7 @@ class ActiveSetQP(_TaskQP):
 
     def __init__(self, max_rows: int = 16, epsilon: float = 1e-4, weights: np.ndarray | None = None) -> None:
         super().__init__(max_rows, epsilon, weights)
-        self._upper = np.empty(N + max_rows)
-        self._lower = np.full(N + max_rows, -1e30)  # DAQP's "no lower bound" for the rows
+        self._no_lower = np.full(max_rows, -1e30)  # DAQP's "no lower bound" for the rows
         self._sense = np.zeros(N + max_rows, dtype=np.int32)
 
     def solve(self, J: np.ndarray, twist: np.ndarray, rows: np.ndarray, bounds: np.ndarray,
@@ -168,14 +183,12 @@ class ActiveSetQP(_TaskQP):
         m = rows.shape[0]
         H, g = self._objective(J, twist, m)
         # the first N bounds are DAQP's simple bounds on q̇, the rest those of A's rows
-        upper_all, lower_all = self._upper[: N + m], self._lower[: N + m]
-        upper_all[:N] = upper
-        upper_all[N:] = bounds
-        lower_all[:N] = lower
+        upper_all = np.concatenate((upper, bounds))
+        lower_all = np.concatenate((lower, self._no_lower[:m]))
         started = time.perf_counter_ns()
         x, _, flag, info = daqp.solve(H, g, np.ascontiguousarray(rows), upper_all, lower_all, self._sense[: N + m])
         elapsed = (time.perf_counter_ns() - started) * 1e-9
-        status = _DAQP_STATUS.get(int(flag), f"daqp exit {flag}")
+        status = _DAQP_STATUS.get(flag) or f"daqp exit {flag}"
         return checked(np.asarray(x, dtype=float), flag in (1, 2), status, int(info["iterations"]), elapsed,
                        rows, bounds, lower, upper)
 

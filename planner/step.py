@@ -12,10 +12,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import pinocchio as pin
+from scipy.linalg.blas import dsyrk
+from scipy.linalg.lapack import dgesdd, dgesv, dpotrf
 
 from planner.kinematics import ArmKinematics
 from planner.limits import JointLimits, scale_into_box, velocity_bounds
-from planner.potential import attraction, clip_norm
 
 
 @dataclass(frozen=True)
@@ -59,15 +60,51 @@ def damped_least_squares(J: np.ndarray, twist: np.ndarray, sigma_0: float, lambd
                          ) -> tuple[np.ndarray, float, float]:
     """``q̇ = V diag(σ/(σ²+λ²)) Uᵀ x`` with ``λ² = λ_max²(1 − (σ_min/σ_0)²)`` below σ_0, else 0.
 
-    Returns (q̇, σ_min, λ). Exactly J⁻¹x away from singularities; bounded near them.
+    Returns (q̇, σ_min, λ). Exactly J⁻¹x away from singularities; bounded near them. The singular
+    values and the solve call LAPACK directly: on a 6×6 numpy.linalg's wrappers cost several times
+    the factorisations themselves (≈ 25 µs for the SVD, 13 µs for the solve against 13 and 2 µs).
     """
-    sigma_min = float(np.linalg.svd(J, compute_uv=False)[-1])
+    _, singular, _, info = dgesdd(J, compute_uv=0)
+    if info != 0:
+        raise np.linalg.LinAlgError(f"SVD did not converge (LAPACK info {info})")
+    sigma_min = float(singular[-1])
     if sigma_min >= sigma_0:  # undamped: J⁻¹x, by one LU solve instead of the full decomposition
-        return np.linalg.solve(J, twist), sigma_min, 0.0
+        return _solve(J, twist), sigma_min, 0.0
     U, S, Vt = np.linalg.svd(J)
     lam2 = lambda_max**2 * (1.0 - (sigma_min / sigma_0) ** 2)
     qd = Vt.T @ ((S / (S * S + lam2)) * (U.T @ twist))
     return qd, sigma_min, float(np.sqrt(lam2))
+
+
+def _solve(J: np.ndarray, twist: np.ndarray) -> np.ndarray:
+    _, _, x, info = dgesv(J, twist)
+    if info != 0:
+        raise np.linalg.LinAlgError("singular matrix")
+    return x
+
+
+def undamped_solution(J: np.ndarray, twist: np.ndarray, sigma_0: float) -> np.ndarray | None:
+    """``J⁻¹ x`` when the smallest singular value of J is at least σ_0 — where
+    :func:`damped_least_squares` is undamped — else None.
+
+    Decided without the SVD: JᵀJ − σ_0² I has a Cholesky factorisation exactly when every σ² of J
+    exceeds σ_0² (the two tests differ only in rounding at σ_min = σ_0), and the factorisation
+    plus one LU solve cost a third of the SVD.
+    """
+    shifted = dsyrk(1.0, J, beta=-1.0, c=_shift(sigma_0), trans=1)  # upper triangle of JᵀJ − σ_0² I
+    if dpotrf(shifted, overwrite_a=1)[1] != 0:
+        return None
+    return _solve(J, twist)
+
+
+_SHIFTS: dict[float, np.ndarray] = {}
+
+
+def _shift(sigma_0: float) -> np.ndarray:
+    shift = _SHIFTS.get(sigma_0)
+    if shift is None:
+        shift = _SHIFTS[sigma_0] = np.asfortranarray(sigma_0 * sigma_0 * np.eye(6))
+    return shift
 
 
 def task_twist(kin: ArmKinematics, target: Target, gains: FreeSpaceGains
@@ -77,16 +114,38 @@ def task_twist(kin: ArmKinematics, target: Target, gains: FreeSpaceGains
     Same maths as :func:`attraction` and :func:`orientation_rate`, with the rotation error's
     logarithm computed once and shared (this runs every cycle).
     """
+    return tcp_twist(kin, target, gains)[:4]
+
+
+def tcp_twist(kin: ArmKinematics, target: Target, gains: FreeSpaceGains
+              ) -> tuple[np.ndarray, np.ndarray, float, float, np.ndarray]:
+    """:func:`task_twist` and the TCP position p_e. Float arithmetic on the 3-vectors: a numpy
+    call on one costs about as much as the whole scalar expression."""
     pose = kin.data.oMf[kin.tcp_frame]
     p_e = pose.translation
     v_max = gains.v_tcp_max if target.max_speed is None else min(gains.v_tcp_max, target.max_speed)
-    v_a = clip_norm(attraction(p_e, target.p_g, gains.K_a, gains.r_g), v_max)
-    rotation_error = np.asarray(pin.log3(target.R_g @ pose.rotation.T))
-    angle_error = math.sqrt(float(rotation_error @ rotation_error))
-    omega = clip_norm(gains.K_omega * rotation_error, gains.omega_max)
-    e = p_e - target.p_g
-    position_error = math.sqrt(float(e @ e))
-    return v_a, omega, position_error, angle_error
+    px, py, pz = p_e.tolist()
+    gx, gy, gz = target.p_g.tolist()
+    ex, ey, ez = px - gx, py - gy, pz - gz
+    position_error = math.sqrt(ex * ex + ey * ey + ez * ez)
+    if position_error < 1e-12:  # attraction (eq. 5b), clipped to v_max
+        vx = vy = vz = 0.0
+    else:
+        scale = -gains.K_a * (1.0 - math.exp(-position_error / gains.r_g)) / position_error
+        vx, vy, vz = ex * scale, ey * scale, ez * scale
+        speed = math.sqrt(vx * vx + vy * vy + vz * vz)
+        if speed > v_max > 0.0:
+            clip = v_max / speed
+            vx, vy, vz = vx * clip, vy * clip, vz * clip
+    wx, wy, wz = pin.log3(target.R_g @ pose.rotation.T).tolist()
+    angle_error = math.sqrt(wx * wx + wy * wy + wz * wz)
+    k = gains.K_omega
+    wx, wy, wz = k * wx, k * wy, k * wz
+    rate = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if rate > gains.omega_max > 0.0:
+        clip = gains.omega_max / rate
+        wx, wy, wz = wx * clip, wy * clip, wz * clip
+    return np.array([vx, vy, vz]), np.array([wx, wy, wz]), position_error, angle_error, p_e
 
 
 def dls_joint_velocities(J: np.ndarray, twist: np.ndarray, qd_prev: np.ndarray, lower: np.ndarray,
@@ -102,7 +161,7 @@ def bounded(qd_wanted: np.ndarray, qd_prev: np.ndarray, lower: np.ndarray, upper
             limits: JointLimits) -> np.ndarray:
     """The velocity limits (scaling the whole vector, so the TCP keeps its direction), then the
     cycle's box along the segment from the previous command."""
-    ratio = float(np.max(np.abs(qd_wanted) / limits.velocity))
+    ratio = max(abs(q) / v for q, v in zip(qd_wanted.tolist(), limits.as_lists()[0], strict=True))
     if ratio > 1.0:
         qd_wanted = qd_wanted / ratio
     return scale_into_box(qd_wanted, qd_prev, lower, upper)

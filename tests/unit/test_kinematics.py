@@ -94,6 +94,11 @@ def test_contact_point_jacobian_matches_finite_differences(model: str, link: int
     n_hat = RNG.normal(size=3)
     n_hat /= np.linalg.norm(n_hat)
     np.testing.assert_allclose(kin.normal_row(link, point, n_hat), n_hat @ numeric, atol=1e-6)
+    # all rows at once, from the world Jacobian: the same row, and zero for the joints after the link
+    rows = kin.normal_rows([link, link], [point.tolist(), point.tolist()], [n_hat.tolist(), (-n_hat).tolist()])
+    np.testing.assert_allclose(rows[0], n_hat @ numeric, atol=1e-6)
+    np.testing.assert_allclose(rows[1], -rows[0], atol=1e-15)
+    assert not rows[:, link:].any()
     # eq. 8: column i ≤ link is z_{i−1} × (p − o_{i−1}); columns after the link are zero (eq. 9)
     for i in range(1, 7):
         expected = np.cross(kin.joint_axis(i), point - kin.joint_origin(i)) if i <= link else np.zeros(3)

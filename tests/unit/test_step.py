@@ -10,7 +10,14 @@ from planner.ik import inverse_kinematics
 from planner.kinematics import ArmKinematics
 from planner.limits import JointLimits
 from planner.se3 import rotation_angle
-from planner.step import FreeSpaceGains, ProgressMonitor, Target, damped_least_squares, free_space_step
+from planner.step import (
+    FreeSpaceGains,
+    ProgressMonitor,
+    Target,
+    damped_least_squares,
+    free_space_step,
+    undamped_solution,
+)
 
 LIMITS = JointLimits(np.array([1.05] * 3 + [1.57] * 3), np.full(6, 3.0), np.full(6, -2 * np.pi),
                      np.full(6, 2 * np.pi))
@@ -24,6 +31,30 @@ def test_dls_is_the_exact_inverse_away_from_singularities() -> None:
     qd, sigma_min, damping = damped_least_squares(J, x, 0.04, 0.04)
     assert sigma_min > 0.04 and damping == 0.0
     np.testing.assert_allclose(qd, np.linalg.solve(J, x), atol=1e-10)
+
+
+def test_the_undamped_solution_is_there_exactly_where_the_dls_is_undamped() -> None:
+    """The Cholesky test of JᵀJ − σ₀²I against the SVD's σ_min, on Jacobians whose σ_min straddles σ₀."""
+    rng = np.random.default_rng(12)
+    kin = ArmKinematics("ur10")
+    seen = {True: 0, False: 0}
+    for _ in range(400):
+        kin.update(rng.uniform(-np.pi, np.pi, 6))
+        U, S, Vt = np.linalg.svd(kin.tcp_jacobian())
+        S[-1] = rng.uniform(0.0, 0.08)
+        J = U @ np.diag(S) @ Vt
+        x = rng.normal(size=6) * 0.1
+        qd, sigma_min, damping = damped_least_squares(J, x, 0.04, 0.04)
+        if abs(sigma_min - 0.04) < 1e-9:
+            continue
+        fast = undamped_solution(J, x, 0.04)
+        assert (fast is not None) == (sigma_min >= 0.04)
+        if fast is not None:
+            assert damping == 0.0
+            np.testing.assert_allclose(fast, qd, atol=1e-12)
+            np.testing.assert_allclose(fast, np.linalg.solve(J, x), atol=1e-10)
+        seen[fast is not None] += 1
+    assert min(seen.values()) > 100
 
 
 def test_dls_stays_bounded_at_a_singularity() -> None:
