@@ -200,6 +200,7 @@ class Arm:
             v_approach_max=planner.max_approach_speed_mm_s * 1e-3, v_recover=planner.recovery_speed_mm_s * 1e-3,
             qp_solver=planner.qp_solver)
         self.collision = build_collision_model(config, self.kin)
+        self.collision.set_backend(planner.distance_backend)
         self.planner = AvoidancePlanner(self.kin, self.collision, self.limits, self.gains, self.avoid)
         self.obstacle_source: ObstacleSource = lambda arm: (ObstacleSet([]), {}, time.monotonic_ns())
         self.pairs: list[Proximity] = []
