@@ -6,6 +6,7 @@ import asyncio
 import contextlib
 import inspect
 import socket
+import time
 from collections.abc import AsyncIterator
 from pathlib import Path
 
@@ -114,3 +115,18 @@ async def cancel_tasks(tasks: list[asyncio.Task]) -> None:
         task.cancel()
         with contextlib.suppress(asyncio.CancelledError):
             await task
+
+
+async def until(predicate, timeout: float = 5.0, interval: float = 0.01, why=None):
+    """Until ``predicate()`` (a plain or an async function) is true; AssertionError after
+    ``timeout``, with ``why()`` in the message when given."""
+    deadline = time.monotonic() + timeout
+    while True:
+        value = predicate()
+        if asyncio.iscoroutine(value):
+            value = await value
+        if value:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError("condition not met in time" + ("" if why is None else f": {why()}"))
+        await asyncio.sleep(interval)

@@ -19,25 +19,11 @@ import pytest
 import yaml
 
 from armm_server.arm import ArmState
-from tests.conftest import CONFIG, ROOT, config_with, free_port, lifespan_client
+from tests.conftest import CONFIG, ROOT, config_with, free_port, lifespan_client, until
 from tests.integration.test_api import DOWN
 
 TARGET_UR10 = {"position_mm": [-300, 280, 420], "rotvec_rad": DOWN}
 TARGET_UR5 = {"position_mm": [320, -260, 330], "rotvec_rad": DOWN}
-
-
-async def until(predicate, timeout: float = 5.0, interval: float = 0.01, why=None):
-    """Until ``predicate()`` (a plain or an async function) is true; AssertionError after ``timeout``."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if asyncio.iscoroutine(value):
-            value = await value
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError("condition not met in time" + ("" if why is None else f": {why()}"))
-        await asyncio.sleep(interval)
 
 
 def controller(system, name: str):

@@ -9,7 +9,6 @@ import asyncio
 import logging
 import os
 import signal
-import time
 from pathlib import Path
 
 import numpy as np
@@ -17,21 +16,7 @@ import pytest
 
 from armm_server.system import System
 from drivers.registry import SIMULATION_PROCESS, load
-from tests.conftest import config_with, lifespan_client
-
-
-async def until(predicate, timeout: float = 10.0, interval: float = 0.02):
-    """Until ``predicate()`` (plain or async) is true; AssertionError after ``timeout``."""
-    deadline = time.monotonic() + timeout
-    while True:
-        value = predicate()
-        if asyncio.iscoroutine(value):
-            value = await value
-        if value:
-            return value
-        if time.monotonic() > deadline:
-            raise AssertionError("condition not met in time")
-        await asyncio.sleep(interval)
+from tests.conftest import config_with, lifespan_client, until
 
 
 def gone(pid: int) -> bool:
