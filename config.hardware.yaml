@@ -60,6 +60,10 @@ hand:
   label: HAND
   resume: explicit            # in the OR, a clinician resumes the arm after the hand has left
 
+control:
+  arm_process: separate       # each arm's loop in a control process of its own
+  realtime: {enabled: true, priority: 80, lock_memory: true}   # SCHED_FIFO where granted (README: granting it)
+
 simulation:
   ur_arms: []                 # real robots: the daemon simulates none of them
 

@@ -62,6 +62,13 @@ cid:
 telemetry:
   rate_hz: 30.0
 
+control:
+  arm_process: separate       # each arm's loop in a control process of its own
+  # The simulated controllers below share this host's cores with the arm loops and are not
+  # real-time themselves: SCHED_FIFO arm loops on a small host would starve them (and the
+  # tracker, the drives) of CPU. On the lab's host (config.hardware.yaml) it is on.
+  realtime: {enabled: false}
+
 simulation:
   process: separate           # the simulators in a child process of the daemon (in_daemon: on its event loop)
   ur_arms: [ur10, ur5]        # serve simulated UR controllers at these arms' driver hosts

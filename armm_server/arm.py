@@ -177,6 +177,7 @@ class Arm:
         self.health = health
         self.component = f"arm:{name}"
         self.dt = 1.0 / config.control_rate_hz
+        self.step_dt = self.dt  # the period this step's acceleration bound covers (see _held_for)
         self.kin = build_kinematics(config)
         lower = np.array(config.joint_lower_limits_rad)
         upper = np.array(config.joint_upper_limits_rad)
@@ -397,6 +398,7 @@ class Arm:
         """Step the controller for one robot state and send the command (synchronous, no I/O wait)."""
         started = time.perf_counter_ns()
         period = sample.arrival_ns - self.sample.arrival_ns if self.sample is not None else 0
+        self.step_dt = self._held_for(sample)
         if self._silenced:  # the stream this task found silent is back
             self._silenced = False
             self.events.emit(self.component, "link", f"{self.name}: robot state stream back")
@@ -421,7 +423,8 @@ class Arm:
             self._watch_tracking(lost, obstacles)
             if self.state == ArmState.EMERGENCY_STANDBY:
                 hands = {o.name for o in obstacles if o.is_hand}
-                self._command(self.planner.retreat(hands, obstacles, self.qd_command, self.dt, self.pairs))
+                self._command(self.planner.retreat(hands, obstacles, self.qd_command, self.step_dt,
+                                                                self.pairs))
             elif self.state in TRACKING_STATES and self.target is not None:
                 self._track(sample, obstacles)
             else:
@@ -431,6 +434,20 @@ class Arm:
         self.stats.record(period, time.perf_counter_ns() - started)
         if self.on_stepped is not None:
             self.on_stepped(sample)
+
+    MAX_HELD_PERIODS = 4
+
+    def _held_for(self, sample: ArmSample) -> float:
+        """How long the last command was held: whole controller periods between this state and
+        the previous one, by the robot's own clock (1 … MAX_HELD_PERIODS). States the link or the
+        reader dropped mean the robot ran on the last command for longer, and the acceleration
+        bound of this step covers that time, not one nominal period; never more than a few, so a
+        stall of the stream does not license a jump."""
+        previous = self.sample
+        if previous is None:
+            return self.dt
+        periods = round((sample.device_time_s - previous.device_time_s) / self.dt)
+        return self.dt * min(self.MAX_HELD_PERIODS, max(1, periods))
 
     def _record_latency(self, latency_ns: int) -> None:
         self._latencies[self._latency_count % self._latencies.size] = latency_ns * 1e-9
@@ -529,7 +546,7 @@ class Arm:
 
     def _track(self, sample: ArmSample, obstacles: ObstacleSet) -> None:
         assert self.target is not None
-        result = self.planner.step(self.target, obstacles, self.qd_command, self.dt, self.pairs)
+        result = self.planner.step(self.target, obstacles, self.qd_command, self.step_dt, self.pairs)
         if self.state == ArmState.MOVING:
             if result.reached:
                 self._transition(ArmState.REACHED, "within tolerance of the target")

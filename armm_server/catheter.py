@@ -272,7 +272,7 @@ class CatheterService:
         await cancel_and_wait([previous])  # its hold of the arm ends before this one's begins
         self.plan = plan
         self.state, self.reason = "positioning", None
-        self._task = asyncio.get_running_loop().create_task(self._carry_out(arm, plan), name="catheter:deflect")
+        self._task = self.system.start_job("catheter:deflect", None, lambda: self._carry_out(arm, plan))
         self.system.events.emit(COMPONENT, "catheter", f"deflect to {angle_deg:g}°: {plan.current:+.3f} A at "
                                                        f"{plan.standoff * 1e3:.0f} mm", **plan.as_dict())
         return plan

@@ -354,6 +354,10 @@ class SimulatedAmplifierConfig(_Section):
     trip_current_a: Positive = Field(16.0, description="over-current fault above this")
     continuous_current_a: Positive = Field(8.0, description="the I²t integral grows above this")
     i2t_limit_a2s: Positive = Field(200.0, description="over-temperature fault when the integral passes this")
+    life_guard_s: Positive = Field(
+        1.0, description="communication-loss fault (0x8130) when no controlword came for this long while enabled: "
+                         "the drive's backstop for a dead master, longer than the driver's own loss detection "
+                         "(two failed exchanges of up to 2 × 0.1 s)")
 
 
 class SimulationConfig(_Section):

@@ -232,8 +232,7 @@ class WorkspaceRegistration:
                                 f"max {result.get('max_mm')} mm", rms_mm=result.get("rms_mm"))
         if self._objects_task is not None:
             self._objects_task.cancel()  # a newer registration: its own placement supersedes it
-        self._objects_task = asyncio.get_running_loop().create_task(self._replace_static_objects(),
-                                                                    name="registration:objects")
+        self._objects_task = self.system.start_job("registration:objects", None, self._replace_static_objects)
 
     async def close(self) -> None:
         """Shutdown: an automatic run stops its arm (as cancelling it does) and ends, and so does a
@@ -271,7 +270,7 @@ class WorkspaceRegistration:
         if arm.owner is not None and arm.owner != OWNER:
             raise RegistrationRefused("auto", f"{arm.name} is held by {arm.owner}: not now")
         self.auto = AutoRun("running", 0, len(self.config.reference_points_mm), started_at=time.time())
-        self._task = asyncio.get_running_loop().create_task(self._run_auto(), name="registration:auto")
+        self._task = self.system.start_job("registration:auto", None, self._run_auto)
         self.system.events.emit(COMPONENT, "registration",
                                 f"automatic registration started: {self.auto.of} points with {self.config.arm}")
         return self.auto
@@ -314,17 +313,18 @@ class WorkspaceRegistration:
                 global_points.append(p_tcp)
                 self.auto.pairs.append({"tracker_mm": (p_o * 1e3).round(4).tolist(),
                                         "global_mm": (p_tcp * 1e3).round(4).tolist()})
-            arm.standby()
+            await arm.standby("automatic registration: every reference point sampled")
+            await self._release(arm)
             await self.fit_off_loop(np.array(tracker_points), np.array(global_points), "auto")
             self.auto.state = "done"
         except asyncio.CancelledError:
             self.auto.state = "cancelled"
-            self._stop(arm, "automatic registration cancelled")
+            await self._stop(arm, "automatic registration cancelled")
             raise
         except Exception as exc:  # any reason at all: stop the arm, report, keep the old transform
             self.auto.state = "failed"
             self.auto.error = str(exc)
-            self._stop(arm, f"automatic registration failed: {exc}")
+            await self._stop(arm, f"automatic registration failed: {exc}")
 
     async def _reachable(self, arm, p_g: np.ndarray, R_g: np.ndarray) -> np.ndarray | None:
         """The arm's IK for a reference point: in the planning worker, or the arm's own without one."""
@@ -334,10 +334,17 @@ class WorkspaceRegistration:
         q_current = arm.sample.q if arm.sample is not None else arm.kin.q
         return await worker.reachability_of(kinematics_spec(arm.config), q_current, p_g, R_g)
 
-    def _stop(self, arm, message: str) -> None:
+    async def _stop(self, arm, message: str) -> None:
+        """The run ends early: the arm stands by and is free again (its state says why)."""
         with contextlib.suppress(Exception):  # already stopped (estop, fault): nothing to add
-            arm.standby()
+            await arm.standby(message)
+        await self._release(arm)
         self.system.events.emit(COMPONENT, "registration", message, logging.WARNING)
+
+    @staticmethod
+    async def _release(arm) -> None:
+        with contextlib.suppress(Exception):  # an arm process that is gone holds nothing
+            await arm.release(OWNER)
 
     async def _tracked_position(self, body: str, samples: int) -> np.ndarray:
         """The mean of ``samples`` valid frames of ``body``, in {O} (undoing the transform in force)."""

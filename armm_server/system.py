@@ -83,7 +83,7 @@ class System:
                 self.context.sim.serve_amplifier(  # type: ignore[attr-defined]
                     d.interface, d.channel, d.node_id, amplifier.resistance_ohm,  # type: ignore[union-attr]
                     amplifier.inductance_h, amplifier.rated_current_a, amplifier.trip_current_a,
-                    amplifier.continuous_current_a, amplifier.i2t_limit_a2s)
+                    amplifier.continuous_current_a, amplifier.i2t_limit_a2s, amplifier.life_guard_s)
             if config.simulation.cid:
                 d = config.cid.driver
                 self.context.sim.serve_cid(d.port, d.servo_id)  # type: ignore[attr-defined, union-attr]
@@ -157,6 +157,7 @@ class System:
         self.started_ns = time.monotonic_ns()
         self.lag = LagProbe()
         self._tasks: list[asyncio.Task] = []
+        self._jobs: set[asyncio.Task] = set()  # the services' tasks started on request (start_job)
 
     def _uses_simulation(self) -> bool:
         kinds = [a.driver.kind for a in self.config.arms.values()]
@@ -266,22 +267,32 @@ class System:
 
     # ---- tasks --------------------------------------------------------------------------------
 
+    async def _supervised(self, name: str, component: str | None, run: Callable[[], Awaitable[None]]) -> None:
+        """Run ``run``; an exception that escapes it faults its component, is an event and the log's,
+        and puts the system in its safe state (zero joint velocity, coil current ramped to 0)."""
+        try:
+            await run()
+        except asyncio.CancelledError:
+            raise
+        except Exception as exc:
+            error = f"{type(exc).__name__}: {exc}"
+            log.exception("task %s crashed", name)
+            if component is not None:
+                self.health.fault(component, error)
+            self.events.emit("system", "fault", f"task {name} crashed: {error}", logging.ERROR, task=name)
+            self.safe_state(f"task {name} crashed")
+
     def _spawn(self, group: asyncio.TaskGroup, name: str, component: str | None,
                run: Callable[[], Awaitable[None]]) -> None:
-        async def supervised() -> None:
-            try:
-                await run()
-            except asyncio.CancelledError:
-                raise
-            except Exception as exc:
-                error = f"{type(exc).__name__}: {exc}"
-                log.exception("task %s crashed", name)
-                if component is not None:
-                    self.health.fault(component, error)
-                self.events.emit("system", "fault", f"task {name} crashed: {error}", logging.ERROR, task=name)
-                self.safe_state(f"task {name} crashed")
+        self._tasks.append(group.create_task(self._supervised(name, component, run), name=name))
 
-        self._tasks.append(group.create_task(supervised(), name=name))
+    def start_job(self, name: str, component: str | None, run: Callable[[], Awaitable[None]]) -> asyncio.Task:
+        """A task a service starts on request (a deflection, an automatic registration), under the
+        same supervision as the daemon's own; the service keeps it, to cancel and wait for it."""
+        task = asyncio.get_running_loop().create_task(self._supervised(name, component, run), name=name)
+        self._jobs.add(task)
+        task.add_done_callback(self._jobs.discard)
+        return task
 
     @contextlib.asynccontextmanager
     async def running(self) -> AsyncIterator[System]:
@@ -295,9 +306,11 @@ class System:
         # for a drive's reply to time out), and once more, briefly, for what connecting built.
         gc.collect()
         gc.freeze()
+        worker_started: asyncio.Task | None = None
         async with asyncio.TaskGroup() as group:
             try:
-                await self.worker.start()
+                # the worker warms up while the simulation starts and the arms connect (it serves none of them)
+                worker_started = asyncio.create_task(self.worker.start(), name="worker:start")
                 if self.sim is not None:
                     self.health.register("sim")
                     self._spawn(group, "sim", "sim", self._run_sim)
@@ -314,6 +327,7 @@ class System:
                     self._spawn(group, "world", "world", self._publish_world)
                 # each arm process connects its own driver; their world is live meanwhile
                 await asyncio.gather(*(arm.start() for arm in self.arms.values() if arm.mode == "process"))
+                await worker_started
                 gc.collect()  # ≈ 2 ms: what connecting built
                 gc.freeze()
                 self.events.emit("system", "lifecycle", "daemon started")
@@ -326,6 +340,7 @@ class System:
                 finally:
                     await self.catheter.close()
                     await self.registration.close()
+                    await cancel_and_wait(list(self._jobs))
                     await self._stop_arms()
             finally:
                 # The loops that watch the devices end before the devices close, so a shutdown does
@@ -340,6 +355,7 @@ class System:
                     except Exception:
                         log.exception("closing %s failed", name)
                 await cancel_and_wait(self._tasks)
+                await cancel_and_wait([worker_started])
                 await self.worker.close()
                 self._close_blocks()
                 self.events.emit("system", "lifecycle", "daemon stopped")

@@ -451,6 +451,11 @@ class Worker:
             attempted = True  # it failed to (re)start before: try once more for this call
             self._restart(self._generation, f"restarting after a failed start ({self.last_error})")
 
+    def _who_died(self) -> str:
+        """The worker processes found dead, by pid (whichever path noticed first says the same)."""
+        dead = [str(p.pid) for p in self._processes if not p.is_alive()]
+        return f"worker process {', '.join(dead)}" if dead else "a worker process"
+
     def _submit(self, executor: ProcessPoolExecutor, fn: Callable[..., T], args: tuple) -> Future[T] | None:
         try:
             return executor.submit(fn, *args)
@@ -468,7 +473,7 @@ class Worker:
         executor, generation = await self._ready()
         future = self._submit(executor, fn, args)
         if future is None:
-            self._restart(generation, "the worker process had died", crashed=True)
+            self._restart(generation, f"{self._who_died()} died", crashed=True)
             executor, generation = await self._ready()
             future = self._submit(executor, fn, args)
             if future is None:
@@ -496,7 +501,7 @@ class Worker:
                 raise WorkerUnavailable(f"{what}: the planning worker shut down during the call") from exc
             self._emit(f"planning worker: {what} failed, the worker process died", logging.ERROR, kind="fault",
                        call=what)
-            self._restart(generation, "a worker process died during a call", crashed=True)
+            self._restart(generation, f"{self._who_died()} died during a call", crashed=True)
             raise WorkerCrashed(f"{what}: the planning worker process died during the call (it is restarted; ask "
                                 f"again)") from exc
 

@@ -121,10 +121,14 @@ class CoilDriveSimulator:
             raise RuntimeError("drive silent")
         value = int.from_bytes(data, "little", signed=index in (TARGET_TORQUE, MODES_OF_OPERATION))
         with self._lock:
+            if index == CONTROLWORD:
+                # the life guard is judged on the frame's arrival: a write this simulator is late to
+                # take (its process was busy) came in time, and the catch-up below does not count
+                # its own delay as the master's silence
+                self._last_controlword_s = self._clock()
             self._advance()
             if index == CONTROLWORD:
                 previous, self.controlword = self.controlword, value
-                self._last_controlword_s = self._clock()
                 before = self.state
                 self.state = sm.drive_transition(self.state, value, previous)
                 if before in (sm.State.FAULT,) and self.state == sm.State.SWITCH_ON_DISABLED:

@@ -60,7 +60,7 @@ from planner.se3 import rotvec_to_matrix
 from simulators.amplifier import CoilDriveSimulator
 from simulators.camera_rig import CameraRigTracker, ErrorModel, load_rig
 from simulators.cid import MX64Simulator
-from simulators.clock import paced
+from simulators.clock import PeriodCounter, paced
 from simulators.noisy_tracker import NoisyTracker
 from simulators.tracker import NatNetSimulator
 from simulators.ur import URPorts, URSimulator
@@ -163,11 +163,12 @@ class EmbeddedSimulation:
 
     def serve_amplifier(self, interface: str, channel: str, node_id: int, resistance_ohm: float,
                         inductance_h: float, rated_current_a: float, trip_current_a: float,
-                        continuous_current_a: float, i2t_limit_a2s: float) -> CoilDriveSimulator:
+                        continuous_current_a: float, i2t_limit_a2s: float,
+                        life_guard_s: float = 1.0) -> CoilDriveSimulator:
         """A CiA 402 coil drive on a python-can bus (its physics in a thread of its own)."""
         self.amplifier = CoilDriveSimulator(interface, channel, node_id, resistance_ohm, inductance_h, rated_current_a,
                                             trip_current_a=trip_current_a, continuous_current_a=continuous_current_a,
-                                            i2t_limit_a2s=i2t_limit_a2s)
+                                            i2t_limit_a2s=i2t_limit_a2s, comm_timeout_s=life_guard_s)
         return self.amplifier
 
     def serve_cid(self, link: str, servo_id: int = 1) -> MX64Simulator:
@@ -276,9 +277,10 @@ class EmbeddedSimulation:
     async def _run_arm(self, handle: _ArmHandle) -> None:
         if handle.clock == "loop":
             controller = handle.arm.controller
+            elapsed = PeriodCounter(controller.dt)
 
             def tick() -> None:
-                s = controller.tick()
+                s = controller.tick(elapsed())
                 handle.samples.publish(ArmSample(s.q, s.qd, s.time_s, time.monotonic_ns(), s.protective_stop,
                                                  s.speed_scaling))
 
@@ -300,6 +302,7 @@ class EmbeddedSimulation:
         controller = handle.arm.controller
         stats = handle.stats
         period = controller.dt
+        elapsed = PeriodCounter(period)
         deadline = time.monotonic()
         while not stop.is_set():
             deadline += period
@@ -312,7 +315,7 @@ class EmbeddedSimulation:
                     stats.overruns += 1
                     deadline = time.monotonic()
             stats.ticks += 1
-            s = controller.tick()
+            s = controller.tick(elapsed())
             sample = ArmSample(s.q, s.qd, s.time_s, time.monotonic_ns(), s.protective_stop, s.speed_scaling)
             try:
                 loop.call_soon_threadsafe(handle.samples.publish, sample)

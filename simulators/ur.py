@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from drivers.ur import rtde
-from simulators.clock import paced
+from simulators.clock import PeriodCounter, paced
 from simulators.ur_controller import URControllerModel
 
 log = logging.getLogger("armm.sim.ur")
@@ -125,18 +125,27 @@ class URSimulator:
             await self.stop()
 
     async def tick_forever(self) -> None:
-        """Tick on an absolute schedule at the controller rate (late ticks are dropped, counted)."""
-        await paced(self.controller.dt, self.tick, overrun=self._overrun)
+        """Tick on an absolute schedule at the controller rate. A tick that comes late (the host
+        is busy) publishes one state but moves the arm through every period that passed, as the
+        real controller would have: the robot's time and motion follow the wall clock, only the
+        states of the missed periods are lost (counted in ``overruns``)."""
+        elapsed = PeriodCounter(self.controller.dt)
+        await paced(self.controller.dt, lambda: self.tick(elapsed()), overrun=self._overrun)
 
     def _overrun(self) -> None:
         self.stats["overruns"] += 1
 
     # ---- the controller cycle ------------------------------------------------------------------
 
-    def tick(self) -> None:
-        """One controller cycle: the program reads its registers, the arm moves, states go out."""
+    def tick(self, periods: int = 1) -> None:
+        """One controller cycle (``periods`` of motion when it came late): the program reads its
+        registers, the arm moves, states go out."""
         c = self.controller
         now = c.time_s
+        if periods > 1:
+            # the periods this simulator missed published no state, and a client clocked by the
+            # states had nothing to answer: they do not count against its watchdog
+            self.watchdog_writes_s += (periods - 1) * c.dt
         if self._pending_mode is not None and now >= self._pending_mode[0]:
             self.robot_mode = self._pending_mode[1]
             self._pending_mode = None
@@ -145,7 +154,7 @@ class URSimulator:
         if self.robot_mode != rtde.ROBOT_MODE_RUNNING:
             c.stopj()
         was_stopped = c.protective_stop
-        c.tick()
+        c.tick(periods)
         if c.protective_stop and not was_stopped:
             self._event(f"protective stop: {c.protective_stop_reason}")
             self._stop_program("protective stop")
@@ -158,7 +167,7 @@ class URSimulator:
         # (the program's start counts as a write: watchdog_writes_s is set when it starts)
         if program.watchdog_hz > 0 and now - self.watchdog_writes_s > 1.0 / program.watchdog_hz:
             self._event(f"RTDE watchdog: input_int_register_{program.watchdog_register} not written at "
-                        f"{program.watchdog_hz:g} Hz")
+                        f"{program.watchdog_hz:g} Hz (last {now - self.watchdog_writes_s:.3f} s before)")
             self._stop_program("watchdog")
             return
         command = int(self.inputs["input_int_register_0"])  # type: ignore[call-overload]

@@ -102,12 +102,18 @@ class URControllerModel:
             self.protective_stop = False
             self.protective_stop_reason = None
 
-    def tick(self) -> ControllerState:
-        """Advance one controller cycle."""
+    def tick(self, periods: int = 1) -> ControllerState:
+        """Advance ``periods`` controller cycles (a real controller never skips its physics: a
+        simulator that woke late catches up here, with the command it held) and return the state."""
         with self._lock:
-            return self._tick()
+            # the missed periods sent no state to answer: they do not count against the watchdog
+            self._last_command_s += (periods - 1) * self.dt
+            for _ in range(periods - 1):
+                self._advance()
+            self._advance()
+            return self.state()
 
-    def _tick(self) -> ControllerState:
+    def _advance(self) -> None:
         self.time_s += self.dt
         self.ticks += 1
         if self.time_s - self._last_command_s > self.watchdog_s and np.any(self.qd_target != 0.0):
@@ -124,7 +130,6 @@ class URControllerModel:
                 self._protective_stop(f"joint {joint} position limit")
             else:
                 self.q = q_next
-        return self.state()
 
     def state(self) -> ControllerState:
         return ControllerState(self.q.copy(), self.qd.copy(), self.qd_target.copy(), self.time_s,

@@ -53,14 +53,34 @@ def _private_store(data: dict) -> dict:
     return data
 
 
+def _test_base(data: dict) -> dict:
+    """config.yaml as the suites run it: the tracker simulated by its noise model, not the camera
+    rig. The rig's reconstruction takes ≈ 5 ms of a core per 120 Hz frame on a 2-core CI machine,
+    beside two arm processes, the daemon and pytest; the suites that are about the rig or need
+    its labelling (the room run end to end, the registration, the simulation process) ask for it
+    with :func:`camera_rig_config`."""
+    data = _private_store(data)
+    data["simulation"]["tracker"] = {"model": "noise"}
+    return data
+
+
 @pytest.fixture
 def config() -> ArmmConfig:
-    return ArmmConfig.model_validate(_private_store(load_config(CONFIG).model_dump()))
+    return ArmmConfig.model_validate(_test_base(load_config(CONFIG).model_dump()))
+
+
+def camera_rig_config(**changes: object) -> ArmmConfig:
+    """config.yaml exactly as the daemon runs it by default (the 8-camera rig), with ``changes``."""
+    return _with(_private_store(load_config(CONFIG).model_dump()), changes)
 
 
 def config_with(**changes: object) -> ArmmConfig:
-    """config.yaml with top-level sections replaced (dicts are merged one level deep)."""
-    base = _private_store(load_config(CONFIG).model_dump())
+    """The suites' config.yaml (see :func:`_test_base`) with top-level sections replaced (dicts are
+    merged one level deep)."""
+    return _with(_test_base(load_config(CONFIG).model_dump()), changes)
+
+
+def _with(base: dict, changes: dict) -> ArmmConfig:
     for key, value in changes.items():
         if isinstance(value, dict) and isinstance(base.get(key), dict):
             base[key] = {**base[key], **value}

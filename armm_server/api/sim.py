@@ -22,6 +22,15 @@ def _simulation(system: System) -> Any:
     return system.sim
 
 
+def _ask(call: Any, *args: Any) -> Any:
+    """One request to the simulation; a simulation process that is gone or does not answer is a
+    503 saying so (the room is not there to edit), not a 500."""
+    try:
+        return call(*args)
+    except (RuntimeError, TimeoutError) as exc:
+        raise Refusal(503, f"the simulation is unavailable: {exc}") from None
+
+
 def _body_dict(body: Any) -> dict:
     m = body.motion
     return {
@@ -35,13 +44,13 @@ def _body_dict(body: Any) -> dict:
     }
 
 
-@router.post("/bodies", status_code=201, responses=refusals(404, 409, 422))
+@router.post("/bodies", status_code=201, responses=refusals(404, 409, 422, 503))
 async def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> dict:
     """Put a tracked rigid body into the simulated room (mm, rad); 409 a name taken."""
     sim = _simulation(system)
-    if body.name in sim.reserved_body_names():
+    if body.name in _ask(sim.reserved_body_names):
         raise Refusal(409, f"body {body.name!r} is an arm's tool body", field="name")
-    if any(b.name == body.name for b in sim.bodies()):
+    if any(b.name == body.name for b in _ask(sim.bodies)):
         raise Refusal(409, f"body {body.name!r} already exists; DELETE it first", field="name")
     m = body.motion
     motion = None if m is None else dict(
@@ -50,24 +59,24 @@ async def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> 
     markers = None if body.markers_mm is None else np.asarray(body.markers_mm) * 1e-3
     box = None if body.box_mm is None else (np.asarray(body.box_mm.center_mm) * 1e-3,
                                             np.asarray(body.box_mm.size_mm) * 1e-3)
-    created = sim.add_body(body.name, np.asarray(body.position_mm) * 1e-3, np.asarray(body.rotvec_rad),
-                           markers, motion, box)
+    created = _ask(sim.add_body, body.name, np.asarray(body.position_mm) * 1e-3, np.asarray(body.rotvec_rad),
+                   markers, motion, box)
     system.events.emit("sim", "sim", f"simulated body {body.name} added", body=body.name)
     return _body_dict(created)
 
 
-@router.get("/bodies", responses=refusals(404))
+@router.get("/bodies", responses=refusals(404, 503))
 async def list_bodies(system: System = Depends(get_system)) -> list[dict]:
     """The bodies put into the simulated room (not the arms' tool bodies)."""
-    return [_body_dict(b) for b in _simulation(system).bodies()]
+    return [_body_dict(b) for b in _ask(_simulation(system).bodies)]
 
 
-@router.delete("/bodies/{name}", responses=refusals(404, 422))
+@router.delete("/bodies/{name}", responses=refusals(404, 422, 503))
 async def delete_body(name: str, system: System = Depends(get_system)) -> dict:
     """Take a body out of the simulated room; 404 an unknown name."""
     sim = _simulation(system)
     try:
-        removed = sim.remove_body(name)
+        removed = _ask(sim.remove_body, name)
     except KeyError:
         raise Refusal(404, f"unknown simulated body {name!r}", field="name") from None
     system.events.emit("sim", "sim", f"simulated body {name} removed", body=name)

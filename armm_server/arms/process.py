@@ -91,12 +91,17 @@ class Outbox:
         self._thread = threading.Thread(target=self._run, name="arm:outbox", daemon=True)
         self._thread.start()
 
-    def send(self, message: tuple) -> None:
+    def send(self, message: tuple, carries_status: bool = False) -> None:
+        """Queue ``message``; one that ``carries_status`` (a reply with the status after the
+        command) supersedes a status still waiting in the slot: that one is older, and sent after
+        the reply it would undo it at the daemon (a target accepted, then shown as none)."""
         with self._lock:
             if len(self._queue) >= self.LIMIT:
                 self.overflowed += 1
                 return
             self._queue.append(message)
+            if carries_status:
+                self._status = None
             self._lock.notify()
 
     def status(self, message: tuple) -> None:
@@ -264,14 +269,15 @@ class ArmProcess:
                 result = getattr(arm, method)(*args)
         except CommandRefused as refused:
             self.outbox.send(("reply", request_id, False, None, ("refused", str(refused), refused.state,
-                                                                 refused.holder), self.status()))
+                                                                 refused.holder), self.status()),
+                             carries_status=True)
             return
         except Exception as exc:  # a bad call must not end the loop
             log.exception("call %s failed", method)
             self.outbox.send(("reply", request_id, False, None, ("error", f"{type(exc).__name__}: {exc}", None, None),
-                              self.status()))
+                              self.status()), carries_status=True)
             return
-        self.outbox.send(("reply", request_id, True, result, None, self.status()))
+        self.outbox.send(("reply", request_id, True, result, None, self.status()), carries_status=True)
 
     def diagnostics(self) -> dict:
         arm = self.arm
@@ -310,16 +316,19 @@ class ArmProcess:
         loop = asyncio.get_running_loop()
         self._stop = loop.create_future()
         arm = self.arm
+        # Scheduling, locked memory and the frozen heap before the robot's program starts: its
+        # watchdog runs from then on, and a full collection (≈ 0.15 s on a busy 2-core host) after
+        # it would leave the program without a command for longer than the watchdog allows.
+        rt = self.spec.realtime
+        self.realtime = apply(bool(rt.get("enabled")), int(rt.get("priority", 80)), rt.get("cpus"),
+                              bool(rt.get("lock_memory", True)))
+        gc.disable()  # frozen here; the young generation is collected between cycles
         try:
             await arm.driver.connect()
         except Exception as exc:
             self.outbox.send(("failed", f"{type(exc).__name__}: {exc}"))
             self.outbox.close()
             return 2
-        rt = self.spec.realtime
-        self.realtime = apply(bool(rt.get("enabled")), int(rt.get("priority", 80)), rt.get("cpus"),
-                              bool(rt.get("lock_memory", True)))
-        gc.disable()  # frozen at start; the young generation is collected between cycles
         loop.add_reader(self.conn.fileno(), self._on_readable)
         loop.add_signal_handler(signal.SIGTERM, self._stop_requested, None, "arm process terminated")
         self.outbox.send(("ready", self.status()))

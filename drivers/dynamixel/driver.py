@@ -28,7 +28,7 @@ from drivers.dynamixel import protocol as dx
 
 log = logging.getLogger("armm.drivers.dynamixel")
 
-MISSES_BEFORE_LOST = 2  # polls in a row without a reply (100 ms at the default 20 Hz) before it is lost
+MISSES_BEFORE_LOST = 3  # polls in a row without a reply (150 ms at the default 20 Hz) before it is lost
 
 HARDWARE_ERRORS = {dx.HW_OVERLOAD: "overload", dx.HW_OVERHEATING: "overheating",
                    dx.HW_ELECTRICAL_SHOCK: "electrical shock", 1: "input voltage", 1 << 3: "motor encoder"}

@@ -139,7 +139,7 @@ class URArmDriver(ArmDriver):
             await send_program(c.host, c.secondary_port, program, c.timeout_s)
             await self._wait_ready(client)
             self._ready = True
-            self._last_command_s = time.monotonic()
+            self._write(SPEED_STOP, [4.0])  # the program's watchdog counts from this first command
         except BaseException:
             await client.close()
             self._rtde = None

@@ -219,8 +219,12 @@ async def test_health_ready_docs_schema_events_catheter_dashboard(api) -> None:
 
 async def test_loop_diagnostics_count_cycles_and_reset(api) -> None:
     client, _ = api
-    await asyncio.sleep(0.3)
-    loops = (await client.get("/api/v1/diagnostics/loops")).json()
+
+    async def counted():  # however slowly this shared machine lets the simulated controllers stream
+        loops = (await client.get("/api/v1/diagnostics/loops")).json()
+        return loops if all(loops["arms"][n]["cycles"] > 50 for n in ("ur10", "ur5")) else None
+
+    loops = await wait_for(counted, timeout=10)
     for name in ("ur10", "ur5"):
         arm = loops["arms"][name]
         assert arm["cycles"] > 50 and arm["nominal_period_ms"] == 2.0
@@ -230,7 +234,11 @@ async def test_loop_diagnostics_count_cycles_and_reset(api) -> None:
         assert arm["deadline_misses"] == arm["skipped_samples"] + arm["late_periods"]
     assert loops["simulators"]["arm:ur10"]["ticks"] > 50
     assert (await client.post("/api/v1/diagnostics/loops/reset")).status_code == 200
-    assert (await client.get("/api/v1/diagnostics/loops")).json()["arms"]["ur10"]["cycles"] < 20
+
+    async def restarted():  # the arm process's next status carries the count since the reset
+        return (await client.get("/api/v1/diagnostics/loops")).json()["arms"]["ur10"]["cycles"] < 50
+
+    await wait_for(restarted, timeout=5, interval=0.005)
 
 
 async def test_sim_endpoints_are_404_without_the_embedded_simulation() -> None:

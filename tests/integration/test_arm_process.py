@@ -35,7 +35,9 @@ async def arms_connected(system) -> None:
 
 
 async def test_each_arm_runs_in_a_control_process_of_its_own() -> None:
-    async with lifespan_client(config_with()) as (client, system):
+    # real-time asked for (config.yaml leaves it off beside the simulators): granted where the OS allows
+    realtime = {"enabled": True, "priority": 10, "lock_memory": False}
+    async with lifespan_client(config_with(control={"realtime": realtime})) as (client, system):
         await arms_connected(system)
         arms = (await client.get("/api/v1/arms")).json()
         pids = {a["name"]: a["process"]["pid"] for a in arms}
@@ -44,7 +46,13 @@ async def test_each_arm_runs_in_a_control_process_of_its_own() -> None:
         ready = (await client.get("/ready")).json()
         for name in pids:
             assert ready["devices"][f"arm:{name}"]["state"] == "connected"
-            assert "granted" in ready["devices"][f"arm:{name}"]["realtime"]  # what the OS allowed, said
+            said = ready["devices"][f"arm:{name}"]["realtime"]  # what the OS allowed, said
+            assert said["requested"]
+            if said["granted"]:
+                assert os.sched_getscheduler(pids[name]) == os.SCHED_FIFO
+                assert os.sched_getparam(pids[name]).sched_priority == 10
+            else:
+                assert said["refused"] and "SCHED_FIFO" in said["refused"][0]
         response = await client.post("/api/v1/arms/ur10/target", json=TARGET_UR10)
         assert response.status_code == 202 and response.json()["state"] == "moving"
         await until(lambda: system.arms["ur10"].state == ArmState.REACHED, 30.0,

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from planner.se3 import transform_from_rotvec
-from tests.conftest import config_with, lifespan_client
+from tests.conftest import camera_rig_config, config_with, lifespan_client
 
 TRUTH = transform_from_rotvec(np.array([0.12, -0.08, 0.05]), np.array([0.02, -0.03, 0.4]))
 
@@ -25,9 +25,9 @@ def pairs(n: int = 20, noise_mm: float = 0.1, seed: int = 0, outlier_mm: float =
     return [{"tracker_mm": list(a), "global_mm": list(b)} for a, b in zip(o, g, strict=True)]
 
 
-def store_config(tmp_path, **tracking):
+def store_config(tmp_path, make=config_with, **tracking):
     registration = {"store": str(tmp_path / "registration.json"), **tracking.pop("registration", {})}
-    return config_with(tracking={"registration": registration, **tracking})
+    return make(tracking={"registration": registration, **tracking})
 
 
 async def test_pairs_are_fitted_applied_and_kept_across_a_restart(tmp_path) -> None:
@@ -98,8 +98,9 @@ async def test_automatic_registration_with_the_ur10_recovers_the_rooms_transform
     reference points, the camera rig tracks its tool, and the fit recovers the truth."""
     points = [[-450, -200, 300], [-250, -200, 450], [-350, 250, 300], [-250, 150, 350], [-450, 150, 450],
               [-350, 0, 380]]
-    config = store_config(tmp_path, registration={"reference_points_mm": points, "speed_mm_s": 250.0,
-                                                  "samples": 6, "settle_s": 0.2})
+    config = store_config(tmp_path, camera_rig_config,
+                          registration={"reference_points_mm": points, "speed_mm_s": 250.0, "samples": 6,
+                                        "settle_s": 0.5})
     config = config.model_copy(update={"simulation": config.simulation.model_copy(
         update={"tracker_to_global": TRUTH.tolist()})})
     async with lifespan_client(config) as (client, _):
@@ -121,6 +122,7 @@ async def test_automatic_registration_with_the_ur10_recovers_the_rooms_transform
         assert state["figures"]["rms_mm"] < 1.0
         arm = (await client.get("/api/v1/arms/ur10")).json()
         assert arm["state"] == "standby"  # it stops where it is; nothing moves by itself afterwards
+        assert arm["owner"] is None  # and the run let go of it
 
 
 async def test_a_shutdown_during_an_automatic_run_ends_it_and_leaves_the_arm_stopped(tmp_path) -> None:
@@ -144,3 +146,7 @@ async def test_an_automatic_run_can_be_cancelled_and_stops_the_arm(tmp_path) -> 
         state = (await client.get("/api/v1/registration/workspace")).json()
         assert state["auto"]["state"] == "cancelled" and state["source"] == "config"
         assert (await client.get("/api/v1/arms/ur10")).json()["state"] == "standby"
+        # and the run let go of the arm: the operator moves it again
+        response = await client.post("/api/v1/arms/ur10/target", json={"position_mm": [-300, 250, 400],
+                                                                        "rotvec_rad": [3.14159265, 0, 0]})
+        assert response.status_code == 202, response.text

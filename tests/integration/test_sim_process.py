@@ -16,7 +16,7 @@ import pytest
 
 from armm_server.system import System
 from drivers.registry import SIMULATION_PROCESS, load
-from tests.conftest import config_with, lifespan_client, until
+from tests.conftest import camera_rig_config, config_with, lifespan_client, until
 
 
 def gone(pid: int) -> bool:
@@ -54,7 +54,7 @@ async def test_the_default_run_serves_every_device_from_a_process_of_its_own(cap
 
 
 async def test_simulated_bodies_are_edited_across_the_process() -> None:
-    async with lifespan_client(config_with()) as (client, system):
+    async with lifespan_client(camera_rig_config()) as (client, system):
         body = {"name": "OBS", "position_mm": [0, 300, 200], "markers_mm": [[0, 0, 0], [30, 0, 0], [0, 40, 0]],
                 "motion": {"kind": "sine", "axis": [0, 0, 1], "amplitude_mm": 5, "period_s": 4}}
         created = await client.post("/api/v1/sim/bodies", json=body)
@@ -105,6 +105,8 @@ async def test_a_killed_simulation_faults_sim_and_the_daemon_keeps_answering() -
         assert (await client.get("/api/v1/catheter")).status_code == 200
         with pytest.raises(RuntimeError, match="not running"):
             system.sim.bodies()
+        bodies = await client.get("/api/v1/sim/bodies")  # the room is not there to edit: 503, not 500
+        assert bodies.status_code == 503 and "simulation is unavailable" in bodies.json()["detail"]
     assert sim.exit_code == -signal.SIGKILL
 
 

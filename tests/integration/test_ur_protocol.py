@@ -64,9 +64,12 @@ async def test_connect_powers_up_streams_at_the_controller_rate_and_speedj_moves
             first = await samples(driver, 1)
             skipped = driver.link.skipped
             last = await samples(driver, 250, np.array([0.2, 0, 0, 0, 0, -0.1]))
-            # every state is 2 ms of controller time (500 Hz), those a busy reader skipped included
+            # every state is at least 2 ms of controller time (500 Hz), those a busy reader skipped
+            # included; a simulator that woke late moved through the periods it missed (whole ones)
             states = 250 + driver.link.skipped - skipped
-            assert last.device_time_s - first.device_time_s == pytest.approx(states * 0.002, abs=0.003)
+            elapsed = last.device_time_s - first.device_time_s
+            assert elapsed >= states * 0.002 - 0.003
+            assert elapsed / 0.002 == pytest.approx(round(elapsed / 0.002), abs=1e-6)
             np.testing.assert_allclose(last.qd, [0.2, 0, 0, 0, 0, -0.1], atol=1e-9)
             assert last.q[0] > Q0[0] + 0.05
             driver.stop(4.0)

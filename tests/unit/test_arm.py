@@ -205,3 +205,29 @@ def test_one_owner_moves_the_arm_until_it_releases_it_and_an_estop_releases_ever
     arm.estop("estop requested")
     assert arm.owner is None and arm.state == ArmState.ESTOP
     assert any(e.kind == "owner" and "ended (estop)" in e.message for e in arm.events.recent())
+
+
+def test_the_acceleration_bound_covers_the_time_the_last_command_was_held(config: ArmmConfig) -> None:
+    """States 2 ms apart by the robot's clock: one period of acceleration per step; 8 ms apart (the
+    stream dropped three): four; a long gap licenses no more than MAX_HELD_PERIODS."""
+    arm, driver = make_arm(config)
+    q = np.array(arm.config.initial_q_rad)
+    p_g, R_g = reachable_target(arm, dx=0.3)
+    driver.push_sample(q, device_time_s=0.0)
+    arm.on_sample(driver._samples.value)  # type: ignore[arg-type]
+    arm.set_target(p_g, R_g, None)
+    a_max = np.array(arm.config.joint_acceleration_limits_rad_s2)
+
+    def step(device_time_s: float) -> np.ndarray:
+        before = arm.qd_command.copy()
+        driver.push_sample(q, before, device_time_s)
+        arm.on_sample(driver._samples.value)  # type: ignore[arg-type]
+        return np.abs(driver.commands[-1].qd - before) / a_max
+
+    assert step(0.002).max() == pytest.approx(arm.dt, rel=1e-6) and arm.step_dt == pytest.approx(arm.dt)
+    assert step(0.010).max() == pytest.approx(4 * arm.dt, rel=1e-6)
+    assert arm.step_dt == pytest.approx(4 * arm.dt)
+    step(5.0)
+    assert arm.step_dt == pytest.approx(Arm.MAX_HELD_PERIODS * arm.dt)
+    step(5.0)  # the same stamp again (a repeated state): one period
+    assert arm.step_dt == pytest.approx(arm.dt)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from simulators.ur_controller import URControllerModel
 
@@ -63,3 +64,16 @@ def test_invalid_speedj_arguments_stop_the_arm() -> None:
     model = URControllerModel("ur5", Q0, 500.0)
     model.speedj(np.array([np.nan, 0, 0, 0, 0, 0]), 1.0)
     assert model.protective_stop
+
+
+def test_a_late_tick_moves_the_arm_through_every_missed_period_without_tripping_the_watchdog() -> None:
+    one, late = (URControllerModel("ur10", np.zeros(6), 500.0, watchdog_s=0.1) for _ in range(2))
+    command = np.array([0.5, 0, 0, 0, 0, 0])
+    late.speedj(command, 3.0)
+    for _ in range(100):  # a client that answers every state
+        one.speedj(command, 3.0)
+        one.tick()
+    state = late.tick(100)  # 200 ms late: longer than the watchdog, but no state went out meanwhile
+    assert state.time_s == pytest.approx(one.time_s)
+    assert state.q == pytest.approx(one.q) and state.qd == pytest.approx(one.qd)
+    assert state.qd_target[0] == 0.5  # the command still holds
