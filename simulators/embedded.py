@@ -31,6 +31,7 @@ import os
 import threading
 import time
 from dataclasses import dataclass, field, fields
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -58,7 +59,6 @@ from drivers.latest import Latest, LatestReader
 from planner.kinematics import ArmKinematics
 from planner.se3 import rotvec_to_matrix
 from simulators.amplifier import CoilDriveSimulator
-from simulators.camera_rig import CameraRigTracker, ErrorModel, load_rig
 from simulators.cid import MX64Simulator
 from simulators.clock import PeriodCounter, paced
 from simulators.noisy_tracker import NoisyTracker
@@ -66,6 +66,9 @@ from simulators.tracker import NatNetSimulator
 from simulators.ur import URPorts, URSimulator
 from simulators.ur_controller import URControllerModel
 from simulators.world import Motion, SimArm, SimBody, SimWorld
+
+if TYPE_CHECKING:
+    from simulators.camera_rig import CameraRigTracker
 
 
 @dataclass
@@ -146,6 +149,10 @@ class EmbeddedSimulation:
         that model's parameters."""
         options = dict(options or {})
         if options.get("model", "cameras") == "cameras":
+            # imported here: the rig's labelling brings scipy.optimize (≈ 0.9 s of imports), which a
+            # simulation with the noise model does not need
+            from simulators.camera_rig import CameraRigTracker, ErrorModel, load_rig
+
             known = {f.name for f in fields(ErrorModel)}
             error = ErrorModel(**{k: v for k, v in options.items() if k in known})
             cameras, _ = load_rig(options.get("rig_file"))

@@ -328,8 +328,10 @@ def process_context() -> Any:
     global _context
     if _context is None:
         _context = multiprocessing.get_context("forkserver")
-        # the planning worker forks from the same server (armm_server/worker.py)
-        _context.set_forkserver_preload(["armm_server.arms.process", "armm_server.worker"])
+        # the planning worker forks from the same server (armm_server/worker.py). '__main__': the
+        # server imports the daemon's main module once (armm-server's script, or pytest's), and a
+        # child forked from it finds it there instead of importing it again (≈ 0.3 s a child)
+        _context.set_forkserver_preload(["__main__", "armm_server.arms.process", "armm_server.worker"])
     return _context
 
 
