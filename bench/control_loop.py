@@ -214,7 +214,12 @@ async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool
             await asyncio.gather(*readers, return_exceptions=True)
     finally:
         process.send_signal(signal.SIGINT)
-        process.wait(20)
+        try:
+            process.wait(20)
+        except subprocess.TimeoutExpired:  # a daemon that does not shut down is a finding, not a stray
+            print(f"{variant} at {rate} Hz: the daemon did not exit 20 s after SIGINT; killed", file=sys.stderr)
+            process.kill()
+            process.wait()
         for sim in simulators:
             sim.send_signal(signal.SIGINT)
             try:

@@ -39,8 +39,13 @@ async def paced(period: float, tick: Callable[[], None], late: Callable[[float],
 class PeriodCounter:
     """How many controller periods have passed since the last tick, from the monotonic clock.
 
-    At most ``max_periods`` at once (a host stalled for longer loses the rest of the time, as a
-    robot whose controller froze would); at least one."""
+    At least one, at most ``max_periods`` (100 ms at 500 Hz): the lateness of a busy host is
+    caught up, a longer stall loses the rest of its time (the simulated robot runs behind the
+    wall clock then). The price: a held command carried through a long stall of the simulator
+    moves the arm further than the daemon's last command allowed for (a real controller never
+    stalls), which near a joint limit can end in a protective stop. A cap of 5 periods avoids
+    that, but on a 2-core host whose simulator publishes ≈ 100 of 500 states/s it loses a third
+    of the robot's time, and the suite's motions no longer finish in their timeouts."""
 
     def __init__(self, period: float, max_periods: int = 50, clock: Callable[[], float] = time.monotonic) -> None:
         self.period = period

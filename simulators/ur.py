@@ -126,9 +126,9 @@ class URSimulator:
 
     async def tick_forever(self) -> None:
         """Tick on an absolute schedule at the controller rate. A tick that comes late (the host
-        is busy) publishes one state but moves the arm through every period that passed, as the
-        real controller would have: the robot's time and motion follow the wall clock, only the
-        states of the missed periods are lost (counted in ``overruns``)."""
+        is busy) publishes one state but moves the arm through the periods that passed, as the
+        real controller would have (up to 50: see :class:`PeriodCounter`): the robot's time and
+        motion keep to the wall clock, only the states of the missed periods are lost."""
         elapsed = PeriodCounter(self.controller.dt)
         await paced(self.controller.dt, lambda: self.tick(elapsed()), overrun=self._overrun)
 

@@ -77,3 +77,15 @@ def test_a_late_tick_moves_the_arm_through_every_missed_period_without_tripping_
     assert state.time_s == pytest.approx(one.time_s)
     assert state.q == pytest.approx(one.q) and state.qd == pytest.approx(one.qd)
     assert state.qd_target[0] == 0.5  # the command still holds
+
+
+def test_the_period_counter_catches_up_ordinary_lateness_and_loses_a_long_stall() -> None:
+    from simulators.clock import PeriodCounter
+
+    now = [0.0]
+    counter = PeriodCounter(0.002, max_periods=5, clock=lambda: now[0])
+    seen = []
+    for t in (0.002, 0.004, 0.0101, 0.012, 0.5, 0.502):  # on time, on time, 3 late, on time, a stall, on time
+        now[0] = t
+        seen.append(counter())
+    assert seen == [1, 1, 3, 1, 5, 1]  # the stall moved 5 periods (10 ms) and lost the rest
