@@ -41,11 +41,12 @@ class PeriodCounter:
 
     At least one, at most ``max_periods`` (100 ms at 500 Hz): the lateness of a busy host is
     caught up, a longer stall loses the rest of its time (the simulated robot runs behind the
-    wall clock then). The price: a held command carried through a long stall of the simulator
-    moves the arm further than the daemon's last command allowed for (a real controller never
-    stalls), which near a joint limit can end in a protective stop. A cap of 5 periods avoids
-    that, but on a 2-core host whose simulator publishes ≈ 100 of 500 states/s it loses a third
-    of the robot's time, and the suite's motions no longer finish in their timeouts."""
+    wall clock then). The price: a command held through the periods a busy simulator missed moves
+    the arm further than the step that computed it allowed for (a real controller never stalls),
+    and an arm driven onto a joint limit can cross it: on a 2-core host whose simulator ticks at
+    ≈ 80 Hz, the UR10 on its way to a coil pose that winds joint 4 to −2π ends in a protective
+    stop once in a bench run, with a cap of 50, 25 or 5 alike; without the catch-up it does not,
+    but the simulated robot then runs at a fraction of real time."""
 
     def __init__(self, period: float, max_periods: int = 50, clock: Callable[[], float] = time.monotonic) -> None:
         self.period = period
