@@ -57,8 +57,8 @@ def _test_base(data: dict) -> dict:
     """config.yaml as the suites run it: the tracker simulated by its noise model, not the camera
     rig. The rig's reconstruction takes ≈ 5 ms of a core per 120 Hz frame on a 2-core CI machine,
     beside two arm processes, the daemon and pytest; the suites that are about the rig or need
-    its labelling (the room run end to end, the registration, the simulation process) ask for it
-    with :func:`camera_rig_config`."""
+    its labelling through the daemon (the simulated bodies seen by it) ask for it with
+    :func:`camera_rig_config`."""
     data = _private_store(data)
     data["simulation"]["tracker"] = {"model": "noise"}
     return data

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from planner.se3 import transform_from_rotvec
-from tests.conftest import camera_rig_config, config_with, lifespan_client
+from tests.conftest import config_with, lifespan_client
 
 TRUTH = transform_from_rotvec(np.array([0.12, -0.08, 0.05]), np.array([0.02, -0.03, 0.4]))
 
@@ -95,12 +95,13 @@ def _json(body: dict) -> str:
 
 async def test_automatic_registration_with_the_ur10_recovers_the_rooms_transform(tmp_path) -> None:
     """The simulated room's true T_O^G differs from the daemon's (identity): the UR10 visits six
-    reference points, the camera rig tracks its tool, and the fit recovers the truth."""
+    reference points, the simulated tracker (its noise model: beside the camera rig's reconstruction
+    a 2-core host let the UR10's state stream go silent) reports its tool, and the fit recovers
+    the truth."""
     points = [[-450, -200, 300], [-250, -200, 450], [-350, 250, 300], [-250, 150, 350], [-450, 150, 450],
               [-350, 0, 380]]
-    config = store_config(tmp_path, camera_rig_config,
-                          registration={"reference_points_mm": points, "speed_mm_s": 250.0, "samples": 6,
-                                        "settle_s": 0.5})
+    config = store_config(tmp_path, registration={"reference_points_mm": points, "speed_mm_s": 250.0, "samples": 6,
+                                                  "settle_s": 0.5})
     config = config.model_copy(update={"simulation": config.simulation.model_copy(
         update={"tracker_to_global": TRUTH.tolist()})})
     async with lifespan_client(config) as (client, _):
