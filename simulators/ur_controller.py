@@ -108,9 +108,8 @@ class URControllerModel:
         with self._lock:
             # the missed periods sent no state to answer: they do not count against the watchdog
             self._last_command_s += (periods - 1) * self.dt
-            for _ in range(periods - 1):
+            for _ in range(max(1, periods)):
                 self._advance()
-            self._advance()
             return self.state()
 
     def _advance(self) -> None:
