@@ -3,37 +3,14 @@
 from __future__ import annotations
 
 import argparse
-import json
-import logging
 import sys
-import time
 
 import uvicorn
 
 from .config import ConfigError, json_schema, load_config
+from .logs import configure_logging
 
-
-class JsonFormatter(logging.Formatter):
-    """One JSON object per line: time, level, logger, message, and the event when there is one."""
-
-    def format(self, record: logging.LogRecord) -> str:
-        out = {"time": time.strftime("%Y-%m-%dT%H:%M:%S", time.gmtime(record.created)) + f".{int(record.msecs):03d}Z",
-               "level": record.levelname.lower(), "logger": record.name, "message": record.getMessage()}
-        event = getattr(record, "event", None)
-        if event is not None:
-            out["event"] = event
-        if record.exc_info:
-            out["exception"] = self.formatException(record.exc_info)
-        return json.dumps(out, default=str)
-
-
-def configure_logging(level: str) -> None:
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(JsonFormatter())
-    root = logging.getLogger("armm")
-    root.handlers[:] = [handler]
-    root.setLevel(level.upper())
-    root.propagate = False
+__all__ = ["configure_logging", "main"]  # the log set-up's old home: an arm process still imports it from here
 
 
 def main(argv: list[str] | None = None) -> int:
