@@ -1,5 +1,10 @@
-"""The FastAPI application: its lifespan owns the System (drivers + tasks), the routers serve the
-API of docs/api.md, and its exception handlers give every refusal the one shape of api/errors.py."""
+"""The FastAPI application: its lifespan owns the daemon (the System's drivers and tasks, and the
+services over them: daemon.py), the routers serve the API of docs/api.md, and its exception
+handlers give every refusal the one shape of api/errors.py.
+
+What the routes use is put on ``app.state`` one by one (``system``, ``catheter``, ``registration``,
+``telemetry``), so that api/deps.py hands each route its own part, typed, without the API
+importing the composition root."""
 
 from __future__ import annotations
 
@@ -15,7 +20,7 @@ from fastapi.staticfiles import StaticFiles
 from .api import arms, catheter, objects, registration, sim, system, world, ws
 from .api.errors import SERVICE_REFUSALS, Refusal, refusal_from, refusal_from_validation
 from .config import ArmmConfig
-from .system import System
+from .daemon import Daemon
 
 API_VERSION = "1"
 
@@ -54,9 +59,13 @@ def web_root() -> Path:
 def create_app(config: ArmmConfig) -> FastAPI:
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
-        the_system = System(config)
-        app.state.system = the_system
-        async with the_system.running():
+        daemon = Daemon(config)
+        app.state.daemon = daemon
+        app.state.system = daemon.system
+        app.state.catheter = daemon.catheter
+        app.state.registration = daemon.registration
+        app.state.telemetry = daemon.telemetry
+        async with daemon.running():
             yield
 
     app = FastAPI(

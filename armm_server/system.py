@@ -1,12 +1,19 @@
 """The System: drivers built from the configuration, the tasks that run them, and their supervision.
 
-It lives inside FastAPI's lifespan (app.py): ``async with system.running():`` connects every
-device, starts the named tasks in one TaskGroup (embedded simulation, tracking, one control task
-per arm, telemetry) and, on the way out, stops the arms *first*, then the tasks, then closes the
-drivers. A task that raises is caught by its supervisor: its component turns ``fault`` (so
+It lives inside FastAPI's lifespan (app.py, through the composition root daemon.py):
+``async with system.running():`` connects every device, starts the named tasks in one TaskGroup
+(embedded simulation, tracking, one control task per arm, the services' long-lived tasks such as
+telemetry) and, on the way out, ends the services, stops the arms *first*, then the tasks, then
+closes the drivers. A task that raises is caught by its supervisor: its component turns ``fault`` (so
 /health fails), the event is logged, and every arm is put in a safe state (zero velocity, coil
 current ramped to zero, CID stopped). The other tasks keep running, so the arms keep being
 commanded to stand still and telemetry keeps reporting what happened.
+
+The System knows no service (armm_server/services/ sits above it; the import-linter contract in
+pyproject.toml keeps it so). A service is hooked on by whoever builds both: a long-lived task
+(:meth:`add_task`), what an estop must end (:meth:`on_estop`), what shutdown must close before
+the arms stop (:meth:`on_shutdown`); and it is handed ``start_job`` for the tasks it starts on
+request.
 """
 
 from __future__ import annotations
@@ -37,15 +44,12 @@ from .arms.handle import ArmHandle, LocalArmHandle, ProcessArmHandle, process_co
 from .arms.others import OtherArmParts
 from .arms.process import ArmProcessSpec
 from .arms.shm import ArmGeometryReader, ArmGeometryWriter, WorldWriter
-from .catheter import CatheterService
 from .config import ArmmConfig
 from .events import EventLog
 from .health import Health
 from .lag import LagProbe
 from .objects import ObjectRegistry
-from .registration import WorkspaceRegistration
 from .tasks import cancel_and_wait
-from .telemetry import Telemetry
 from .tracking import TrackingTask
 from .worker import Worker, kinematics_spec
 
@@ -147,17 +151,16 @@ class System:
         for handle in self.arms.values():
             handle.worker = self.worker
         self.objects = ObjectRegistry(config.hand.label, hand_radius_m=config.hand.radius_mm * 1e-3)
-        self.catheter = CatheterService(config.catheter, config.coil, config.cid, self)
-        self.registration = WorkspaceRegistration(config.tracking.registration,
-                                                  np.array(config.tracking.tracker_to_global), self)
-        self.tracking.set_registration(self.registration.T)  # a stored registration outranks the config's
         for arm in self.local_arms.values():
             arm.obstacle_source = self._obstacles_for
-        self.telemetry = Telemetry(self, config.telemetry.rate_hz)
         self.started_ns = time.monotonic_ns()
         self.lag = LagProbe()
         self._tasks: list[asyncio.Task] = []
         self._jobs: set[asyncio.Task] = set()  # the services' tasks started on request (start_job)
+        # the services' hooks (see the module's docstring), in the order they were added
+        self._service_tasks: list[tuple[str, str | None, Callable[[], Awaitable[None]]]] = []
+        self._estop_hooks: list[Callable[[str], None]] = []
+        self._shutdown_hooks: list[Callable[[], Awaitable[None]]] = []
 
     def _uses_simulation(self) -> bool:
         kinds = [a.driver.kind for a in self.config.arms.values()]
@@ -245,7 +248,8 @@ class System:
         requested_ns = time.monotonic_ns() if requested_ns is None else requested_ns
         for arm in self.arms.values():
             arm.estop(reason, requested_ns)
-        self.catheter.stop(reason)  # the coil current ramps to 0, the CID stops, a deflection in progress ends
+        for hook in self._estop_hooks:  # a deflection in progress ends (the catheter's own ramp to 0, CID stop)
+            hook(reason)
         self.amplifier.ramp_to_zero()
         self.cid.stop()
         self.events.emit("system", "estop", f"estop latched: {reason}", logging.WARNING, reason=reason)
@@ -285,6 +289,21 @@ class System:
     def _spawn(self, group: asyncio.TaskGroup, name: str, component: str | None,
                run: Callable[[], Awaitable[None]]) -> None:
         self._tasks.append(group.create_task(self._supervised(name, component, run), name=name))
+
+    def add_task(self, name: str, component: str | None, run: Callable[[], Awaitable[None]]) -> None:
+        """A service's long-lived task (telemetry): started by :meth:`running` with the daemon's own,
+        once the arms run, in its TaskGroup and under its supervision; ended with them at shutdown."""
+        self._service_tasks.append((name, component, run))
+
+    def on_estop(self, hook: Callable[[str], None]) -> None:
+        """``hook(reason)`` on every estop, after the arms were told to stop, before the coil and the
+        CID are: what a service must end at once (a deflection in progress). Synchronous: never awaited."""
+        self._estop_hooks.append(hook)
+
+    def on_shutdown(self, hook: Callable[[], Awaitable[None]]) -> None:
+        """Awaited at shutdown, in the order given, before the jobs still running are cancelled and
+        the arms stopped: a service ends what it started (its jobs, their holds of an arm)."""
+        self._shutdown_hooks.append(hook)
 
     def start_job(self, name: str, component: str | None, run: Callable[[], Awaitable[None]]) -> asyncio.Task:
         """A task a service starts on request (a deflection, an automatic registration), under the
@@ -333,13 +352,14 @@ class System:
                 self.events.emit("system", "lifecycle", "daemon started")
                 for name, arm in self.local_arms.items():
                     self._spawn(group, f"arm:{name}:control", arm.component, arm.run)
-                self._spawn(group, "telemetry", "telemetry", self.telemetry.run)
+                for name, component, run in self._service_tasks:
+                    self._spawn(group, name, component, run)
                 self._spawn(group, "lag", None, self.lag.run)
                 try:
                     yield self
                 finally:
-                    await self.catheter.close()
-                    await self.registration.close()
+                    for close in self._shutdown_hooks:
+                        await close()
                     await cancel_and_wait(list(self._jobs))
                     await self._stop_arms()
             finally:
@@ -411,6 +431,3 @@ class System:
         return {"stamp_ns": world.stamp_ns, "frame_number": world.frame_number,
                 "bodies": [b.as_dict() for b in world.bodies.values()],
                 "objects": [self.objects.describe(label, world) for label in self.objects.objects]}
-
-    def catheter_dict(self) -> dict:
-        return self.catheter.status()

@@ -5,7 +5,7 @@ devices it uses, or be left behind by a shutdown)."""
 from __future__ import annotations
 
 import asyncio
-from collections.abc import Iterable
+from collections.abc import Awaitable, Callable, Iterable
 
 
 async def cancel_and_wait(tasks: Iterable[asyncio.Task | None]) -> None:
@@ -15,3 +15,8 @@ async def cancel_and_wait(tasks: Iterable[asyncio.Task | None]) -> None:
     for task in pending:
         task.cancel()
     await asyncio.gather(*pending, return_exceptions=True)
+
+
+#: How a service starts a task on request under the daemon's supervision (``System.start_job``):
+#: ``start_job(name, component, run)`` → the task, which the service keeps to cancel and wait for.
+JobStarter = Callable[[str, str | None, Callable[[], Awaitable[None]]], asyncio.Task]

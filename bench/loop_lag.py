@@ -28,14 +28,16 @@ import contextlib
 import os
 import time
 from collections.abc import Awaitable, Callable
-from types import SimpleNamespace
 
 import numpy as np
 
-from armm_server.catheter import CatheterService
 from armm_server.config import ArmmConfig, load_config
+from armm_server.events import EventLog
+from armm_server.services.catheter import CatheterService
 from armm_server.worker import Worker, kinematics_spec
 from bench.common import save
+from drivers.latest import Latest
+from drivers.mock import MockAmplifier, MockInsertionDevice
 from planner.ik import seeds_for, solve_from_seed
 from planner.registration import fit_registration
 from planner.se3 import rotvec_to_matrix
@@ -127,9 +129,16 @@ async def phase(name: str, mode: str, calls: list[Callable[[], Awaitable[object]
     return row
 
 
+def _no_jobs(*args: object) -> asyncio.Task:
+    raise AssertionError("the bench started a catheter job")
+
+
 def workloads(config: ArmmConfig, worker: Worker | None) -> dict[str, list[Callable[[], Awaitable[object]]]]:
     arm = InlineArm(config)
-    service = CatheterService(config.catheter, config.coil, config.cid, SimpleNamespace(worker=worker))
+    # the service for its plans alone: no arm of its own (the InlineArm is passed to it), inert devices
+    service = CatheterService(config.catheter, config.coil, config.cid, arms={}, amplifier=MockAmplifier(),
+                              cid=MockInsertionDevice(), world=Latest(), events=EventLog(), start_job=_no_jobs,
+                              estop_latched=lambda: False, worker=worker)
 
     def deflect(angle: float, standoff: float | None) -> Callable[[], Awaitable[object]]:
         async def run() -> object:

@@ -16,6 +16,7 @@ import uvicorn
 
 from armm_server.app import create_app
 from armm_server.config import ArmmConfig, load_config
+from armm_server.daemon import Daemon
 from armm_server.system import System
 
 pytest_plugins = ["pytester"]
@@ -90,13 +91,21 @@ def _with(base: dict, changes: dict) -> ArmmConfig:
 
 
 @contextlib.asynccontextmanager
-async def lifespan_client(config: ArmmConfig) -> AsyncIterator[tuple[httpx.AsyncClient, System]]:
-    """The app with its lifespan running, and an httpx client talking to it in process."""
+async def lifespan_daemon(config: ArmmConfig) -> AsyncIterator[tuple[httpx.AsyncClient, Daemon]]:
+    """The app with its lifespan running, an httpx client talking to it in process, and the daemon
+    (its System, and the services over it: ``daemon.catheter``, ``.registration``, ``.telemetry``)."""
     app = create_app(config)
     async with app.router.lifespan_context(app):
         transport = httpx.ASGITransport(app=app)
         async with httpx.AsyncClient(transport=transport, base_url="http://armm") as client:
-            yield client, app.state.system
+            yield client, app.state.daemon
+
+
+@contextlib.asynccontextmanager
+async def lifespan_client(config: ArmmConfig) -> AsyncIterator[tuple[httpx.AsyncClient, System]]:
+    """:func:`lifespan_daemon`, for a test that needs the System only."""
+    async with lifespan_daemon(config) as (client, daemon):
+        yield client, daemon.system
 
 
 def free_port() -> int:
@@ -106,7 +115,7 @@ def free_port() -> int:
 
 
 @contextlib.asynccontextmanager
-async def served(config: ArmmConfig) -> AsyncIterator[tuple[str, System]]:
+async def served_daemon(config: ArmmConfig) -> AsyncIterator[tuple[str, Daemon]]:
     """The daemon served by uvicorn on a real loopback socket, in this event loop."""
     app = create_app(config)
     port = free_port()
@@ -123,10 +132,17 @@ async def served(config: ArmmConfig) -> AsyncIterator[tuple[str, System]]:
             await asyncio.sleep(0.01)
         else:
             raise RuntimeError("uvicorn did not start")
-        yield f"127.0.0.1:{port}", app.state.system
+        yield f"127.0.0.1:{port}", app.state.daemon
     finally:
         server.should_exit = True
         await asyncio.wait_for(task, 10)
+
+
+@contextlib.asynccontextmanager
+async def served(config: ArmmConfig) -> AsyncIterator[tuple[str, System]]:
+    """:func:`served_daemon`, for a test that needs the System only."""
+    async with served_daemon(config) as (address, daemon):
+        yield address, daemon.system
 
 
 async def cancel_tasks(tasks: list[asyncio.Task]) -> None:

@@ -8,8 +8,9 @@ from fastapi import APIRouter, Depends
 from planner.se3 import quat_wxyz_to_matrix, rotvec_to_matrix
 
 from ..arm import CommandRefused
+from ..services.catheter import CatheterService
 from ..system import System
-from .deps import get_arm, get_system
+from .deps import get_arm, get_catheter_service, get_system
 from .errors import Refusal, refusal_from, refusals, unprocessable
 from .models import TargetBody
 
@@ -44,7 +45,8 @@ def check_workspace(system: System, position_mm: tuple[float, float, float]) -> 
 
 
 @router.post("/{name}/target", status_code=202, responses=refusals(404, 409, 422))
-async def post_target(name: str, body: TargetBody, system: System = Depends(get_system)) -> dict:
+async def post_target(name: str, body: TargetBody, system: System = Depends(get_system),
+                      catheter: CatheterService = Depends(get_catheter_service)) -> dict:
     """Accept a pose (mm, rad) and start moving. Every check runs before the arm is touched, so a
     refusal (422 a limit, 409 the arm's or the coil's state) leaves the arm as it was."""
     arm = get_arm(system, name)
@@ -53,10 +55,10 @@ async def post_target(name: str, body: TargetBody, system: System = Depends(get_
         raise unprocessable("max_speed_mm_s", f"{body.max_speed_mm_s:g} exceeds the TCP speed limit {limit:g} mm/s",
                             limit=limit)
     check_workspace(system, body.position_mm)
-    if system.catheter.live and system.catheter.arm_name == name:
-        raise Refusal(409, f"{name} holds the coil for a deflection ({system.catheter.state}): "
+    if catheter.live and catheter.arm_name == name:
+        raise Refusal(409, f"{name} holds the coil for a deflection ({catheter.state}): "
                            f"POST /api/v1/catheter/deflect again, or standby, to release it",
-                      state=system.catheter.state)
+                      state=catheter.state)
     try:
         await arm.check_target_allowed()
     except CommandRefused as refused:

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 from fastapi import APIRouter, Depends
 
-from ..catheter import CatheterRefused
+from ..services.catheter import CatheterRefused, CatheterService
 from ..system import System
-from .deps import get_system
+from .deps import get_catheter_service, get_system
 from .errors import Refusal, refusal_from, refusals
 from .models import DeflectBody, InsertBody
 
@@ -15,29 +15,29 @@ router = APIRouter(prefix="/api/v1/catheter", tags=["catheter"])
 
 
 @router.get("")
-async def get_catheter(system: System = Depends(get_system)) -> dict:
+async def get_catheter(catheter: CatheterService = Depends(get_catheter_service)) -> dict:
     """Coil current, field and predicted tip angle, insertion length, state and the plan in force."""
-    return system.catheter.status()
+    return catheter.status()
 
 
 @router.post("/deflect", status_code=202, responses=refusals(409, 422))
-async def deflect(body: DeflectBody, system: System = Depends(get_system)) -> dict:
+async def deflect(body: DeflectBody, catheter: CatheterService = Depends(get_catheter_service)) -> dict:
     """Plan the coil pose and current for the tip angle, then move the UR10 there and ramp the
     current. 422 (nothing changes) when a limit binds: the angle, the stand-off, the current."""
     direction = None if body.direction is None else np.asarray(body.direction)
     try:
-        plan = await system.catheter.deflect(body.angle_deg, direction, body.standoff_mm)
+        plan = await catheter.deflect(body.angle_deg, direction, body.standoff_mm)
     except CatheterRefused as refused:
         raise refusal_from(refused) from None
-    return {"state": system.catheter.state, **plan.as_dict(),
+    return {"state": catheter.state, **plan.as_dict(),
             "predicted_angle_deg": round(float(np.degrees(plan.angle_at(plan.current))), 4)}
 
 
 @router.post("/insert", status_code=202, responses=refusals(409, 422))
-async def insert(body: InsertBody, system: System = Depends(get_system)) -> dict:
+async def insert(body: InsertBody, catheter: CatheterService = Depends(get_catheter_service)) -> dict:
     """Feed (positive) or retract (negative) the catheter by ``length_mm`` at ``speed_mm_s``."""
     try:
-        return system.catheter.insert(body.length_mm, body.speed_mm_s)
+        return catheter.insert(body.length_mm, body.speed_mm_s)
     except CatheterRefused as refused:
         raise refusal_from(refused) from None
 

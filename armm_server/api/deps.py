@@ -1,4 +1,6 @@
-"""Shared helpers of the API routers: the System of the running app, and the arm a path names.
+"""Shared helpers of the API routers: the System of the running app, its services, and the arm a
+path names. The app's lifespan puts each on ``app.state`` (app.py); a route asks for what it uses.
+(An ``HTTPConnection``, not a ``Request``: the WebSocket route asks for them too.)
 
 Every route is ``async def``: FastAPI runs plain ``def`` routes in a worker thread, and the System
 (arm state machines, drivers) belongs to the event loop's thread alone. A command handled in a
@@ -10,17 +12,33 @@ Refusals (their one shape, and the mapping of the services' exceptions) are in `
 
 from __future__ import annotations
 
-from fastapi import Request
+from starlette.requests import HTTPConnection
 
 from ..arms.handle import ArmHandle
+from ..services.catheter import CatheterService
+from ..services.registration import WorkspaceRegistration
+from ..services.telemetry import Telemetry
 from ..system import System
 from .errors import Refusal, unprocessable
 
-__all__ = ["get_arm", "get_system", "unprocessable"]
+__all__ = ["get_arm", "get_catheter_service", "get_registration_service", "get_system", "get_telemetry_service",
+           "unprocessable"]
 
 
-async def get_system(request: Request) -> System:
-    return request.app.state.system
+async def get_system(connection: HTTPConnection) -> System:
+    return connection.app.state.system
+
+
+async def get_catheter_service(connection: HTTPConnection) -> CatheterService:
+    return connection.app.state.catheter
+
+
+async def get_registration_service(connection: HTTPConnection) -> WorkspaceRegistration:
+    return connection.app.state.registration
+
+
+async def get_telemetry_service(connection: HTTPConnection) -> Telemetry:
+    return connection.app.state.telemetry
 
 
 def get_arm(system: System, name: str) -> ArmHandle:

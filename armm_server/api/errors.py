@@ -24,9 +24,9 @@ from fastapi import HTTPException
 from pydantic import BaseModel, ConfigDict, Field
 
 from ..arm import CommandRefused
-from ..catheter import CatheterRefused
 from ..objects import ObjectError
-from ..registration import RegistrationRefused
+from ..services.catheter import CatheterRefused
+from ..services.registration import RegistrationRefused
 from ..worker import WorkerError
 
 Limit = str | int | float

@@ -6,9 +6,9 @@ import numpy as np
 from fastapi import APIRouter, Depends
 from fastapi.responses import JSONResponse
 
-from ..registration import RegistrationRefused
+from ..services.registration import RegistrationRefused, WorkspaceRegistration
 from ..system import System
-from .deps import get_system
+from .deps import get_registration_service, get_system
 from .errors import Refusal, refusal_from, refusals
 from .models import RegistrationBody
 
@@ -16,17 +16,18 @@ router = APIRouter(prefix="/api/v1/registration", tags=["registration"])
 
 
 @router.get("/workspace")
-async def get_workspace(system: System = Depends(get_system)) -> dict:
+async def get_workspace(registration: WorkspaceRegistration = Depends(get_registration_service)) -> dict:
     """The transform in force, where it came from, its fit figures, and the automatic run's progress."""
-    return system.registration.as_dict()
+    return registration.as_dict()
 
 
 @router.post("/workspace", response_model=None, responses={202: {"description": "The automatic run started"},
                                                             **refusals(409, 422)})
-async def post_workspace(body: RegistrationBody, system: System = Depends(get_system)) -> dict | JSONResponse:
+async def post_workspace(body: RegistrationBody, system: System = Depends(get_system),
+                         registration: WorkspaceRegistration = Depends(get_registration_service)
+                         ) -> dict | JSONResponse:
     """From ``pairs`` (200 with the fit, or 422 with the reason and the figures; the old transform
     stays), or ``{"auto": true}`` (202: the UR10 visits the reference points; poll GET)."""
-    registration = system.registration
     if body.auto:
         if system.estop_latched:
             raise Refusal(409, "estop is latched: reset it first", state="estop")
@@ -46,8 +47,8 @@ async def post_workspace(body: RegistrationBody, system: System = Depends(get_sy
 
 
 @router.delete("/workspace/auto", responses=refusals(409))
-async def cancel_auto(system: System = Depends(get_system)) -> dict:
+async def cancel_auto(registration: WorkspaceRegistration = Depends(get_registration_service)) -> dict:
     """Stop a running automatic registration (the arm goes to standby where it is)."""
-    if not system.registration.cancel_auto():
-        raise Refusal(409, "no automatic registration is running", state=system.registration.auto.state)
+    if not registration.cancel_auto():
+        raise Refusal(409, "no automatic registration is running", state=registration.auto.state)
     return {"cancelled": True}

@@ -9,8 +9,9 @@ from fastapi import APIRouter, Depends, Query
 from fastapi.responses import JSONResponse
 
 from ..config import ArmmConfig
+from ..services.telemetry import Telemetry
 from ..system import System
-from .deps import get_system
+from .deps import get_system, get_telemetry_service
 from .errors import Refusal, refusals
 
 router = APIRouter(tags=["system"])
@@ -78,7 +79,8 @@ async def events(since: int = Query(0, ge=0), system: System = Depends(get_syste
 
 
 @router.get("/api/v1/diagnostics/loops")
-async def loop_diagnostics(system: System = Depends(get_system)) -> dict:
+async def loop_diagnostics(system: System = Depends(get_system),
+                           telemetry: Telemetry = Depends(get_telemetry_service)) -> dict:
     """Control-loop pacing per arm (periods, step times, deadline misses) and the simulators' own."""
     arms = {}
     for name, arm in system.arms.items():
@@ -93,8 +95,8 @@ async def loop_diagnostics(system: System = Depends(get_system)) -> dict:
         arms[name] = summary
     sim = system.sim
     simulators = {} if sim is None else sim.loop_stats()  # type: ignore[attr-defined]
-    telemetry = {"clients": system.telemetry.clients, "frames_built": system.telemetry.frames_built}
-    return {"arms": arms, "simulators": simulators, "event_loop_lag_ms": system.lag.summary(), "telemetry": telemetry}
+    clients = {"clients": telemetry.clients, "frames_built": telemetry.frames_built}
+    return {"arms": arms, "simulators": simulators, "event_loop_lag_ms": system.lag.summary(), "telemetry": clients}
 
 
 @router.post("/api/v1/diagnostics/loops/reset")

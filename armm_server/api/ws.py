@@ -5,17 +5,18 @@ from __future__ import annotations
 import contextlib
 import json
 
-from fastapi import APIRouter, WebSocket, WebSocketDisconnect
+from fastapi import APIRouter, Depends, WebSocket, WebSocketDisconnect
 
-from ..telemetry import Telemetry
+from ..services.telemetry import Telemetry
+from ..system import System
+from .deps import get_system, get_telemetry_service
 
 router = APIRouter()
 
 
 @router.websocket("/ws/telemetry")
-async def telemetry_socket(websocket: WebSocket) -> None:
-    system = websocket.app.state.system
-    telemetry: Telemetry = system.telemetry
+async def telemetry_socket(websocket: WebSocket, system: System = Depends(get_system),
+                           telemetry: Telemetry = Depends(get_telemetry_service)) -> None:
     await websocket.accept()
     telemetry.clients += 1
     try:

@@ -15,7 +15,11 @@ Planning is tens of milliseconds of Python (the current search, then an IK per c
 in the daemon's planning worker process (armm_server/worker.py), so the event loop — the arms'
 control tasks — is not held meanwhile; the checks, the frame and the plan's assembly stay here. A
 worker that crashes or times out refuses the deflection with 503 (nothing moved); without a
-worker (``system.worker`` unset) the search runs in a thread and the roll search here, as before.
+worker (``worker=None``) the search runs in a thread and the roll search here, as before.
+
+The UR10 is the catheter's while a deflection moves it or keeps the coil live: it holds the arm
+(one owner per arm, armm_server/arm.py). An automatic registration holds it the same way, and the
+arm refuses the catheter then (409 naming the holder), so the service need not ask the registration.
 """
 
 from __future__ import annotations
@@ -25,6 +29,7 @@ import contextlib
 import logging
 import math
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
 from typing import TYPE_CHECKING
 
@@ -33,15 +38,19 @@ import numpy as np
 from planner.magnetics import CurrentPlan, DeflectionModel, OutsideFieldMap, coil_pose, plan_current
 from planner.se3 import rotvec_to_matrix
 
-from .arm import ArmState
-from .arms.handle import ArmLeft
-from .config import CatheterConfig, CIDConfig, CoilConfig
-from .tasks import cancel_and_wait
-from .worker import WorkerError, field_map_spec, joint_margin, kinematics_spec
+from ..arm import ArmState
+from ..arms.handle import ArmHandle, ArmLeft
+from ..config import CatheterConfig, CIDConfig, CoilConfig
+from ..tasks import JobStarter, cancel_and_wait
+from ..worker import WorkerError, field_map_spec, joint_margin, kinematics_spec
 
 if TYPE_CHECKING:
-    from .system import System
-    from .worker import Worker
+    from drivers.base import CoilAmplifierDriver, InsertionDeviceDriver
+    from drivers.latest import Latest
+
+    from ..events import EventLog
+    from ..tracking import WorldModel
+    from ..worker import Worker
 
 log = logging.getLogger("armm.catheter")
 COMPONENT = "catheter"
@@ -109,11 +118,26 @@ class DeflectionPlan:
 
 
 class CatheterService:
-    def __init__(self, config: CatheterConfig, coil: CoilConfig, cid: CIDConfig, system: System) -> None:
+    """The coil and the CID, coordinated. Given what it uses: the arms (it steers the one that
+    carries the coil), the amplifier and CID drivers, the tracked world (for a tracked catheter
+    base), the event log, the System's job starter and estop query, and the planning worker
+    (None: plan here)."""
+
+    def __init__(self, config: CatheterConfig, coil: CoilConfig, cid_config: CIDConfig, *,
+                 arms: Mapping[str, ArmHandle], amplifier: CoilAmplifierDriver, cid: InsertionDeviceDriver,
+                 world: Latest[WorldModel], events: EventLog, start_job: JobStarter,
+                 estop_latched: Callable[[], bool], worker: Worker | None = None) -> None:
         self.config = config
         self.coil_config = coil
-        self.cid_config = cid
-        self.system = system
+        self.cid_config = cid_config
+        self.arms = arms
+        self.amplifier = amplifier
+        self.cid = cid
+        self.world = world
+        self.events = events
+        self.start_job = start_job
+        self.estop_latched = estop_latched
+        self.worker = worker
         fm = config.field_map
         self.field_spec = field_map_spec(fm)  # the same fit, built once in the planning worker's process
         self.fit = self.field_spec.build()
@@ -128,16 +152,10 @@ class CatheterService:
         self._insertion_started = self._insertion_until = 0.0
         log.info("field map %s fitted (%s, order %d): RMSE %.3f mT, mean relative error %.2f %%", fm.file,
                  fm.representation, fm.order, self.fit.stats["rmse_mT"], self.fit.stats["mean_relative_error_pct"])
-        worker = self.worker
         if worker is not None:  # built when the worker starts, not at the first deflection
             worker.preload(self.field_spec)
-            with contextlib.suppress(CatheterRefused, AttributeError):
+            with contextlib.suppress(CatheterRefused):
                 worker.preload(kinematics_spec(self._arm().config))
-
-    @property
-    def worker(self) -> Worker | None:
-        """The daemon's planning worker; None (plan here) until the System has one."""
-        return getattr(self.system, "worker", None)
 
     # ---- geometry ------------------------------------------------------------------------------
 
@@ -148,7 +166,7 @@ class CatheterService:
         e1 = np.asarray(cfg.base_direction, dtype=float)
         n = np.asarray(cfg.bending_normal, dtype=float)
         if cfg.anchor_body is not None:
-            world = self.system.tracking.world.value
+            world = self.world.value
             body = None if world is None else world.bodies.get(cfg.anchor_body)
             if body is None or not body.valid:
                 raise CatheterRefused(409, "anchor_body", f"the catheter's body {cfg.anchor_body!r} is not tracked now")
@@ -173,7 +191,7 @@ class CatheterService:
     async def plan_deflection_off_loop(self, angle_deg: float, direction: np.ndarray | None = None,
                                        standoff_mm: float | None = None) -> DeflectionPlan:
         """The same plan, its search (plan_current) in the planning worker's process; the checks and
-        the frame (the tracked anchor) here, on the loop. Without a worker (``system.worker`` unset),
+        the frame (the tracked anchor) here, on the loop. Without a worker,
         in a thread as before — which still holds the GIL against the loop."""
         ask = self._request(angle_deg, direction, standoff_mm)
         worker = self.worker
@@ -251,14 +269,15 @@ class CatheterService:
 
     async def deflect(self, angle_deg: float, direction: np.ndarray | None, standoff_mm: float | None
                       ) -> DeflectionPlan:
-        if self.system.estop_latched:
+        if self.estop_latched():
             raise CatheterRefused(409, "state", "estop is latched: reset it first")
-        fault = self.system.amplifier.status().fault
+        fault = self.amplifier.status().fault
         if fault:
             raise CatheterRefused(409, "state", f"the coil amplifier is faulted: {fault}")
         arm = self._arm()
-        if self.system.registration.auto.state == "running":
-            raise CatheterRefused(409, "state", "an automatic registration is moving the UR10")
+        holder = arm.owner
+        if holder not in (None, OWNER):  # refused before planning; the arm itself refuses a holder's rival below
+            raise CatheterRefused(409, "state", f"{arm.name} is held by {holder}: wait until it is done, or cancel it")
         # the fixed-coil checks take tens of ms, the roll search as long: off the event loop (in the
         # planning worker), so the control loops keep going
         plan = await self.plan_deflection_off_loop(angle_deg, direction, standoff_mm)
@@ -272,9 +291,9 @@ class CatheterService:
         await cancel_and_wait([previous])  # its hold of the arm ends before this one's begins
         self.plan = plan
         self.state, self.reason = "positioning", None
-        self._task = self.system.start_job("catheter:deflect", None, lambda: self._carry_out(arm, plan))
-        self.system.events.emit(COMPONENT, "catheter", f"deflect to {angle_deg:g}°: {plan.current:+.3f} A at "
-                                                       f"{plan.standoff * 1e3:.0f} mm", **plan.as_dict())
+        self._task = self.start_job("catheter:deflect", None, lambda: self._carry_out(arm, plan))
+        self.events.emit(COMPONENT, "catheter", f"deflect to {angle_deg:g}°: {plan.current:+.3f} A at "
+                                                f"{plan.standoff * 1e3:.0f} mm", **plan.as_dict())
         return plan
 
     @property
@@ -284,9 +303,9 @@ class CatheterService:
         except CatheterRefused:
             return None
 
-    def _arm(self):
-        arm = self.system.arms.get("ur10") or next(
-            (a for a in self.system.arms.values() if a.config.tool.kind == "coil"), None)
+    def _arm(self) -> ArmHandle:
+        arm = self.arms.get("ur10") or next(
+            (a for a in self.arms.values() if a.config.tool.kind == "coil"), None)
         if arm is None:
             raise CatheterRefused(409, "state", "no arm carries the coil")
         return arm
@@ -329,7 +348,7 @@ class CatheterService:
         return best
 
     async def _carry_out(self, arm, plan: DeflectionPlan) -> None:
-        amplifier = self.system.amplifier
+        amplifier = self.amplifier
         try:
             await arm.acquire(OWNER, f"holds the coil for a deflection to {math.degrees(plan.angle):.1f}°")
             amplifier.set_current(0.0)  # never move a live coil over the patient
@@ -360,8 +379,8 @@ class CatheterService:
             await self._until(steady, abs(plan.current) / 0.5 + 10.0, "the current did not reach its target",
                               lambda: self._check_live(arm, target))
             self.state = "holding"
-            self.system.events.emit(COMPONENT, "catheter", f"holding {plan.current:+.3f} A: tip predicted at "
-                                                           f"{self.predicted_angle_deg():.2f}°")
+            self.events.emit(COMPONENT, "catheter", f"holding {plan.current:+.3f} A: tip predicted at "
+                                                    f"{self.predicted_angle_deg():.2f}°")
             while True:
                 await asyncio.sleep(0.01)
                 self._check_live(arm, target)
@@ -373,29 +392,29 @@ class CatheterService:
         except Exception as exc:  # whatever stopped it: current to 0, say why
             amplifier.ramp_to_zero()
             self.state, self.reason = "fault", str(exc)
-            self.system.events.emit(COMPONENT, "catheter", f"deflection failed: {exc}; coil current to 0 A",
-                                    logging.WARNING)
+            self.events.emit(COMPONENT, "catheter", f"deflection failed: {exc}; coil current to 0 A",
+                             logging.WARNING)
         with contextlib.suppress(Exception):
             await arm.release(OWNER)
 
     def _check_devices(self) -> None:
-        amp = self.system.amplifier.status()
+        amp = self.amplifier.status()
         if amp.fault:
             raise RuntimeError(f"coil amplifier fault: {amp.fault}")
-        if self.system.estop_latched:
+        if self.estop_latched():
             raise RuntimeError("estop")
 
     def _check_live(self, arm, target) -> None:
         """While the coil is live, the field at the tip is only what was planned if the coil stays
         where it was put: the moment the UR10 leaves its pose (standby, the hand, a fault, an estop,
         another target) or the amplifier or the CID faults, this raises and the current ramps to 0."""
-        amp, cid = self.system.amplifier.status(), self.system.cid.status()
+        amp, cid = self.amplifier.status(), self.cid.status()
         if arm.state != ArmState.REACHED or arm.target_seq != target:
             raise RuntimeError(f"{arm.name} left the coil pose ({arm.state}: {arm.reason})")
         if amp.fault:
             raise RuntimeError(f"coil amplifier fault: {amp.fault}")
         if cid.fault:
-            self.system.cid.stop()
+            self.cid.stop()
             raise RuntimeError(f"CID fault: {cid.fault}")
 
     @property
@@ -409,10 +428,10 @@ class CatheterService:
         while not condition():
             if check is not None:
                 check()
-            fault = self.system.amplifier.status().fault
+            fault = self.amplifier.status().fault
             if fault:
                 raise RuntimeError(f"coil amplifier fault: {fault}")
-            if self.system.estop_latched:
+            if self.estop_latched():
                 raise RuntimeError("estop")
             if asyncio.get_running_loop().time() > deadline:
                 raise RuntimeError(message)
@@ -421,15 +440,15 @@ class CatheterService:
     def cancel(self, reason: str) -> None:
         if self._task is not None and not self._task.done():
             self._task.cancel()
-            self.system.events.emit(COMPONENT, "catheter", f"deflection cancelled: {reason}")
+            self.events.emit(COMPONENT, "catheter", f"deflection cancelled: {reason}")
         self._task = None
 
     def stop(self, reason: str) -> None:
         """Estop or shutdown: current to 0, CID still."""
         self.cancel(reason)
-        self.system.amplifier.ramp_to_zero()
+        self.amplifier.ramp_to_zero()
         with contextlib.suppress(Exception):
-            self.system.cid.stop()
+            self.cid.stop()
         if self.plan is not None:
             self.state, self.reason = "idle", reason
 
@@ -439,12 +458,12 @@ class CatheterService:
     # ---- insertion -----------------------------------------------------------------------------
 
     def insert(self, length_mm: float, speed_mm_s: float) -> dict:
-        if self.system.estop_latched:
+        if self.estop_latched():
             raise CatheterRefused(409, "state", "estop is latched: reset it first")
         limit = self.cid_config.max_speed_mm_s
         if not 0 < speed_mm_s <= limit:
             raise CatheterRefused(422, "speed_mm_s", f"{speed_mm_s:g} mm/s is outside (0, {limit:g}] mm/s")
-        status = self.system.cid.status()
+        status = self.cid.status()
         if status.fault:
             raise CatheterRefused(409, "state", f"the CID is faulted: {status.fault}")
         base = status.target_length_m
@@ -458,9 +477,9 @@ class CatheterService:
         self.insertion_error_pct = None
         self._insertion_until = time.monotonic() + abs(length_mm) / speed_mm_s + 3.0  # give up waiting then
         self._insertion_started = time.monotonic()
-        self.system.cid.move_to(target * 1e-3, speed_mm_s * 1e-3)
-        self.system.events.emit(COMPONENT, "catheter", f"insert {length_mm:+g} mm at {speed_mm_s:g} mm/s → "
-                                                       f"{target:g} mm", length_mm=length_mm)
+        self.cid.move_to(target * 1e-3, speed_mm_s * 1e-3)
+        self.events.emit(COMPONENT, "catheter", f"insert {length_mm:+g} mm at {speed_mm_s:g} mm/s → "
+                                                f"{target:g} mm", length_mm=length_mm)
         return {"commanded_length_mm": round(target, 3), "speed_mm_s": speed_mm_s,
                 "insertion_length_mm": round(status.length_m * 1e3, 3)}
 
@@ -470,11 +489,11 @@ class CatheterService:
         """The tip angle the measured coil current gives, with the coil where the plan put it."""
         if self.plan is None:
             return None
-        return math.degrees(self.plan.angle_at(self.system.amplifier.status().current_a))
+        return math.degrees(self.plan.angle_at(self.amplifier.status().current_a))
 
     def status(self) -> dict:
-        amp = self.system.amplifier.status()
-        cid = self.system.cid.status()
+        amp = self.amplifier.status()
+        cid = self.cid.status()
         plan = self.plan
         field = force = None
         if plan is not None:

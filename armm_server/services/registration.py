@@ -29,6 +29,7 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -38,15 +39,17 @@ import numpy as np
 from planner.registration import DegenerateError, RegistrationFit, fit_registration
 from planner.se3 import invert_transform
 
-from .arm import ArmState
-from .arms.handle import ArmLeft
-from .config import RegistrationConfig
-from .tasks import cancel_and_wait
-from .worker import kinematics_spec
+from ..arm import ArmState
+from ..arms.handle import ArmHandle, ArmLeft
+from ..config import RegistrationConfig
+from ..tasks import JobStarter, cancel_and_wait
+from ..worker import kinematics_spec
 
 if TYPE_CHECKING:
-    from .system import System
-    from .worker import Worker
+    from ..events import EventLog
+    from ..objects import ObjectRegistry
+    from ..tracking import TrackingTask
+    from ..worker import Worker
 
 log = logging.getLogger("armm.registration")
 COMPONENT = "registration"
@@ -92,9 +95,23 @@ class AutoRun:
 
 
 class WorkspaceRegistration:
-    def __init__(self, config: RegistrationConfig, initial: np.ndarray, system: System) -> None:
+    """T_O^G: fitted, kept, applied. Given what it uses: the arms (the calibration arm is one), the
+    tracking task (its frames, and the transform it applies), the registered objects (static ones
+    are placed again in a new {G}), the event log, the System's job starter, the planning worker
+    (None: compute here), and ``coil_live(arm)``: whether a deflection keeps that arm's coil live
+    (the arm's own hold says so too, but a process arm's status reaches the daemon a period late)."""
+
+    def __init__(self, config: RegistrationConfig, initial: np.ndarray, *, arms: Mapping[str, ArmHandle],
+                 tracking: TrackingTask, objects: ObjectRegistry, events: EventLog, start_job: JobStarter,
+                 coil_live: Callable[[str], bool], worker: Worker | None = None) -> None:
         self.config = config
-        self.system = system
+        self.arms = arms
+        self.tracking = tracking
+        self.objects = objects
+        self.events = events
+        self.start_job = start_job
+        self.coil_live = coil_live
+        self.worker = worker
         self.T = np.asarray(initial, dtype=float)
         self.source = "config"
         self.accepted_at: float | None = None
@@ -104,10 +121,8 @@ class WorkspaceRegistration:
         self._task: asyncio.Task | None = None  # the automatic run
         self._objects_task: asyncio.Task | None = None  # static objects placed again after a new fit
         self._load()
-        worker = self.worker
-        if worker is not None:  # the calibration arm's model, built when the worker starts
-            with contextlib.suppress(KeyError, AttributeError):
-                worker.preload(kinematics_spec(system.arms[config.arm].config))
+        if worker is not None and config.arm in arms:  # the calibration arm's model, built when the worker starts
+            worker.preload(kinematics_spec(arms[config.arm].config))
 
     # ---- persistence ---------------------------------------------------------------------------
 
@@ -125,8 +140,8 @@ class WorkspaceRegistration:
             if T.shape != (4, 4) or not np.isfinite(T).all() or not _is_rigid(T):
                 raise ValueError("T_O_G is not a rigid transform")
         except (OSError, ValueError, KeyError, TypeError) as exc:
-            self.system.events.emit(COMPONENT, "registration", f"stored registration {path} ignored: {exc}",
-                                    logging.ERROR, path=str(path))
+            self.events.emit(COMPONENT, "registration", f"stored registration {path} ignored: {exc}",
+                             logging.ERROR, path=str(path))
             return
         self.T = T
         self.source = f"stored ({data.get('source', 'unknown')})"
@@ -173,7 +188,7 @@ class WorkspaceRegistration:
 
     async def fit_off_loop(self, tracker_m: np.ndarray, global_m: np.ndarray, source: str) -> dict:
         """:meth:`fit`, the fit (its leave-one-out refits) in the planning worker's process; here
-        without a worker (``system.worker`` unset). A worker that crashes or times out raises
+        without a worker. A worker that crashes or times out raises
         :class:`armm_server.worker.WorkerError` (nothing changes)."""
         self._check_pairs(tracker_m, source)
         worker = self.worker
@@ -186,11 +201,6 @@ class WorkspaceRegistration:
             self._refused("pairs", f"degenerate point pairs: {exc}", {})
         self._check_pairs(tracker_m, source)  # again: an automatic run may have started meanwhile
         return self._accept(fit, source)
-
-    @property
-    def worker(self) -> Worker | None:
-        """The daemon's planning worker; None (compute here) until the System has one."""
-        return getattr(self.system, "worker", None)
 
     def _check_pairs(self, tracker_m: np.ndarray, source: str) -> None:
         if source == "pairs" and self.auto.state == "running":
@@ -215,7 +225,7 @@ class WorkspaceRegistration:
 
     def _refused(self, field_name: str, message: str, result: dict) -> None:
         self.last_refused = {"error": message, "figures": result, "at": time.time()}
-        self.system.events.emit(COMPONENT, "registration", f"registration refused: {message}", logging.WARNING)
+        self.events.emit(COMPONENT, "registration", f"registration refused: {message}", logging.WARNING)
         raise RegistrationRefused(field_name, message, result)
 
     def apply(self, T: np.ndarray, source: str, result: dict) -> None:
@@ -226,13 +236,13 @@ class WorkspaceRegistration:
         self.accepted_at = accepted_at
         self.last = result
         self.last_refused = None
-        self.system.tracking.set_registration(self.T)
-        self.system.events.emit(COMPONENT, "registration",
-                                f"workspace registration accepted ({source}): RMS {result.get('rms_mm')} mm, "
-                                f"max {result.get('max_mm')} mm", rms_mm=result.get("rms_mm"))
+        self.tracking.set_registration(self.T)
+        self.events.emit(COMPONENT, "registration",
+                         f"workspace registration accepted ({source}): RMS {result.get('rms_mm')} mm, "
+                         f"max {result.get('max_mm')} mm", rms_mm=result.get("rms_mm"))
         if self._objects_task is not None:
             self._objects_task.cancel()  # a newer registration: its own placement supersedes it
-        self._objects_task = self.system.start_job("registration:objects", None, self._replace_static_objects)
+        self._objects_task = self.start_job("registration:objects", None, self._replace_static_objects)
 
     async def close(self) -> None:
         """Shutdown: an automatic run stops its arm (as cancelling it does) and ends, and so does a
@@ -241,7 +251,7 @@ class WorkspaceRegistration:
 
     async def _replace_static_objects(self) -> None:
         """Static objects were fixed in the old {G}: place them again from the first frame in the new one."""
-        tracking = self.system.tracking
+        tracking = self.tracking
         world = tracking.world.value
         version = tracking.world.version
         try:
@@ -251,28 +261,28 @@ class WorkspaceRegistration:
             pass
         if world is None:
             return
-        stale = self.system.objects.replace_static(world)
+        stale = self.objects.replace_static(world)
         if stale:
-            self.system.events.emit(COMPONENT, "registration",
-                                    f"static objects not seen after the new registration keep their old place: "
-                                    f"{', '.join(stale)}; register them again", logging.WARNING, objects=stale)
+            self.events.emit(COMPONENT, "registration",
+                             f"static objects not seen after the new registration keep their old place: "
+                             f"{', '.join(stale)}; register them again", logging.WARNING, objects=stale)
 
     # ---- automatic -----------------------------------------------------------------------------
 
     def start_auto(self) -> AutoRun:
         if self._task is not None and not self._task.done():
             raise RegistrationRefused("auto", "an automatic registration is already running")
-        arm = self.system.arms.get(self.config.arm)
+        arm = self.arms.get(self.config.arm)
         if arm is None:
             raise RegistrationRefused("auto", f"registration.arm {self.config.arm!r} is not a configured arm")
-        if self.system.catheter.live and self.system.catheter.arm_name == arm.name:
+        if self.coil_live(arm.name):
             raise RegistrationRefused("auto", f"{arm.name} holds the coil for a deflection: not now")
         if arm.owner is not None and arm.owner != OWNER:
             raise RegistrationRefused("auto", f"{arm.name} is held by {arm.owner}: not now")
         self.auto = AutoRun("running", 0, len(self.config.reference_points_mm), started_at=time.time())
-        self._task = self.system.start_job("registration:auto", None, self._run_auto)
-        self.system.events.emit(COMPONENT, "registration",
-                                f"automatic registration started: {self.auto.of} points with {self.config.arm}")
+        self._task = self.start_job("registration:auto", None, self._run_auto)
+        self.events.emit(COMPONENT, "registration",
+                         f"automatic registration started: {self.auto.of} points with {self.config.arm}")
         return self.auto
 
     def cancel_auto(self) -> bool:
@@ -282,7 +292,7 @@ class WorkspaceRegistration:
         return True
 
     async def _run_auto(self) -> None:
-        arm = self.system.arms[self.config.arm]
+        arm = self.arms[self.config.arm]
         cfg = self.config
         tracker_points, global_points = [], []
         try:
@@ -339,7 +349,7 @@ class WorkspaceRegistration:
         with contextlib.suppress(Exception):  # already stopped (estop, fault): nothing to add
             await arm.standby(message)
         await self._release(arm)
-        self.system.events.emit(COMPONENT, "registration", message, logging.WARNING)
+        self.events.emit(COMPONENT, "registration", message, logging.WARNING)
 
     @staticmethod
     async def _release(arm) -> None:
@@ -348,7 +358,7 @@ class WorkspaceRegistration:
 
     async def _tracked_position(self, body: str, samples: int) -> np.ndarray:
         """The mean of ``samples`` valid frames of ``body``, in {O} (undoing the transform in force)."""
-        tracking = self.system.tracking
+        tracking = self.tracking
         T_G_O = invert_transform(tracking.T_O_G)
         seen: list[np.ndarray] = []
         version = tracking.world.version

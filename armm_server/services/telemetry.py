@@ -4,6 +4,10 @@ One frame is built and serialised per tick, whatever the number of clients; each
 waits for the newest frame and skips the ones it missed (a latest-value slot, DESIGN.md), so a
 stalled client costs the daemon nothing. Events are not skipped: each client is sent every event
 since the last one it received, read from the bounded event history by sequence number.
+
+What a frame holds is not this module's to know: ``sample()`` (given by the composition root,
+which knows the System and the services) returns the frame's body (estop, arms, world, catheter),
+and this module stamps, serialises, paces and fans it out.
 """
 
 from __future__ import annotations
@@ -11,48 +15,45 @@ from __future__ import annotations
 import asyncio
 import json
 import time
+from collections.abc import Callable
 from typing import TYPE_CHECKING
 
 from drivers.latest import Latest
 
 if TYPE_CHECKING:
-    from .system import System
+    from ..events import EventLog
+    from ..health import Health
 
 SCHEMA = 1
 
 
 class Telemetry:
-    def __init__(self, system: System, rate_hz: float) -> None:
-        self.system = system
+    """``sample()``: the latest state of everything, as the frame's body; ``layout``: what a new
+    client gets once on connect beside it (the workspace); the event log and the health it beats."""
+
+    def __init__(self, rate_hz: float, sample: Callable[[], dict], layout: dict, events: EventLog,
+                 health: Health) -> None:
         self.rate_hz = rate_hz
+        self.sample = sample
+        self.layout = layout
+        self.events = events
+        self.health = health
         # Frames are stored serialised, without their closing brace, so that each client can
         # append its own events without re-serialising the frame.
         self.frames: Latest[str] = Latest()
         self.clients = 0
         self.frames_built = 0
-        system.health.register("telemetry", max_silence_s=max(0.5, 5.0 / rate_hz))
+        health.register("telemetry", max_silence_s=max(0.5, 5.0 / rate_hz))
 
     def frame(self, kind: str = "telemetry") -> dict:
-        s = self.system
-        return {
-            "type": kind,
-            "schema": SCHEMA,
-            "stamp_ns": time.monotonic_ns(),
-            "estop": s.estop_latched,
-            "arms": [arm.telemetry() for arm in s.arms.values()],
-            "world": s.world_dict(),
-            "catheter": s.catheter_dict(),
-        }
+        return {"type": kind, "schema": SCHEMA, "stamp_ns": time.monotonic_ns(), **self.sample()}
 
     def snapshot(self) -> dict:
         """The full picture a new client gets on connect: a frame plus the static layout."""
-        s = self.system
         out = self.frame("snapshot")
-        ws = s.config.workspace
-        out["workspace"] = {"center_mm": list(ws.center_mm), "radius_mm": ws.radius_mm,
-                            "floor_z_mm": ws.floor_z_mm}
+        out.update(self.layout)
         out["telemetry_rate_hz"] = self.rate_hz
-        out["events"] = [e.as_dict() for e in s.events.recent()]
+        out["events"] = [e.as_dict() for e in self.events.recent()]
         return out
 
     async def run(self) -> None:
@@ -63,7 +64,7 @@ class Telemetry:
             text = json.dumps(self.frame(), separators=(",", ":"))
             self.frames.publish(text[:-1])
             self.frames_built += 1
-            self.system.health.beat("telemetry")
+            self.health.beat("telemetry")
             deadline += period
             delay = deadline - loop.time()
             if delay < -period:

@@ -19,7 +19,7 @@ import pytest
 import yaml
 
 from armm_server.arm import ArmState
-from tests.conftest import CONFIG, ROOT, config_with, free_port, lifespan_client, until
+from tests.conftest import CONFIG, ROOT, config_with, free_port, lifespan_client, lifespan_daemon, until
 from tests.integration.test_api import DOWN
 
 TARGET_UR10 = {"position_mm": [-300, 280, 420], "rotvec_rad": DOWN}
@@ -184,7 +184,8 @@ async def test_the_arm_processes_stop_their_robots_when_the_daemon_is_killed(tmp
 
 
 async def test_one_owner_per_arm_and_estop_overrides_it() -> None:
-    async with lifespan_client(config_with()) as (client, system):
+    async with lifespan_daemon(config_with()) as (client, daemon):
+        system = daemon.system
         await arms_connected(system)
         auto = await client.post("/api/v1/registration/workspace", json={"auto": True})
         assert auto.status_code == 202
@@ -198,7 +199,7 @@ async def test_one_owner_per_arm_and_estop_overrides_it() -> None:
         assert (await client.post("/api/v1/arms/ur5/target", json=TARGET_UR5)).status_code == 202
         assert (await client.post("/api/v1/estop")).status_code == 200
         await until(lambda: system.arms["ur10"].owner is None, 5.0)
-        await until(lambda: system.registration.auto.state in ("failed", "cancelled"), 5.0)
+        await until(lambda: daemon.registration.auto.state in ("failed", "cancelled"), 5.0)
         assert (await client.post("/api/v1/estop/reset")).status_code == 200
 
 

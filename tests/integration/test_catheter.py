@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from tests.conftest import config_with, lifespan_client
+from tests.conftest import config_with, lifespan_client, lifespan_daemon
 
 
 async def arms_ready(system, timeout: float = 10.0) -> None:
@@ -31,7 +31,8 @@ async def until(client, predicate, timeout: float = 60.0) -> dict:
 
 
 async def test_deflect_to_30_degrees_then_insert_20_mm(config) -> None:
-    async with lifespan_client(config) as (client, system):
+    async with lifespan_daemon(config) as (client, daemon):
+        system = daemon.system
         await arms_ready(system)
         response = await client.post("/api/v1/catheter/deflect", json={"angle_deg": 30.0})
         assert response.status_code == 202, response.text
@@ -66,9 +67,8 @@ async def test_deflect_to_30_degrees_then_insert_20_mm(config) -> None:
         assert state["insertion_length_mm"] - start == pytest.approx(20.0, abs=0.1)
         assert state["commanded_length_mm"] == pytest.approx(start + 20.0, abs=1e-6)
         assert state["insertion_error_pct"] < 0.5
-        frame = system.telemetry.frame() if hasattr(system.telemetry, "frame") else None
-        if frame is not None:
-            assert frame["catheter"]["predicted_angle_deg"] is not None
+        frame = daemon.telemetry.frame()
+        assert frame["catheter"]["predicted_angle_deg"] is not None
 
 
 @pytest.mark.parametrize(("path", "body", "field"), [

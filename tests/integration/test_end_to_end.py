@@ -14,7 +14,7 @@ import websockets
 
 from armm_server.arm import ArmState
 from armm_server.config import ArmmConfig
-from tests.conftest import config_with, served, until
+from tests.conftest import config_with, served, served_daemon, until
 
 DOWN = [3.14159265, 0.0, 0.0]
 TARGETS = {"ur10": [-300.0, 280.0, 420.0], "ur5": [320.0, -260.0, 330.0]}
@@ -133,21 +133,21 @@ async def test_a_crashed_task_fails_health_and_leaves_the_arms_safe() -> None:
 
 
 async def test_a_client_that_never_reads_costs_the_others_nothing(config: ArmmConfig) -> None:
-    async with served(config) as (address, system):
+    async with served_daemon(config) as (address, daemon):
         stalled = await websockets.connect(f"ws://{address}/ws/telemetry", max_size=None)
         try:
             stalled.transport.pause_reading()  # type: ignore[attr-defined]
             async with websockets.connect(f"ws://{address}/ws/telemetry") as reader:
                 await reader.recv()
-                built_before = system.telemetry.frames_built
+                built_before = daemon.telemetry.frames_built
                 received = 0
                 async with asyncio.timeout(10):
                     while received < 45:  # 1.5 s at 30 Hz
                         await reader.recv()
                         received += 1
-                built = system.telemetry.frames_built - built_before
+                built = daemon.telemetry.frames_built - built_before
                 assert received >= built - 3  # the reader got (nearly) every frame while the other stalled
-                assert system.telemetry.clients == 2
+                assert daemon.telemetry.clients == 2
         finally:
             stalled.transport.resume_reading()  # type: ignore[attr-defined]
             await stalled.close()

@@ -11,7 +11,7 @@ import json
 import httpx
 import numpy as np
 
-from tests.conftest import lifespan_client
+from tests.conftest import lifespan_client, lifespan_daemon
 
 DOWN = [3.14159265, 0.0, 0.0]
 SHAPE = {"detail", "field", "limit", "state", "holder"}
@@ -98,8 +98,8 @@ async def test_state_refusals_name_the_state(config) -> None:
 
 
 async def test_the_other_resources_refuse_in_the_same_shape(config) -> None:
-    async with lifespan_client(config) as (client, system):
-        transform = system.registration.T.copy()
+    async with lifespan_daemon(config) as (client, daemon):
+        transform = daemon.registration.T.copy()
         pairs = [{"tracker_mm": [float("nan"), 0, 0], "global_mm": [0, 0, 0]}] * 3
         nan = refused(await post_json(client, "/api/v1/registration/workspace",
                                       json.dumps({"pairs": pairs}, allow_nan=True)), 422, frozenset({"errors"}))
@@ -115,7 +115,7 @@ async def test_the_other_resources_refuse_in_the_same_shape(config) -> None:
                       frozenset({"figures", "T_O_G_in_force"}))
         assert fit["field"] == "pairs" and fit["detail"].startswith("pairs: degenerate point pairs")
         assert fit["T_O_G_in_force"] == transform.round(9).tolist()
-        assert np.array_equal(system.registration.T, transform) and system.registration.source == "config"
+        assert np.array_equal(daemon.registration.T, transform) and daemon.registration.source == "config"
 
         angle = refused(await client.post("/api/v1/catheter/deflect", json={"angle_deg": 150.0}), 422)
         assert angle["field"] == "angle_deg" and angle["detail"].startswith("angle_deg: 150° exceeds")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from planner.se3 import transform_from_rotvec
-from tests.conftest import config_with, lifespan_client
+from tests.conftest import config_with, lifespan_client, lifespan_daemon
 
 TRUTH = transform_from_rotvec(np.array([0.12, -0.08, 0.05]), np.array([0.02, -0.03, 0.4]))
 
@@ -129,11 +129,11 @@ async def test_automatic_registration_with_the_ur10_recovers_the_rooms_transform
 async def test_a_shutdown_during_an_automatic_run_ends_it_and_leaves_the_arm_stopped(tmp_path) -> None:
     """The run is cancelled as by the clinician (the test's task-leak check fails one left behind);
     what had not been fitted is not applied."""
-    async with lifespan_client(store_config(tmp_path)) as (client, system):
+    async with lifespan_daemon(store_config(tmp_path)) as (client, daemon):
         assert (await client.post("/api/v1/registration/workspace", json={"auto": True})).status_code == 202
         await asyncio.sleep(0.3)
-    assert system.registration.auto.state == "cancelled" and system.registration.source == "config"
-    assert system.arms["ur10"].state.value == "standby"
+    assert daemon.registration.auto.state == "cancelled" and daemon.registration.source == "config"
+    assert daemon.system.arms["ur10"].state.value == "standby"
     assert not (tmp_path / "registration.json").exists()
 
 

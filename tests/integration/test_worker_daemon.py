@@ -14,7 +14,7 @@ import numpy as np
 from armm_server.config import ArmmConfig
 from armm_server.worker import Worker
 from planner.se3 import transform_from_rotvec
-from tests.conftest import config_with, lifespan_client
+from tests.conftest import config_with, lifespan_daemon
 
 
 async def arms_ready(system) -> None:
@@ -33,7 +33,8 @@ def private_config(tmp_path: Path) -> ArmmConfig:
 
 
 async def test_the_daemons_deflection_and_fit_run_in_the_worker(tmp_path: Path) -> None:
-    async with lifespan_client(private_config(tmp_path)) as (client, system):
+    async with lifespan_daemon(private_config(tmp_path)) as (client, daemon):
+        system = daemon.system
         own = getattr(system, "worker", None) is None  # until System owns one: attach one here
         worker = Worker(system.events, timeout_s=120.0) if own else system.worker
         if own:
@@ -42,7 +43,7 @@ async def test_the_daemons_deflection_and_fit_run_in_the_worker(tmp_path: Path) 
         try:
             await arms_ready(system)
             calls, restarts = worker.calls, worker.restarts
-            inline = system.catheter.plan_deflection(30.0)
+            inline = daemon.catheter.plan_deflection(30.0)
             response = await client.post("/api/v1/catheter/deflect", json={"angle_deg": 30.0})
             assert response.status_code == 202, response.text
             plan = response.json()
@@ -53,9 +54,9 @@ async def test_the_daemons_deflection_and_fit_run_in_the_worker(tmp_path: Path) 
             T = transform_from_rotvec(np.array([0.01, -0.02, 0.005]), np.array([0.0, 0.0, 0.05]))
             tracker = np.array([[0.0, 0.0, 0.0], [0.3, 0.0, 0.0], [0.0, 0.3, 0.0], [0.0, 0.0, 0.3], [0.2, 0.2, 0.1]])
             world = tracker @ T[:3, :3].T + T[:3, 3]
-            result = await system.registration.fit_off_loop(tracker, world, "pairs")
+            result = await daemon.registration.fit_off_loop(tracker, world, "pairs")
             assert worker.calls == calls + 3 and result["rms_mm"] < 1e-6
-            np.testing.assert_allclose(system.registration.T, T, atol=1e-12)
+            np.testing.assert_allclose(daemon.registration.T, T, atol=1e-12)
 
             (pid,) = worker.pids
             os.kill(pid, signal.SIGKILL)
@@ -67,7 +68,7 @@ async def test_the_daemons_deflection_and_fit_run_in_the_worker(tmp_path: Path) 
             assert worker.pids != [pid] and worker.restarts == restarts + 1
             assert any(e.source == "worker" and f"{pid} died" in e.message for e in system.events.recent(200))
         finally:
-            system.catheter.stop("test over")
+            daemon.catheter.stop("test over")
             if own:
                 await worker.close()
                 del system.worker

@@ -11,9 +11,9 @@ from pydantic import ValidationError
 from armm_server.api.errors import Refusal, refusal_from, refusal_from_validation, unprocessable
 from armm_server.api.models import RegistrationBody, SimBodyBody, TargetBody
 from armm_server.arm import CommandRefused
-from armm_server.catheter import CatheterRefused
 from armm_server.objects import ObjectError
-from armm_server.registration import RegistrationRefused
+from armm_server.services.catheter import CatheterRefused
+from armm_server.services.registration import RegistrationRefused
 
 SHAPE = {"detail", "field", "limit", "state", "holder"}
 

@@ -13,15 +13,14 @@ import signal
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
 from armm_server.arm import pose_transform
-from armm_server.catheter import ROLLS_RAD, CatheterService
 from armm_server.config import ArmmConfig
 from armm_server.events import EventLog
+from armm_server.services.catheter import ROLLS_RAD, CatheterService
 from armm_server.worker import (
     KinematicsSpec,
     Worker,
@@ -32,6 +31,8 @@ from armm_server.worker import (
     field_map_spec,
     kinematics_spec,
 )
+from drivers.latest import Latest
+from drivers.mock import MockAmplifier, MockInsertionDevice
 from planner.ik import inverse_kinematics
 from planner.kinematics import ArmKinematics
 from planner.magnetics import DeflectionModel, plan_current
@@ -62,6 +63,17 @@ def assert_same(a: object, b: object) -> None:
         assert isinstance(b, float) and math.isnan(b)
     else:
         assert a == b
+
+
+def planning_catheter(config: ArmmConfig, worker: object = None) -> CatheterService:
+    """The catheter service for its plans alone: no arm, inert devices, no job ever started."""
+
+    def no_jobs(*args: object) -> asyncio.Task:
+        raise AssertionError("a planning test started a job")
+
+    return CatheterService(config.catheter, config.coil, config.cid, arms={}, amplifier=MockAmplifier(),
+                           cid=MockInsertionDevice(), world=Latest(), events=EventLog(), start_job=no_jobs,
+                           estop_latched=lambda: False, worker=worker)  # type: ignore[arg-type]
 
 
 def the_model(config: ArmmConfig) -> DeflectionModel:
@@ -96,8 +108,8 @@ async def test_a_deflection_plan_in_the_worker_is_the_inline_plan(worker: Worker
 
 
 async def test_the_catheter_plans_the_same_with_and_without_the_worker(worker: Worker, config: ArmmConfig) -> None:
-    with_worker = CatheterService(config.catheter, config.coil, config.cid, SimpleNamespace(worker=worker))
-    without = CatheterService(config.catheter, config.coil, config.cid, SimpleNamespace())
+    with_worker = planning_catheter(config, worker)
+    without = planning_catheter(config)
     assert without.worker is None and with_worker.worker is worker
     for angle_deg, direction, standoff_mm in [(30.0, None, None), (-20.0, None, 25.0),
                                               (40.0, np.array([0.0, 0.3, 1.0]), None)]:
@@ -160,7 +172,7 @@ async def test_the_coil_roll_search_in_the_worker_is_the_catheters(worker: Worke
         async def solve_reachability(self, p_g: np.ndarray, R_g: np.ndarray) -> np.ndarray | None:
             return inverse_kinematics(kin, p_g, R_g, q_current)
 
-    service = CatheterService(config.catheter, config.coil, config.cid, SimpleNamespace())
+    service = planning_catheter(config)
     for angle_deg, standoff_mm in ((20.0, None), (45.0, None), (65.0, 20.0)):
         plan = service.plan_deflection(angle_deg, None, standoff_mm)
         here = await service._roll_search_here(Here(), plan)
@@ -262,7 +274,7 @@ async def test_a_failed_worker_call_refuses_the_deflection_with_503(config: Armm
         async def plan_deflection(self, *args: object, **kwargs: object) -> None:
             raise WorkerCrashed("deflection plan: the planning worker process died during the call")
 
-    service = CatheterService(config.catheter, config.coil, config.cid, SimpleNamespace(worker=Crashing()))
+    service = planning_catheter(config, Crashing())
     with pytest.raises(Exception, match="could not be planned now") as refused:
         await service.plan_deflection_off_loop(30.0)
     assert refused.value.status == 503  # type: ignore[attr-defined]

@@ -1,0 +1,64 @@
+"""The composition root: the System and the services over it, built from one configuration and
+wired together here, the one place that knows both.
+
+The System (system.py) builds the drivers and runs the tasks; it knows no service. The services
+(services/) are each given the handles and holders they use, never the System. This module
+builds both, hands each service its part of the System, and hooks the services on to it: the
+catheter ends its deflection on an estop, both it and the registration end what they started at
+shutdown (before the arms stop), telemetry runs as one of the System's supervised tasks. The
+app's lifespan (app.py) runs a :class:`Daemon`; the API reaches the services through
+``app.state`` (api/deps.py), not through the System.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from collections.abc import AsyncIterator
+
+import numpy as np
+
+from .config import ArmmConfig
+from .services.catheter import CatheterService
+from .services.registration import WorkspaceRegistration
+from .services.telemetry import Telemetry
+from .system import System
+
+
+class Daemon:
+    def __init__(self, config: ArmmConfig) -> None:
+        self.config = config
+        self.system = system = System(config)
+        self.catheter = CatheterService(
+            config.catheter, config.coil, config.cid, arms=system.arms, amplifier=system.amplifier, cid=system.cid,
+            world=system.tracking.world, events=system.events, start_job=system.start_job,
+            estop_latched=lambda: system.estop_latched, worker=system.worker)
+        self.registration = WorkspaceRegistration(
+            config.tracking.registration, np.array(config.tracking.tracker_to_global), arms=system.arms,
+            tracking=system.tracking, objects=system.objects, events=system.events, start_job=system.start_job,
+            coil_live=self._coil_live, worker=system.worker)
+        system.tracking.set_registration(self.registration.T)  # a stored registration outranks the config's
+        ws = config.workspace
+        self.telemetry = Telemetry(
+            config.telemetry.rate_hz, self._sample,
+            {"workspace": {"center_mm": list(ws.center_mm), "radius_mm": ws.radius_mm, "floor_z_mm": ws.floor_z_mm}},
+            system.events, system.health)
+        system.on_estop(self.catheter.stop)  # the coil current ramps to 0, the CID stops, a deflection ends
+        system.on_shutdown(self.catheter.close)
+        system.on_shutdown(self.registration.close)
+        system.add_task("telemetry", "telemetry", self.telemetry.run)
+
+    def _coil_live(self, arm: str) -> bool:
+        """Whether a deflection keeps the coil on ``arm`` live (the registration must not take it)."""
+        return self.catheter.live and self.catheter.arm_name == arm
+
+    def _sample(self) -> dict:
+        """A telemetry frame's body: everything's latest state."""
+        system = self.system
+        return {"estop": system.estop_latched, "arms": [arm.telemetry() for arm in system.arms.values()],
+                "world": system.world_dict(), "catheter": self.catheter.status()}
+
+    @contextlib.asynccontextmanager
+    async def running(self) -> AsyncIterator[Daemon]:
+        """The System running (its devices connected, its tasks and the services' started), until exit."""
+        async with self.system.running():
+            yield self
