@@ -81,6 +81,14 @@ def config_with(**changes: object) -> ArmmConfig:
     return _with(_test_base(load_config(CONFIG).model_dump()), changes)
 
 
+def mock_config() -> ArmmConfig:
+    """The suites' config.yaml with every device an inert mock and nothing simulated."""
+    mock = {"kind": "mock"}
+    return config_with(arms={name: {**arm, "driver": mock} for name, arm in config_with().model_dump()["arms"].items()},
+                       tracking={"driver": mock}, coil={"driver": mock}, cid={"driver": mock},
+                       simulation={"ur_arms": [], "tracker": None, "amplifier": None, "cid": False})
+
+
 def _with(base: dict, changes: dict) -> ArmmConfig:
     for key, value in changes.items():
         if isinstance(value, dict) and isinstance(base.get(key), dict):

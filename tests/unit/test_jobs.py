@@ -4,14 +4,7 @@ from __future__ import annotations
 
 import asyncio
 
-from tests.conftest import config_with, lifespan_client
-
-
-def mock_config():
-    mock = {"kind": "mock"}
-    return config_with(arms={name: {**arm, "driver": mock} for name, arm in config_with().model_dump()["arms"].items()},
-                       tracking={"driver": mock}, coil={"driver": mock}, cid={"driver": mock},
-                       simulation={"ur_arms": [], "tracker": None, "amplifier": None, "cid": False})
+from tests.conftest import lifespan_client, mock_config
 
 
 async def test_a_job_that_raises_is_an_event_and_puts_the_system_in_its_safe_state() -> None:
