@@ -194,6 +194,9 @@ async def test_one_owner_per_arm_and_estop_overrides_it() -> None:
         assert refused.status_code == 409
         body = refused.json()
         assert body["holder"] == "registration" and "held by registration" in body["detail"]
+        # the catheter too: the arm's hold refuses it (the catheter does not ask the registration)
+        deflect = await client.post("/api/v1/catheter/deflect", json={"angle_deg": 20.0})
+        assert deflect.status_code == 409 and "held by registration" in deflect.json()["detail"], deflect.text
         assert (await client.get("/api/v1/arms/ur10")).json()["owner"]["holder"] == "registration"
         # the other arm is nobody's: it takes the operator's target
         assert (await client.post("/api/v1/arms/ur5/target", json=TARGET_UR5)).status_code == 202
