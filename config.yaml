@@ -72,6 +72,8 @@ control:
 simulation:
   process: separate           # the simulators in a child process of the daemon (in_daemon: on its event loop)
   ur_arms: [ur10, ur5]        # serve simulated UR controllers at these arms' driver hosts
+  ur_process: false           # true: each simulated controller in a process of its own, at its full 500 Hz
+                              # (then each arm loop steps 500 times a second: ≈ 0.4 core per arm; 4+ cores)
   tracker: {model: cameras}   # a NatNet tracker at tracking.driver.server: the 8-camera rig, reconstructed as Motive would
   amplifier: {resistance_ohm: 3.4, inductance_h: 0.15}   # a CiA 402 coil drive on coil.driver's CAN bus
   cid: true                   # an MX-64(2.0) on a pty, linked at cid.driver.port

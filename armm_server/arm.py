@@ -25,7 +25,7 @@ from planner.avoidance import AvoidanceGains, AvoidancePlanner, AvoidanceResult,
 from planner.distance import ArmCollisionModel, Proximity
 from planner.ik import seeds_for, solve_from_seed
 from planner.kinematics import ArmKinematics
-from planner.limits import JointLimits
+from planner.limits import Cycle, JointLimits
 from planner.se3 import matrix_to_rotvec, transform_from_rotvec
 from planner.step import FreeSpaceGains, ProgressMonitor, Target
 
@@ -85,9 +85,13 @@ class TargetRequest:
 class LoopStats:
     """Pacing of the control loop over a sliding window, for diagnostics and the benchmarks.
 
-    A *deadline miss* is a robot state that got no command of its own: it was overwritten by the
-    next state before the loop read it (the driver counts those), or it arrived more than 1.5
-    periods after the previous one.
+    A *deadline miss* is a robot state with no fresh command before the next state: it was
+    overwritten by the next before the loop read it (the driver counts those, ``skipped``), or its
+    command went out after the next had arrived (``answered_late``). Beside them, two counts that
+    are not the loop's doing: ``late`` periods (a state more than 1.5 nominal periods after the
+    previous one, by arrival) and ``robot_missed_periods`` (controller periods, by the robot's own
+    clock, for which no state arrived at all: a simulator, a controller or a link that fell
+    behind; no state, nothing to answer).
     """
 
     WINDOW = 32_768  # cycles kept: 65 s at 500 Hz
@@ -99,6 +103,8 @@ class LoopStats:
     def reset(self) -> None:
         self.cycles = 0
         self.late = 0
+        self.answered_late = 0
+        self.robot_missed_periods = 0
         self.max_step_ns = 0
         self.last_step_ns = 0
         self.last_period_ns = 0
@@ -125,6 +131,7 @@ class LoopStats:
             return None if values.size == 0 else round(float(np.percentile(values, q)), 4)
 
         return {"cycles": self.cycles, "window": int(n), "late_periods": self.late,
+                "answered_late": self.answered_late, "robot_missed_periods": self.robot_missed_periods,
                 "nominal_period_ms": self.nominal_ns / 1e6,
                 "period_ms": {"p50": pct(periods, 50), "p99": pct(periods, 99), "max": pct(periods, 100)},
                 "step_us": {"p50": pct(steps, 50), "p99": pct(steps, 99), "max": pct(steps, 100)}}
@@ -178,11 +185,15 @@ class Arm:
         self.component = f"arm:{name}"
         self.dt = 1.0 / config.control_rate_hz
         self.step_dt = self.dt  # the period this step's acceleration bound covers (see _held_for)
+        self.cycle = Cycle(self.dt, self.dt)  # what this step's command is in for (see _held_for)
         self.kin = build_kinematics(config)
         lower = np.array(config.joint_lower_limits_rad)
         upper = np.array(config.joint_upper_limits_rad)
+        # The planner stops a joint JOINT_LIMIT_MARGIN_RAD inside the robot's limits: a joint
+        # braked onto its limit converges on it, and the robot protective-stops at the limit itself.
         self.limits = JointLimits(np.array(config.joint_velocity_limits_rad_s),
-                                  np.array(config.joint_acceleration_limits_rad_s2), lower, upper)
+                                  np.array(config.joint_acceleration_limits_rad_s2),
+                                  lower + self.JOINT_LIMIT_MARGIN_RAD, upper - self.JOINT_LIMIT_MARGIN_RAD)
         self.gains = FreeSpaceGains(
             K_a=planner.attraction_speed_mm_s * 1e-3,
             r_g=planner.goal_radius_mm * 1e-3,
@@ -398,7 +409,7 @@ class Arm:
         """Step the controller for one robot state and send the command (synchronous, no I/O wait)."""
         started = time.perf_counter_ns()
         period = sample.arrival_ns - self.sample.arrival_ns if self.sample is not None else 0
-        self.step_dt = self._held_for(sample)
+        self.step_dt, self.cycle = self._held_for(sample)
         if self._silenced:  # the stream this task found silent is back
             self._silenced = False
             self.events.emit(self.component, "link", f"{self.name}: robot state stream back")
@@ -424,7 +435,7 @@ class Arm:
             if self.state == ArmState.EMERGENCY_STANDBY:
                 hands = {o.name for o in obstacles if o.is_hand}
                 self._command(self.planner.retreat(hands, obstacles, self.qd_command, self.step_dt,
-                                                                self.pairs))
+                                                                self.pairs, self.cycle))
             elif self.state in TRACKING_STATES and self.target is not None:
                 self._track(sample, obstacles)
             else:
@@ -432,22 +443,35 @@ class Arm:
                 self._halt()
             self._record_latency(time.monotonic_ns() - world_stamp_ns)
         self.stats.record(period, time.perf_counter_ns() - started)
+        if self.driver.sample_waiting():  # the next state came before this one's command went out
+            self.stats.answered_late += 1
         if self.on_stepped is not None:
             self.on_stepped(sample)
 
+    JOINT_LIMIT_MARGIN_RAD = 0.01
     MAX_HELD_PERIODS = 4
+    MAX_HOLD_S = 0.1  # the UR control program's watchdog (10 Hz) stops a robot left on one command
 
-    def _held_for(self, sample: ArmSample) -> float:
-        """How long the last command was held: whole controller periods between this state and
-        the previous one, by the robot's own clock (1 … MAX_HELD_PERIODS). States the link or the
-        reader dropped mean the robot ran on the last command for longer, and the acceleration
-        bound of this step covers that time, not one nominal period; never more than a few, so a
-        stall of the stream does not license a jump."""
+    def _held_for(self, sample: ArmSample) -> tuple[float, Cycle]:
+        """This step's times, in whole controller periods by the robot's own clock: what its
+        acceleration bound covers, and the :class:`~planner.limits.Cycle` of its position bounds.
+
+        States the link or the reader dropped mean the robot ran on the last command for longer
+        than a period. The acceleration bound covers 1 … MAX_HELD_PERIODS of that (a stall of the
+        stream does not license a jump); slowing a joint is credited all of it, up to MAX_HOLD_S
+        (the controller's ramp shed that much meanwhile). The position bounds leave room for a
+        command held MAX_HOLD_S, the longest a robot runs on one before its watchdog stops it,
+        whatever the stream did lately: a simulator ticking every 6–11 periods, its commands a
+        state late, carried joint 4 past its limit at 1 rad/s under any estimate of the hold from
+        recent intervals."""
         previous = self.sample
+        cap = max(self.MAX_HOLD_S, self.dt)
         if previous is None:
-            return self.dt
-        periods = round((sample.device_time_s - previous.device_time_s) / self.dt)
-        return self.dt * min(self.MAX_HELD_PERIODS, max(1, periods))
+            return self.dt, Cycle(cap, self.dt, sample.qd)
+        periods = max(1, round((sample.device_time_s - previous.device_time_s) / self.dt))
+        self.stats.robot_missed_periods += periods - 1
+        held = self.dt * periods
+        return min(held, self.dt * self.MAX_HELD_PERIODS), Cycle(cap, min(held, cap), sample.qd)
 
     def _record_latency(self, latency_ns: int) -> None:
         self._latencies[self._latency_count % self._latencies.size] = latency_ns * 1e-9
@@ -546,7 +570,8 @@ class Arm:
 
     def _track(self, sample: ArmSample, obstacles: ObstacleSet) -> None:
         assert self.target is not None
-        result = self.planner.step(self.target, obstacles, self.qd_command, self.step_dt, self.pairs)
+        result = self.planner.step(self.target, obstacles, self.qd_command, self.step_dt, self.pairs,
+                                   self.cycle)
         if self.state == ArmState.MOVING:
             if result.reached:
                 self._transition(ArmState.REACHED, "within tolerance of the target")

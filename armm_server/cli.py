@@ -10,8 +10,6 @@ import uvicorn
 from .config import ConfigError, json_schema, load_config
 from .logs import configure_logging
 
-__all__ = ["configure_logging", "main"]  # the log set-up's old home: an arm process still imports it from here
-
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="armm-server", description="The ARMM navigation daemon.")

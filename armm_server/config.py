@@ -371,11 +371,22 @@ class SimulationConfig(_Section):
     simulated one should not either; the coil drive then needs a bus that crosses processes
     (``coil.driver.interface: udp_multicast``). ``in_daemon``: on the daemon's event loop, where a
     test can reach the models themselves; ``kind: sim`` drivers (which call their models directly)
-    always run there."""
+    always run there.
+
+    ``ur_process``: each served UR controller in a process of its own (simulators/ur_process.py),
+    as a real controller is a box of its own. Beside the camera rig on one loop, two controllers
+    publish ≈ 100–250 of their 500 states a second on a 2-core host; apart they publish them
+    all, and the arm loops then step 500 times a second each: ≈ 0.4 of a core per arm today,
+    which with the rig, the daemon and the controllers themselves saturates 2 cores. On by
+    default in ``armm-sim all`` (the bench's stand-in for the lab's hardware); off in
+    config.yaml for hosts of 2 cores, on for a host with 4 or more."""
 
     process: Literal["separate", "in_daemon"] = Field(
         "separate", description="separate: the simulators in a child process of the daemon (coil.driver on "
                                 "udp_multicast); in_daemon: on the daemon's loop (always, with kind: sim drivers)")
+    ur_process: bool = Field(
+        False, description="each simulated UR controller in a process of its own, ticking at its full rate "
+                           "(off: on the simulation's loop, beside the tracker, which delays its ticks)")
     startup_timeout_s: Positive = Field(30.0, description="every simulated server listens by then, or the start fails")
     ur_arms: list[str] = Field(default_factory=list, description="arms whose UR controllers the daemon simulates")
     tracker: SimulatedTrackerConfig | None = Field(

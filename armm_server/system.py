@@ -70,7 +70,8 @@ class System:
             kinds = {a.driver.kind for a in config.arms.values()}
             kinds |= {config.tracking.driver.kind, config.coil.driver.kind, config.cid.driver.kind}
             apart = config.simulation.process == "separate" and "sim" not in kinds
-            self.context.sim = load(SIMULATION_PROCESS if apart else SIMULATION)(tracker_to_global=np.array(truth))
+            self.context.sim = load(SIMULATION_PROCESS if apart else SIMULATION)(
+                tracker_to_global=np.array(truth), ur_processes=config.simulation.ur_process)
             for name in config.simulation.ur_arms:
                 d = config.arms[name].driver
                 self.context.sim.serve_ur(self._arm_spec(name), d.host,  # type: ignore[attr-defined, union-attr]

@@ -230,9 +230,13 @@ async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool
                 sim.wait(5)
     arms = {}
     for name, d in diagnostics["arms"].items():
+        states = d["cycles"] + d["skipped_samples"]  # every state that arrived
+        expected = d["cycles"] + d["robot_missed_periods"]  # every controller period, by its clock
         arms[name] = {"cycles": d["cycles"], "deadline_misses": d["deadline_misses"],
-                      "skipped_samples": d["skipped_samples"], "late_periods": d["late_periods"],
-                      "miss_rate": round(d["deadline_misses"] / max(d["cycles"], 1), 6),
+                      "skipped_samples": d["skipped_samples"], "answered_late": d["answered_late"],
+                      "late_periods": d["late_periods"], "robot_missed_periods": d["robot_missed_periods"],
+                      "miss_rate": round(d["deadline_misses"] / max(states, 1), 6),
+                      "robot_state_share": round(states / max(expected, 1), 4),
                       "period_ms": d.get("period_ms"), "step_us": d.get("step_us"),
                       "frame_to_command_ms": d["frame_to_command_ms"],
                       "estop_to_stop_ms": stops[name]["estop_to_stop_ms"],
@@ -255,21 +259,25 @@ async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool
 
 def table(runs: list[dict]) -> str:
     """The README's table: one row per run."""
-    lines = ["| rate | variant | arm | misses | period p99 ms | frame→cmd p50/p99 ms | estop→stop p99 ms | "
-             "CPU daemon / arm | loop lag p99 ms |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = ["| rate | variant | arm | misses | states sent by the robot | period p99 ms | frame→cmd p50/p99 ms | "
+             "estop→stop p99 ms | CPU daemon / arm / sim | loop lag p99 ms |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
         if "floor" in r:
             f = r["floor"]
             lines.append(f"| {r['rate_hz']} | floor ({f['policy']}) | bare loop | {100 * f['overrun_rate']:.3f} % "
-                         f"| | | | | |")
+                         f"| | | | | | |")
             continue
         for name, a in r["arms"].items():
             f2c = a["frame_to_command_ms"] or {}
             stop = a["estop_to_stop_ms"] or {}
             cpu = r["cpu_share_of_one_core"]
+            sims = [v for k, v in cpu.items() if k.startswith("sim")]
             lines.append(f"| {r['rate_hz']} | {r['variant']} | {name} | {100 * a['miss_rate']:.3f} % | "
+                         f"{100 * a['robot_state_share']:.0f} % | "
                          f"{(a['period_ms'] or {}).get('p99')} | {f2c.get('p50')} / {f2c.get('p99')} | "
-                         f"{stop.get('p99')} | {cpu['daemon']} / {cpu.get('arm:' + name, '—')} | "
+                         f"{stop.get('p99')} | {cpu['daemon']} / {cpu.get('arm:' + name, '—')} / "
+                         f"{round(sum(sims), 2) if sims else 'in daemon'} | "
                          f"{r['event_loop_lag_ms']['p99']} |")
     return "\n".join(lines)
 

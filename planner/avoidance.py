@@ -32,7 +32,7 @@ import numpy as np
 
 from planner.distance import ArmCollisionModel, Part, Proximity, Shape, box_shape, proximities, sphere_shape
 from planner.kinematics import ArmKinematics
-from planner.limits import JointLimits, velocity_bound_lists, velocity_bounds
+from planner.limits import Cycle, JointLimits, velocity_bound_lists, velocity_bounds
 from planner.potential import clip_norm, smoothing, tangent, turn_side
 from planner.qp import QP_SOLVERS, QPResult, damper_bound
 from planner.step import FreeSpaceGains, Target, bounded, damped_least_squares, tcp_twist, undamped_solution
@@ -189,8 +189,9 @@ class AvoidancePlanner:
                            end_effector_cutoff=max(self.avoid.r_c, self.avoid.rows_within), groups=obstacles.keys)
 
     def step(self, target: Target, obstacles: Sequence[ObstacleInput], qd_prev: np.ndarray, dt: float,
-             pairs: list[Proximity] | None = None) -> AvoidanceResult:
-        """One step at the configuration last passed to ``kin.update`` (``pairs`` if already computed)."""
+             pairs: list[Proximity] | None = None, cycle: Cycle | None = None) -> AvoidanceResult:
+        """One step at the configuration last passed to ``kin.update`` (``pairs`` if already computed;
+        ``cycle``: see :mod:`planner.limits`)."""
         a = self.avoid
         if pairs is None:
             pairs = self.pairs(obstacles)
@@ -228,7 +229,8 @@ class AvoidancePlanner:
             clip = v_max / speed
             ex, ey, ez = ex * clip, ey * clip, ez * clip
         v_e = np.array([ex, ey, ez])
-        qd, rows, active, ok, status, solve_time = self._joint_velocities(v_e, omega, pairs, obstacles, qd_prev, dt)
+        qd, rows, active, ok, status, solve_time = self._joint_velocities(v_e, omega, pairs, obstacles, qd_prev, dt,
+                                                                          cycle)
         reached = position_error <= self.gains.reached_position and angle_error <= self.gains.reached_angle
         closest = min(pairs, key=lambda p: p.distance) if pairs else None
         return AvoidanceResult(qd, v_a, v_r, v_e, omega, position_error, angle_error, reached,
@@ -265,7 +267,7 @@ class AvoidancePlanner:
         return weights
 
     def retreat(self, away_from: set[str], obstacles: Sequence[ObstacleInput], qd_prev: np.ndarray, dt: float,
-                pairs: list[Proximity]) -> AvoidanceResult:
+                pairs: list[Proximity], cycle: Cycle | None = None) -> AvoidanceResult:
         """Emergency standby (SPEC §8): no target, only the normal repulsion ``K_n n̂ exp(−d/r_c)``
         from the obstacles in ``away_from`` (the hand), still honouring every damper row."""
         a = self.avoid
@@ -280,7 +282,7 @@ class AvoidancePlanner:
         # hand faster than the arm would only make the rows infeasible (and the arm stop dead).
         others = [p for p in pairs if p.other not in away_from]
         qd, rows, active, ok, status, solve_time = self._joint_velocities(v_e, np.zeros(3), others, obstacles,
-                                                                          qd_prev, dt)
+                                                                          qd_prev, dt, cycle)
         closest = min(pairs, key=lambda p: p.distance) if pairs else None
         zero = np.zeros(3)
         return AvoidanceResult(qd, zero, v_r, v_e, zero, 0.0, 0.0, False,
@@ -288,12 +290,12 @@ class AvoidancePlanner:
                                ok, status, solve_time, dict(self.turns))
 
     def _joint_velocities(self, v_e: np.ndarray, omega: np.ndarray, pairs: list[Proximity],
-                          obstacles: Sequence[ObstacleInput], qd_prev: np.ndarray, dt: float
-                          ) -> tuple[np.ndarray, int, int, bool, str, float]:
+                          obstacles: Sequence[ObstacleInput], qd_prev: np.ndarray, dt: float,
+                          cycle: Cycle | None = None) -> tuple[np.ndarray, int, int, bool, str, float]:
         """DLS in free space, the collision QP when any pair is within ``rows_within``."""
         a = self.avoid
         twist = np.concatenate([v_e, omega])
-        lower, upper = velocity_bound_lists(self.kin.q, qd_prev, dt, self.limits)
+        lower, upper = velocity_bound_lists(self.kin.q, qd_prev, dt, self.limits, cycle=cycle)
         J = self.kin.tcp_jacobian()
         unconstrained = undamped_solution(J, twist, self.gains.sigma_0)
         undamped = unconstrained is not None
@@ -314,17 +316,24 @@ class AvoidancePlanner:
                     and all(map(float.__le__, (rows @ unconstrained).tolist(), bounds.tolist()))):
                 return unconstrained, len(close), 0, True, "rows inactive", 0.0
         result = self.qp.solve(J, twist, rows, bounds, np.array(lower), np.array(upper))
+        relaxed_lower = relaxed_upper = None
         if not result.ok:
             # Clearance before smoothness: when the damper rows cannot be met within one cycle's
             # acceleration, retry with the velocity and position limits only (the robot's own
             # speedj ramp still bounds the acceleration it actually applies).
             relaxed_lower, relaxed_upper = velocity_bounds(self.kin.q, qd_prev, dt, self.limits,
-                                                           acceleration_limited=False)
+                                                           acceleration_limited=False, cycle=cycle)
             retry = self.qp.solve(J, twist, rows, bounds, relaxed_lower, relaxed_upper)
-            if retry.ok:
+            if not retry.ok:
+                relaxed_lower = relaxed_upper = None
+            else:
                 result = QPResult(retry.qd, True, "solved, acceleration limit relaxed", retry.iterations,
                                   retry.solve_time_s + result.solve_time_s, retry.violation, retry.active_rows)
-        return result.qd, len(close), result.active_rows, result.ok, result.status, result.solve_time_s
+        # The box is the robot's own limits: a solver's tolerance (≈ 1e-3 rad/s) must not carry a
+        # joint that the box holds at zero into its limit, so the box is enforced exactly.
+        qd = np.minimum(np.maximum(result.qd, lower if relaxed_lower is None else relaxed_lower),
+                        upper if relaxed_upper is None else relaxed_upper) if result.ok else result.qd
+        return qd, len(close), result.active_rows, result.ok, result.status, result.solve_time_s
 
     def _damper_rows(self, close: list[Proximity], obstacles: Sequence[ObstacleInput]
                      ) -> tuple[np.ndarray, np.ndarray]:

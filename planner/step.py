@@ -16,7 +16,7 @@ from scipy.linalg.blas import dsyrk
 from scipy.linalg.lapack import dgesdd, dgesv, dpotrf
 
 from planner.kinematics import ArmKinematics
-from planner.limits import JointLimits, scale_into_box, velocity_bounds
+from planner.limits import Cycle, JointLimits, scale_into_box, velocity_bounds
 
 
 @dataclass(frozen=True)
@@ -174,11 +174,13 @@ def free_space_step(
     dt: float,
     limits: JointLimits,
     gains: FreeSpaceGains,
+    cycle: Cycle | None = None,
 ) -> StepResult:
-    """One free-space step at the configuration last passed to ``kin.update``."""
+    """One free-space step at the configuration last passed to ``kin.update`` (``cycle``:
+    see :mod:`planner.limits`)."""
     v_a, omega, position_error, angle_error = task_twist(kin, target, gains)
     twist = np.concatenate([v_a, omega])
-    lower, upper = velocity_bounds(kin.q, qd_prev, dt, limits)
+    lower, upper = velocity_bounds(kin.q, qd_prev, dt, limits, cycle=cycle)
     qd, sigma_min, damping = dls_joint_velocities(kin.tcp_jacobian(), twist, qd_prev, lower, upper, limits, gains)
     reached = position_error <= gains.reached_position and angle_error <= gains.reached_angle
     return StepResult(

@@ -85,7 +85,8 @@ def _serve_all(args: argparse.Namespace) -> int:
         config = yaml.safe_load(file)
     tracking = config["tracking"]
     truth = (config.get("simulation") or {}).get("tracker_to_global") or tracking.get("tracker_to_global")
-    sim = EmbeddedSimulation(np.array(truth if truth is not None else np.eye(4), dtype=float))
+    sim = EmbeddedSimulation(np.array(truth if truth is not None else np.eye(4), dtype=float),
+                             ur_processes=not args.ur_on_loop)
     served: dict[str, str] = {}
 
     def pose(section: dict, key: str) -> tuple:
@@ -255,6 +256,8 @@ def main(argv: list[str] | None = None) -> int:
     cid.add_argument("--servo-id", type=int, default=1)
     every = sub.add_parser("all", help="every device a config file's drivers point at, in this one process")
     every.add_argument("--config", default="config.yaml")
+    every.add_argument("--ur-on-loop", action="store_true",
+                       help="tick the UR controllers on this process's loop (default: a process each, as real ones)")
     ur = sub.add_parser("ur-model", help="the kinematic UR controller model under a constant speedj")
     ur.add_argument("--model", choices=["ur5", "ur10"], default="ur10")
     ur.add_argument("--rate", type=float, default=500.0, help="controller rate, Hz (125 CB3, 500 e-Series)")

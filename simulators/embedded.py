@@ -65,6 +65,7 @@ from simulators.noisy_tracker import NoisyTracker
 from simulators.tracker import NatNetSimulator
 from simulators.ur import URPorts, URSimulator
 from simulators.ur_controller import URControllerModel
+from simulators.ur_process import URProcess
 from simulators.world import Motion, SimArm, SimBody, SimWorld
 
 if TYPE_CHECKING:
@@ -100,12 +101,13 @@ class EmbeddedSimulation:
     #: where it runs, for the loop statistics: ``in_daemon``, or ``separate`` (simulators/remote.py's child)
     process = "in_daemon"
 
-    def __init__(self, tracker_to_global: np.ndarray | None = None) -> None:
+    def __init__(self, tracker_to_global: np.ndarray | None = None, ur_processes: bool = False) -> None:
+        self.ur_processes = ur_processes  # each served UR controller in a process of its own (ur_process.py)
         self.world = SimWorld()
         self.arms: dict[str, _ArmHandle] = {}
         self.tracker: _TrackerHandle | None = None
         self.tracker_to_global = tracker_to_global
-        self.ur_servers: dict[str, URSimulator] = {}
+        self.ur_servers: dict[str, URSimulator | URProcess] = {}
         self.natnet: NatNetSimulator | None = None
         self.camera_rig: CameraRigTracker | None = None
         self.amplifier: CoilDriveSimulator | None = None
@@ -131,9 +133,18 @@ class EmbeddedSimulation:
         self.arms[spec.name] = handle
         return handle
 
-    def serve_ur(self, spec: ArmSpec, host: str, ports: tuple[int, int, int] = (30004, 30002, 29999)) -> URSimulator:
-        """Simulate this arm's UR controller on the wire at ``host`` (RTDE, secondary, dashboard)."""
+    def serve_ur(self, spec: ArmSpec, host: str, ports: tuple[int, int, int] = (30004, 30002, 29999)
+                 ) -> URSimulator | URProcess:
+        """Simulate this arm's UR controller on the wire at ``host`` (RTDE, secondary, dashboard):
+        on this loop, or with ``ur_processes`` in a process of its own (the world then reads its
+        joints from shared memory)."""
         kinematics = ArmKinematics(spec.model, np.array(spec.base), np.array(spec.tool))
+        if self.ur_processes:
+            child = URProcess(spec, host, tuple(ports))  # type: ignore[arg-type]
+            self.world.arms[spec.name] = SimArm(spec.name, child.controller, kinematics,  # type: ignore[arg-type]
+                                                tool_body=spec.tool_body)
+            self.ur_servers[spec.name] = child
+            return child
         # a UR's speedj stays in force until its program stops it: no model watchdog behind RTDE
         controller = URControllerModel(spec.model, np.array(spec.initial_q), spec.control_rate_hz,
                                        kinematics.q_lower, kinematics.q_upper, watchdog_s=1e9)
@@ -228,7 +239,11 @@ class EmbeddedSimulation:
         if self.tracker is not None:
             out["tracker"] = vars(self.tracker.stats).copy()
         where = {"pid": os.getpid(), "process": self.process}
-        return {name: {**stats, **where} for name, stats in out.items()}
+        out = {name: {**stats, **where} for name, stats in out.items()}
+        for n, server in self.ur_servers.items():
+            if isinstance(server, URProcess):
+                out[f"arm:{n}"].update(pid=server.pid, process="ur controller")
+        return out
 
     # ---- time ----------------------------------------------------------------------------------
 
@@ -236,8 +251,7 @@ class EmbeddedSimulation:
         """Tick every device until cancelled."""
         self.running = True
         try:
-            for server in self.ur_servers.values():
-                await server.start()
+            await asyncio.gather(*(server.start() for server in self.ur_servers.values()))  # processes: at once
             if self.natnet is not None:
                 await self.natnet.start()
             if self.amplifier is not None:
@@ -249,7 +263,10 @@ class EmbeddedSimulation:
                 for name, handle in self.arms.items():
                     group.create_task(self._run_arm(handle), name=f"sim:arm:{name}")
                 for name, server in self.ur_servers.items():
-                    group.create_task(server.tick_forever(), name=f"sim:ur:{name}")
+                    if isinstance(server, URSimulator):
+                        group.create_task(server.tick_forever(), name=f"sim:ur:{name}")
+                    else:
+                        group.create_task(self._watch(server), name=f"sim:ur:{name}")
                 if self.tracker is not None:
                     group.create_task(self._run_tracker(self.tracker), name="sim:tracker")
                 if self.natnet is not None:
@@ -266,6 +283,14 @@ class EmbeddedSimulation:
                 self.amplifier.stop()
             if self.cid is not None:
                 self.cid.stop()
+
+    @staticmethod
+    async def _watch(child: URProcess) -> None:
+        """A UR controller process that ends by itself ends the simulation, saying so."""
+        while child.alive():
+            await asyncio.sleep(0.1)
+        code = None if child.process is None else child.process.returncode
+        raise RuntimeError(f"the simulated UR controller {child.spec.name} at {child.host} exited ({code})")
 
     @staticmethod
     async def _paced(period: float, stats: LoopStats, tick) -> None:

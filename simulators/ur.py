@@ -22,6 +22,7 @@ import contextlib
 import logging
 import re
 import socket
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -124,13 +125,20 @@ class URSimulator:
         finally:
             await self.stop()
 
-    async def tick_forever(self) -> None:
+    async def tick_forever(self, after_tick: Callable[[], None] | None = None) -> None:
         """Tick on an absolute schedule at the controller rate. A tick that comes late (the host
         is busy) publishes one state but moves the arm through the periods that passed, as the
         real controller would have (up to 50: see :class:`PeriodCounter`): the robot's time and
-        motion keep to the wall clock, only the states of the missed periods are lost."""
+        motion keep to the wall clock, only the states of the missed periods are lost.
+        ``after_tick`` runs after each (simulators/ur_process.py shares the state from there)."""
         elapsed = PeriodCounter(self.controller.dt)
-        await paced(self.controller.dt, lambda: self.tick(elapsed()), overrun=self._overrun)
+
+        def tick() -> None:
+            self.tick(elapsed())
+            if after_tick is not None:
+                after_tick()
+
+        await paced(self.controller.dt, tick, overrun=self._overrun)
 
     def _overrun(self) -> None:
         self.stats["overruns"] += 1
@@ -154,7 +162,7 @@ class URSimulator:
         if self.robot_mode != rtde.ROBOT_MODE_RUNNING:
             c.stopj()
         was_stopped = c.protective_stop
-        c.tick(periods)
+        c.advance(periods)
         if c.protective_stop and not was_stopped:
             self._event(f"protective stop: {c.protective_stop_reason}")
             self._stop_program("protective stop")
@@ -206,12 +214,12 @@ class URSimulator:
         status_bits = (rtde.STATUS_BIT_POWER_ON if self.robot_mode in (4, 5, 7) else 0) | (
             rtde.STATUS_BIT_PROGRAM_RUNNING if running else 0)
         safety_bits = (rtde.SAFETY_BIT_PROTECTIVE_STOP | (1 << 10)) if protective else 1
-        q = c.q.tolist()
+        q = c.q_list()
         wanted = rtde.OUTPUT_FIELDS.keys() if names is None else names
         out: dict[str, object] = {name: self.outputs.get(name, _ZEROS.get(name)) for name in wanted}
         out.update({
-            "timestamp": c.time_s, "actual_q": q, "target_q": q, "actual_qd": c.qd.tolist(),
-            "target_qd": c.qd_target.tolist(), "robot_mode": self.robot_mode,
+            "timestamp": c.time_s, "actual_q": q, "target_q": q, "actual_qd": c.qd_list(),
+            "target_qd": c.qd_target_list(), "robot_mode": self.robot_mode,
             "safety_mode": rtde.SAFETY_PROTECTIVE_STOP if protective else rtde.SAFETY_NORMAL,
             "safety_status": rtde.SAFETY_PROTECTIVE_STOP if protective else rtde.SAFETY_NORMAL,
             "safety_status_bits": safety_bits, "robot_status_bits": status_bits,

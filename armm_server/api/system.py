@@ -85,9 +85,10 @@ async def loop_diagnostics(system: System = Depends(get_system),
     arms = {}
     for name, arm in system.arms.items():
         diagnostics = await arm.diagnostics()
-        summary = dict(diagnostics["stats"] or {"cycles": 0, "late_periods": 0})
+        summary = dict(diagnostics["stats"] or {"cycles": 0, "late_periods": 0, "answered_late": 0,
+                                                "robot_missed_periods": 0})
         summary["skipped_samples"] = diagnostics["skipped_samples"]
-        summary["deadline_misses"] = summary["skipped_samples"] + summary["late_periods"]
+        summary["deadline_misses"] = summary["skipped_samples"] + summary["answered_late"]
         summary["frame_to_command_ms"] = diagnostics["frame_to_command_ms"]
         summary["link"] = diagnostics["link"]
         summary["estop_to_stop_ms"] = diagnostics["estop_to_stop_ms"]  # estop request → stop sent (arm processes)

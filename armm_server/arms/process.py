@@ -402,7 +402,7 @@ class ArmProcess:
 def main(spec: ArmProcessSpec, conn: Connection) -> None:
     """The arm process's entry point (multiprocessing target)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
-    from ..cli import configure_logging
+    from ..logs import configure_logging
 
     configure_logging(spec.log_level)
     code = 1

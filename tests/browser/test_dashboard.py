@@ -85,7 +85,8 @@ async def test_dashboard_form_sends_a_target_and_shows_refusals(config: ArmmConf
         for axis, value in zip("xyz", ["300", "-250", "350"], strict=True):
             await page.fill(f"#target-{axis}", value)
         await page.click("#target-form button[type=submit]")
-        await page.wait_for_function("document.getElementById('target-result').textContent.includes('202')")
+        # "(202)", not "202": the refusal above reads "… is 2022.4 mm from the workspace centre …"
+        await page.wait_for_function("document.getElementById('target-result').textContent.includes('(202)')")
         assert system.arms["ur5"].target is not None
         await page.click("#estop")
         await page.wait_for_function("document.getElementById('estop-state').textContent.includes('ESTOP')")

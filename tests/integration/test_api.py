@@ -231,7 +231,8 @@ async def test_loop_diagnostics_count_cycles_and_reset(api) -> None:
         # in milliseconds, about the 2 ms of the controller: never faster than it streams; slower by
         # as much as this shared machine is loaded at the moment (a units slip would be ×1000 off)
         assert arm["period_ms"]["p50"] is not None and 1.0 < arm["period_ms"]["p50"] < 50.0
-        assert arm["deadline_misses"] == arm["skipped_samples"] + arm["late_periods"]
+        assert arm["deadline_misses"] == arm["skipped_samples"] + arm["answered_late"]
+        assert arm["late_periods"] >= 0 and arm["robot_missed_periods"] >= 0
     assert loops["simulators"]["arm:ur10"]["ticks"] > 50
     assert (await client.post("/api/v1/diagnostics/loops/reset")).status_code == 200
 

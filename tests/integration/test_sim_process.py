@@ -53,6 +53,29 @@ async def test_the_default_run_serves_every_device_from_a_process_of_its_own(cap
     assert gone(sim.pid) and sim.exit_code == 0
 
 
+async def test_each_simulated_ur_controller_can_run_in_a_process_of_its_own() -> None:
+    async with lifespan_client(config_with(simulation={"ur_process": True})) as (client, system):
+        sim = system.sim
+        await until(lambda: all(a.sample is not None for a in system.arms.values()), 20.0)
+        loops = (await client.get("/api/v1/diagnostics/loops")).json()
+        controllers = [loops["simulators"][name] for name in ("arm:ur10", "arm:ur5")]
+        pids = {c["pid"] for c in controllers}
+        assert len(pids) == 2 and not pids & {sim.pid, os.getpid()}
+        assert all(c["process"] == "ur controller" and c["ticks"] > 0 for c in controllers)
+        # the simulated tracker reads their joints across the process: the probe's body moves with the arm
+        async def probe_mm() -> list[float]:
+            bodies = (await client.get("/api/v1/world")).json()["bodies"]
+            return next(b["position_mm"] for b in bodies if b["name"] == "UR5")
+
+        before = await probe_mm()
+        target = {"position_mm": [320, -260, 330], "rotvec_rad": [3.14159265, 0.0, 0.0]}
+        assert (await client.post("/api/v1/arms/ur5/target", json=target)).status_code == 202
+        await asyncio.sleep(1.5)
+        after = await probe_mm()
+        assert max(abs(a - b) for a, b in zip(after, before, strict=True)) > 10.0
+    assert gone(sim.pid) and all(gone(pid) for pid in pids)
+
+
 async def test_simulated_bodies_are_edited_across_the_process() -> None:
     async with lifespan_client(camera_rig_config()) as (client, system):
         body = {"name": "OBS", "position_mm": [0, 300, 200], "markers_mm": [[0, 0, 0], [30, 0, 0], [0, 40, 0]],

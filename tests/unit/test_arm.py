@@ -227,7 +227,10 @@ def test_the_acceleration_bound_covers_the_time_the_last_command_was_held(config
     assert step(0.002).max() == pytest.approx(arm.dt, rel=1e-6) and arm.step_dt == pytest.approx(arm.dt)
     assert step(0.010).max() == pytest.approx(4 * arm.dt, rel=1e-6)
     assert arm.step_dt == pytest.approx(4 * arm.dt)
+    assert arm.cycle.slowing == pytest.approx(4 * arm.dt) and arm.cycle.hold == Arm.MAX_HOLD_S
+    assert arm.stats.robot_missed_periods == 3  # the robot's periods that sent no state
     step(5.0)
     assert arm.step_dt == pytest.approx(Arm.MAX_HELD_PERIODS * arm.dt)
+    assert arm.cycle.slowing == Arm.MAX_HOLD_S  # slowing is credited the hold, up to the watchdog
     step(5.0)  # the same stamp again (a repeated state): one period
-    assert arm.step_dt == pytest.approx(arm.dt)
+    assert arm.step_dt == pytest.approx(arm.dt) and arm.cycle.slowing == pytest.approx(arm.dt)

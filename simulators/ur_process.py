@@ -1,0 +1,294 @@
+"""A simulated UR controller in a process of its own, as a real one is a box of its own.
+
+In one simulation process, each arm's 500 Hz tick waits for whatever else that process's event
+loop and GIL are doing: a camera-rig frame (≈ 4–5 ms of numpy) alone costs two controller
+periods, so two arms beside the rig published ≈ 100 of their 500 states a second. Here each
+controller ticks in a child (``python -m simulators.ur_process``) on its own loop, serving RTDE,
+the secondary interface and the dashboard on its own address exactly as
+:class:`simulators.ur.URSimulator` does in process; the simulation's world, which needs the arm's
+joints for the tracked tool on it, reads them from a shared-memory block the child writes every
+tick (a sequence counter around the record, odd while it is written: a reader never sees a torn
+state and retries instead).
+
+Why a subprocess, as for simulators/remote.py: the parent has threads (a CAN notifier, the CID's
+pty), so no plain fork; the child imports only the simulators.
+
+Lifetime: the child ends on SIGTERM, on SIGINT, or when its stdin reads EOF (the parent is gone,
+even killed): the parent holds the other end of that pipe and nothing else. It says ``ready`` on
+stdout once it listens; its log records follow there, one JSON line each, and the parent logs
+them again under their own logger (so in the daemon's separate simulation they travel on to the
+daemon's log as the in-process simulator's do).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import gc
+import json
+import logging
+import os
+import signal
+import struct
+import subprocess
+import sys
+import threading
+import time
+from multiprocessing import resource_tracker, shared_memory
+
+import numpy as np
+
+from drivers.base import ArmSpec
+
+# seq (u64), then time_s, q[6], qd[6], protective_stop, ticks, packets_out, packets_in, overruns (f64).
+# The sequence counter is read and written as one aligned 8-byte word (a numpy view): struct's
+# little-endian codes move it a byte at a time, and a reader caught between two bytes of an
+# increment can read an even number that was never written.
+_SEQ_BYTES = 8
+_DATA = struct.Struct("<18d")
+_SIZE = _SEQ_BYTES + _DATA.size
+READY_TIMEOUT_S = 30.0
+
+
+class StateBlock:
+    """One arm's latest controller state in shared memory, written by one process, read by others."""
+
+    def __init__(self, name: str | None = None, create: bool = True) -> None:
+        self.shm = shared_memory.SharedMemory(name=name, create=create, size=_SIZE)
+        if not create:  # Python 3.11 tracks an attached block too, and would unlink it at this process's exit
+            with contextlib.suppress(Exception):
+                resource_tracker.unregister(self.shm._name, "shared_memory")  # type: ignore[attr-defined]
+        self._seq_view = np.ndarray((1,), dtype=np.uint64, buffer=self.shm.buf, offset=0)
+        self._owner = create
+        self._seq = 0
+        self._last: tuple[float, ...] = (0.0,) * 18
+        self.torn_reads = 0  # reads that gave up on a record being written and took the last whole one
+        if create:
+            self._seq_view[0] = 0
+            _DATA.pack_into(self.shm.buf, _SEQ_BYTES, *([0.0] * 18))
+
+    @property
+    def name(self) -> str:
+        return self.shm.name
+
+    def write(self, time_s: float, q: list[float], qd: list[float], protective_stop: bool, stats: dict) -> None:
+        self._seq += 1  # odd: being written
+        self._seq_view[0] = self._seq
+        _DATA.pack_into(self.shm.buf, _SEQ_BYTES, time_s, *q, *qd, 1.0 if protective_stop else 0.0,
+                        float(stats["ticks"]), float(stats["packets_out"]), float(stats["packets_in"]),
+                        float(stats["overruns"]))
+        self._seq += 1
+        self._seq_view[0] = self._seq
+
+    def read(self) -> tuple[float, ...]:
+        """(time_s, q…, qd…, protective_stop, ticks, packets_out, packets_in, overruns): the
+        newest whole record. A writer descheduled mid-write (another process, another core) keeps
+        the record torn for as long as it is off the CPU: the reader yields and retries, and after
+        a while takes the last whole record it read (one tick old, or the one before)."""
+        buf, seq = self.shm.buf, self._seq_view
+        for attempt in range(200):
+            before = int(seq[0])
+            record = _DATA.unpack_from(buf, _SEQ_BYTES)
+            if before % 2 == 0 and int(seq[0]) == before:
+                self._last = record
+                return record
+            if attempt > 10:
+                os.sched_yield()
+        self.torn_reads += 1
+        return self._last
+
+    def close(self) -> None:
+        self._seq_view = None  # type: ignore[assignment]  # (a view pins the mapping open)
+        with contextlib.suppress(Exception):
+            self.shm.close()
+        if self._owner:
+            with contextlib.suppress(FileNotFoundError):
+                self.shm.unlink()
+
+
+class RemoteController:
+    """The parts of :class:`~simulators.ur_controller.URControllerModel` the simulated world reads
+    (the joints, the clock, a protective stop), from the child's state block."""
+
+    def __init__(self, block: StateBlock, q0: np.ndarray, dt: float) -> None:
+        self.block = block
+        self._q0 = np.array(q0, dtype=float)
+        self.dt = dt
+
+    def _record(self) -> tuple[float, ...]:
+        return self.block.read()
+
+    @property
+    def q(self) -> np.ndarray:
+        record = self._record()
+        return self._q0.copy() if record[0] == 0.0 else np.array(record[1:7])
+
+    @property
+    def qd(self) -> np.ndarray:
+        return np.array(self._record()[7:13])
+
+    @property
+    def time_s(self) -> float:
+        return self._record()[0]
+
+    @property
+    def protective_stop(self) -> bool:
+        return self._record()[13] != 0.0
+
+    def stats(self) -> dict:
+        r = self._record()
+        return {"ticks": int(r[14]), "packets_out": int(r[15]), "packets_in": int(r[16]), "overruns": int(r[17])}
+
+
+class URProcess:
+    """The parent's handle on one simulated UR controller process."""
+
+    def __init__(self, spec: ArmSpec, host: str, ports: tuple[int, int, int]) -> None:
+        self.spec = spec
+        self.host = host
+        self.ports = ports
+        self.block = StateBlock()
+        self.controller = RemoteController(self.block, np.array(spec.initial_q), 1.0 / spec.control_rate_hz)
+        self.process: subprocess.Popen | None = None
+
+    @property
+    def stats(self) -> dict:
+        return self.controller.stats()
+
+    @property
+    def pid(self) -> int | None:
+        return None if self.process is None else self.process.pid
+
+    async def start(self) -> None:
+        """Start the child and wait until it listens (or say why it did not)."""
+        plan = {"spec": {"name": self.spec.name, "model": self.spec.model, "initial_q": list(self.spec.initial_q),
+                         "control_rate_hz": self.spec.control_rate_hz, "base": list(self.spec.base),
+                         "tool": list(self.spec.tool)},
+                "host": self.host, "ports": list(self.ports), "block": self.block.name,
+                "log_level": logging.getLogger("armm.sim").getEffectiveLevel()}
+        self.process = subprocess.Popen(
+            [sys.executable, "-P", "-m", "simulators.ur_process", json.dumps(plan)],
+            stdin=subprocess.PIPE, stdout=subprocess.PIPE, cwd=os.getcwd(), env={**os.environ, "PYTHONPATH": _root()})
+        assert self.process.stdout is not None
+        loop = asyncio.get_running_loop()
+        try:
+            line = await asyncio.wait_for(loop.run_in_executor(None, self.process.stdout.readline), READY_TIMEOUT_S)
+        except TimeoutError:
+            line = b""
+        if line.strip() != b"ready":
+            code = self.process.poll()
+            await self.stop()
+            raise RuntimeError(f"the simulated UR controller {self.spec.name} at {self.host} did not start "
+                               f"(exit {code}, said {line[:200]!r})")
+        threading.Thread(target=_relog, args=(self.process.stdout,), name=f"sim:ur:{self.spec.name}:log",
+                         daemon=True).start()
+
+    def alive(self) -> bool:
+        return self.process is not None and self.process.poll() is None
+
+    async def stop(self, timeout_s: float = 2.0) -> None:
+        process = self.process
+        if process is not None:
+            if process.poll() is None:
+                process.terminate()
+            deadline = time.monotonic() + timeout_s
+            while process.poll() is None and time.monotonic() < deadline:
+                await asyncio.sleep(0.02)
+            if process.poll() is None:
+                process.kill()
+                process.wait(2.0)
+            for pipe in (process.stdin, process.stdout):
+                with contextlib.suppress(Exception):
+                    pipe.close()  # type: ignore[union-attr]
+            self.process = None
+        self.block.close()
+
+
+def _relog(stream) -> None:
+    """The child's log records, one JSON line each, into this process's logging (until EOF)."""
+    for line in iter(stream.readline, b""):
+        try:
+            record = json.loads(line)
+            logging.getLogger(record["name"]).log(int(record["level"]), "%s", record["message"])
+        except (ValueError, KeyError, TypeError):
+            logging.getLogger("armm.sim.ur").warning("UR simulator said: %s", line[:200])
+
+
+class _JSONLines(logging.Handler):
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            print(json.dumps({"name": record.name, "level": record.levelno, "message": record.getMessage()}),
+                  flush=True)
+        except Exception:
+            self.handleError(record)
+
+
+def _root() -> str:
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    existing = os.environ.get("PYTHONPATH")
+    return here if not existing else f"{here}{os.pathsep}{existing}"
+
+
+async def _serve(plan: dict) -> int:
+    from planner.kinematics import ArmKinematics
+    from simulators.ur import URPorts, URSimulator
+    from simulators.ur_controller import URControllerModel
+
+    s = plan["spec"]
+    kinematics = ArmKinematics(s["model"], np.array(s["base"]), np.array(s["tool"]))
+    # a UR's speedj stays in force until its program stops it: no model watchdog behind RTDE
+    controller = URControllerModel(s["model"], np.array(s["initial_q"]), s["control_rate_hz"],
+                                   kinematics.q_lower, kinematics.q_upper, watchdog_s=1e9)
+    server = URSimulator(controller, plan["host"], URPorts(*plan["ports"]), robot_model=s["model"])
+    block = StateBlock(plan["block"], create=False)
+    loop = asyncio.get_running_loop()
+    done = loop.create_future()
+
+    def end(*_: object) -> None:
+        if not done.done():
+            done.set_result(None)
+
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        loop.add_signal_handler(sig, end)
+
+    def on_stdin() -> None:
+        if not os.read(sys.stdin.fileno(), 4096):  # EOF: the parent is gone
+            loop.remove_reader(sys.stdin.fileno())
+            end()
+
+    loop.add_reader(sys.stdin.fileno(), on_stdin)
+
+    def share() -> None:
+        block.write(controller.time_s, controller.q_list(), controller.qd_list(), controller.protective_stop,
+                    server.stats)
+
+    await server.start()
+    share()
+    gc.collect()
+    gc.freeze()
+    print("ready", flush=True)
+    root = logging.getLogger()
+    root.addHandler(_JSONLines())
+    root.setLevel(int(plan.get("log_level", logging.INFO)))
+    ticking = asyncio.create_task(server.tick_forever(share))
+    try:
+        await done
+    finally:
+        ticking.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await ticking
+        await server.stop()
+        block.close()
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="one simulated UR controller (a child of the simulation)")
+    parser.add_argument("plan", help="JSON: spec, host, ports, block")
+    args = parser.parse_args(argv)
+    return asyncio.run(_serve(json.loads(args.plan)))
+
+
+if __name__ == "__main__":
+    sys.exit(main())
