@@ -226,6 +226,11 @@ class EmbeddedSimulation:
     def bodies(self) -> list[SimBody]:
         return list(self.world.bodies.values())
 
+    async def ask(self, method: str, *args: object) -> object:
+        """One of the room's calls, as :meth:`simulators.remote.RemoteSimulation.ask` makes it
+        across its process (here: at once, on this loop)."""
+        return getattr(self, method)(*args)
+
     def reserved_body_names(self) -> set[str]:
         return self.world.reserved_names()
 

@@ -81,6 +81,11 @@ def _fail(future: asyncio.Future, error: BaseException) -> None:
         future.exception()
 
 
+def _settle(future: asyncio.Future, ok: bool, value: Any) -> None:
+    if not future.done():
+        future.set_result((ok, value))
+
+
 def _exit_reason(code: int | None) -> str:
     if code is None:
         return "still running"
@@ -124,6 +129,7 @@ class RemoteSimulation:
         self._last_heard = 0.0
         self._ids = itertools.count(1)
         self._lock = threading.Lock()  # one call on the pipe at a time, from whichever thread
+        self._asked: dict[int, asyncio.Future] = {}  # ask()'s calls waiting for their replies
         self.dropped_logs = 0
 
     # ---- the plan ------------------------------------------------------------------------------
@@ -273,7 +279,11 @@ class RemoteSimulation:
             self._said = message[1]
         elif kind == "dropped":
             self.dropped_logs = message[1]
-        # "beat" only refreshes _last_heard; a "reply" read here is a stale one (its call timed out)
+        elif kind == "reply":  # an ask()'s (else a stale one: its call timed out)
+            future = self._asked.pop(message[1], None)
+            if future is not None:  # resolved on its own loop: a blocking _call may read it in another thread
+                future.get_loop().call_soon_threadsafe(_settle, future, message[2], message[3])
+        # "beat" only refreshes _last_heard
 
     def _on_exit(self) -> None:
         loop = asyncio.get_running_loop()
@@ -292,6 +302,9 @@ class RemoteSimulation:
                 loop.remove_reader(self._conn.fileno())
         if self._exit is not None and not self._exit.done():
             self._exit.set_result(self.exit_code)
+        for future in list(self._asked.values()):
+            _fail(future, RuntimeError(f"the simulation process {_exit_reason(self.exit_code)}"))
+        self._asked.clear()
         if self._ready is not None:
             why = f"simulation process {process.pid} {_exit_reason(self.exit_code)} while starting"
             _fail(self._ready, RuntimeError(why + (f": {self._said}" if self._said else "")))
@@ -370,6 +383,32 @@ class RemoteSimulation:
                 raise RuntimeError(f"the simulation process is not running ({type(exc).__name__})") from exc
         self._last_heard = time.monotonic()
         _, _, ok, value = message
+        if ok:
+            return value
+        raise value
+
+    async def ask(self, method: str, *args: Any) -> Any:
+        """:meth:`_call` without blocking the event loop: the reply, read by the loop's reader,
+        resolves a future. The API's simulated-body routes ask this way; RuntimeError (not
+        running, or gone while asked) and TimeoutError as :meth:`_call`."""
+        conn = self._conn
+        if conn is None or not self.alive or self._ready is None or not self._ready.done():
+            raise RuntimeError(f"the simulation process is not running ({_exit_reason(self.exit_code)})")
+        request_id = next(self._ids)
+        future = asyncio.get_running_loop().create_future()
+        self._asked[request_id] = future
+        try:
+            with self._lock:  # the pipe is written by one caller at a time
+                conn.send(("call", request_id, method, args))
+            async with asyncio.timeout(self.call_timeout_s):
+                ok, value = await future
+        except TimeoutError:
+            raise TimeoutError(f"the simulation process did not answer {method} within "
+                               f"{self.call_timeout_s} s") from None
+        except (EOFError, OSError) as exc:
+            raise RuntimeError(f"the simulation process is not running ({type(exc).__name__})") from exc
+        finally:
+            self._asked.pop(request_id, None)
         if ok:
             return value
         raise value

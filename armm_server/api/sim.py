@@ -22,11 +22,12 @@ def _simulation(system: System) -> Any:
     return system.sim
 
 
-def _ask(call: Any, *args: Any) -> Any:
-    """One request to the simulation; a simulation process that is gone or does not answer is a
-    503 saying so (the room is not there to edit), not a 500."""
+async def _ask(sim: Any, method: str, *args: Any) -> Any:
+    """One request to the simulation, awaited (a simulation process answers without blocking the
+    daemon's loop meanwhile); one that is gone or does not answer is a 503 saying so (the room is
+    not there to edit), not a 500."""
     try:
-        return call(*args)
+        return await sim.ask(method, *args)
     except (RuntimeError, TimeoutError) as exc:
         raise Refusal(503, f"the simulation is unavailable: {exc}") from None
 
@@ -48,9 +49,9 @@ def _body_dict(body: Any) -> dict:
 async def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> dict:
     """Put a tracked rigid body into the simulated room (mm, rad); 409 a name taken."""
     sim = _simulation(system)
-    if body.name in _ask(sim.reserved_body_names):
+    if body.name in await _ask(sim, "reserved_body_names"):
         raise Refusal(409, f"body {body.name!r} is an arm's tool body", field="name")
-    if any(b.name == body.name for b in _ask(sim.bodies)):
+    if any(b.name == body.name for b in await _ask(sim, "bodies")):
         raise Refusal(409, f"body {body.name!r} already exists; DELETE it first", field="name")
     m = body.motion
     motion = None if m is None else dict(
@@ -59,7 +60,7 @@ async def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> 
     markers = None if body.markers_mm is None else np.asarray(body.markers_mm) * 1e-3
     box = None if body.box_mm is None else (np.asarray(body.box_mm.center_mm) * 1e-3,
                                             np.asarray(body.box_mm.size_mm) * 1e-3)
-    created = _ask(sim.add_body, body.name, np.asarray(body.position_mm) * 1e-3, np.asarray(body.rotvec_rad),
+    created = await _ask(sim, "add_body", body.name, np.asarray(body.position_mm) * 1e-3, np.asarray(body.rotvec_rad),
                    markers, motion, box)
     system.events.emit("sim", "sim", f"simulated body {body.name} added", body=body.name)
     return _body_dict(created)
@@ -68,7 +69,7 @@ async def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> 
 @router.get("/bodies", responses=refusals(404, 503))
 async def list_bodies(system: System = Depends(get_system)) -> list[dict]:
     """The bodies put into the simulated room (not the arms' tool bodies)."""
-    return [_body_dict(b) for b in _ask(_simulation(system).bodies)]
+    return [_body_dict(b) for b in await _ask(_simulation(system), "bodies")]
 
 
 @router.delete("/bodies/{name}", responses=refusals(404, 422, 503))
@@ -76,7 +77,7 @@ async def delete_body(name: str, system: System = Depends(get_system)) -> dict:
     """Take a body out of the simulated room; 404 an unknown name."""
     sim = _simulation(system)
     try:
-        removed = _ask(sim.remove_body, name)
+        removed = await _ask(sim, "remove_body", name)
     except KeyError:
         raise Refusal(404, f"unknown simulated body {name!r}", field="name") from None
     system.events.emit("sim", "sim", f"simulated body {name} removed", body=name)
