@@ -315,8 +315,8 @@ class AvoidancePlanner:
             if (all(map(float.__ge__, wanted, lower)) and all(map(float.__le__, wanted, upper))
                     and all(map(float.__le__, (rows @ unconstrained).tolist(), bounds.tolist()))):
                 return unconstrained, len(close), 0, True, "rows inactive", 0.0
-        box = (np.array(lower), np.array(upper))
-        result = self.qp.solve(J, twist, rows, bounds, *box)
+        result = self.qp.solve(J, twist, rows, bounds, np.array(lower), np.array(upper))
+        relaxed_lower = relaxed_upper = None
         if not result.ok:
             # Clearance before smoothness: when the damper rows cannot be met within one cycle's
             # acceleration, retry with the velocity and position limits only (the robot's own
@@ -324,13 +324,15 @@ class AvoidancePlanner:
             relaxed_lower, relaxed_upper = velocity_bounds(self.kin.q, qd_prev, dt, self.limits,
                                                            acceleration_limited=False, cycle=cycle)
             retry = self.qp.solve(J, twist, rows, bounds, relaxed_lower, relaxed_upper)
-            if retry.ok:
-                box = (relaxed_lower, relaxed_upper)
+            if not retry.ok:
+                relaxed_lower = relaxed_upper = None
+            else:
                 result = QPResult(retry.qd, True, "solved, acceleration limit relaxed", retry.iterations,
                                   retry.solve_time_s + result.solve_time_s, retry.violation, retry.active_rows)
         # The box is the robot's own limits: a solver's tolerance (≈ 1e-3 rad/s) must not carry a
         # joint that the box holds at zero into its limit, so the box is enforced exactly.
-        qd = np.minimum(np.maximum(result.qd, box[0]), box[1]) if result.ok else result.qd
+        qd = np.minimum(np.maximum(result.qd, lower if relaxed_lower is None else relaxed_lower),
+                        upper if relaxed_upper is None else relaxed_upper) if result.ok else result.qd
         return qd, len(close), result.active_rows, result.ok, result.status, result.solve_time_s
 
     def _damper_rows(self, close: list[Proximity], obstacles: Sequence[ObstacleInput]

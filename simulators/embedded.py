@@ -63,7 +63,7 @@ from simulators.cid import MX64Simulator
 from simulators.clock import PeriodCounter, paced
 from simulators.noisy_tracker import NoisyTracker
 from simulators.tracker import NatNetSimulator
-from simulators.ur import URSimulator, served_controller
+from simulators.ur import URPorts, URSimulator
 from simulators.ur_controller import URControllerModel
 from simulators.ur_process import URProcess
 from simulators.world import Motion, SimArm, SimBody, SimWorld
@@ -138,15 +138,18 @@ class EmbeddedSimulation:
         """Simulate this arm's UR controller on the wire at ``host`` (RTDE, secondary, dashboard):
         on this loop, or with ``ur_processes`` in a process of its own (the world then reads its
         joints from shared memory)."""
+        kinematics = ArmKinematics(spec.model, np.array(spec.base), np.array(spec.tool))
         if self.ur_processes:
-            kinematics = ArmKinematics(spec.model, np.array(spec.base), np.array(spec.tool))
             child = URProcess(spec, host, tuple(ports))  # type: ignore[arg-type]
             self.world.arms[spec.name] = SimArm(spec.name, child.controller, kinematics,  # type: ignore[arg-type]
                                                 tool_body=spec.tool_body)
             self.ur_servers[spec.name] = child
             return child
-        server, kinematics = served_controller(spec, host, tuple(ports))  # type: ignore[arg-type]
-        self.world.arms[spec.name] = SimArm(spec.name, server.controller, kinematics, tool_body=spec.tool_body)
+        # a UR's speedj stays in force until its program stops it: no model watchdog behind RTDE
+        controller = URControllerModel(spec.model, np.array(spec.initial_q), spec.control_rate_hz,
+                                       kinematics.q_lower, kinematics.q_upper, watchdog_s=1e9)
+        self.world.arms[spec.name] = SimArm(spec.name, controller, kinematics, tool_body=spec.tool_body)
+        server = URSimulator(controller, host, URPorts(*ports), robot_model=spec.model)
         self.ur_servers[spec.name] = server
         return server
 

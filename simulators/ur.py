@@ -27,9 +27,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from drivers.base import ArmSpec
 from drivers.ur import rtde
-from planner.kinematics import ArmKinematics
 from simulators.clock import PeriodCounter, paced
 from simulators.ur_controller import URControllerModel
 
@@ -67,17 +65,6 @@ class _Session:
     outputs: dict[int, tuple[rtde.Recipe, int]] = field(default_factory=dict)  # id → (recipe, tick divisor)
     inputs: dict[int, rtde.Recipe] = field(default_factory=dict)
     started: bool = False
-
-
-def served_controller(spec: ArmSpec, host: str, ports: tuple[int, int, int]
-                      ) -> tuple[URSimulator, ArmKinematics]:
-    """``spec``'s arm behind a simulated UR controller at ``host`` (not started), and its
-    kinematics: the one construction for a controller on this loop and in a process of its own."""
-    kinematics = ArmKinematics(spec.model, np.array(spec.base), np.array(spec.tool))
-    # a UR's speedj stays in force until its program stops it: no model watchdog behind RTDE
-    controller = URControllerModel(spec.model, np.array(spec.initial_q), spec.control_rate_hz,
-                                   kinematics.q_lower, kinematics.q_upper, watchdog_s=1e9)
-    return URSimulator(controller, host, URPorts(*ports), robot_model=spec.model), kinematics
 
 
 class URSimulator:

@@ -37,24 +37,7 @@ class ControllerState:
     speed_scaling: float
 
 
-class _JointVector:
-    """A joint 6-vector kept as a list of floats (in ``_<name>``), read and set as an array."""
-
-    def __set_name__(self, owner: type, name: str) -> None:
-        self.slot = f"_{name}"
-
-    def __get__(self, obj: object, owner: type | None = None) -> np.ndarray:
-        return np.array(getattr(obj, self.slot))
-
-    def __set__(self, obj: object, value: np.ndarray) -> None:
-        setattr(obj, self.slot, np.asarray(value, dtype=float).tolist())
-
-
 class URControllerModel:
-    q = _JointVector()
-    qd = _JointVector()
-    qd_target = _JointVector()
-
     def __init__(
         self,
         model: str,
@@ -89,6 +72,30 @@ class URControllerModel:
         self._last_command_s = 0.0
         self.ticks = 0
         self._lock = threading.Lock()
+
+    @property
+    def q(self) -> np.ndarray:
+        return np.array(self._q)
+
+    @q.setter
+    def q(self, value: np.ndarray) -> None:
+        self._q = np.asarray(value, dtype=float).tolist()
+
+    @property
+    def qd(self) -> np.ndarray:
+        return np.array(self._qd)
+
+    @qd.setter
+    def qd(self, value: np.ndarray) -> None:
+        self._qd = np.asarray(value, dtype=float).tolist()
+
+    @property
+    def qd_target(self) -> np.ndarray:
+        return np.array(self._qd_target)
+
+    @qd_target.setter
+    def qd_target(self, value: np.ndarray) -> None:
+        self._qd_target = np.asarray(value, dtype=float).tolist()
 
     def q_list(self) -> list[float]:
         """The joint angles as floats (no array built), for a publisher that packs them."""

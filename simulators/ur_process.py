@@ -25,7 +25,6 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
-import dataclasses
 import gc
 import json
 import logging
@@ -117,25 +116,28 @@ class RemoteController:
         self._q0 = np.array(q0, dtype=float)
         self.dt = dt
 
+    def _record(self) -> tuple[float, ...]:
+        return self.block.read()
+
     @property
     def q(self) -> np.ndarray:
-        record = self.block.read()
+        record = self._record()
         return self._q0.copy() if record[0] == 0.0 else np.array(record[1:7])
 
     @property
     def qd(self) -> np.ndarray:
-        return np.array(self.block.read()[7:13])
+        return np.array(self._record()[7:13])
 
     @property
     def time_s(self) -> float:
-        return self.block.read()[0]
+        return self._record()[0]
 
     @property
     def protective_stop(self) -> bool:
-        return self.block.read()[13] != 0.0
+        return self._record()[13] != 0.0
 
     def stats(self) -> dict:
-        r = self.block.read()
+        r = self._record()
         return {"ticks": int(r[14]), "packets_out": int(r[15]), "packets_in": int(r[16]), "overruns": int(r[17])}
 
 
@@ -160,7 +162,9 @@ class URProcess:
 
     async def start(self) -> None:
         """Start the child and wait until it listens (or say why it did not)."""
-        plan = {"spec": dataclasses.asdict(self.spec),
+        plan = {"spec": {"name": self.spec.name, "model": self.spec.model, "initial_q": list(self.spec.initial_q),
+                         "control_rate_hz": self.spec.control_rate_hz, "base": list(self.spec.base),
+                         "tool": list(self.spec.tool)},
                 "host": self.host, "ports": list(self.ports), "block": self.block.name,
                 "log_level": logging.getLogger("armm.sim").getEffectiveLevel()}
         self.process = subprocess.Popen(
@@ -227,10 +231,16 @@ def _root() -> str:
 
 
 async def _serve(plan: dict) -> int:
-    from simulators.ur import served_controller
+    from planner.kinematics import ArmKinematics
+    from simulators.ur import URPorts, URSimulator
+    from simulators.ur_controller import URControllerModel
 
-    server, _ = served_controller(ArmSpec(**plan["spec"]), plan["host"], tuple(plan["ports"]))
-    controller = server.controller
+    s = plan["spec"]
+    kinematics = ArmKinematics(s["model"], np.array(s["base"]), np.array(s["tool"]))
+    # a UR's speedj stays in force until its program stops it: no model watchdog behind RTDE
+    controller = URControllerModel(s["model"], np.array(s["initial_q"]), s["control_rate_hz"],
+                                   kinematics.q_lower, kinematics.q_upper, watchdog_s=1e9)
+    server = URSimulator(controller, plan["host"], URPorts(*plan["ports"]), robot_model=s["model"])
     block = StateBlock(plan["block"], create=False)
     loop = asyncio.get_running_loop()
     done = loop.create_future()
