@@ -226,6 +226,7 @@ class Arm:
         self.tracker_period = 1.0 / tracker_rate_hz
         self._latencies = np.zeros(1024)
         self._latency_count = 0
+        self._world_stamp_ns = 0  # arrival of the frame the last command was computed from
         self.separation: SeparationDistance = protective_separation(
             self.hand, self.tracker_period + 0.01 + self.dt, self.gains.v_tcp_max)
         self.hand_distance = float("inf")
@@ -441,7 +442,10 @@ class Arm:
             else:
                 self.qd_command = sample.qd.copy()
                 self._halt()
-            self._record_latency(time.monotonic_ns() - world_stamp_ns)
+            if world_stamp_ns != self._world_stamp_ns:  # the first command computed from this frame
+                self._world_stamp_ns = world_stamp_ns
+                if world_stamp_ns > 0:
+                    self._record_latency(time.monotonic_ns() - world_stamp_ns)
         self.stats.record(period, time.perf_counter_ns() - started)
         if self.driver.sample_waiting():  # the next state came before this one's command went out
             self.stats.answered_late += 1
@@ -481,10 +485,14 @@ class Arm:
             p99 = float(np.percentile(window, 99))
             reaction = self.tracker_period + p99 + self.dt
             self.separation = protective_separation(self.hand, reaction, self.gains.v_tcp_max)
-            self.planner.latency_s = p99 + self.dt  # frame → command → applied by the robot
+            # the damper rows judge a moving obstacle by the oldest frame a command may still use:
+            # a frame's latency, then a frame interval until the next one, then one robot period
+            self.planner.latency_s = reaction
 
     def latency_summary(self) -> dict:
-        """Tracker frame (its arrival) → the command computed from it, over the recent window, ms."""
+        """Tracker frame (its arrival at the daemon) → the first command computed from it, over the
+        recent window of frames, ms. (A command between two frames uses the last one: its age is this
+        plus up to a frame interval, which the separation distance adds.)"""
         window = self._latencies[: min(self._latency_count, self._latencies.size)] * 1e3
         if window.size == 0:
             return {"p50": None, "p99": None, "max": None, "samples": 0}

@@ -387,6 +387,9 @@ class SimulationConfig(_Section):
     ur_process: bool = Field(
         False, description="each simulated UR controller in a process of its own, ticking at its full rate "
                            "(off: on the simulation's loop, beside the tracker, which delays its ticks)")
+    ur_realtime_priority: int = Field(
+        0, ge=0, le=99, description="SCHED_FIFO priority of each simulated UR controller process (ur_process), as "
+                                    "a real controller's loop is real-time; 0: normal priority")
     startup_timeout_s: Positive = Field(30.0, description="every simulated server listens by then, or the start fails")
     ur_arms: list[str] = Field(default_factory=list, description="arms whose UR controllers the daemon simulates")
     tracker: SimulatedTrackerConfig | None = Field(

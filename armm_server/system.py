@@ -22,6 +22,7 @@ import asyncio
 import contextlib
 import gc
 import logging
+import sys
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
 
@@ -71,7 +72,8 @@ class System:
             kinds |= {config.tracking.driver.kind, config.coil.driver.kind, config.cid.driver.kind}
             apart = config.simulation.process == "separate" and "sim" not in kinds
             self.context.sim = load(SIMULATION_PROCESS if apart else SIMULATION)(
-                tracker_to_global=np.array(truth), ur_processes=config.simulation.ur_process)
+                tracker_to_global=np.array(truth), ur_processes=config.simulation.ur_process,
+                ur_realtime_priority=config.simulation.ur_realtime_priority)
             for name in config.simulation.ur_arms:
                 d = config.arms[name].driver
                 self.context.sim.serve_ur(self._arm_spec(name), d.host,  # type: ignore[attr-defined, union-attr]
@@ -326,6 +328,10 @@ class System:
         # for a drive's reply to time out), and once more, briefly, for what connecting built.
         gc.collect()
         gc.freeze()
+        # The device threads (the drive's SDO exchanges, the CAN notifier, the CID's serial link) and
+        # the event loop wait for the GIL from each other: 0.5 ms at most, not the default 5 ms, which
+        # with three threads waking showed as loop lags of 15 ms (bench/control_loop.py).
+        sys.setswitchinterval(0.0005)
         worker_started: asyncio.Task | None = None
         async with asyncio.TaskGroup() as group:
             try:

@@ -60,6 +60,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+SIMULATED_CONTROLLER_PRIORITY = 85  # the arm loops' SCHED_FIFO priority is control.realtime.priority (80)
 VARIANTS = ["single:nort:in", "single:nort:apart", "per-arm:nort:in", "per-arm:rt:in", "per-arm:nort:apart",
             "per-arm:rt:apart"]
 
@@ -83,7 +84,10 @@ def config_for(rate: int, variant: str) -> tuple[Path, list[list[str]]]:
         data["coil"]["driver"].update(interface="udp_multicast", channel="239.74.163.2")
         data["cid"]["driver"]["port"] = str(path.with_suffix(".cid"))
         data.pop("simulation")
-        apart.append([sys.executable, "-m", "simulators.cli", "all", "--config", str(path)])
+        # with rt, the simulated UR controllers tick at SCHED_FIFO too (above the arm loops), as a real
+        # controller's loop is real-time on a box of its own: their jitter is then not the daemon's
+        priority = ["--ur-realtime-priority", str(SIMULATED_CONTROLLER_PRIORITY)] if rt == "rt" else []
+        apart.append([sys.executable, "-m", "simulators.cli", "all", "--config", str(path), *priority])
     path.write_text(yaml.safe_dump(data))
     return path, apart
 

@@ -86,7 +86,7 @@ def _serve_all(args: argparse.Namespace) -> int:
     tracking = config["tracking"]
     truth = (config.get("simulation") or {}).get("tracker_to_global") or tracking.get("tracker_to_global")
     sim = EmbeddedSimulation(np.array(truth if truth is not None else np.eye(4), dtype=float),
-                             ur_processes=not args.ur_on_loop)
+                             ur_processes=not args.ur_on_loop, ur_realtime_priority=args.ur_realtime_priority)
     served: dict[str, str] = {}
 
     def pose(section: dict, key: str) -> tuple:
@@ -258,6 +258,9 @@ def main(argv: list[str] | None = None) -> int:
     every.add_argument("--config", default="config.yaml")
     every.add_argument("--ur-on-loop", action="store_true",
                        help="tick the UR controllers on this process's loop (default: a process each, as real ones)")
+    every.add_argument("--ur-realtime-priority", type=int, default=0, metavar="N",
+                       help="run each UR controller process at SCHED_FIFO N (1-99), as a real controller's loop is "
+                            "real-time (default 0: normal priority; refused without CAP_SYS_NICE, then logged)")
     ur = sub.add_parser("ur-model", help="the kinematic UR controller model under a constant speedj")
     ur.add_argument("--model", choices=["ur5", "ur10"], default="ur10")
     ur.add_argument("--rate", type=float, default=500.0, help="controller rate, Hz (125 CB3, 500 e-Series)")

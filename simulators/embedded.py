@@ -101,8 +101,10 @@ class EmbeddedSimulation:
     #: where it runs, for the loop statistics: ``in_daemon``, or ``separate`` (simulators/remote.py's child)
     process = "in_daemon"
 
-    def __init__(self, tracker_to_global: np.ndarray | None = None, ur_processes: bool = False) -> None:
+    def __init__(self, tracker_to_global: np.ndarray | None = None, ur_processes: bool = False,
+                 ur_realtime_priority: int = 0) -> None:
         self.ur_processes = ur_processes  # each served UR controller in a process of its own (ur_process.py)
+        self.ur_realtime_priority = ur_realtime_priority  # their SCHED_FIFO priority (0: normal)
         self.world = SimWorld()
         self.arms: dict[str, _ArmHandle] = {}
         self.tracker: _TrackerHandle | None = None
@@ -140,7 +142,7 @@ class EmbeddedSimulation:
         joints from shared memory)."""
         kinematics = ArmKinematics(spec.model, np.array(spec.base), np.array(spec.tool))
         if self.ur_processes:
-            child = URProcess(spec, host, tuple(ports))  # type: ignore[arg-type]
+            child = URProcess(spec, host, tuple(ports), self.ur_realtime_priority)  # type: ignore[arg-type]
             self.world.arms[spec.name] = SimArm(spec.name, child.controller, kinematics,  # type: ignore[arg-type]
                                                 tool_body=spec.tool_body)
             self.ur_servers[spec.name] = child

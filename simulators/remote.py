@@ -107,9 +107,10 @@ class RemoteSimulation:
 
     process = "separate"
 
-    def __init__(self, tracker_to_global: Any = None, *, ur_processes: bool = False, call_timeout_s: float = 2.0,
-                 stop_timeout_s: float = 5.0, responsive_s: float = 2.0) -> None:
+    def __init__(self, tracker_to_global: Any = None, *, ur_processes: bool = False, ur_realtime_priority: int = 0,
+                 call_timeout_s: float = 2.0, stop_timeout_s: float = 5.0, responsive_s: float = 2.0) -> None:
         self.ur_processes = ur_processes
+        self.ur_realtime_priority = ur_realtime_priority
         self.tracker_to_global = None if tracker_to_global is None else [list(map(float, row))
                                                                          for row in tracker_to_global]
         self.call_timeout_s = call_timeout_s
@@ -231,6 +232,7 @@ class RemoteSimulation:
         level = logging.getLogger("armm.sim").getEffectiveLevel()
         self._conn.send(("plan", {"calls": self.calls, "tracker_to_global": self.tracker_to_global,
                                   "ur_processes": self.ur_processes,
+                                  "ur_realtime_priority": self.ur_realtime_priority,
                                   "log_level": level}))
         loop.add_reader(self._conn.fileno(), self._on_readable)
         try:
@@ -537,7 +539,8 @@ async def _serve(conn: Connection) -> int:
 
             truth = plan["tracker_to_global"]
             sim = EmbeddedSimulation(None if truth is None else np.array(truth, dtype=float),
-                                     ur_processes=bool(plan.get("ur_processes")))
+                                     ur_processes=bool(plan.get("ur_processes")),
+                                     ur_realtime_priority=int(plan.get("ur_realtime_priority") or 0))
             sim.process = "separate"
             for method, args, kwargs in plan["calls"]:
                 getattr(sim, method)(*args, **kwargs)

@@ -144,8 +144,9 @@ class RemoteController:
 class URProcess:
     """The parent's handle on one simulated UR controller process."""
 
-    def __init__(self, spec: ArmSpec, host: str, ports: tuple[int, int, int]) -> None:
+    def __init__(self, spec: ArmSpec, host: str, ports: tuple[int, int, int], realtime_priority: int = 0) -> None:
         self.spec = spec
+        self.realtime_priority = realtime_priority  # SCHED_FIFO priority of the child's tick (0: normal)
         self.host = host
         self.ports = ports
         self.block = StateBlock()
@@ -166,6 +167,7 @@ class URProcess:
                          "control_rate_hz": self.spec.control_rate_hz, "base": list(self.spec.base),
                          "tool": list(self.spec.tool)},
                 "host": self.host, "ports": list(self.ports), "block": self.block.name,
+                "realtime_priority": self.realtime_priority,
                 "log_level": logging.getLogger("armm.sim").getEffectiveLevel()}
         self.process = subprocess.Popen(
             [sys.executable, "-P", "-m", "simulators.ur_process", json.dumps(plan)],
@@ -263,6 +265,7 @@ async def _serve(plan: dict) -> int:
         block.write(controller.time_s, controller.q_list(), controller.qd_list(), controller.protective_stop,
                     server.stats)
 
+    refusal = _realtime(int(plan.get("realtime_priority") or 0))
     await server.start()
     share()
     gc.collect()
@@ -271,6 +274,9 @@ async def _serve(plan: dict) -> int:
     root = logging.getLogger()
     root.addHandler(_JSONLines())
     root.setLevel(int(plan.get("log_level", logging.INFO)))
+    if refusal:
+        logging.getLogger("armm.sim.ur").warning("simulated UR controller %s ticks at normal priority: %s",
+                                                 s["name"], refusal)
     ticking = asyncio.create_task(server.tick_forever(share))
     try:
         await done
@@ -281,6 +287,19 @@ async def _serve(plan: dict) -> int:
         await server.stop()
         block.close()
     return 0
+
+
+def _realtime(priority: int) -> str | None:
+    """SCHED_FIFO at ``priority`` for this child, as a real controller's loop is real-time; None when
+    granted or not asked, else why not (the simulation carries on at normal priority). The
+    simulators may not import the daemon, so this is not armm_server.arms.realtime."""
+    if priority <= 0:
+        return None
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+    except (OSError, AttributeError) as exc:
+        return f"SCHED_FIFO {priority} refused ({exc})"
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:

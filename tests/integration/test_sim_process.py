@@ -9,6 +9,7 @@ import asyncio
 import logging
 import os
 import signal
+import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -53,8 +54,23 @@ async def test_the_default_run_serves_every_device_from_a_process_of_its_own(cap
     assert gone(sim.pid) and sim.exit_code == 0
 
 
+def fifo_is_granted() -> bool:
+    """Whether this host lets a process of ours run at SCHED_FIFO (root in CI; not in a container
+    without CAP_SYS_NICE), tried on a throwaway child."""
+    child = subprocess.Popen(["sleep", "5"])
+    try:
+        os.sched_setscheduler(child.pid, os.SCHED_FIFO, os.sched_param(1))
+        return True
+    except OSError:
+        return False
+    finally:
+        child.kill()
+        child.wait()
+
+
 async def test_each_simulated_ur_controller_can_run_in_a_process_of_its_own() -> None:
-    async with lifespan_client(config_with(simulation={"ur_process": True})) as (client, system):
+    config = config_with(simulation={"ur_process": True, "ur_realtime_priority": 7})
+    async with lifespan_client(config) as (client, system):
         sim = system.sim
         await until(lambda: all(a.sample is not None for a in system.arms.values()), 20.0)
         loops = (await client.get("/api/v1/diagnostics/loops")).json()
@@ -62,6 +78,9 @@ async def test_each_simulated_ur_controller_can_run_in_a_process_of_its_own() ->
         pids = {c["pid"] for c in controllers}
         assert len(pids) == 2 and not pids & {sim.pid, os.getpid()}
         assert all(c["process"] == "ur controller" and c["ticks"] > 0 for c in controllers)
+        if fifo_is_granted():  # each controller ticks at the real-time priority asked, as a real one does
+            assert all(os.sched_getscheduler(pid) == os.SCHED_FIFO for pid in pids)
+            assert all(os.sched_getparam(pid).sched_priority == 7 for pid in pids)
         # the simulated tracker reads their joints across the process: the probe's body moves with the arm
         async def probe_mm() -> list[float]:
             bodies = (await client.get("/api/v1/world")).json()["bodies"]

@@ -14,6 +14,7 @@ from armm_server.events import EventLog
 from armm_server.health import Health
 from drivers.base import ArmSample, ArmSpec, LinkState
 from drivers.mock import MockArm
+from planner.avoidance import ObstacleSet
 from tests.conftest import config_with
 
 
@@ -234,3 +235,24 @@ def test_the_acceleration_bound_covers_the_time_the_last_command_was_held(config
     assert arm.cycle.slowing == Arm.MAX_HOLD_S  # slowing is credited the hold, up to the watchdog
     step(5.0)  # the same stamp again (a repeated state): one period
     assert arm.step_dt == pytest.approx(arm.dt) and arm.cycle.slowing == pytest.approx(arm.dt)
+
+
+def test_frame_to_command_counts_each_frame_once_from_its_arrival(config: ArmmConfig) -> None:
+    """The latency is a frame's arrival → the first command computed from it: the steps that reuse
+    the frame until the next one arrives are not more samples of it (their age is a frame interval
+    more, which the separation distance adds on its own)."""
+    arm, driver = make_arm(config)
+    q = np.array(arm.config.initial_q_rad)
+    arrival = time.monotonic_ns() - 3_000_000  # a frame that arrived 3 ms ago
+    arm.obstacle_source = lambda _arm: (ObstacleSet([]), {}, arrival)
+    for _ in range(10):
+        driver.push_sample(q)
+        arm.on_sample(driver._samples.value)  # type: ignore[arg-type]
+    first = arm.latency_summary()
+    assert first["samples"] == 1 and first["p50"] >= 3.0
+    arrival = time.monotonic_ns()  # the next frame
+    for _ in range(10):
+        driver.push_sample(q)
+        arm.on_sample(driver._samples.value)  # type: ignore[arg-type]
+    second = arm.latency_summary()
+    assert second["samples"] == 2 and second["p50"] < first["p50"]
