@@ -23,7 +23,8 @@ an arm's kinematic model (:class:`KinematicsSpec`) — once per process, cached 
 crash in native code) or outlives a call's timeout is replaced by a fresh one, and every call it
 took down fails with :class:`WorkerCrashed` or :class:`WorkerTimeout` and an event — nothing is
 retried behind the caller's back, and nothing is silently lost. :meth:`Worker.close` ends the
-process (killed if it does not end in time) and waits for it: no process is left behind.
+process (killed if it does not end in time) and waits for it: no process is left behind; a
+daemon killed outright takes the worker with it (it watches the daemon's pid).
 (multiprocessing's own resource-tracker process, one per daemon, stays until the daemon exits.)
 """
 
@@ -34,7 +35,9 @@ import contextlib
 import logging
 import multiprocessing
 import os
+import select
 import signal
+import threading
 import time
 from collections.abc import Callable, Hashable, Iterable, Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
@@ -180,17 +183,46 @@ def _built(spec: Spec) -> Any:
         return value
 
 
-def _initialise(preload: tuple[Spec, ...], nice: int) -> None:
+def _initialise(preload: tuple[Spec, ...], nice: int, daemon_pid: int | None = None) -> None:
     """Each worker process, once: ignore Ctrl-C (the daemon shuts the worker down itself; a SIGINT
-    to the whole process group must not look like a crash), step back in the CPU scheduler's
-    queue (on a busy machine the control loops win a core from a plan), then build what is
-    preloaded."""
+    to the whole process group must not look like a crash), end with the daemon, step back in the
+    CPU scheduler's queue (on a busy machine the control loops win a core from a plan), then build
+    what is preloaded."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if daemon_pid is not None:
+        _end_with(daemon_pid)
     if nice:
         with contextlib.suppress(OSError):
             os.nice(nice)
     for spec in preload:
         _built(spec)
+
+
+def _end_with(pid: int) -> None:
+    """Exit as soon as process ``pid`` (the daemon) is gone, even killed (-9): the pool's own queues
+    never tell a worker (it holds both ends of its call queue), and its parent is the forkserver,
+    which a dead daemon leaves behind as long as the worker lives. A thread waits on a pidfd (Linux
+    ≥ 5.3), else looks once a second."""
+    try:
+        pidfd = os.pidfd_open(pid)
+    except (AttributeError, OSError):
+        pidfd = None
+
+    def watch() -> None:
+        if pidfd is not None:
+            select.select([pidfd], [], [])
+        else:
+            while True:
+                try:
+                    os.kill(pid, 0)
+                except ProcessLookupError:
+                    break
+                except PermissionError:
+                    pass
+                time.sleep(1.0)
+        os._exit(0)
+
+    threading.Thread(target=watch, name="worker:daemon-watch", daemon=True).start()
 
 
 def _ready() -> int:
@@ -332,7 +364,7 @@ class Worker:
         self.state = "starting"
         began = time.perf_counter()
         executor = ProcessPoolExecutor(self.max_workers, mp_context=self._context, initializer=_initialise,
-                                       initargs=(tuple(self._preload), self.nice))
+                                       initargs=(tuple(self._preload), self.nice, os.getpid()))
         try:
             # submitting spawns the processes (a fork and an exec each): off the loop's thread
             futures = await asyncio.to_thread(lambda: [executor.submit(_ready) for _ in range(self.max_workers)])

@@ -16,9 +16,10 @@ same session, one run per variant and control rate, so they compare as ratios:
 Per run: deadline misses (a robot state with no fresh command before the next), the period's p99,
 frame → command p50/p99, estop → stop command (20 estops at the end, from the request's arrival
 to the stop written in the arm's loop), CPU per process (daemon, each arm process, simulators),
-the daemon's event-loop lag. Beside them, the machine's floor: a bare loop of the same shape (a
-process of its own, 2 ms period, ≈ 200 µs of numpy work, at the variant's priority) under the same
-load, and the fraction of its periods it overran.
+the daemon's event-loop lag, and the share of the machine's CPU time its hypervisor stole
+meanwhile (this VM's neighbours: no priority here gets it back). Beside them, the machine's floor:
+a bare loop of the same shape (a process of its own, 2 ms period, ≈ 200 µs of numpy work, at the
+variant's priority) under the same load, and the fraction of its periods it overran.
 
     python -m bench.control_loop [--seconds 30] [--clients 20] [--rates 500 125]
                                  [--variants per-arm:rt:apart single:nort:in ...]
@@ -155,6 +156,13 @@ async def poller(client: httpx.AsyncClient, stop: asyncio.Event) -> int:
     return polls
 
 
+def machine_ticks() -> tuple[int, int]:
+    """(all, stolen) CPU time of the machine so far, in clock ticks (/proc/stat): on a VM, time the
+    hypervisor gave this machine's CPUs to others, which no priority here gets back."""
+    fields = [int(v) for v in Path("/proc/stat").read_text().splitlines()[0].split()[1:]]
+    return sum(fields[:8]), fields[7]
+
+
 def cpu_seconds(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
@@ -195,6 +203,7 @@ async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool
             pids = {"daemon": process.pid, **{f"arm:{n}": p for n, p in arm_pids.items()},
                     **{f"simulators:{i}": sim.pid for i, sim in enumerate(simulators)}}
             cpu0, wall0 = {k: cpu_seconds(p) for k, p in pids.items()}, time.monotonic()
+            ticks0 = machine_ticks()
             tasks = [asyncio.create_task(poller(client, stop))]
             floor_process = None
             if floor:
@@ -208,6 +217,8 @@ async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool
             diagnostics = (await client.get("/api/v1/diagnostics/loops")).json()
             wall = time.monotonic() - wall0
             cpu = {k: round((cpu_seconds(p) - cpu0[k]) / wall, 3) for k, p in pids.items()}
+            ticks = machine_ticks()
+            stolen = (ticks[1] - ticks0[1]) / max(ticks[0] - ticks0[0], 1)
             stop.set()
             results = await asyncio.gather(*tasks)
             if floor_process is not None:
@@ -250,7 +261,7 @@ async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool
     out = {"rate_hz": rate, "variant": variant, "seconds": seconds, "telemetry_clients": clients, "arms": arms,
            "event_loop_lag_ms": diagnostics["event_loop_lag_ms"],
            "simulator_overruns": {k: v["overruns"] for k, v in diagnostics["simulators"].items()},
-           "cpu_share_of_one_core": cpu,
+           "cpu_share_of_one_core": cpu, "machine_cpu_stolen_share": round(stolen, 4),
            "frames_per_client": {"min": frames[0], "max": frames[-1]} if frames else None,
            "rest_polls": results[0], "estop_http_round_trip_ms": {
                "p50": round(float(np.percentile(trips, 50)), 3), "p99": round(float(np.percentile(trips, 99)), 3)}}
@@ -264,13 +275,14 @@ async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool
 def table(runs: list[dict]) -> str:
     """The README's table: one row per run."""
     lines = ["| rate | variant | arm | misses | states sent by the robot | period p99 ms | frame→cmd p50/p99 ms | "
-             "estop→stop p99 ms | CPU daemon / arm / sim | loop lag p99 ms |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "estop→stop p99 ms | CPU daemon / arm / sim | loop lag p99 ms | CPU stolen |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in runs:
+        stolen = f"{100 * r.get('machine_cpu_stolen_share', 0.0):.1f} %"
         if "floor" in r:
             f = r["floor"]
             lines.append(f"| {r['rate_hz']} | floor ({f['policy']}) | bare loop | {100 * f['overrun_rate']:.3f} % "
-                         f"| | | | | | |")
+                         f"| | | | | | | {stolen} |")
             continue
         for name, a in r["arms"].items():
             f2c = a["frame_to_command_ms"] or {}
@@ -282,7 +294,7 @@ def table(runs: list[dict]) -> str:
                          f"{(a['period_ms'] or {}).get('p99')} | {f2c.get('p50')} / {f2c.get('p99')} | "
                          f"{stop.get('p99')} | {cpu['daemon']} / {cpu.get('arm:' + name, '—')} / "
                          f"{round(sum(sims), 2) if sims else 'in daemon'} | "
-                         f"{r['event_loop_lag_ms']['p99']} |")
+                         f"{r['event_loop_lag_ms']['p99']} | {stolen} |")
     return "\n".join(lines)
 
 

@@ -459,6 +459,7 @@ class ArmCollisionModel:
         if tool is not None:
             self.parts.append(tool_part(tool, flange))
         self.centers = np.zeros((len(self.parts), 3))
+        self.placements = np.tile(np.eye(4), (len(self.parts), 1, 1))
         self.velocities = np.zeros((len(self.parts), 3))  # of the part centres, from the last two placements
         self._placed_ns = 0
         self.bound_radii = np.array([part.bound_radius for part in self.parts])
@@ -483,7 +484,10 @@ class ArmCollisionModel:
         for part, pose in zip(self.parts, poses, strict=True):
             part.pose = pose
         previous = self.centers
-        self.centers = np.array([pose.translation for pose in poses]).reshape(-1, 3)
+        # every placement as one (parts × 4 × 4) array: one conversion per part, for the centres
+        # here and for whoever publishes the parts (armm_server/arms/shm.py)
+        self.placements = np.array([pose.homogeneous for pose in poses]).reshape(-1, 4, 4)
+        self.centers = np.ascontiguousarray(self.placements[:, :3, 3])
         if stamp_ns is not None:
             if self._placed_ns and stamp_ns > self._placed_ns:
                 self.velocities = (self.centers - previous) * (1e9 / (stamp_ns - self._placed_ns))

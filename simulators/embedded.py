@@ -236,6 +236,10 @@ class EmbeddedSimulation:
     def reserved_body_names(self) -> set[str]:
         return self.world.reserved_names()
 
+    async def ask_loop_stats(self) -> dict[str, dict]:
+        """:meth:`loop_stats`, as :meth:`simulators.remote.RemoteSimulation.ask_loop_stats` answers it."""
+        return self.loop_stats()
+
     def loop_stats(self) -> dict[str, dict]:
         """Each simulated loop's pacing, with the ``pid`` and ``process`` it runs in (the daemon's
         own, or the simulation process's)."""

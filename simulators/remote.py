@@ -441,6 +441,16 @@ class RemoteSimulation:
         except RuntimeError:  # not running: its fault is the sim component's, already reported
             return {}
 
+    async def ask_loop_stats(self) -> dict[str, dict]:
+        """:meth:`loop_stats` without blocking the event loop for the round trip (the API's way)."""
+        try:
+            return await self.ask("loop_stats")
+        except TimeoutError as exc:
+            log.warning("simulation loop statistics unavailable: %s", exc)
+            return {}
+        except RuntimeError:
+            return {}
+
 
 # ---- the child ---------------------------------------------------------------------------------
 

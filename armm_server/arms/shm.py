@@ -284,7 +284,8 @@ _ARM_HEADER = 4  # int64: placed (0/1), honours_rows (0/1), stamp_ns, parts
 
 
 class ArmGeometryWriter:
-    """An arm process publishes its parts each cycle, after placing them from the robot's state.
+    """An arm process publishes its parts each cycle, after placing them from the robot's state
+    (what :meth:`ArmCollisionModel.place` left in ``placements`` and ``velocities``).
     The daemon creates the block (``create=True``) so that it outlives a restarted arm process; the
     arm process attaches to it as its one writer."""
 
@@ -309,10 +310,9 @@ class ArmGeometryWriter:
     def write(self, model: ArmCollisionModel, honours_rows: bool, stamp_ns: int) -> int:
         g = self.block.begin_write()
         values = self._values
-        for i, part in enumerate(model.parts):
-            pose = part.pose
-            values[i, 0:9] = pose.rotation.ravel()
-            values[i, 9:12] = pose.translation
+        placements = model.placements  # as the last place() left them: one copy for all parts
+        values[:, 0:9] = placements[:, :3, :3].reshape(-1, 9)
+        values[:, 9:12] = placements[:, :3, 3]
         values[:, 12:15] = model.velocities
         self._ints[0] = 1
         self._ints[1] = int(honours_rows)

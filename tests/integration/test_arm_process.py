@@ -119,6 +119,24 @@ async def test_a_killed_arm_process_faults_its_arm_only_and_restarts_on_request(
         assert (await client.post("/api/v1/arms/ur10/target", json=TARGET_UR10)).status_code == 202
 
 
+def descendants_of(pid: int) -> set[int]:
+    """Every live process below ``pid``, from /proc."""
+    children: dict[int, list[int]] = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+        except (FileNotFoundError, ProcessLookupError):
+            continue
+        children.setdefault(int(fields[1]), []).append(int(stat.parent.name))
+    found, todo = set(), [pid]
+    while todo:
+        for child in children.get(todo.pop(), []):
+            if child not in found:
+                found.add(child)
+                todo.append(child)
+    return found
+
+
 async def test_the_arm_processes_stop_their_robots_when_the_daemon_is_killed(tmp_path) -> None:
     from simulators.ur import URSimulator
     from simulators.ur_controller import URControllerModel
@@ -155,6 +173,8 @@ async def test_the_arm_processes_stop_their_robots_when_the_daemon_is_killed(tmp
             assert (await client.post("/api/v1/arms/ur10/target", json=TARGET_UR10)).status_code == 202
         ur10 = sims["ur10"].controller
         await until(lambda: np.abs(ur10.qd_target).max() > 0.05, 10.0)
+        descendants = descendants_of(daemon.pid)  # arm processes, the worker, its forkserver, the simulation
+        assert set(pids.values()) <= descendants
         daemon.kill()
         daemon.wait(5)
         killed = time.monotonic()
@@ -167,6 +187,7 @@ async def test_the_arm_processes_stop_their_robots_when_the_daemon_is_killed(tmp
                 return True
 
         await until(lambda: all(gone(pid) for pid in pids.values()), 10.0)  # each arm process has exited
+        await until(lambda: all(gone(pid) for pid in descendants), 10.0)  # ... and nothing else is left
         said = log.read_text()
         for name in pids:  # ... because it saw the daemon gone, after stopping its robot
             assert f"arm {name}: the daemon is gone; robot stopped" in said, said[-2000:]

@@ -214,6 +214,7 @@ async def test_a_stuck_simulation_answers_nothing_within_the_timeout_then_answer
             with pytest.raises(TimeoutError, match="did not answer bodies"):
                 sim.bodies()
             assert sim.loop_stats() == {}  # the diagnostics keep answering
+            assert await sim.ask_loop_stats() == {}  # ... as the API asks, without blocking its loop
             await until(lambda: not sim.responsive, 5.0)
         finally:
             os.kill(sim.pid, signal.SIGCONT)

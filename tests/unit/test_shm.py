@@ -7,7 +7,6 @@ import multiprocessing
 import time
 
 import numpy as np
-import pinocchio as pin
 import pytest
 
 from armm_server.arms.shm import (
@@ -156,8 +155,8 @@ def _write_arm_fast(name: str, seconds: float) -> None:
     k = 0
     while time.monotonic() < end:
         k += 1
-        for part in model.parts:
-            part.pose = pin.SE3(np.eye(3) * k, np.full(3, float(k)))
+        model.placements[:, :3, :3] = np.eye(3) * k  # what place() leaves for the writer
+        model.placements[:, :3, 3] = float(k)
         model.velocities = np.full((len(model.parts), 3), float(k))
         writer.write(model, honours_rows=bool(k % 2), stamp_ns=k)
         time.sleep(0)
