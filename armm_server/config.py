@@ -415,6 +415,17 @@ class RealtimeConfig(_Section):
     cpus: dict[str, list[int]] = Field(default_factory=dict,
                                        description="optional CPU affinity per arm, e.g. {ur10: [1]}")
     lock_memory: bool = Field(True, description="mlockall: no page faults in the loop")
+    daemon_priority: int = Field(
+        0, ge=0, le=98, description="with enabled: SCHED_FIFO priority of the daemon itself (its event loop and "
+                                    "device threads), below the arm processes'; 0: normal priority. The world "
+                                    "reaches the arms and an estop leaves through that loop (README)")
+
+    @model_validator(mode="after")
+    def _daemon_below_the_arms(self) -> RealtimeConfig:
+        if self.daemon_priority >= self.priority:
+            raise ValueError(f"daemon_priority ({self.daemon_priority}) must be below the arm processes' priority "
+                             f"({self.priority}): the daemon must never delay an arm's step")
+        return self
 
 
 class ControlConfig(_Section):

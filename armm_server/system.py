@@ -22,6 +22,7 @@ import asyncio
 import contextlib
 import gc
 import logging
+import os
 import sys
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -44,6 +45,7 @@ from .arm import Arm, arm_spec, build_collision_model, build_kinematics
 from .arms.handle import ArmHandle, LocalArmHandle, ProcessArmHandle, process_context
 from .arms.others import OtherArmParts
 from .arms.process import ArmProcessSpec
+from .arms.realtime import RealtimeStatus, apply_to_daemon
 from .arms.shm import ArmGeometryReader, ArmGeometryWriter, WorldWriter
 from .config import ArmmConfig
 from .events import EventLog
@@ -64,6 +66,7 @@ class System:
         self.health = Health(config.health.max_silence_s)
         self.estop_latched = False
         self.estop_reason: str | None = None
+        self.realtime: RealtimeStatus | None = None  # the daemon's own, when control.realtime asks for it
         self.context = DriverContext()
         if self._uses_simulation():
             truth = config.simulation.tracker_to_global or config.tracking.tracker_to_global
@@ -257,6 +260,29 @@ class System:
         self.cid.stop()
         self.events.emit("system", "estop", f"estop latched: {reason}", logging.WARNING, reason=reason)
 
+    def _apply_realtime(self) -> tuple[int, int] | None:
+        """The daemon's own SCHED_FIFO (control.realtime.daemon_priority) for its event loop's thread;
+        a refusal is said once (event, log, /ready) and the daemon carries on. Returns the policy
+        and priority it had before, to go back to when it stops."""
+        rt = self.config.control.realtime
+        if not (rt.enabled and rt.daemon_priority):
+            return None
+        before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+        if self.sim is not None and getattr(self.sim, "process", None) == "in_daemon":
+            # the simulated devices would run real-time too, their threads busy-polling a pty beside
+            # the driver's (a CID that never answered, seen): the room is not real-time hardware
+            self.realtime = RealtimeStatus(requested=True, refused=[
+                "the simulators run on the daemon's loop (simulation.process: in_daemon): daemon_priority "
+                "applies with the simulators in a process of their own, or real hardware"])
+        else:
+            self.realtime = apply_to_daemon(rt.daemon_priority)
+        if self.realtime.refused:
+            refused = "; ".join(self.realtime.refused)
+            self.events.emit("system", "realtime", f"daemon runs at normal priority: {refused}", logging.WARNING)
+        else:
+            log.info("daemon at SCHED_FIFO priority %d (below the arm processes' %d)", rt.daemon_priority, rt.priority)
+        return before
+
     async def reset_estop(self) -> None:
         self.estop_latched = False
         self.estop_reason = None
@@ -332,6 +358,7 @@ class System:
         # the event loop wait for the GIL from each other: 0.5 ms at most, not the default 5 ms, which
         # with three threads waking showed as loop lags of 15 ms (bench/control_loop.py).
         sys.setswitchinterval(0.0005)
+        scheduling_before: tuple[int, int] | None = None
         worker_started: asyncio.Task | None = None
         async with asyncio.TaskGroup() as group:
             try:
@@ -356,6 +383,9 @@ class System:
                 await worker_started
                 gc.collect()  # ≈ 2 ms: what connecting built
                 gc.freeze()
+                # real-time from here on, once every process and device thread it starts has started
+                # at normal priority (a thread inherits its creator's policy)
+                scheduling_before = self._apply_realtime()
                 self.events.emit("system", "lifecycle", "daemon started")
                 for name, arm in self.local_arms.items():
                     self._spawn(group, f"arm:{name}:control", arm.component, arm.run)
@@ -385,6 +415,9 @@ class System:
                 await cancel_and_wait([worker_started])
                 await self.worker.close()
                 self._close_blocks()
+                if scheduling_before is not None:  # as it was: a test's process, or a daemon started again
+                    with contextlib.suppress(OSError):
+                        os.sched_setscheduler(0, scheduling_before[0], os.sched_param(scheduling_before[1]))
                 self.events.emit("system", "lifecycle", "daemon stopped")
 
     async def _run_sim(self) -> None:

@@ -191,6 +191,8 @@ def _initialise(preload: tuple[Spec, ...], nice: int, daemon_pid: int | None = N
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if daemon_pid is not None:
         _end_with(daemon_pid)
+    with contextlib.suppress(OSError, AttributeError):  # a real-time daemon's policy is not the worker's
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     if nice:
         with contextlib.suppress(OSError):
             os.nice(nice)

@@ -61,6 +61,7 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+DAEMON_PRIORITY = 20
 SIMULATED_CONTROLLER_PRIORITY = 85  # the arm loops' SCHED_FIFO priority is control.realtime.priority (80)
 VARIANTS = ["single:nort:in", "single:nort:apart", "per-arm:nort:in", "per-arm:rt:in", "per-arm:nort:apart",
             "per-arm:rt:apart"]
@@ -74,8 +75,11 @@ def config_for(rate: int, variant: str) -> tuple[Path, list[list[str]]]:
     data["tracking"]["registration"]["store"] = None
     for arm in data["arms"].values():
         arm["control_rate_hz"] = rate
+    # rt: the arm processes at SCHED_FIFO 80 and, with the simulators apart, the daemon's loop at 20
+    # (below them), as config.hardware.yaml asks; nort: every process of the daemon at normal priority
+    daemon_priority = DAEMON_PRIORITY if rt == "rt" and sims == "apart" else 0
     data["control"] = {"arm_process": "in_process" if shape == "single" else "separate",
-                       "realtime": {"enabled": rt == "rt"}}
+                       "realtime": {"enabled": rt == "rt", "daemon_priority": daemon_priority}}
     apart: list[list[str]] = []
     path = Path(tempfile.mkdtemp()) / f"config-{rate}-{variant.replace(':', '-')}.yaml"
     if sims == "in":  # every simulator on the daemon's own event loop, the coil on the in-process bus

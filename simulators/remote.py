@@ -631,6 +631,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fd", type=int, required=True, help="the daemon's end of the pipe, inherited")
     args = parser.parse_args(argv)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the daemon ends the simulation, after its devices
+    with contextlib.suppress(OSError, AttributeError):  # a real-time daemon's policy is not the room's
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
     conn = Connection(args.fd)
     try:
         import uvloop  # the loop the daemon ran the simulators on (uvicorn's choice)

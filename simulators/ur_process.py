@@ -293,7 +293,9 @@ def _realtime(priority: int) -> str | None:
     """SCHED_FIFO at ``priority`` for this child, as a real controller's loop is real-time; None when
     granted or not asked, else why not (the simulation carries on at normal priority). The
     simulators may not import the daemon, so this is not armm_server.arms.realtime."""
-    if priority <= 0:
+    if priority <= 0:  # normal priority, whatever the process that started this one runs at
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         return None
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))

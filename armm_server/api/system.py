@@ -43,6 +43,8 @@ async def ready(system: System = Depends(get_system)) -> JSONResponse:
     healthy, _ = system.health.report()
     ok = is_ready and healthy
     body: dict = {"ready": ok, "devices": devices}
+    if system.realtime is not None:  # the daemon's own scheduling, as each arm's is under its device
+        body["realtime"] = system.realtime.as_dict()
     if not ok:
         waiting = [f"{name} ({link['state']})" for name, link in devices.items() if link["state"] != "connected"]
         body["detail"] = "not ready: " + ", ".join(waiting or ["the daemon is unhealthy (see /health)"])

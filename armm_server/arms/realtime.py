@@ -75,6 +75,24 @@ def apply(enabled: bool, priority: int, cpus: list[int] | None, lock_memory: boo
     return status
 
 
+def apply_to_daemon(priority: int) -> RealtimeStatus:
+    """SCHED_FIFO at ``priority`` for the calling thread: the daemon's event loop, once its device
+    threads and processes have started (they would inherit it; those it starts later set their
+    own, and a driver that busy-polls its port sets itself back to normal). The
+    daemon's loop carries the tracked world to the arm processes and an estop to them; at normal
+    priority it waits behind every other busy process for a core (bench/control_loop.py: its lag
+    p99 15 ms at 500 Hz, 3 ms at SCHED_FIFO 20 in the same conditions). Never raises."""
+    status = RealtimeStatus(requested=True)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        status.policy, status.priority = "SCHED_FIFO", priority
+    except (OSError, AttributeError) as exc:
+        status.refused.append(
+            f"SCHED_FIFO priority {priority}: {exc} (grant CAP_SYS_NICE, e.g. docker run --cap-add SYS_NICE "
+            "--ulimit rtprio=99, or an rtprio limit in /etc/security/limits.conf)")
+    return status
+
+
 def _mlockall(status: RealtimeStatus) -> bool:
     try:
         libc = ctypes.CDLL(ctypes.util.find_library("c") or "libc.so.6", use_errno=True)

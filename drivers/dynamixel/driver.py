@@ -17,8 +17,10 @@ commands it to hold where it is: a move interrupted by a fault is not resumed by
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
+import os
 import threading
 import time
 
@@ -189,6 +191,11 @@ class DynamixelCIDDriver(InsertionDeviceDriver):
         self._call("write", field[0], field[1], value)
 
     def _run(self) -> None:
+        # The SDK waits for a status packet by polling the port in a loop: never at a real-time
+        # priority inherited from the thread that started this one (it would keep the servo's
+        # own simulator, or anything else on that core, from answering).
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
         period = 1.0 / self.config.poll_hz
         misses = 0
         while not self._stop.is_set():

@@ -36,7 +36,9 @@ async def arms_connected(system) -> None:
 
 async def test_each_arm_runs_in_a_control_process_of_its_own() -> None:
     # real-time asked for (config.yaml leaves it off beside the simulators): granted where the OS allows
-    realtime = {"enabled": True, "priority": 10, "lock_memory": False}
+    # ... and the daemon's own loop below them (here the test's process, which runs the daemon)
+    realtime = {"enabled": True, "priority": 10, "lock_memory": False, "daemon_priority": 5}
+    policy_before = os.sched_getscheduler(0)
     async with lifespan_client(config_with(control={"realtime": realtime})) as (client, system):
         await arms_connected(system)
         arms = (await client.get("/api/v1/arms")).json()
@@ -44,6 +46,15 @@ async def test_each_arm_runs_in_a_control_process_of_its_own() -> None:
         assert all(a["process"]["mode"] == "process" and a["process"]["alive"] for a in arms)
         assert len(set(pids.values())) == 2 and os.getpid() not in pids.values()
         ready = (await client.get("/ready")).json()
+        daemon = ready["realtime"]
+        assert daemon["requested"]
+        if daemon["granted"]:
+            assert os.sched_getscheduler(0) == os.SCHED_FIFO and os.sched_getparam(0).sched_priority == 5
+            # what the daemon starts does not inherit it: the planning worker and the simulation
+            for pid in [*system.worker.pids, system.sim.pid]:
+                assert os.sched_getscheduler(pid) == os.SCHED_OTHER, pid
+        else:
+            assert daemon["refused"] and "SCHED_FIFO" in daemon["refused"][0]
         for name in pids:
             assert ready["devices"][f"arm:{name}"]["state"] == "connected"
             said = ready["devices"][f"arm:{name}"]["realtime"]  # what the OS allowed, said
@@ -64,6 +75,7 @@ async def test_each_arm_runs_in_a_control_process_of_its_own() -> None:
         assert reader.read() and time.monotonic_ns() - reader.stamp_ns < 1e9
         np.testing.assert_allclose(reader.model.parts[-1].pose.translation * 1e3, TARGET_UR10["position_mm"],
                                    atol=200.0)  # its tool, at the target
+    assert os.sched_getscheduler(0) == policy_before  # the daemon stopped: its scheduling is undone
 
 
 async def test_estop_reaches_every_arm_process() -> None:

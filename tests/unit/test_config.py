@@ -56,6 +56,7 @@ def test_shipped_configs_validate() -> None:
         (lambda d: d["tracking"].update(driver={"kind": "sim"}), "needs tracking.driver kind 'natnet'"),
         (lambda d: d["arms"]["ur5"]["driver"].update(host="10.0.0.5"), "serves a loopback address"),
         (lambda d: d["arms"]["ur5"]["driver"].update(host="127.0.0.2"), "an address of its own"),
+        (lambda d: d["control"]["realtime"].update(daemon_priority=80), "must be below the arm processes'"),
     ],
 )
 def test_bad_config_names_the_key(tmp_path: Path, mutate, key: str) -> None:
