@@ -22,7 +22,6 @@ import asyncio
 import contextlib
 import gc
 import logging
-import os
 import sys
 import time
 from collections.abc import AsyncIterator, Awaitable, Callable
@@ -45,7 +44,7 @@ from .arm import Arm, arm_spec, build_collision_model, build_kinematics
 from .arms.handle import ArmHandle, LocalArmHandle, ProcessArmHandle, process_context
 from .arms.others import OtherArmParts
 from .arms.process import ArmProcessSpec
-from .arms.realtime import RealtimeStatus, apply_to_daemon
+from .arms.realtime import RealtimeStatus, apply_to_daemon, restore
 from .arms.shm import ArmGeometryReader, ArmGeometryWriter, WorldWriter
 from .config import ArmmConfig
 from .events import EventLog
@@ -260,27 +259,28 @@ class System:
         self.cid.stop()
         self.events.emit("system", "estop", f"estop latched: {reason}", logging.WARNING, reason=reason)
 
-    def _apply_realtime(self) -> tuple[int, int] | None:
-        """The daemon's own SCHED_FIFO (control.realtime.daemon_priority) for its event loop's thread;
-        a refusal is said once (event, log, /ready) and the daemon carries on. Returns the policy
-        and priority it had before, to go back to when it stops."""
+    def _apply_realtime(self) -> list[tuple[int, int, int]]:
+        """The daemon's own SCHED_FIFO (control.realtime.daemon_priority), for its threads once they
+        have started (:func:`~armm_server.arms.realtime.apply_to_daemon`); a refusal is said once
+        (event, log, /ready) and the daemon carries on. Returns what to restore when it stops."""
         rt = self.config.control.realtime
         if not (rt.enabled and rt.daemon_priority):
-            return None
-        before = (os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)
+            return []
         if self.sim is not None and getattr(self.sim, "process", None) == "in_daemon":
             # the simulated devices would run real-time too, their threads busy-polling a pty beside
             # the driver's (a CID that never answered, seen): the room is not real-time hardware
             self.realtime = RealtimeStatus(requested=True, refused=[
                 "the simulators run on the daemon's loop (simulation.process: in_daemon): daemon_priority "
                 "applies with the simulators in a process of their own, or real hardware"])
+            before: list[tuple[int, int, int]] = []
         else:
-            self.realtime = apply_to_daemon(rt.daemon_priority)
+            self.realtime, before = apply_to_daemon(rt.daemon_priority)
         if self.realtime.refused:
             refused = "; ".join(self.realtime.refused)
             self.events.emit("system", "realtime", f"daemon runs at normal priority: {refused}", logging.WARNING)
         else:
-            log.info("daemon at SCHED_FIFO priority %d (below the arm processes' %d)", rt.daemon_priority, rt.priority)
+            log.info("daemon's threads at SCHED_FIFO priority %d (below the arm processes' %d)", rt.daemon_priority,
+                     rt.priority)
         return before
 
     async def reset_estop(self) -> None:
@@ -358,7 +358,7 @@ class System:
         # the event loop wait for the GIL from each other: 0.5 ms at most, not the default 5 ms, which
         # with three threads waking showed as loop lags of 15 ms (bench/control_loop.py).
         sys.setswitchinterval(0.0005)
-        scheduling_before: tuple[int, int] | None = None
+        scheduling_before: list[tuple[int, int, int]] = []
         worker_started: asyncio.Task | None = None
         async with asyncio.TaskGroup() as group:
             try:
@@ -415,9 +415,7 @@ class System:
                 await cancel_and_wait([worker_started])
                 await self.worker.close()
                 self._close_blocks()
-                if scheduling_before is not None:  # as it was: a test's process, or a daemon started again
-                    with contextlib.suppress(OSError):
-                        os.sched_setscheduler(0, scheduling_before[0], os.sched_param(scheduling_before[1]))
+                restore(scheduling_before)  # as it was: a test's process, or a daemon started again
                 self.events.emit("system", "lifecycle", "daemon stopped")
 
     async def _run_sim(self) -> None:

@@ -20,7 +20,10 @@ import ctypes.util
 import gc
 import os
 import sys
+import threading
 from dataclasses import asdict, dataclass, field
+
+from drivers.threads import NORMAL_PRIORITY
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 
@@ -57,13 +60,7 @@ def apply(enabled: bool, priority: int, cpus: list[int] | None, lock_memory: boo
         except (OSError, ValueError) as exc:
             status.refused.append(f"CPU affinity {cpus}: {exc}")
     if enabled:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            status.policy, status.priority = "SCHED_FIFO", priority
-        except (OSError, AttributeError) as exc:
-            status.refused.append(
-                f"SCHED_FIFO priority {priority}: {exc} (grant CAP_SYS_NICE, e.g. docker run --cap-add SYS_NICE "
-                "--ulimit rtprio=99, or an rtprio limit in /etc/security/limits.conf)")
+        _fifo(priority, status)
         if lock_memory:
             status.memory_locked = _mlockall(status)
     # The collector is kept out of the cycle: everything built so far lives as long as the process.
@@ -75,14 +72,42 @@ def apply(enabled: bool, priority: int, cpus: list[int] | None, lock_memory: boo
     return status
 
 
-def apply_to_daemon(priority: int) -> RealtimeStatus:
-    """SCHED_FIFO at ``priority`` for the calling thread: the daemon's event loop, once its device
-    threads and processes have started (they would inherit it; those it starts later set their
-    own, and a driver that busy-polls its port sets itself back to normal). The
-    daemon's loop carries the tracked world to the arm processes and an estop to them; at normal
-    priority it waits behind every other busy process for a core (bench/control_loop.py: its lag
-    p99 15 ms at 500 Hz, 3 ms at SCHED_FIFO 20 in the same conditions). Never raises."""
+def apply_to_daemon(priority: int) -> tuple[RealtimeStatus, list[tuple[int, int, int]]]:
+    """SCHED_FIFO at ``priority`` for the daemon's threads, once its device threads and processes
+    have started: the event loop's (the calling thread), then every other live one but those that
+    asked to stay at normal priority (drivers.threads) — a device thread left at normal priority,
+    preempted while it holds the GIL, would keep the real-time loop waiting. The processes it
+    starts set their own policy. The daemon's loop carries the tracked world to the arm processes
+    and an estop to them; at normal priority it waits behind every other busy process for a core
+    (bench/control_loop.py: its lag p99 15 ms at 500 Hz, 3 ms with its threads at SCHED_FIFO, in
+    the same conditions). Never raises. Returns the status and, per thread changed, (native id,
+    policy, priority) as they were, for :func:`restore`."""
     status = RealtimeStatus(requested=True)
+    before = [(threading.get_native_id(), os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)]
+    _fifo(priority, status)
+    if status.refused:
+        return status, []
+    me = threading.get_native_id()
+    for thread in threading.enumerate():
+        tid = thread.native_id
+        if tid is None or tid == me or tid in NORMAL_PRIORITY:
+            continue
+        with contextlib.suppress(OSError):
+            was = (tid, os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority)
+            os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(priority))
+            before.append(was)
+    return status, before
+
+
+def restore(before: list[tuple[int, int, int]]) -> None:
+    """The threads' policies as :func:`apply_to_daemon` found them (those still alive)."""
+    for tid, policy, priority in before:
+        with contextlib.suppress(OSError):
+            os.sched_setscheduler(tid, policy, os.sched_param(priority))
+
+
+def _fifo(priority: int, status: RealtimeStatus) -> None:
+    """SCHED_FIFO at ``priority`` for the calling thread, into ``status``: granted, or why not and how to grant it."""
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
         status.policy, status.priority = "SCHED_FIFO", priority
@@ -90,7 +115,6 @@ def apply_to_daemon(priority: int) -> RealtimeStatus:
         status.refused.append(
             f"SCHED_FIFO priority {priority}: {exc} (grant CAP_SYS_NICE, e.g. docker run --cap-add SYS_NICE "
             "--ulimit rtprio=99, or an rtprio limit in /etc/security/limits.conf)")
-    return status
 
 
 def _mlockall(status: RealtimeStatus) -> bool:

@@ -17,16 +17,15 @@ commands it to hold where it is: a move interrupted by a fault is not resumed by
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import logging
 import math
-import os
 import threading
 import time
 
 from drivers.base import DriverContext, InsertionDeviceDriver, InsertionStatus, LinkHealth, LinkState
 from drivers.config import DynamixelCIDDriverConfig
 from drivers.dynamixel import protocol as dx
+from drivers.threads import keep_normal_priority, release_normal_priority
 
 log = logging.getLogger("armm.drivers.dynamixel")
 
@@ -117,6 +116,7 @@ class DynamixelCIDDriver(InsertionDeviceDriver):
     # ---- the servo (driver thread) ---------------------------------------------------------------
 
     def _open(self) -> None:
+        keep_normal_priority()  # an executor thread, polling for the servo's first answers (see _run)
         from dynamixel_sdk import PacketHandler, PortHandler
 
         port = PortHandler(self.config.port)
@@ -191,11 +191,15 @@ class DynamixelCIDDriver(InsertionDeviceDriver):
         self._call("write", field[0], field[1], value)
 
     def _run(self) -> None:
-        # The SDK waits for a status packet by polling the port in a loop: never at a real-time
-        # priority inherited from the thread that started this one (it would keep the servo's
-        # own simulator, or anything else on that core, from answering).
-        with contextlib.suppress(OSError, AttributeError):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        # The SDK waits for a status packet by polling the port in a loop: never real-time (it would
+        # keep the servo's own simulator, or anything else on that core, from answering)
+        keep_normal_priority()
+        try:
+            self._poll_forever()
+        finally:
+            release_normal_priority()
+
+    def _poll_forever(self) -> None:
         period = 1.0 / self.config.poll_hz
         misses = 0
         while not self._stop.is_set():

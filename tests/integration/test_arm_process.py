@@ -10,6 +10,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -50,6 +51,9 @@ async def test_each_arm_runs_in_a_control_process_of_its_own() -> None:
         assert daemon["requested"]
         if daemon["granted"]:
             assert os.sched_getscheduler(0) == os.SCHED_FIFO and os.sched_getparam(0).sched_priority == 5
+            threads = {t.name: t.native_id for t in threading.enumerate()}
+            assert os.sched_getscheduler(threads["cia402-cycle"]) == os.SCHED_FIFO  # its device threads too ...
+            assert os.sched_getscheduler(threads["dynamixel-cid"]) == os.SCHED_OTHER  # ... but one that polls
             # what the daemon starts does not inherit it: the planning worker and the simulation
             for pid in [*system.worker.pids, system.sim.pid]:
                 assert os.sched_getscheduler(pid) == os.SCHED_OTHER, pid
