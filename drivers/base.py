@@ -211,6 +211,8 @@ class InsertionDeviceDriver(ABC):
     """The catheter insertion device (a Dynamixel servo feeding the catheter, or its simulation)."""
 
     link: LinkHealth
+    #: the slowest speed it moves at (m/s); a slower request is refused, never silently raised
+    min_speed_m_s: float = 1e-6
 
     @abstractmethod
     async def connect(self) -> None: ...

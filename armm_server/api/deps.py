@@ -41,9 +41,13 @@ async def get_telemetry_service(connection: HTTPConnection) -> Telemetry:
     return connection.app.state.telemetry
 
 
+NAME_ECHO = 64  # characters of an unknown name a refusal repeats
+
+
 def get_arm(system: System, name: str) -> ArmHandle:
     """The arm called ``name``, or a 404 naming the arms there are (a typo shows at once)."""
     arm = system.arms.get(name)
     if arm is None:
-        raise Refusal(404, f"unknown arm {name!r}; known arms: {', '.join(system.arms)}", field="name")
+        shown = name if len(name) <= NAME_ECHO else name[:NAME_ECHO] + "…"  # a name is echoed, not a payload
+        raise Refusal(404, f"unknown arm {shown!r}; known arms: {', '.join(system.arms)}", field="name")
     return arm

@@ -1,5 +1,8 @@
 """Request bodies of the API, validated before a handler runs: finite numbers, shapes, ranges.
 
+Numbers are strict: a JSON number, never a boolean or a numeric string (``[true, 0, 0]`` would
+otherwise be the point x = 1 mm).
+
 A failed check becomes a 422 refusal naming the field path and the constraint (errors.py); the
 constraints are written so that pydantic's error carries the bound (``ctx``), which the refusal
 reports as its ``limit``.
@@ -32,7 +35,7 @@ def exactly(n: int) -> Callable[[object], object]:
     return check
 
 
-Finite = Annotated[float, Field(allow_inf_nan=False)]
+Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
 Vec3 = Annotated[tuple[Finite, Finite, Finite], BeforeValidator(exactly(3))]
 Quat = Annotated[tuple[Finite, Finite, Finite, Finite], BeforeValidator(exactly(4))]
 
@@ -45,7 +48,7 @@ class TargetBody(Body):
     position_mm: Vec3
     rotvec_rad: Vec3 | None = None
     quat_wxyz: Quat | None = None
-    max_speed_mm_s: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    max_speed_mm_s: Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)] | None = None
 
     @field_validator("quat_wxyz")
     @classmethod
@@ -68,10 +71,10 @@ class TargetBody(Body):
 class MotionBody(Body):
     kind: Literal["static", "sine", "path"] = "static"
     axis: Vec3 = (0.0, 0.0, 1.0)
-    amplitude_mm: Annotated[float, Field(ge=0, le=500, allow_inf_nan=False)] = 0.0
-    period_s: Annotated[float, Field(gt=0.05, le=3600, allow_inf_nan=False)] = 4.0
+    amplitude_mm: Annotated[float, Field(ge=0, le=500, allow_inf_nan=False, strict=True)] = 0.0
+    period_s: Annotated[float, Field(gt=0.05, le=3600, allow_inf_nan=False, strict=True)] = 4.0
     waypoints_mm: list[Vec3] | None = Field(None, max_length=100)
-    speed_mm_s: Annotated[float, Field(ge=0, le=2000, allow_inf_nan=False)] = 0.0
+    speed_mm_s: Annotated[float, Field(ge=0, le=2000, allow_inf_nan=False, strict=True)] = 0.0
 
     @model_validator(mode="after")
     def _consistent(self) -> MotionBody:
@@ -82,7 +85,7 @@ class MotionBody(Body):
         return self
 
 
-SizeMm = Annotated[float, Field(gt=0, le=5000, allow_inf_nan=False)]
+SizeMm = Annotated[float, Field(ge=1, le=5000, allow_inf_nan=False, strict=True)]  # below 1 mm: not a solid
 
 
 class BoxBody(Body):
@@ -108,7 +111,7 @@ class PairBody(Body):
 
 class RegistrationBody(Body):
     pairs: list[PairBody] | None = Field(None, min_length=3, max_length=200)
-    auto: bool = False
+    auto: Annotated[bool, Field(strict=True)] = False
 
     @model_validator(mode="after")
     def _one_source(self) -> RegistrationBody:
@@ -120,9 +123,9 @@ class RegistrationBody(Body):
 class DeflectBody(Body):
     angle_deg: Finite
     direction: Vec3 | None = None
-    standoff_mm: Annotated[float, Field(gt=0, allow_inf_nan=False)] | None = None
+    standoff_mm: Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)] | None = None
 
 
 class InsertBody(Body):
-    length_mm: Annotated[float, Field(ge=-2000, le=2000, allow_inf_nan=False)]
-    speed_mm_s: Annotated[float, Field(gt=0, allow_inf_nan=False)]
+    length_mm: Annotated[float, Field(ge=-2000, le=2000, allow_inf_nan=False, strict=True)]
+    speed_mm_s: Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]

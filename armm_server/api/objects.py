@@ -17,7 +17,7 @@ from .models import Body, exactly
 
 router = APIRouter(prefix="/api/v1", tags=["objects"])
 
-Length = Annotated[float, Field(gt=0, le=3000, allow_inf_nan=False)]
+Length = Annotated[float, Field(ge=1, le=3000, allow_inf_nan=False, strict=True)]  # mm; below 1 mm: not a solid
 
 
 class ObjectBody(Body):
@@ -25,7 +25,7 @@ class ObjectBody(Body):
     body: Annotated[str, Field(min_length=1, max_length=64)]
     dims_mm: Annotated[tuple[Length, Length, Length], BeforeValidator(exactly(3))]
     kind: Literal["static", "dynamic"]
-    safety_radius_mm: Annotated[float, Field(gt=0, le=3000, allow_inf_nan=False)] | None = None
+    safety_radius_mm: Annotated[float, Field(ge=1, le=3000, allow_inf_nan=False, strict=True)] | None = None
 
 
 def _world(system: System):

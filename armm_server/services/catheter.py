@@ -461,8 +461,10 @@ class CatheterService:
         if self.estop_latched():
             raise CatheterRefused(409, "state", "estop is latched: reset it first")
         limit = self.cid_config.max_speed_mm_s
-        if not 0 < speed_mm_s <= limit:
-            raise CatheterRefused(422, "speed_mm_s", f"{speed_mm_s:g} mm/s is outside (0, {limit:g}] mm/s")
+        floor = self.cid.min_speed_m_s * 1e3
+        if not floor <= speed_mm_s <= limit:
+            raise CatheterRefused(422, "speed_mm_s", f"{speed_mm_s:g} mm/s is outside [{floor:.4g}, {limit:g}] mm/s "
+                                                     "(the CID's slowest and fastest)")
         status = self.cid.status()
         if status.fault:
             raise CatheterRefused(409, "state", f"the CID is faulted: {status.fault}")

@@ -44,6 +44,8 @@ class DynamixelCIDDriver(InsertionDeviceDriver):
         self.config = config
         self.link = LinkHealth()
         self._metres_per_tick = 2 * math.pi * config.gear_radius_mm * 1e-3 / dx.TICKS_PER_REV
+        # one unit of the servo's profile velocity: the slowest it moves
+        self.min_speed_m_s = dx.RPM_PER_UNIT / 60.0 * 2 * math.pi * config.gear_radius_mm * 1e-3
         self._lock = threading.Lock()
         self._request: tuple[int, int] | None = None  # (goal ticks, profile velocity units)
         self._status = InsertionStatus(0.0, 0.0, False)

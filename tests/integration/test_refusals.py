@@ -120,7 +120,7 @@ async def test_the_other_resources_refuse_in_the_same_shape(config) -> None:
         angle = refused(await client.post("/api/v1/catheter/deflect", json={"angle_deg": 150.0}), 422)
         assert angle["field"] == "angle_deg" and angle["detail"].startswith("angle_deg: 150° exceeds")
         speed = refused(await client.post("/api/v1/catheter/insert", json={"length_mm": 5, "speed_mm_s": 50}), 422)
-        assert speed["field"] == "speed_mm_s" and "outside (0, 10] mm/s" in speed["detail"]
+        assert speed["field"] == "speed_mm_s" and ", 10] mm/s (the CID's slowest and fastest)" in speed["detail"]
         nan_angle = refused(await post_json(client, "/api/v1/catheter/deflect", b'{"angle_deg": NaN}'), 422,
                             frozenset({"errors"}))
         assert nan_angle["field"] == "angle_deg" and "finite" in nan_angle["detail"]
@@ -131,7 +131,7 @@ async def test_the_other_resources_refuse_in_the_same_shape(config) -> None:
         assert "'NOPE'" in no_body["detail"]
         dims = refused(await client.post("/api/v1/objects", json={"label": "X", "body": "UR5", "dims_mm": [1, 1, 0],
                                                                   "kind": "static"}), 422, frozenset({"errors"}))
-        assert (dims["field"], dims["limit"]) == ("dims_mm", 0) and dims["detail"].startswith("dims_mm[2]: ")
+        assert (dims["field"], dims["limit"]) == ("dims_mm", 1) and dims["detail"].startswith("dims_mm[2]: ")
         assert refused(await client.get("/api/v1/objects/NOPE"), 404) == {"detail": "unknown object 'NOPE'",
                                                                          "field": "label"}
         assert refused(await client.delete("/api/v1/objects/NOPE"), 404)["detail"] == "unknown object 'NOPE'"

@@ -1,0 +1,42 @@
+"""Inputs an outside test of the landed daemon found answered with a 500, accepted as something
+else, or echoed back whole: each now a 4xx naming the field and the limit, changing nothing."""
+
+from __future__ import annotations
+
+import pytest
+
+from tests.conftest import config_with, lifespan_client, until
+
+
+@pytest.fixture
+def config():
+    return config_with(simulation={"process": "in_daemon"})
+
+
+async def test_hostile_numbers_names_and_types_are_refused_and_change_nothing(config) -> None:
+    async with lifespan_client(config) as (client, system):
+        await until(lambda: all(a.sample is not None for a in system.arms.values()), 20.0)
+        # a subnormal insert speed underflowed to 0 m/s in the driver: a 500; now below the servo's floor
+        insert = await client.post("/api/v1/catheter/insert", json={"length_mm": 10, "speed_mm_s": 5e-324})
+        assert insert.status_code == 422 and insert.json()["field"] == "speed_mm_s"
+        assert "slowest" in insert.json()["detail"]
+        floor = system.cid.min_speed_m_s * 1e3
+        slow = await client.post("/api/v1/catheter/insert", json={"length_mm": 10, "speed_mm_s": 0.5 * floor})
+        assert slow.status_code == 422  # never silently raised to the floor
+        assert not system.cid.status().moving and system.cid.status().target_length_m == 0.0
+        # subnormal (or sub-millimetre) dimensions of an object
+        body = {"label": "B", "body": "OBS", "kind": "static", "dims_mm": [5e-324, 10, 10]}
+        box = await client.post("/api/v1/objects", json=body)
+        assert box.status_code == 422 and box.json()["field"] == "dims_mm" and box.json()["limit"] == 1.0
+        assert (await client.get("/api/v1/objects")).json() == []
+        # booleans and numeric strings are not numbers: [true, …] was the point x = 1 mm
+        for x in (True, "300"):
+            target = {"position_mm": [x, 300, 300], "rotvec_rad": [3.14159265, 0, 0]}
+            refused = await client.post("/api/v1/arms/ur5/target", json=target)
+            assert refused.status_code == 422 and refused.json()["field"] == "position_mm", refused.text
+        assert system.arms["ur5"].as_dict()["target"] is None
+        registration = await client.post("/api/v1/registration/workspace", json={"auto": "yes"})
+        assert registration.status_code == 422 and registration.json()["field"] == "auto"
+        # an unknown arm's name is echoed, not a payload
+        unknown = await client.post("/api/v1/arms/" + "x" * 5000 + "/standby")
+        assert unknown.status_code == 404 and len(unknown.json()["detail"]) < 200
