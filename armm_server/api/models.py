@@ -13,8 +13,11 @@ from __future__ import annotations
 from collections.abc import Callable
 from typing import Annotated, Literal
 
+import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, field_validator, model_validator
 from pydantic_core import PydanticCustomError
+
+from planner.registration import DegenerateError, check_spread
 
 QUATERNION_NORM_TOLERANCE = 1e-3
 
@@ -95,6 +98,9 @@ class BoxBody(Body):
     size_mm: Annotated[tuple[SizeMm, SizeMm, SizeMm], BeforeValidator(exactly(3))]
 
 
+MARKER_SPREAD_MM = 5.0  # RMS off their best line: less, and no pose can be fitted to them
+
+
 class SimBodyBody(Body):
     name: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
     position_mm: Vec3
@@ -102,6 +108,19 @@ class SimBodyBody(Body):
     markers_mm: list[Vec3] | None = Field(None, max_length=32)
     motion: MotionBody | None = None
     box_mm: BoxBody | None = None
+
+    @field_validator("markers_mm")
+    @classmethod
+    def _a_rigid_body(cls, markers: list[tuple[float, float, float]] | None) -> list | None:
+        """At least 3 markers, not on a line: a tracker fits no pose to fewer (collinear ones were
+        accepted, and the simulated tracker's next frame raised and took the simulation down)."""
+        if markers is not None:
+            try:
+                check_spread(np.asarray(markers, dtype=float) * 1e-3, MARKER_SPREAD_MM * 1e-3)
+            except DegenerateError as exc:
+                raise PydanticCustomError("degenerate_markers", "{reason}: no rigid body (limit {limit} mm)",
+                                          {"reason": str(exc), "limit": MARKER_SPREAD_MM}) from None
+        return markers
 
 
 class PairBody(Body):

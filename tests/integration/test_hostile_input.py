@@ -37,6 +37,14 @@ async def test_hostile_numbers_names_and_types_are_refused_and_change_nothing(co
         assert system.arms["ur5"].as_dict()["target"] is None
         registration = await client.post("/api/v1/registration/workspace", json={"auto": "yes"})
         assert registration.status_code == 422 and registration.json()["field"] == "auto"
+        # collinear markers were accepted (201), then the simulated tracker's next frame raised and
+        # took the simulation down, both arms with it
+        line = {"name": "LINE", "position_mm": [0, 400, 300], "markers_mm": [[0, 0, 0], [20, 0, 0], [40, 0, 0]]}
+        markers = await client.post("/api/v1/sim/bodies", json=line)
+        assert markers.status_code == 422 and markers.json()["field"] == "markers_mm", markers.text
+        assert markers.json()["limit"] == 5.0 and "collinear" in markers.json()["detail"]
+        assert (await client.get("/api/v1/sim/bodies")).json() == []
+        assert (await client.get("/health")).status_code == 200
         # an unknown arm's name is echoed, not a payload
         unknown = await client.post("/api/v1/arms/" + "x" * 5000 + "/standby")
         assert unknown.status_code == 404 and len(unknown.json()["detail"]) < 200
