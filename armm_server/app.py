@@ -9,6 +9,7 @@ importing the composition root."""
 from __future__ import annotations
 
 import contextlib
+import re
 from collections.abc import AsyncIterator
 from pathlib import Path
 
@@ -16,6 +17,7 @@ from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.routing import compile_path
 
 from .api import arms, catheter, objects, registration, sim, system, world, ws
 from .api.errors import SERVICE_REFUSALS, Refusal, refusal_from, refusal_from_validation
@@ -79,5 +81,32 @@ def create_app(config: ArmmConfig) -> FastAPI:
     install_refusal_handlers(app)
     for module in (arms, catheter, objects, registration, system, world, sim, ws):
         app.include_router(module.router)
+    install_api_fallback(app)
     app.mount("/", StaticFiles(directory=web_root(), html=True), name="web")
     return app
+
+
+_METHODS = ["GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"]
+
+
+def install_api_fallback(app: FastAPI) -> None:
+    """An /api/ request that no route takes in full: a 405 naming the methods its path takes (and
+    an ``Allow`` header), or a 404 — as JSON, in the refusals' shape. Without it the static files
+    mounted at ``/`` answered, with a plain-text 405 for any method on any path. Install it after
+    every API route and before the mount. The methods come from the OpenAPI document (the routes'
+    own public description), its path templates compiled once."""
+    templates: list[tuple[re.Pattern[str], list[str]]] = []
+
+    async def fallback(request: Request, rest: str) -> JSONResponse:
+        if not templates:
+            for template, operations in app.openapi()["paths"].items():
+                templates.append((compile_path(template)[0], [m.upper() for m in operations if m.upper() in _METHODS]))
+        path = request.url.path
+        shown = path if len(path) <= 200 else path[:200] + "…"
+        allowed = sorted({method for regex, methods in templates if regex.match(path) for method in methods})
+        if allowed:
+            return JSONResponse({"detail": f"{request.method} is not allowed on {shown}: {', '.join(allowed)}",
+                                 "allowed": allowed}, status_code=405, headers={"Allow": ", ".join(allowed)})
+        return JSONResponse({"detail": "Not Found"}, status_code=404)  # as every unknown path answers
+
+    app.add_api_route("/api/{rest:path}", fallback, methods=_METHODS, include_in_schema=False)

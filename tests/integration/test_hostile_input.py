@@ -48,3 +48,17 @@ async def test_hostile_numbers_names_and_types_are_refused_and_change_nothing(co
         # an unknown arm's name is echoed, not a payload
         unknown = await client.post("/api/v1/arms/" + "x" * 5000 + "/standby")
         assert unknown.status_code == 404 and len(unknown.json()["detail"]) < 200
+
+
+async def test_a_wrong_method_on_an_api_path_is_a_405_naming_the_methods_it_takes(config) -> None:
+    """The static files mounted at / answered every method on every path with a plain-text 405."""
+    async with lifespan_client(config) as (client, _system):
+        for method, path, allowed in (("DELETE", "/api/v1/arms", "GET"), ("OPTIONS", "/api/v1/estop", "POST"),
+                                      ("PUT", "/api/v1/arms/ur5/target", "POST")):
+            response = await client.request(method, path)
+            assert response.status_code == 405, (method, path, response.text)
+            assert response.headers["allow"] == allowed and allowed in response.json()["detail"]
+        unknown = await client.get("/api/v1/nothing-here")
+        assert unknown.status_code == 404 and unknown.json() == {"detail": "Not Found"}
+        assert (await client.get("/api/v1/arms")).status_code == 200  # the routes themselves, as before
+        assert (await client.get("/")).status_code == 200  # and the dashboard
