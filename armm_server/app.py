@@ -20,7 +20,7 @@ from fastapi.staticfiles import StaticFiles
 from starlette.routing import compile_path
 
 from .api import arms, catheter, objects, registration, sim, system, world, ws
-from .api.errors import SERVICE_REFUSALS, Refusal, refusal_from, refusal_from_validation
+from .api.errors import SERVICE_REFUSALS, Refusal, echoed, refusal_from, refusal_from_validation
 from .config import ArmmConfig
 from .daemon import Daemon
 
@@ -102,11 +102,11 @@ def install_api_fallback(app: FastAPI) -> None:
             for template, operations in app.openapi()["paths"].items():
                 templates.append((compile_path(template)[0], [m.upper() for m in operations if m.upper() in _METHODS]))
         path = request.url.path
-        shown = path if len(path) <= 200 else path[:200] + "…"
         allowed = sorted({method for regex, methods in templates if regex.match(path) for method in methods})
         if allowed:
-            return JSONResponse({"detail": f"{request.method} is not allowed on {shown}: {', '.join(allowed)}",
-                                 "allowed": allowed}, status_code=405, headers={"Allow": ", ".join(allowed)})
+            detail = f"{request.method} is not allowed on {echoed(path, 200)}: {', '.join(allowed)}"
+            return JSONResponse({"detail": detail, "allowed": allowed}, status_code=405,
+                                headers={"Allow": ", ".join(allowed)})
         return JSONResponse({"detail": "Not Found"}, status_code=404)  # as every unknown path answers
 
     app.add_api_route("/api/{rest:path}", fallback, methods=_METHODS, include_in_schema=False)

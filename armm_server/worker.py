@@ -48,6 +48,7 @@ from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 import numpy as np
 
+from drivers.threads import normal_priority
 from planner.ik import inverse_kinematics
 from planner.kinematics import ArmKinematics
 from planner.magnetics import CurrentPlan, DeflectionModel, FieldFit, plan_current, read_field_map
@@ -191,8 +192,7 @@ def _initialise(preload: tuple[Spec, ...], nice: int, daemon_pid: int | None = N
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if daemon_pid is not None:
         _end_with(daemon_pid)
-    with contextlib.suppress(OSError, AttributeError):  # a real-time daemon's policy is not the worker's
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    normal_priority()  # a real-time daemon's policy is not the worker's
     if nice:
         with contextlib.suppress(OSError):
             os.nice(nice)

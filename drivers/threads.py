@@ -15,11 +15,17 @@ import threading
 NORMAL_PRIORITY: set[int] = set()
 
 
+def normal_priority() -> None:
+    """The calling thread (a process's first: the process) back to SCHED_OTHER, whatever it
+    inherited from the thread or process that started it. Never raises."""
+    with contextlib.suppress(OSError, AttributeError):
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 def keep_normal_priority() -> None:
     """Called by such a thread, first thing: back to SCHED_OTHER (a thread inherits its creator's
     policy), and on the list that a real-time sweep of the process skips."""
-    with contextlib.suppress(OSError, AttributeError):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    normal_priority()
     NORMAL_PRIORITY.add(threading.get_native_id())
 
 

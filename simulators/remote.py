@@ -64,6 +64,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers.base import ArmSpec
+from drivers.threads import normal_priority
 
 log = logging.getLogger("armm.sim.process")
 
@@ -631,8 +632,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--fd", type=int, required=True, help="the daemon's end of the pipe, inherited")
     args = parser.parse_args(argv)
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the daemon ends the simulation, after its devices
-    with contextlib.suppress(OSError, AttributeError):  # a real-time daemon's policy is not the room's
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    normal_priority()  # a real-time daemon's policy is not the room's
     conn = Connection(args.fd)
     try:
         import uvloop  # the loop the daemon ran the simulators on (uvicorn's choice)

@@ -40,6 +40,7 @@ from multiprocessing import resource_tracker, shared_memory
 import numpy as np
 
 from drivers.base import ArmSpec
+from drivers.threads import normal_priority
 
 # seq (u64), then time_s, q[6], qd[6], protective_stop, ticks, packets_out, packets_in, overruns (f64).
 # The sequence counter is read and written as one aligned 8-byte word (a numpy view): struct's
@@ -294,8 +295,7 @@ def _realtime(priority: int) -> str | None:
     granted or not asked, else why not (the simulation carries on at normal priority). The
     simulators may not import the daemon, so this is not armm_server.arms.realtime."""
     if priority <= 0:  # normal priority, whatever the process that started this one runs at
-        with contextlib.suppress(OSError, AttributeError):
-            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        normal_priority()
         return None
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))

@@ -19,7 +19,7 @@ from ..services.catheter import CatheterService
 from ..services.registration import WorkspaceRegistration
 from ..services.telemetry import Telemetry
 from ..system import System
-from .errors import Refusal, unprocessable
+from .errors import Refusal, echoed, unprocessable
 
 __all__ = ["get_arm", "get_catheter_service", "get_registration_service", "get_system", "get_telemetry_service",
            "unprocessable"]
@@ -41,13 +41,9 @@ async def get_telemetry_service(connection: HTTPConnection) -> Telemetry:
     return connection.app.state.telemetry
 
 
-NAME_ECHO = 64  # characters of an unknown name a refusal repeats
-
-
 def get_arm(system: System, name: str) -> ArmHandle:
     """The arm called ``name``, or a 404 naming the arms there are (a typo shows at once)."""
     arm = system.arms.get(name)
     if arm is None:
-        shown = name if len(name) <= NAME_ECHO else name[:NAME_ECHO] + "…"  # a name is echoed, not a payload
-        raise Refusal(404, f"unknown arm {shown!r}; known arms: {', '.join(system.arms)}", field="name")
+        raise Refusal(404, f"unknown arm {echoed(name)!r}; known arms: {', '.join(system.arms)}", field="name")
     return arm

@@ -44,6 +44,12 @@ _SOURCES = frozenset({"body", "query", "path", "header", "cookie"})
 _MESSAGE_PREFIXES = ("Value error, ", "Assertion failed, ")
 
 
+def echoed(text: str, limit: int = 64) -> str:
+    """What a refusal repeats of a name or path the client sent: at most ``limit`` characters (a
+    name is echoed, not a payload)."""
+    return text if len(text) <= limit else text[:limit] + "…"
+
+
 class Refusal(HTTPException):
     """A request the daemon refuses, with everything a client needs to say why.
 

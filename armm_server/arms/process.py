@@ -41,13 +41,14 @@ import numpy as np
 
 from drivers.base import DriverContext
 from drivers.registry import driver_class
+from drivers.threads import normal_priority
 from planner.avoidance import ObstacleSet
 
 from ..arm import Arm, CommandRefused, arm_spec, build_collision_model, build_kinematics
 from ..config import ArmmConfig
 from .latency import latency_summary_ms
 from .others import OtherArmParts
-from .realtime import RealtimeStatus, apply, normal_priority
+from .realtime import RealtimeStatus, apply
 from .shm import ArmGeometryReader, ArmGeometryWriter, WorldReader
 
 log = logging.getLogger("armm.arm_process")

@@ -83,11 +83,11 @@ def apply_to_daemon(priority: int) -> tuple[RealtimeStatus, list[tuple[int, int,
     the same conditions). Never raises. Returns the status and, per thread changed, (native id,
     policy, priority) as they were, for :func:`restore`."""
     status = RealtimeStatus(requested=True)
-    before = [(threading.get_native_id(), os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)]
+    me = threading.get_native_id()
+    before = [(me, os.sched_getscheduler(0), os.sched_getparam(0).sched_priority)]
     _fifo(priority, status)
     if status.refused:
         return status, []
-    me = threading.get_native_id()
     for thread in threading.enumerate():
         tid = thread.native_id
         if tid is None or tid == me or tid in NORMAL_PRIORITY:
@@ -130,8 +130,3 @@ def _mlockall(status: RealtimeStatus) -> bool:
         return False
     return True
 
-
-def normal_priority() -> None:
-    """For a helper thread of an RT process (threads inherit the policy): back to SCHED_OTHER."""
-    with contextlib.suppress(OSError, AttributeError):
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
