@@ -1,5 +1,5 @@
 # The ARMM daemon on its embedded simulated hardware (or real hardware with another config).
-#   docker build -t armm . && docker run -p 8000:8000 armm
+#   docker build -t armm . && docker run -p 8000:8000 -v armm-state:/root/.local/state/armm armm
 #   docker run -p 8000:8000 -v $PWD/config.hardware.yaml:/app/config.yaml armm
 FROM python:3.11-slim
 WORKDIR /app
@@ -9,9 +9,10 @@ COPY drivers ./drivers
 COPY planner ./planner
 COPY simulators ./simulators
 COPY web ./web
-COPY data ./data
 COPY config.yaml config.schema.json ./
 RUN pip install --no-cache-dir .
+# tokens, the first-start token (its dashboard URL is in `docker logs`) and the audit log
+VOLUME /root/.local/state/armm
 EXPOSE 8000
 HEALTHCHECK --interval=10s --timeout=3s --start-period=20s --retries=3 \
   CMD python -c "import urllib.request,sys; sys.exit(urllib.request.urlopen('http://127.0.0.1:8000/health', timeout=2).status != 200)"

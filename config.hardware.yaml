@@ -72,3 +72,10 @@ catheter:                     # calibrate EI and the field map's gain against th
   field_map: {file: data/coil_field_map_1A.csv}   # replace with the lab's teslameter survey
   bending_stiffness_nm2: 6.0e-4
   free_length_mm: 50.0
+
+access:
+  state_dir: /var/lib/armm    # tokens.json, the first-start token, audit.db (keep it on a backed-up disk)
+  allowed_hosts: [armm.lab.local, 192.168.1.5, localhost, 127.0.0.1]   # the names the consoles use for this host
+
+operator:
+  presence_timeout_s: 10.0    # the console renews every 3 s; a closed tab or a cut cable: standby, coil to 0 A

@@ -13,14 +13,28 @@ import re
 from collections.abc import AsyncIterator
 from pathlib import Path
 
-from fastapi import FastAPI, Request
+from fastapi import Depends, FastAPI, Request
 from fastapi.exceptions import RequestValidationError
+from fastapi.middleware.cors import CORSMiddleware
 from fastapi.responses import JSONResponse
 from fastapi.staticfiles import StaticFiles
+from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.routing import compile_path
 
-from .api import arms, catheter, objects, registration, sim, system, world, ws
-from .api.errors import SERVICE_REFUSALS, Refusal, echoed, refusal_from, refusal_from_validation
+from .access.guard import LOOPBACK_HOSTS, Guard
+from .access.roles import Role
+from .api import access, arms, catheter, objects, registration, sim, system, world, ws
+from .api.auth import require
+from .api.deps import no_unknown_query
+from .api.errors import (
+    DESCRIPTIONS,
+    SERVICE_REFUSALS,
+    Refusal,
+    RefusalBody,
+    echoed,
+    refusal_from,
+    refusal_from_validation,
+)
 from .config import ArmmConfig
 from .daemon import Daemon
 
@@ -46,6 +60,15 @@ def install_refusal_handlers(app: FastAPI) -> None:
     async def service_refused(request: Request, error: Exception) -> JSONResponse:
         return respond(refusal_from(error))
 
+    async def http_error(request: Request, error: Exception) -> JSONResponse:
+        # FastAPI's own: a body that is not even text (400 "There was an error parsing the body")
+        # is invalid input like any other, answered as the 422 the schema documents
+        assert isinstance(error, StarletteHTTPException)
+        if error.status_code == 400:
+            return respond(Refusal(422, "request body: not a JSON document (not UTF-8 text)", field="body"))
+        return respond(Refusal(error.status_code, str(error.detail), headers=error.headers))
+
+    app.add_exception_handler(StarletteHTTPException, http_error)
     app.add_exception_handler(Refusal, refused)
     app.add_exception_handler(RequestValidationError, invalid)
     for kind in SERVICE_REFUSALS:
@@ -58,7 +81,9 @@ def web_root() -> Path:
     return Path(web.__file__).parent
 
 
-def create_app(config: ArmmConfig) -> FastAPI:
+def create_app(config: ArmmConfig, served_host: str | None = None) -> FastAPI:
+    """The app for ``config``; ``served_host`` (the address it is bound to, when not a wildcard)
+    is a Host the guard accepts beside the loopback names, unless ``access.allowed_hosts`` says."""
     @contextlib.asynccontextmanager
     async def lifespan(app: FastAPI) -> AsyncIterator[None]:
         daemon = Daemon(config)
@@ -67,6 +92,7 @@ def create_app(config: ArmmConfig) -> FastAPI:
         app.state.catheter = daemon.catheter
         app.state.registration = daemon.registration
         app.state.telemetry = daemon.telemetry
+        app.state.access = daemon.access
         async with daemon.running():
             yield
 
@@ -76,14 +102,55 @@ def create_app(config: ArmmConfig) -> FastAPI:
         description="Two UR arms, optical tracking, obstacle-aware control and magnetic catheter steering. "
                     "Units are in field names; poses are in the global frame {G}.",
         lifespan=lifespan,
+        dependencies=[Depends(no_unknown_query)],
     )
 
     install_refusal_handlers(app)
-    for module in (arms, catheter, objects, registration, system, world, sim, ws):
+    install_openapi(app)
+    for module in (access, arms, catheter, objects, registration, system, world, sim, ws):
         app.include_router(module.router)
     install_api_fallback(app)
     app.mount("/", StaticFiles(directory=web_root(), html=True), name="web")
+    settings = config.access
+    hosts = settings.allowed_hosts
+    if hosts is None:
+        hosts = [*LOOPBACK_HOSTS, *([served_host] if served_host and served_host not in ("0.0.0.0", "::") else [])]
+    app.add_middleware(Guard, allowed_hosts=hosts, cors_origins=settings.cors_origins,
+                       max_body_bytes=settings.max_body_bytes)
+    if settings.cors_origins:  # outside the guard: a preflight is answered before it
+        app.add_middleware(CORSMiddleware, allow_origins=settings.cors_origins, allow_credentials=False,
+                           allow_methods=["GET", "POST", "DELETE"], allow_headers=["Authorization", "Content-Type"],
+                           expose_headers=["X-Armm-Audit-Seq"])
     return app
+
+
+def install_openapi(app: FastAPI) -> None:
+    """The OpenAPI document as the daemon answers: every 422 in the one refusal shape (FastAPI
+    documents its own validation error for a route that does not list 422, which the daemon never
+    sends), and a 413 on every route that takes a body (the guard's cap)."""
+    generate = app.openapi
+
+    def openapi() -> dict:
+        if app.openapi_schema is not None:
+            return app.openapi_schema
+        document = generate()
+        refusal = {"content": {"application/json": {"schema": {"$ref": "#/components/schemas/RefusalBody"}}}}
+        for operations in document["paths"].values():
+            for operation in operations.values():
+                responses = operation.get("responses", {})
+                if "422" in responses:
+                    responses["422"] = {"description": DESCRIPTIONS[422], **refusal}
+                if "requestBody" in operation:
+                    responses["413"] = {"description": DESCRIPTIONS[413], **refusal}
+        schemas = document.get("components", {}).get("schemas", {})
+        if "RefusalBody" not in schemas:
+            schemas.update(RefusalBody.model_json_schema(ref_template="#/components/schemas/{model}")["$defs"])
+        for unused in ("HTTPValidationError", "ValidationError"):
+            schemas.pop(unused, None)
+        app.openapi_schema = document
+        return document
+
+    app.openapi = openapi  # type: ignore[method-assign]
 
 
 _METHODS = ["GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS"]
@@ -109,4 +176,5 @@ def install_api_fallback(app: FastAPI) -> None:
                                 headers={"Allow": ", ".join(allowed)})
         return JSONResponse({"detail": "Not Found"}, status_code=404)  # as every unknown path answers
 
-    app.add_api_route("/api/{rest:path}", fallback, methods=_METHODS, include_in_schema=False)
+    app.add_api_route("/api/{rest:path}", fallback, methods=_METHODS, include_in_schema=False,
+                      dependencies=[Depends(require(Role.viewer))])  # what exists is not told to strangers

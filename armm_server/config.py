@@ -238,11 +238,11 @@ class CIDConfig(_Section):
 
 def _resolve(path: str) -> Path:
     """A data file named in the config: as given (absolute, or from the working directory), else
-    relative to the project (the files shipped with it, e.g. the field map)."""
+    one shipped with the package (``data/…``: the field map, in the wheel beside this module)."""
     p = Path(path).expanduser()
     if p.is_absolute() or p.exists():
         return p
-    return Path(__file__).resolve().parent.parent / p
+    return Path(__file__).resolve().parent / p
 
 
 def resolve_data_file(path: str) -> Path:
@@ -438,6 +438,39 @@ class ControlConfig(_Section):
     startup_timeout_s: Positive = Field(30.0, description="an arm process not connected by then fails the start")
 
 
+class AccessConfig(_Section):
+    """Who may reach and command the daemon (docs/api.md, "Access")."""
+
+    state_dir: str = Field("~/.local/state/armm", description="tokens.json, the first-start token and audit.db")
+    allowed_hosts: list[str] | None = Field(
+        None, description="Host header values served (a leading '*.' matches subdomains, '*' any); none: the "
+                          "loopback names and the address served")
+    cors_origins: list[str] = Field(default_factory=list, description="origins of other sites' pages allowed to "
+                                                                       "call the API and open the telemetry socket")
+    max_body_bytes: int = Field(262_144, ge=1024, le=16_777_216, description="larger request bodies get a 413")
+    websocket_clients_per_token: int = Field(16, ge=1, le=10_000)
+    websocket_clients_total: int = Field(256, ge=1, le=100_000)
+    failed_auth_delay_s: Positive = Field(0.25, description="answer delay from the 4th failure in a minute of "
+                                                            "one address, doubling each time")
+    failed_auth_max_delay_s: Positive = Field(8.0)
+
+
+class OperatorConfig(_Section):
+    """The control lease (POST /api/v1/control)."""
+
+    presence_timeout_s: Positive | None = Field(
+        None, description="the holder must renew within this (POST /api/v1/control); when it lapses, moving arms "
+                          "go to standby ('operator absent') and the coil ramps to 0. None: no presence needed")
+
+
+class AuditConfig(_Section):
+    """The audit log in <state dir>/audit.db."""
+
+    retention_days: Positive | None = Field(365.0, description="rows older than this are pruned (None: kept)")
+    max_mb: Positive | None = Field(1024.0, description="beyond this size the oldest tenth is pruned (None: none)")
+    body_max_bytes: int = Field(16_384, ge=256, le=16_777_216, description="request bodies longer are clipped")
+
+
 class ArmmConfig(BaseSettings):
     """The whole daemon configuration (config.yaml)."""
 
@@ -456,6 +489,9 @@ class ArmmConfig(BaseSettings):
     hand: HandConfig = HandConfig()
     simulation: SimulationConfig = SimulationConfig()
     control: ControlConfig = ControlConfig()
+    access: AccessConfig = AccessConfig()
+    operator: OperatorConfig = OperatorConfig()
+    audit: AuditConfig = AuditConfig()
 
     @model_validator(mode="after")
     def _simulated_arms(self) -> ArmmConfig:

@@ -17,6 +17,9 @@ from collections.abc import AsyncIterator
 
 import numpy as np
 
+from .access.lease import OPERATOR_ABSENT
+from .access.service import Access
+from .arm import TRACKING_STATES, ArmState
 from .config import ArmmConfig
 from .services.catheter import CatheterService
 from .services.registration import WorkspaceRegistration
@@ -46,6 +49,17 @@ class Daemon:
         system.on_shutdown(self.catheter.close)
         system.on_shutdown(self.registration.close)
         system.add_task("telemetry", "telemetry", self.telemetry.run)
+        self.access = Access(config, system.events, self._operator_absent)
+        system.add_task("access:lease", "access", self.access.lease.watch)
+
+    def _operator_absent(self, reason: str = OPERATOR_ABSENT) -> None:
+        """The lease holder's presence lapsed: every arm that follows a target holds still, the
+        coil ramps to 0, an automatic registration ends."""
+        self.catheter.stop(reason)
+        self.registration.cancel_auto()
+        for name, arm in self.system.arms.items():
+            if arm.state in TRACKING_STATES or arm.state == ArmState.EMERGENCY_STANDBY:
+                self.system.start_job(f"access:absent:{name}", None, lambda arm=arm: arm.standby(reason))
 
     def _coil_live(self, arm: str) -> bool:
         """Whether a deflection keeps the coil on ``arm`` live (the registration must not take it)."""
@@ -60,5 +74,9 @@ class Daemon:
     @contextlib.asynccontextmanager
     async def running(self) -> AsyncIterator[Daemon]:
         """The System running (its devices connected, its tasks and the services' started), until exit."""
-        async with self.system.running():
-            yield self
+        self.access.start()
+        try:
+            async with self.system.running():
+                yield self
+        finally:
+            self.access.close()

@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
+from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -34,6 +35,7 @@ class EventLog:
     def __init__(self, history: int = 500) -> None:
         self._events: deque[Event] = deque(maxlen=history)
         self._seq = 0
+        self._listeners: list[Callable[[Event], None]] = []
 
     @property
     def last_seq(self) -> int:
@@ -44,7 +46,16 @@ class EventLog:
         event = Event(self._seq, time.monotonic_ns(), time.time(), source, kind, message, data)
         self._events.append(event)
         log.log(level, message, extra={"event": event.as_dict()})
+        for listener in self._listeners:
+            try:
+                listener(event)
+            except Exception:  # a listener's failure must not lose the event for the others
+                log.exception("event listener %r failed", listener)
         return event
+
+    def subscribe(self, listener: Callable[[Event], None]) -> None:
+        """Call ``listener`` with every event from now on (the audit log), on the emitter's thread."""
+        self._listeners.append(listener)
 
     def since(self, seq: int) -> tuple[list[Event], int]:
         """Events with a sequence number above ``seq``, and how many of those were already evicted."""

@@ -82,6 +82,9 @@ def config_for(rate: int, variant: str) -> tuple[Path, list[list[str]]]:
                        "realtime": {"enabled": rt == "rt", "daemon_priority": daemon_priority}}
     apart: list[list[str]] = []
     path = Path(tempfile.mkdtemp()) / f"config-{rate}-{variant.replace(':', '-')}.yaml"
+    # its own tokens (the first start's operator token is read from there) and audit log; as many
+    # telemetry sockets on that one token as the run opens
+    data["access"] = {"state_dir": str(path.parent / "state"), "websocket_clients_per_token": 1000}
     if sims == "in":  # every simulator on the daemon's own event loop, the coil on the in-process bus
         data["simulation"]["process"] = "in_daemon"
         data["coil"]["driver"].update(interface="virtual", channel="armm-coil")
@@ -196,11 +199,15 @@ async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool
                 await asyncio.sleep(0.05)
             else:
                 raise RuntimeError(f"{variant}: the daemon was not ready in 60 s")
+            token = (config.parent / "state" / "token").read_text().strip()
+            client.headers["Authorization"] = f"Bearer {token}"
+            (await client.post("/api/v1/control")).raise_for_status()  # motion needs the control lease
             arm_pids = {a["name"]: a["process"].get("pid") for a in (await client.get("/api/v1/arms")).json()
                         if a["process"]["mode"] == "process"}
             stop = asyncio.Event()
             counts = [0] * clients
-            readers = [asyncio.create_task(reader(f"ws://127.0.0.1:{port}/ws/telemetry", counts, i, stop))
+            url = f"ws://127.0.0.1:{port}/ws/telemetry?token={token}"
+            readers = [asyncio.create_task(reader(url, counts, i, stop))
                        for i in range(clients)]
             await asyncio.sleep(1.0)
             await client.post("/api/v1/diagnostics/loops/reset")

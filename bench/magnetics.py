@@ -30,7 +30,7 @@ from planner.magnetics import (
     read_field_map,
 )
 
-MAP = "data/coil_field_map_1A.csv"
+MAP = "armm_server/data/coil_field_map_1A.csv"
 BRANCH_ANGLES_DEG = (15.0, 25.0, 35.0, 45.0, 55.0, 65.0, 75.0)  # seven take-off angles of the mockup
 PAPER = {"rmse_mT": 1.35, "mean_relative_error_pct": 2.34}
 LEADS_DEG = (0.0, 10.0, 20.0, 30.0, 45.0)  # the daemon's default catheter.field_leads_deg

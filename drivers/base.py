@@ -198,6 +198,12 @@ class CoilAmplifierDriver(ABC):
     @abstractmethod
     def status(self) -> AmplifierStatus: ...
 
+    def reset_fault(self) -> str | None:
+        """Clear a reported fault once the drive runs again (a fault stays reported, refusing the
+        coil, until someone looks at it). Returns why it cannot be cleared, or None. A driver of a
+        drive that cannot fault has nothing to clear."""
+        return None
+
 
 @dataclass(frozen=True, slots=True)
 class InsertionStatus:

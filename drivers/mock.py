@@ -121,6 +121,10 @@ class MockAmplifier(CoilAmplifierDriver):
     def ramp_to_zero(self) -> None:
         self.setpoints.append(0.0)
 
+    def reset_fault(self) -> str | None:
+        self.fault = None
+        return None
+
     def status(self) -> AmplifierStatus:
         last = self.setpoints[-1] if self.setpoints else 0.0
         return AmplifierStatus(current_a=last, target_current_a=last, enabled=True, fault=self.fault)

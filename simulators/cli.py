@@ -272,7 +272,7 @@ def main(argv: list[str] | None = None) -> int:
     ur.add_argument("--realtime", action="store_true", help="pace the ticks on the wall clock")
     survey = sub.add_parser("field-map", help="survey the physical coil model at 1 A on its xz plane, as a "
                                               "teslameter would: the CSV config.yaml's catheter.field_map names")
-    survey.add_argument("--out", default="data/coil_field_map_1A.csv")
+    survey.add_argument("--out", default="armm_server/data/coil_field_map_1A.csv")
     survey.add_argument("--x-mm", type=float, nargs=3, default=[-100.0, 100.0, 10.0], metavar=("FROM", "TO", "STEP"))
     survey.add_argument("--z-mm", type=float, nargs=3, default=[10.0, 200.0, 5.0], metavar=("FROM", "TO", "STEP"))
     survey.add_argument("--noise-mt", type=float, default=0.02, help="teslameter noise, σ per component")

@@ -26,6 +26,7 @@ docstring.
 from __future__ import annotations
 
 import asyncio
+import logging
 import math
 import os
 import threading
@@ -67,6 +68,8 @@ from simulators.ur import URPorts, URSimulator
 from simulators.ur_controller import URControllerModel
 from simulators.ur_process import URProcess
 from simulators.world import Motion, SimArm, SimBody, SimWorld
+
+log = logging.getLogger("armm.sim")
 
 if TYPE_CHECKING:
     from simulators.camera_rig import CameraRigTracker
@@ -178,8 +181,18 @@ class EmbeddedSimulation:
                                    self.tracker_to_global)
             source, latency = tracker.measure, 0.0
         self.natnet = NatNetSimulator(source, host, command_port, data_port, rate_hz,
-                                      multicast_group=multicast_group, latency_s=latency)
+                                      multicast_group=multicast_group, latency_s=latency,
+                                      on_failure=self._frame_failed)
         return self.natnet
+
+    def _frame_failed(self, error: Exception, in_a_row: int) -> None:
+        """Frames keep failing: the body added last is what broke them (the room before it ran), so
+        it goes, said so; the tracker streams again without it."""
+        if in_a_row >= 3 and self.world.bodies:
+            name = next(reversed(self.world.bodies))
+            self.world.remove_body(name)
+            log.error("simulated body %s removed: the tracker's frames failed since it was added (%s: %s)",
+                      name, type(error).__name__, error)
 
     def serve_amplifier(self, interface: str, channel: str, node_id: int, resistance_ohm: float,
                         inductance_h: float, rated_current_a: float, trip_current_a: float,

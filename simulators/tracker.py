@@ -42,8 +42,13 @@ class NatNetSimulator:
     def __init__(self, source: Callable[[float], tuple[BodySample, ...]], host: str = "127.0.0.1",
                  command_port: int = 1510, data_port: int = 1511, rate_hz: float = 120.0,
                  version: tuple[int, int, int, int] = (4, 1, 0, 0), multicast_group: str | None = None,
-                 latency_s: float = 0.0) -> None:
+                 latency_s: float = 0.0,
+                 on_failure: Callable[[Exception, int], None] | None = None) -> None:
         self.source = source
+        # a frame the source cannot build is skipped, never the end of the stream: ``on_failure``
+        # (the error, how many frames in a row failed) may remove what breaks it
+        self.on_failure = on_failure
+        self._failures = 0
         self.latency_s = latency_s  # the source's frames are this old: stamped with their exposure time
         self.host, self.command_port, self.data_port = host, command_port, data_port
         self.rate_hz = rate_hz
@@ -56,7 +61,7 @@ class NatNetSimulator:
         self._transport: asyncio.DatagramTransport | None = None
         self._multicast: asyncio.DatagramTransport | None = None
         self._t0 = time.monotonic()
-        self.stats = {"ticks": 0, "overruns": 0, "frames_out": 0, "requests": 0}
+        self.stats = {"ticks": 0, "overruns": 0, "frames_out": 0, "requests": 0, "failed_frames": 0}
         self.paused = False  # tests: stop streaming (as a cable pulled) without closing the socket
 
     async def start(self) -> None:
@@ -99,7 +104,20 @@ class NatNetSimulator:
     def tick(self) -> None:
         self.stats["ticks"] += 1
         t = self.now()
-        samples = self.source(t)
+        try:
+            samples = self.source(t)
+        except Exception as exc:  # one bad body must not end the tracker (and every arm with it)
+            self.stats["failed_frames"] += 1
+            self._failures += 1
+            if self._failures == 1:
+                log.error("simulated tracker: a frame failed (%s: %s); frames are skipped until it recovers",
+                          type(exc).__name__, exc)
+            if self.on_failure is not None:
+                self.on_failure(exc, self._failures)
+            return
+        if self._failures:
+            log.info("simulated tracker: frames again after %d failed", self._failures)
+            self._failures = 0
         names = tuple(s.name for s in samples)
         changed = names != self._names
         if changed:

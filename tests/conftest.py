@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import asyncio
+import atexit
 import contextlib
 import inspect
+import shutil
 import socket
+import tempfile
 import time
 from collections.abc import AsyncIterator
 from pathlib import Path
@@ -14,6 +17,8 @@ import httpx
 import pytest
 import uvicorn
 
+from armm_server.access.roles import Role
+from armm_server.access.tokens import TokenStore
 from armm_server.app import create_app
 from armm_server.config import ArmmConfig, load_config
 from armm_server.daemon import Daemon
@@ -48,10 +53,42 @@ async def no_leaked_tasks() -> AsyncIterator[None]:
         pytest.fail(f"test left tasks running: {names}")
 
 
+_STATE_ROOT = Path(tempfile.mkdtemp(prefix="armm-test-state-"))
+atexit.register(shutil.rmtree, _STATE_ROOT, True)
+_TOKENS: dict[tuple[str, str], str] = {}
+#: The name of the engineer token every test client sends (it holds the control lease).
+TEST_ACTOR = "test-engineer"
+
+
 def _private_store(data: dict) -> dict:
-    """Never the user's registration file: each test's daemon keeps T_O^G nowhere (or where it says)."""
+    """Never the user's files: each test's daemon keeps T_O^G nowhere (or where it says), and its
+    tokens and audit log in a state directory of its own."""
     data["tracking"]["registration"]["store"] = None
+    data.setdefault("access", {})["state_dir"] = tempfile.mkdtemp(dir=_STATE_ROOT)
     return data
+
+
+def token_for(config: ArmmConfig, role: Role = Role.engineer, name: str | None = None) -> str:
+    """A token of ``role`` in ``config``'s state directory (made once per directory and name)."""
+    name = name or (TEST_ACTOR if role is Role.engineer else f"test-{role}")
+    state_dir = Path(config.access.state_dir).expanduser()
+    key = (str(state_dir), name)
+    if key not in _TOKENS:
+        _TOKENS[key] = TokenStore(state_dir / "tokens.json").create(name, role)
+    return _TOKENS[key]
+
+
+def headers_for(config: ArmmConfig, role: Role = Role.engineer, name: str | None = None) -> dict[str, str]:
+    return {"Authorization": f"Bearer {token_for(config, role, name)}"}
+
+
+def client_for(address: str, config: ArmmConfig, role: Role = Role.engineer, **options) -> httpx.AsyncClient:
+    """An httpx client of the daemon served at ``address``, sending a token of ``role``."""
+    return httpx.AsyncClient(base_url=f"http://{address}", headers=headers_for(config, role), **options)
+
+
+def telemetry_url(address: str, config: ArmmConfig) -> str:
+    return f"ws://{address}/ws/telemetry?token={token_for(config)}"
 
 
 def _test_base(data: dict) -> dict:
@@ -103,9 +140,11 @@ async def lifespan_daemon(config: ArmmConfig) -> AsyncIterator[tuple[httpx.Async
     """The app with its lifespan running, an httpx client talking to it in process, and the daemon
     (its System, and the services over it: ``daemon.catheter``, ``.registration``, ``.telemetry``)."""
     app = create_app(config)
+    headers = headers_for(config)
     async with app.router.lifespan_context(app):
-        transport = httpx.ASGITransport(app=app)
-        async with httpx.AsyncClient(transport=transport, base_url="http://armm") as client:
+        transport = httpx.ASGITransport(app=app, client=("127.0.0.1", 50000))
+        async with httpx.AsyncClient(transport=transport, base_url="http://127.0.0.1", headers=headers) as client:
+            (await client.post("/api/v1/control")).raise_for_status()  # the suites' client is in control
             yield client, app.state.daemon
 
 
@@ -124,7 +163,8 @@ def free_port() -> int:
 
 @contextlib.asynccontextmanager
 async def served_daemon(config: ArmmConfig) -> AsyncIterator[tuple[str, Daemon]]:
-    """The daemon served by uvicorn on a real loopback socket, in this event loop."""
+    """The daemon served by uvicorn on a real loopback socket, in this event loop; the suites'
+    engineer token (:func:`headers_for`) holds the control lease."""
     app = create_app(config)
     port = free_port()
     server = uvicorn.Server(uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning",
@@ -140,6 +180,8 @@ async def served_daemon(config: ArmmConfig) -> AsyncIterator[tuple[str, Daemon]]
             await asyncio.sleep(0.01)
         else:
             raise RuntimeError("uvicorn did not start")
+        async with httpx.AsyncClient(base_url=f"http://127.0.0.1:{port}", headers=headers_for(config)) as client:
+            (await client.post("/api/v1/control")).raise_for_status()  # the suites' token is in control
         yield f"127.0.0.1:{port}", app.state.daemon
     finally:
         server.should_exit = True

@@ -1,7 +1,23 @@
 // ARMM dashboard: follows WS /ws/telemetry and draws the workspace from above.
 "use strict";
 
-const state = { frame: null, workspace: { center_mm: [0, 0, 0], radius_mm: 1300 }, socket: null, frames: 0 };
+const state = { frame: null, workspace: { center_mm: [0, 0, 0], radius_mm: 1300 }, socket: null, frames: 0,
+                me: null, control: null };
+
+// The token: from the URL the daemon printed (?token=…), kept for this tab only, and taken out
+// of the address bar so it is not bookmarked or shared by accident.
+const TOKEN_KEY = "armm.token";
+(function takeToken() {
+  const url = new URL(location.href);
+  const given = url.searchParams.get("token");
+  if (given) {
+    sessionStorage.setItem(TOKEN_KEY, given);
+    url.searchParams.delete("token");
+    history.replaceState(null, "", url.pathname + url.search + url.hash);
+  }
+})();
+function token() { return sessionStorage.getItem(TOKEN_KEY); }
+function authHeaders() { const t = token(); return t ? { Authorization: `Bearer ${t}` } : {}; }
 window.armm = state;  // for the browser tests and for poking around in the console
 
 const colours = { ur10: "#ff9f43", ur5: "#54a0ff" };
@@ -17,7 +33,9 @@ function setConnection(text) {
 function connect() {
   setConnection("connecting");
   const proto = location.protocol === "https:" ? "wss" : "ws";
-  const socket = new WebSocket(`${proto}://${location.host}/ws/telemetry`);
+  if (!token()) { setConnection("no token"); showLogin(); return; }
+  // a browser cannot set headers on a WebSocket: the token rides as the subprotocol after "armm.bearer"
+  const socket = new WebSocket(`${proto}://${location.host}/ws/telemetry`, ["armm.bearer", token()]);
   state.socket = socket;
   socket.onmessage = (message) => {
     const frame = JSON.parse(message.data);
@@ -27,7 +45,10 @@ function connect() {
     setConnection("live");
     render(frame);
   };
-  socket.onclose = () => { setConnection("offline"); setTimeout(connect, 1000); };
+  socket.onclose = (event) => {
+    if (event.code === 1008) { setConnection("token refused"); showLogin(); return; }
+    setConnection("offline"); setTimeout(connect, 1000);
+  };
   socket.onerror = () => socket.close();
 }
 
@@ -238,11 +259,68 @@ function render(frame) {
   drawCatheter(frame.catheter);
 }
 
-async function post(path, body) {
-  const response = await fetch(path, { method: "POST", headers: { "Content-Type": "application/json" },
+async function request(method, path, body) {
+  const response = await fetch(path, { method, headers: { "Content-Type": "application/json", ...authHeaders() },
     body: body === undefined ? undefined : JSON.stringify(body) });
   const data = await response.json().catch(() => ({}));
+  if (response.status === 401) showLogin();
   return { ok: response.ok, status: response.status, data };
+}
+function post(path, body) { return request("POST", path, body); }
+
+// ---- login, who holds control, presence ----------------------------------------------------------
+
+function showLogin() { document.getElementById("login").hidden = false; }
+document.getElementById("login").onsubmit = (event) => {
+  event.preventDefault();
+  sessionStorage.setItem(TOKEN_KEY, document.getElementById("login-token").value.trim());
+  document.getElementById("login").hidden = true;
+  refreshAccess();
+  if (!state.socket || state.socket.readyState > 1) if (token()) refreshAccess().then(presence); else presence();
+connect();
+};
+
+function renderControl() {
+  const c = state.control, me = state.me;
+  const mine = c && me && c.holder === me.name;
+  document.getElementById("me").textContent = me ? `${me.name} (${me.role})` : "";
+  document.getElementById("control-state").textContent = !c ? "" : c.holder
+    ? `in control: ${c.holder}${mine ? " (you)" : ""}` : "nobody in control";
+  const button = document.getElementById("control");
+  button.textContent = mine ? "release control" : "take control";
+  button.disabled = !me || me.role === "viewer";
+}
+
+async function refreshAccess() {
+  const me = await request("GET", "/api/v1/access/me");
+  state.me = me.ok ? me.data : null;
+  const control = await request("GET", "/api/v1/control");
+  state.control = control.ok ? control.data : null;
+  renderControl();
+}
+
+document.getElementById("control").onclick = async () => {
+  const mine = state.control && state.me && state.control.holder === state.me.name;
+  const result = await request(mine ? "DELETE" : "POST", "/api/v1/control");
+  if (result.ok) state.control = result.data;
+  else document.getElementById("control-state").textContent = `refused (${result.status}): ${result.data.detail}`;
+  renderControl();
+};
+
+// While this tab's token holds control, it renews its presence well within the timeout; a tab
+// closed or cut off stops renewing, and the daemon puts the arms in standby ("operator absent").
+async function presence() {
+  const c = state.control;
+  if (c && state.me && c.holder === state.me.name) {
+    const result = await post("/api/v1/control");
+    if (result.ok) state.control = result.data;
+  } else if (token()) {
+    const control = await request("GET", "/api/v1/control");
+    if (control.ok) state.control = control.data;
+  }
+  renderControl();
+  const timeout = state.control && state.control.presence_timeout_s;
+  setTimeout(presence, timeout ? Math.max(250, timeout * 1000 / 3) : 2000);
 }
 
 document.getElementById("estop").onclick = () => post("/api/v1/estop");
@@ -275,4 +353,5 @@ document.getElementById("insert").onclick = async () => {
   showResult("catheter-result", await post("/api/v1/catheter/insert", body));
 };
 
+if (token()) refreshAccess().then(presence); else presence();
 connect();

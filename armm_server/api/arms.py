@@ -10,20 +10,21 @@ from planner.se3 import quat_wxyz_to_matrix, rotvec_to_matrix
 from ..arm import CommandRefused
 from ..services.catheter import CatheterService
 from ..system import System
+from .auth import IN_CONTROL, OPERATOR, VIEWER
 from .deps import get_arm, get_catheter_service, get_system
 from .errors import Refusal, refusal_from, refusals, unprocessable
 from .models import TargetBody
 
-router = APIRouter(prefix="/api/v1/arms", tags=["arms"])
+router = APIRouter(prefix="/api/v1/arms", tags=["arms"], responses=refusals(401, 403))
 
 
-@router.get("")
+@router.get("", dependencies=[VIEWER])
 async def list_arms(system: System = Depends(get_system)) -> list[dict]:
     """Every configured arm: state, reason, joints, TCP pose in {G}, target, nearest obstacle."""
     return [arm.as_dict() for arm in system.arms.values()]
 
 
-@router.get("/{name}", responses=refusals(404, 422))
+@router.get("/{name}", dependencies=[VIEWER], responses=refusals(404, 422))
 async def get_arm_state(name: str, system: System = Depends(get_system)) -> dict:
     """One arm, as in the list; 404 naming the known arms."""
     return get_arm(system, name).as_dict()
@@ -44,7 +45,7 @@ def check_workspace(system: System, position_mm: tuple[float, float, float]) -> 
                             limit=ws.floor_z_mm)
 
 
-@router.post("/{name}/target", status_code=202, responses=refusals(404, 409, 422))
+@router.post("/{name}/target", status_code=202, dependencies=[IN_CONTROL], responses=refusals(404, 409, 422))
 async def post_target(name: str, body: TargetBody, system: System = Depends(get_system),
                       catheter: CatheterService = Depends(get_catheter_service)) -> dict:
     """Accept a pose (mm, rad) and start moving. Every check runs before the arm is touched, so a
@@ -77,7 +78,7 @@ async def post_target(name: str, body: TargetBody, system: System = Depends(get_
     return {"arm": name, "state": str(arm.state), "target": arm.as_dict()["target"]}
 
 
-@router.post("/{name}/standby", status_code=202, responses=refusals(404, 409, 422))
+@router.post("/{name}/standby", status_code=202, dependencies=[OPERATOR], responses=refusals(404, 409, 422))
 async def post_standby(name: str, system: System = Depends(get_system)) -> dict:
     """Hold still, keeping the target; 409 in estop or fault (nothing to hold)."""
     arm = get_arm(system, name)
@@ -88,7 +89,7 @@ async def post_standby(name: str, system: System = Depends(get_system)) -> dict:
     return arm.as_dict()
 
 
-@router.post("/{name}/restart", status_code=202, responses=refusals(404, 409, 422))
+@router.post("/{name}/restart", status_code=202, dependencies=[IN_CONTROL], responses=refusals(404, 409, 422))
 async def post_restart(name: str, system: System = Depends(get_system)) -> dict:
     """Bring a faulted arm's control process back (idle, no target: nothing resumes by itself);
     409 for an arm that is not faulted, or one whose loop runs in the daemon's process."""
@@ -103,7 +104,7 @@ async def post_restart(name: str, system: System = Depends(get_system)) -> dict:
     return arm.as_dict()
 
 
-@router.post("/{name}/resume", status_code=202, responses=refusals(404, 409, 422))
+@router.post("/{name}/resume", status_code=202, dependencies=[IN_CONTROL], responses=refusals(404, 409, 422))
 async def post_resume(name: str, system: System = Depends(get_system)) -> dict:
     """Carry on to the target from standby, stalled or a cleared emergency standby; 409 otherwise."""
     arm = get_arm(system, name)

@@ -7,20 +7,21 @@ from fastapi import APIRouter, Depends
 
 from ..services.catheter import CatheterRefused, CatheterService
 from ..system import System
+from .auth import ENGINEER, IN_CONTROL, VIEWER
 from .deps import get_catheter_service, get_system
 from .errors import Refusal, refusal_from, refusals
 from .models import DeflectBody, InsertBody
 
-router = APIRouter(prefix="/api/v1/catheter", tags=["catheter"])
+router = APIRouter(prefix="/api/v1/catheter", tags=["catheter"], responses=refusals(401, 403))
 
 
-@router.get("")
+@router.get("", dependencies=[VIEWER])
 async def get_catheter(catheter: CatheterService = Depends(get_catheter_service)) -> dict:
     """Coil current, field and predicted tip angle, insertion length, state and the plan in force."""
     return catheter.status()
 
 
-@router.post("/deflect", status_code=202, responses=refusals(409, 422))
+@router.post("/deflect", status_code=202, dependencies=[IN_CONTROL], responses=refusals(409, 422))
 async def deflect(body: DeflectBody, catheter: CatheterService = Depends(get_catheter_service)) -> dict:
     """Plan the coil pose and current for the tip angle, then move the UR10 there and ramp the
     current. 422 (nothing changes) when a limit binds: the angle, the stand-off, the current."""
@@ -33,7 +34,7 @@ async def deflect(body: DeflectBody, catheter: CatheterService = Depends(get_cat
             "predicted_angle_deg": round(float(np.degrees(plan.angle_at(plan.current))), 4)}
 
 
-@router.post("/insert", status_code=202, responses=refusals(409, 422))
+@router.post("/insert", status_code=202, dependencies=[IN_CONTROL], responses=refusals(409, 422))
 async def insert(body: InsertBody, catheter: CatheterService = Depends(get_catheter_service)) -> dict:
     """Feed (positive) or retract (negative) the catheter by ``length_mm`` at ``speed_mm_s``."""
     try:
@@ -42,7 +43,7 @@ async def insert(body: InsertBody, catheter: CatheterService = Depends(get_cathe
         raise refusal_from(refused) from None
 
 
-@router.post("/cid/reboot", status_code=202, responses=refusals(409))
+@router.post("/cid/reboot", status_code=202, dependencies=[ENGINEER], responses=refusals(409))
 async def reboot_cid(system: System = Depends(get_system)) -> dict:
     """Reboot the CID's servo: the only way out of its hardware errors (overload, overheating).
     It holds still afterwards, the insertion length carried on; 409 while it moves."""
@@ -52,3 +53,16 @@ async def reboot_cid(system: System = Depends(get_system)) -> dict:
     system.cid.reboot()
     system.events.emit("catheter", "catheter", f"CID servo reboot requested (fault: {status.fault})")
     return {"rebooting": True, "fault": status.fault}
+
+
+@router.post("/coil/reset", dependencies=[ENGINEER], responses=refusals(409))
+async def reset_coil_fault(system: System = Depends(get_system)) -> dict:
+    """Clear the coil drive's reported fault (a life-guard timeout, an over-current) once the drive
+    runs again, at 0 A: until then every deflection is refused. 409 while the drive is still in
+    fault or not connected; the fault stays reported."""
+    fault = system.amplifier.status().fault
+    why_not = system.amplifier.reset_fault()
+    if why_not is not None:
+        raise Refusal(409, f"the coil drive's fault cannot be cleared: {why_not}", state="fault")
+    system.events.emit("catheter", "catheter", f"coil drive fault cleared (was: {fault})")
+    return {"fault": None, "cleared": fault}

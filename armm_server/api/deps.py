@@ -41,6 +41,32 @@ async def get_telemetry_service(connection: HTTPConnection) -> Telemetry:
     return connection.app.state.telemetry
 
 
+async def no_unknown_query(connection: HTTPConnection) -> None:
+    """Refuse a query parameter the route does not take (422), as bodies refuse unknown keys: a
+    misspelt ``sinse=`` must not be ignored in silence."""
+    route = connection.scope.get("route")
+    if route is None or connection.scope["type"] != "http" or not connection.query_params:
+        return
+    known = _query_names.get(id(route))
+    if known is None:
+        known = _query_names[id(route)] = frozenset(_query_aliases(route.dependant))
+    unknown = sorted(set(connection.query_params) - known)
+    if unknown:
+        takes = ", ".join(sorted(known)) or "none"
+        raise Refusal(422, f"query parameter {echoed(unknown[0])!r} is not one this route takes ({takes})",
+                      field=echoed(unknown[0]))
+
+
+_query_names: dict[int, frozenset[str]] = {}  # by id(route): routes live as long as the app
+
+
+def _query_aliases(dependant) -> set[str]:
+    names = {field.alias for field in dependant.query_params}
+    for sub in dependant.dependencies:
+        names |= _query_aliases(sub)
+    return names
+
+
 def get_arm(system: System, name: str) -> ArmHandle:
     """The arm called ``name``, or a 404 naming the arms there are (a typo shows at once)."""
     arm = system.arms.get(name)

@@ -61,7 +61,7 @@ class Refusal(HTTPException):
 
     def __init__(self, status_code: int, detail: str, *, field: str | None = None, limit: Limit | None = None,
                  state: str | None = None, holder: str | None = None,
-                 extra: Mapping[str, Any] | None = None) -> None:
+                 extra: Mapping[str, Any] | None = None, headers: Mapping[str, str] | None = None) -> None:
         if not 400 <= status_code <= 599:
             raise ValueError(f"a refusal is a 4xx or 5xx status, not {status_code}")
         if not isinstance(detail, str) or not detail:
@@ -69,7 +69,7 @@ class Refusal(HTTPException):
         clash = set(extra or ()) & {"detail", "field", "limit", "state", "holder"}
         if clash:
             raise ValueError(f"extra keys may not replace the refusal's own: {sorted(clash)}")
-        super().__init__(status_code, detail)
+        super().__init__(status_code, detail, headers=dict(headers) if headers else None)
         self.detail: str = detail
         self.field = field
         self.limit = limit
@@ -109,7 +109,10 @@ class RefusalBody(RefusalItem):
     errors: list[RefusalItem] | None = Field(None, description="validation refusals: every problem found")
 
 
-_DESCRIPTIONS = {
+DESCRIPTIONS = {
+    401: "No valid bearer token (a `WWW-Authenticate` header says how to send one)",
+    403: "The token's role is below the one the route needs (`role_needed`)",
+    413: "The request body is larger than `access.max_body_bytes`",
     404: "Unknown resource (the detail names it)",
     409: "The current state does not allow the command (the detail names the state); nothing changed",
     422: "Invalid input (the detail names the field and the limit); nothing changed",
@@ -123,7 +126,7 @@ def refusals(*statuses: int) -> dict[int | str, dict[str, Any]]:
     Listing 422 also replaces FastAPI's default validation-error schema, which is not what the
     daemon sends.
     """
-    return {status: {"model": RefusalBody, "description": _DESCRIPTIONS[status]} for status in statuses}
+    return {status: {"model": RefusalBody, "description": DESCRIPTIONS[status]} for status in statuses}
 
 
 def unprocessable(field: str, message: str, limit: Limit | None = None) -> Refusal:
@@ -151,7 +154,10 @@ def refusal_from(error: Exception, *, state: str | None = None,
             field = None
     elif isinstance(error, RegistrationRefused):
         # a fit the figures refuse is invalid input; starting a run the state does not allow is a conflict
-        status = 409 if error.field == "auto" else 422
+        # the store not writable is the daemon's problem, not the request's
+        status = 409 if error.field == "auto" else 503 if error.field == "store" else 422
+        if status == 503:
+            field = None
         if status == 422:
             extra = {"figures": error.figures, **(extra or {})}
     elif isinstance(error, ObjectError):

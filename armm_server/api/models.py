@@ -39,15 +39,28 @@ def exactly(n: int) -> Callable[[object], object]:
 
 
 Finite = Annotated[float, Field(allow_inf_nan=False, strict=True)]
-Vec3 = Annotated[tuple[Finite, Finite, Finite], BeforeValidator(exactly(3))]
-Quat = Annotated[tuple[Finite, Finite, Finite, Finite], BeforeValidator(exactly(4))]
+#: ±1 km in mm (or 10⁶ rad): beyond any room, and small enough that its squares stay finite (a fit
+#: over coordinates of 10¹⁴⁴ mm overflowed and took the planning worker down)
+COORDINATE_LIMIT = 1e6
+Coordinate = Annotated[float, Field(ge=-COORDINATE_LIMIT, le=COORDINATE_LIMIT, allow_inf_nan=False, strict=True)]
+Vec3 = Annotated[tuple[Coordinate, Coordinate, Coordinate], BeforeValidator(exactly(3))]
+QuatComponent = Annotated[float, Field(ge=-2.0, le=2.0, allow_inf_nan=False, strict=True)]
+Quat = Annotated[tuple[QuatComponent, QuatComponent, QuatComponent, QuatComponent], BeforeValidator(exactly(4))]
 
 
 class Body(BaseModel):
     model_config = ConfigDict(extra="forbid")
 
 
+def _null_or_array(key: str, other: str) -> dict:
+    return {"required": [key], "properties": {key: {"type": "array"}, other: {"type": "null"}}}
+
+
 class TargetBody(Body):
+    # what _one_orientation checks, in the schema too: exactly one of the two orientations
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"oneOf": [
+        _null_or_array("rotvec_rad", "quat_wxyz"), _null_or_array("quat_wxyz", "rotvec_rad")]})
+
     position_mm: Vec3
     rotvec_rad: Vec3 | None = None
     quat_wxyz: Quat | None = None
@@ -72,6 +85,11 @@ class TargetBody(Body):
 
 
 class MotionBody(Body):
+    # what _consistent checks, in the schema too
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"allOf": [
+        {"if": {"required": ["kind"], "properties": {"kind": {"const": "path"}}},
+         "then": {"required": ["waypoints_mm"], "properties": {"waypoints_mm": {"type": "array", "minItems": 1}}}}]})
+
     kind: Literal["static", "sine", "path"] = "static"
     axis: Vec3 = (0.0, 0.0, 1.0)
     amplitude_mm: Annotated[float, Field(ge=0, le=500, allow_inf_nan=False, strict=True)] = 0.0
@@ -81,7 +99,7 @@ class MotionBody(Body):
 
     @model_validator(mode="after")
     def _consistent(self) -> MotionBody:
-        if self.kind == "sine" and sum(c * c for c in self.axis) < 1e-12:
+        if self.kind == "sine" and not any(self.axis):
             raise ValueError("axis must be a non-zero vector for a sine motion")
         if self.kind == "path" and not self.waypoints_mm:
             raise ValueError("waypoints_mm needs at least one point for a path motion")
@@ -105,7 +123,7 @@ class SimBodyBody(Body):
     name: Annotated[str, Field(min_length=1, max_length=64, pattern=r"^[A-Za-z0-9_.\-]+$")]
     position_mm: Vec3
     rotvec_rad: Vec3 = (0.0, 0.0, 0.0)
-    markers_mm: list[Vec3] | None = Field(None, max_length=32)
+    markers_mm: list[Vec3] | None = Field(None, min_length=3, max_length=32)
     motion: MotionBody | None = None
     box_mm: BoxBody | None = None
 
@@ -129,6 +147,11 @@ class PairBody(Body):
 
 
 class RegistrationBody(Body):
+    # what _one_source checks, in the schema too: pairs, or auto: true
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"oneOf": [
+        {"required": ["auto"], "properties": {"auto": {"const": True}, "pairs": {"type": "null"}}},
+        {"required": ["pairs"], "properties": {"pairs": {"type": "array"}, "auto": {"const": False}}}]})
+
     pairs: list[PairBody] | None = Field(None, min_length=3, max_length=200)
     auto: Annotated[bool, Field(strict=True)] = False
 

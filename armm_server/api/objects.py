@@ -11,11 +11,12 @@ from pydantic import BeforeValidator, Field
 
 from ..objects import ObjectError
 from ..system import System
+from .auth import OPERATOR, VIEWER
 from .deps import get_system
 from .errors import Refusal, refusal_from, refusals
 from .models import Body, exactly
 
-router = APIRouter(prefix="/api/v1", tags=["objects"])
+router = APIRouter(prefix="/api/v1", tags=["objects"], responses=refusals(401, 403))
 
 Length = Annotated[float, Field(ge=1, le=3000, allow_inf_nan=False, strict=True)]  # mm; below 1 mm: not a solid
 
@@ -35,7 +36,7 @@ def _world(system: System):
     return world
 
 
-@router.post("/objects", status_code=201, responses=refusals(404, 409, 422))
+@router.post("/objects", status_code=201, dependencies=[OPERATOR], responses=refusals(404, 409, 422))
 async def post_object(body: ObjectBody, system: System = Depends(get_system)) -> dict:
     """Register tracked body ``body`` as obstacle ``label`` (Algorithm 1: OBB + safety sphere).
     404 an unknown body, 409 a label taken or a body not seen now; nothing is registered then."""
@@ -50,14 +51,14 @@ async def post_object(body: ObjectBody, system: System = Depends(get_system)) ->
     return system.objects.describe(body.label, _world(system))
 
 
-@router.get("/objects")
+@router.get("/objects", dependencies=[VIEWER])
 async def list_objects(system: System = Depends(get_system)) -> list[dict]:
     """Every registered object, placed at the latest frame."""
     world = _world(system)
     return [system.objects.describe(label, world) for label in system.objects.objects]
 
 
-@router.get("/objects/{label}", responses=refusals(404, 422))
+@router.get("/objects/{label}", dependencies=[VIEWER], responses=refusals(404, 422))
 async def get_object(label: str, system: System = Depends(get_system)) -> dict:
     """One registered object; 404 an unknown label."""
     if label not in system.objects.objects:
@@ -65,7 +66,7 @@ async def get_object(label: str, system: System = Depends(get_system)) -> dict:
     return system.objects.describe(label, _world(system))
 
 
-@router.delete("/objects/{label}", responses=refusals(404, 422))
+@router.delete("/objects/{label}", dependencies=[OPERATOR], responses=refusals(404, 422))
 async def delete_object(label: str, system: System = Depends(get_system)) -> dict:
     """Stop avoiding an object; 404 an unknown label. Returns what was removed."""
     try:
@@ -77,7 +78,7 @@ async def delete_object(label: str, system: System = Depends(get_system)) -> dic
     return description or {"label": label}
 
 
-@router.get("/safety")
+@router.get("/safety", dependencies=[VIEWER])
 async def safety(system: System = Depends(get_system)) -> dict:
     """The protective separation distance S_p (ISO/TS 15066) each arm uses for the hand, term by term."""
     return {"hand_label": system.config.hand.label,

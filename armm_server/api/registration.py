@@ -3,32 +3,36 @@
 from __future__ import annotations
 
 import numpy as np
-from fastapi import APIRouter, Depends
+from fastapi import APIRouter, Depends, Request
 from fastapi.responses import JSONResponse
 
+from ..access.tokens import Identity
 from ..services.registration import RegistrationRefused, WorkspaceRegistration
 from ..system import System
+from .auth import ENGINEER, OPERATOR, VIEWER, hold_control
 from .deps import get_registration_service, get_system
 from .errors import Refusal, refusal_from, refusals
 from .models import RegistrationBody
 
-router = APIRouter(prefix="/api/v1/registration", tags=["registration"])
+router = APIRouter(prefix="/api/v1/registration", tags=["registration"], responses=refusals(401, 403))
 
 
-@router.get("/workspace")
+@router.get("/workspace", dependencies=[VIEWER])
 async def get_workspace(registration: WorkspaceRegistration = Depends(get_registration_service)) -> dict:
     """The transform in force, where it came from, its fit figures, and the automatic run's progress."""
     return registration.as_dict()
 
 
 @router.post("/workspace", response_model=None, responses={202: {"description": "The automatic run started"},
-                                                            **refusals(409, 422)})
-async def post_workspace(body: RegistrationBody, system: System = Depends(get_system),
+                                                            **refusals(409, 422, 503)})
+async def post_workspace(body: RegistrationBody, request: Request, identity: Identity = ENGINEER,
+                         system: System = Depends(get_system),
                          registration: WorkspaceRegistration = Depends(get_registration_service)
                          ) -> dict | JSONResponse:
     """From ``pairs`` (200 with the fit, or 422 with the reason and the figures; the old transform
     stays), or ``{"auto": true}`` (202: the UR10 visits the reference points; poll GET)."""
     if body.auto:
+        hold_control(request, identity)  # the run moves the UR10
         if system.estop_latched:
             raise Refusal(409, "estop is latched: reset it first", state="estop")
         try:
@@ -46,7 +50,18 @@ async def post_workspace(body: RegistrationBody, system: System = Depends(get_sy
         raise refusal_from(refused, extra={"T_O_G_in_force": registration.T.round(9).tolist()}) from None
 
 
-@router.delete("/workspace/auto", responses=refusals(409))
+@router.post("/workspace/config", dependencies=[ENGINEER], responses=refusals(503))
+async def use_configured(registration: WorkspaceRegistration = Depends(get_registration_service)) -> dict:
+    """Put the configuration's ``tracker_to_global`` in force, explicitly: after a stored
+    registration that could not be used (the daemon is not ready until then), or to drop a fit. The
+    unusable file is kept beside the store, renamed; the configured transform is stored instead."""
+    try:
+        return registration.use_config()
+    except RegistrationRefused as refused:
+        raise refusal_from(refused) from None
+
+
+@router.delete("/workspace/auto", dependencies=[OPERATOR], responses=refusals(409))
 async def cancel_auto(registration: WorkspaceRegistration = Depends(get_registration_service)) -> dict:
     """Stop a running automatic registration (the arm goes to standby where it is)."""
     if not registration.cancel_auto():

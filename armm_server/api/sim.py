@@ -8,11 +8,12 @@ import numpy as np
 from fastapi import APIRouter, Depends
 
 from ..system import System
+from .auth import ENGINEER, VIEWER
 from .deps import get_system
 from .errors import Refusal, refusals
 from .models import SimBodyBody
 
-router = APIRouter(prefix="/api/v1/sim", tags=["simulation"])
+router = APIRouter(prefix="/api/v1/sim", tags=["simulation"], responses=refusals(401, 403))
 
 
 def _simulation(system: System) -> Any:
@@ -45,7 +46,7 @@ def _body_dict(body: Any) -> dict:
     }
 
 
-@router.post("/bodies", status_code=201, responses=refusals(404, 409, 422, 503))
+@router.post("/bodies", status_code=201, dependencies=[ENGINEER], responses=refusals(404, 409, 422, 503))
 async def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> dict:
     """Put a tracked rigid body into the simulated room (mm, rad); 409 a name taken."""
     sim = _simulation(system)
@@ -66,13 +67,13 @@ async def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> 
     return _body_dict(created)
 
 
-@router.get("/bodies", responses=refusals(404, 503))
+@router.get("/bodies", dependencies=[VIEWER], responses=refusals(404, 503))
 async def list_bodies(system: System = Depends(get_system)) -> list[dict]:
     """The bodies put into the simulated room (not the arms' tool bodies)."""
     return [_body_dict(b) for b in await _ask(_simulation(system), "bodies")]
 
 
-@router.delete("/bodies/{name}", responses=refusals(404, 422, 503))
+@router.delete("/bodies/{name}", dependencies=[ENGINEER], responses=refusals(404, 422, 503))
 async def delete_body(name: str, system: System = Depends(get_system)) -> dict:
     """Take a body out of the simulated room; 404 an unknown name."""
     sim = _simulation(system)

@@ -9,9 +9,11 @@ from fastapi import APIRouter, Depends, Query
 from fastapi.responses import JSONResponse
 
 from ..config import ArmmConfig
+from ..services.registration import WorkspaceRegistration
 from ..services.telemetry import Telemetry
 from ..system import System
-from .deps import get_system, get_telemetry_service
+from .auth import ENGINEER, OPERATOR, VIEWER
+from .deps import get_registration_service, get_system, get_telemetry_service
 from .errors import Refusal, refusals
 
 router = APIRouter(tags=["system"])
@@ -36,29 +38,33 @@ async def health(system: System = Depends(get_system)) -> JSONResponse:
 
 
 @router.get("/ready", responses=_READY_503)
-async def ready(system: System = Depends(get_system)) -> JSONResponse:
-    """Readiness: 200 once every device link is connected and the daemon is healthy; a 503 adds
-    a ``detail`` naming the links that are not."""
+async def ready(system: System = Depends(get_system),
+                registration: WorkspaceRegistration = Depends(get_registration_service)) -> JSONResponse:
+    """Readiness: 200 once every device link is connected, the daemon is healthy and a workspace
+    registration is in force; a 503 adds a ``detail`` naming what is not."""
     is_ready, devices = system.readiness()
     healthy, _ = system.health.report()
-    ok = is_ready and healthy
-    body: dict = {"ready": ok, "devices": devices}
+    ok = is_ready and healthy and registration.unusable is None
+    body: dict = {"ready": ok, "devices": devices,
+                  "registration": {"source": registration.source, "unusable": registration.unusable}}
     if system.realtime is not None:  # the daemon's own scheduling, as each arm's is under its device
         body["realtime"] = system.realtime.as_dict()
     if not ok:
         waiting = [f"{name} ({link['state']})" for name, link in devices.items() if link["state"] != "connected"]
+        if registration.unusable is not None:
+            waiting.append(registration.unusable)
         body["detail"] = "not ready: " + ", ".join(waiting or ["the daemon is unhealthy (see /health)"])
     return JSONResponse(body, status_code=200 if ok else 503)
 
 
-@router.post("/api/v1/estop")
+@router.post("/api/v1/estop", dependencies=[VIEWER], responses=refusals(401))
 async def estop(system: System = Depends(get_system)) -> dict:
     """Every arm stops now, the coil ramps to 0 A, the CID stops; latched until reset. Never refused."""
     system.estop("estop requested over the API", requested_ns=time.monotonic_ns())
     return {"estop": True, "arms": {name: str(arm.state) for name, arm in system.arms.items()}}
 
 
-@router.post("/api/v1/estop/reset", responses=refusals(409))
+@router.post("/api/v1/estop/reset", dependencies=[OPERATOR], responses=refusals(401, 403, 409))
 async def estop_reset(system: System = Depends(get_system)) -> dict:
     """Clear a latched estop; the arms stay still (standby) until a new target or a resume."""
     if not system.estop_latched:
@@ -67,20 +73,20 @@ async def estop_reset(system: System = Depends(get_system)) -> dict:
     return {"estop": False, "arms": {name: str(arm.state) for name, arm in system.arms.items()}}
 
 
-@router.get("/api/v1/config/schema")
+@router.get("/api/v1/config/schema", dependencies=[ENGINEER], responses=refusals(401, 403))
 async def config_schema() -> dict:
     """The configuration's JSON schema, as the daemon validates config.yaml against it."""
     return json.loads(json.dumps(ArmmConfig.model_json_schema()))
 
 
-@router.get("/api/v1/events", responses=refusals(422))
-async def events(since: int = Query(0, ge=0), system: System = Depends(get_system)) -> dict:
+@router.get("/api/v1/events", dependencies=[VIEWER], responses=refusals(401, 403, 422))
+async def events(since: int = Query(0, ge=0, le=2**62), system: System = Depends(get_system)) -> dict:
     """The events after sequence number ``since`` still in the history, and how many were missed."""
     items, missed = system.events.since(since)
     return {"events": [e.as_dict() for e in items], "missed": missed, "last_seq": system.events.last_seq}
 
 
-@router.get("/api/v1/diagnostics/loops")
+@router.get("/api/v1/diagnostics/loops", dependencies=[VIEWER], responses=refusals(401, 403))
 async def loop_diagnostics(system: System = Depends(get_system),
                            telemetry: Telemetry = Depends(get_telemetry_service)) -> dict:
     """Control-loop pacing per arm (periods, step times, deadline misses) and the simulators' own."""
@@ -102,7 +108,7 @@ async def loop_diagnostics(system: System = Depends(get_system),
     return {"arms": arms, "simulators": simulators, "event_loop_lag_ms": system.lag.summary(), "telemetry": clients}
 
 
-@router.post("/api/v1/diagnostics/loops/reset")
+@router.post("/api/v1/diagnostics/loops/reset", dependencies=[OPERATOR], responses=refusals(401, 403))
 async def reset_loop_diagnostics(system: System = Depends(get_system)) -> dict:
     """Start the loop statistics afresh (e.g. before a benchmark run)."""
     for arm in system.arms.values():

@@ -5,12 +5,14 @@ from __future__ import annotations
 from fastapi import APIRouter, Depends
 
 from ..system import System
+from .auth import VIEWER
 from .deps import get_system
+from .errors import refusals
 
-router = APIRouter(prefix="/api/v1", tags=["world"])
+router = APIRouter(prefix="/api/v1", tags=["world"], responses=refusals(401, 403))
 
 
-@router.get("/world")
+@router.get("/world", dependencies=[VIEWER])
 async def get_world(system: System = Depends(get_system)) -> dict:
     return system.world_dict()
 

@@ -9,15 +9,48 @@ from fastapi import APIRouter, Depends, WebSocket, WebSocketDisconnect
 
 from ..services.telemetry import Telemetry
 from ..system import System
+from .auth import client_address, get_access
 from .deps import get_system, get_telemetry_service
 
 router = APIRouter()
 
 
+#: The subprotocol a browser names to send its token: ``new WebSocket(url, [PROTOCOL, token])``.
+PROTOCOL = "armm.bearer"
+
+
+def _offered_token(websocket: WebSocket) -> tuple[str | None, bool]:
+    """The token a client sent: as the subprotocol after ``armm.bearer`` (browsers), or in the
+    ``Authorization`` header or the ``token`` query parameter (scripts); and whether the
+    subprotocol was used (it must be echoed back)."""
+    offered = [p.strip() for p in websocket.headers.get("sec-websocket-protocol", "").split(",") if p.strip()]
+    if PROTOCOL in offered:
+        rest = offered[offered.index(PROTOCOL) + 1:]
+        return (rest[0] if rest else None), True
+    header = websocket.headers.get("authorization", "")
+    if header.lower().startswith("bearer "):
+        return header[7:].strip(), False
+    return websocket.query_params.get("token"), False
+
+
 @router.websocket("/ws/telemetry")
 async def telemetry_socket(websocket: WebSocket, system: System = Depends(get_system),
                            telemetry: Telemetry = Depends(get_telemetry_service)) -> None:
-    await websocket.accept()
+    """Telemetry for every valid token (viewer and up); a bad or missing token is closed with 1008
+    after the handshake (so a browser sees the code), a socket beyond the caps with 1013."""
+    token, by_protocol = _offered_token(websocket)
+    access = get_access(websocket)
+    identity = await access.authenticate(token, client_address(websocket))
+    await websocket.accept(subprotocol=PROTOCOL if by_protocol else None)
+    if identity is None:
+        access.audit.note(kind="auth", address=client_address(websocket), method="WS", route="/ws/telemetry",
+                          status=1008, detail="invalid or missing token")
+        await websocket.close(1008, "invalid or missing token")
+        return
+    refused = access.sockets.open(identity.name)
+    if refused is not None:
+        await websocket.close(1013, refused)
+        return
     telemetry.clients += 1
     try:
         seq = system.events.last_seq
@@ -32,5 +65,6 @@ async def telemetry_socket(websocket: WebSocket, system: System = Depends(get_sy
         pass
     finally:
         telemetry.clients -= 1
+        access.sockets.close(identity.name)
         with contextlib.suppress(Exception):
             await websocket.close()

@@ -52,6 +52,8 @@ if TYPE_CHECKING:
     from ..worker import Worker
 
 log = logging.getLogger("armm.registration")
+#: A stored T_O^G whose tracker origin lies farther from {G}'s is not a room's: refused at start.
+PLAUSIBLE_OFFSET_M = 10.0
 COMPONENT = "registration"
 OWNER = "registration"  # the holder's name on the arm during an automatic run
 
@@ -113,7 +115,11 @@ class WorkspaceRegistration:
         self.coil_live = coil_live
         self.worker = worker
         self.T = np.asarray(initial, dtype=float)
+        self._configured = self.T.copy()
         self.source = "config"
+        # why the stored transform cannot be used: the daemon is then not ready until a registration
+        # is accepted or the configuration's transform is, explicitly (use_config)
+        self.unusable: str | None = None
         self.accepted_at: float | None = None
         self.last: dict | None = None  # figures of the transform in force
         self.last_refused: dict | None = None
@@ -139,9 +145,14 @@ class WorkspaceRegistration:
             T = np.array(data["T_O_G"], dtype=float)
             if T.shape != (4, 4) or not np.isfinite(T).all() or not _is_rigid(T):
                 raise ValueError("T_O_G is not a rigid transform")
+            offset = float(np.linalg.norm(T[:3, 3]))
+            if offset > PLAUSIBLE_OFFSET_M:
+                raise ValueError(f"its tracker origin is {offset:.1f} m from {{G}}'s, beyond the plausible "
+                                 f"{PLAUSIBLE_OFFSET_M:g} m")
         except (OSError, ValueError, KeyError, TypeError) as exc:
-            self.events.emit(COMPONENT, "registration", f"stored registration {path} ignored: {exc}",
-                             logging.ERROR, path=str(path))
+            self.unusable = (f"the stored registration {path} cannot be used ({exc}): register again, or accept "
+                             "the configuration's transform (POST /api/v1/registration/workspace/config)")
+            self.events.emit(COMPONENT, "registration", self.unusable, logging.ERROR, path=str(path))
             return
         self.T = T
         self.source = f"stored ({data.get('source', 'unknown')})"
@@ -173,6 +184,7 @@ class WorkspaceRegistration:
 
     def as_dict(self) -> dict:
         return {"T_O_G": self.T.round(9).tolist(), "source": self.source, "accepted_at": self.accepted_at,
+                "unusable": self.unusable,
                 "figures": self.last, "last_refused": self.last_refused, "auto": self.auto.as_dict(),
                 "limits": {"max_rms_mm": self.config.max_rms_mm, "max_loo_mm": self.config.max_loo_mm}}
 
@@ -228,9 +240,26 @@ class WorkspaceRegistration:
         self.events.emit(COMPONENT, "registration", f"registration refused: {message}", logging.WARNING)
         raise RegistrationRefused(field_name, message, result)
 
+    def use_config(self) -> dict:
+        """Accept the configuration's ``tracker_to_global`` explicitly (after an unusable store):
+        the unusable file is kept beside, renamed, and the configured transform stored instead."""
+        path = self.store
+        if self.unusable and path is not None and path.exists():
+            kept = path.with_name(f"{path.name}.unusable-{time.strftime('%Y%m%dT%H%M%S')}")
+            with contextlib.suppress(OSError):
+                path.rename(kept)
+        self.apply(self._configured, "config (accepted)", {})
+        return self.as_dict()
+
     def apply(self, T: np.ndarray, source: str, result: dict) -> None:
         accepted_at = time.time()
-        self._save(np.asarray(T, dtype=float), source, accepted_at, result)  # kept first: then in force
+        try:
+            self._save(np.asarray(T, dtype=float), source, accepted_at, result)  # kept first: then in force
+        except OSError as exc:  # a store that is a directory, a full disk: the old transform stays
+            message = f"the registration store {self.store} cannot be written ({exc}); the transform in force stays"
+            self.events.emit(COMPONENT, "registration", message, logging.ERROR)
+            raise RegistrationRefused("store", message, result) from None
+        self.unusable = None
         self.T = np.asarray(T, dtype=float)
         self.source = source
         self.accepted_at = accepted_at

@@ -113,6 +113,19 @@ class Cia402AmplifierDriver(CoilAmplifierDriver):
     def status(self) -> AmplifierStatus:
         return self._status
 
+    def reset_fault(self) -> str | None:
+        """The cycle resets a faulted drive and enables it again by itself (at 0 A); this clears the
+        fault it still reports, once the drive is back in operation enabled."""
+        if self.link.state != LinkState.CONNECTED:
+            return f"the drive is not connected ({self.link.state})"
+        if self.state != sm.State.OPERATION_ENABLED:
+            return f"the drive is still {self.state} ({self.fault or 'no fault'}): it did not come back"
+        with self._lock:
+            self.fault = None
+            status = self._status
+            self._status = AmplifierStatus(status.current_a, status.target_current_a, status.enabled, None)
+        return None
+
     # ---- the cycle (driver thread) -----------------------------------------------------------------
 
     def _alive(self) -> bool:

@@ -5,11 +5,10 @@ from __future__ import annotations
 import re
 import shutil
 
-import httpx
 import pytest
 
 from armm_server.config import ArmmConfig
-from tests.conftest import served
+from tests.conftest import client_for, served, token_for
 
 pytestmark = pytest.mark.browser
 
@@ -32,10 +31,11 @@ async def browser():
             await instance.close()
 
 
-async def live_page(browser, address: str):
-    """The dashboard open in a new tab, once its telemetry is live."""
+async def live_page(browser, address: str, config: ArmmConfig):
+    """The dashboard open in a new tab with the suites' token (which holds control), once its
+    telemetry is live."""
     page = await browser.new_page()
-    await page.goto(f"http://{address}/")
+    await page.goto(f"http://{address}/?token={token_for(config)}")
     await page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=10_000)
     return page
 
@@ -46,7 +46,7 @@ async def test_dashboard_goes_live_shows_both_arms_and_follows_a_target(config: 
         page = await browser.new_page()
         errors: list[str] = []
         page.on("pageerror", lambda e: errors.append(str(e)))
-        await page.goto(f"http://{address}/")
+        await page.goto(f"http://{address}/?token={token_for(config)}")
         await page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=10_000)
         await page.wait_for_selector("#arm-ur10 .state")
         await page.wait_for_selector("#arm-ur5 .state")
@@ -56,7 +56,7 @@ async def test_dashboard_goes_live_shows_both_arms_and_follows_a_target(config: 
         await page.wait_for_function(f"{link}.startsWith('connected, ') && !{link}.includes(' 0.0 states')",
                                      timeout=10_000)
         before = await page.text_content("#arm-ur10 .tcp")
-        async with httpx.AsyncClient(base_url=f"http://{address}") as client:
+        async with client_for(address, config) as client:
             response = await client.post("/api/v1/arms/ur10/target",
                                          json={"position_mm": [-300, 280, 420], "rotvec_rad": [3.14159265, 0, 0]})
             assert response.status_code == 202
@@ -75,7 +75,7 @@ async def test_dashboard_goes_live_shows_both_arms_and_follows_a_target(config: 
 
 async def test_dashboard_form_sends_a_target_and_shows_refusals(config: ArmmConfig, browser) -> None:
     async with served(config) as (address, system):
-        page = await live_page(browser, address)
+        page = await live_page(browser, address, config)
         await page.select_option("#target-arm", "ur5")
         for axis, value in zip("xyz", ["2000", "0", "300"], strict=True):
             await page.fill(f"#target-{axis}", value)
@@ -95,7 +95,7 @@ async def test_dashboard_form_sends_a_target_and_shows_refusals(config: ArmmConf
 
 async def test_dashboard_draws_obstacles_and_the_closest_pair(config: ArmmConfig, tmp_path, browser) -> None:
     async with served(config) as (address, _system):
-        async with httpx.AsyncClient(base_url=f"http://{address}") as client:
+        async with client_for(address, config) as client:
             assert (await client.post("/api/v1/sim/bodies", json={"name": "OBS", "position_mm": [118, 337, 550]})
                     ).status_code == 201
             for _ in range(100):
@@ -107,7 +107,7 @@ async def test_dashboard_draws_obstacles_and_the_closest_pair(config: ArmmConfig
             assert response.status_code == 201
             await client.post("/api/v1/arms/ur10/target", json={"position_mm": [38, 450, 467],
                                                                  "rotvec_rad": [3.14159265, 0, 0]})
-        page = await live_page(browser, address)
+        page = await live_page(browser, address, config)
         await page.wait_for_function("document.getElementById('objects').textContent.includes('OBS (static')")
         await page.wait_for_function(
             "document.querySelector('#arm-ur10 .clearance').textContent.includes('OBS')", timeout=15_000)
@@ -124,7 +124,7 @@ async def test_dashboard_draws_obstacles_and_the_closest_pair(config: ArmmConfig
 
 async def test_dashboard_deflects_the_catheter_and_shows_the_coil_and_the_tip(config: ArmmConfig, browser) -> None:
     async with served(config) as (address, system):
-        page = await live_page(browser, address)
+        page = await live_page(browser, address, config)
         await page.fill("#deflect-angle", "150")
         await page.click("#deflect")
         await page.wait_for_function("document.getElementById('catheter-result').textContent.includes('422')")
@@ -153,3 +153,39 @@ async def test_dashboard_deflects_the_catheter_and_shows_the_coil_and_the_tip(co
         await page.click("#insert")
         await page.wait_for_function("document.getElementById('catheter-result').textContent.includes('202')")
         assert system.cid.status().target_length_m > 0.009
+
+
+async def test_dashboard_logs_in_with_its_token_holds_control_by_presence_and_an_absent_tab_lets_go(
+        browser) -> None:
+    """The console's token from its URL (then out of the address bar), who is in control shown, and
+    presence renewed while the tab holds control; once the tab is closed, the lease lapses and the
+    moving arm goes to standby ('operator absent')."""
+    from armm_server.access.roles import Role
+    from tests.conftest import config_with, until
+
+    config = config_with(operator={"presence_timeout_s": 1.5})
+    async with served(config) as (address, system):
+        async with client_for(address, config) as client:
+            await client.delete("/api/v1/control")  # the suites' token lets go: the tab takes control
+        token = token_for(config, Role.operator, "console")
+        page = await browser.new_page()
+        await page.goto(f"http://{address}/?token={token}")
+        await page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=10_000)
+        assert "token=" not in page.url
+        await page.wait_for_function("document.getElementById('me').textContent === 'console (operator)'")
+        await page.wait_for_function("document.getElementById('control-state').textContent === 'nobody in control'")
+        await page.click("#control")
+        await page.wait_for_function(
+            "document.getElementById('control-state').textContent === 'in control: console (you)'")
+        for axis, value in zip("xyz", ["300", "-250", "350"], strict=True):
+            await page.fill(f"#target-{axis}", value)
+        await page.select_option("#target-arm", "ur5")
+        await page.click("#target-form button[type=submit]")
+        await page.wait_for_function("document.getElementById('target-result').textContent.includes('(202)')")
+        await page.wait_for_timeout(3000)  # twice the presence timeout: the tab renews it
+        async with client_for(address, config, Role.viewer) as viewer:
+            assert (await viewer.get("/api/v1/control")).json()["holder"] == "console"
+            await page.close()  # the tab is gone: nobody renews
+            await until(lambda: str(system.arms["ur5"].state) == "standby", 5.0)
+            assert system.arms["ur5"].reason == "operator absent"
+            assert (await viewer.get("/api/v1/control")).json()["holder"] is None

@@ -167,6 +167,7 @@ async def test_the_arm_processes_stop_their_robots_when_the_daemon_is_killed(tmp
     data["simulation"]["ur_arms"] = []
     data["tracking"]["driver"]["server"] = "127.0.2.4"
     data["tracking"]["registration"]["store"] = None
+    data["access"] = {"state_dir": str(tmp_path / "state")}  # its first-start operator token is written there
     data["coil"]["driver"]["channel"] = "239.74.163.9"  # config.yaml's udp_multicast bus names a group
     data["cid"]["driver"]["port"] = str(tmp_path / "cid")
     path = tmp_path / "config.yaml"
@@ -185,6 +186,8 @@ async def test_the_arm_processes_stop_their_robots_when_the_daemon_is_killed(tmp
                     return False
 
             await until(up, 60.0)
+            client.headers["Authorization"] = f"Bearer {(tmp_path / 'state' / 'token').read_text().strip()}"
+            assert (await client.post("/api/v1/control")).status_code == 200
             pids = {a["name"]: a["process"]["pid"] for a in (await client.get("/api/v1/arms")).json()}
             assert (await client.post("/api/v1/arms/ur10/target", json=TARGET_UR10)).status_code == 202
         ur10 = sims["ur10"].controller

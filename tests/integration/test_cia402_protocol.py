@@ -126,7 +126,7 @@ async def test_estop_ramp_and_shutdown_ramp_to_zero_before_disabling() -> None:
 
 
 async def test_in_the_daemon_an_amplifier_fault_shows_in_the_catheter_status_and_estop_ramps_to_zero() -> None:
-    from tests.conftest import config_with, lifespan_client
+    from tests.conftest import config_with, lifespan_client, until
 
     async with lifespan_client(config_with(simulation={"process": "in_daemon"})) as (client, system):  # injects
         system.amplifier.set_current(2.0)
@@ -136,6 +136,15 @@ async def test_in_the_daemon_an_amplifier_fault_shows_in_the_catheter_status_and
         await settle(system.amplifier, lambda s: s.fault is not None and abs(s.current_a) < 1e-3)
         status = (await client.get("/api/v1/catheter")).json()
         assert status["state"] == "fault" and "0x2310" in status["fault"] and status["coil_current_a"] == 0.0
+        refused = await client.post("/api/v1/catheter/deflect", json={"angle_deg": 20})
+        assert refused.status_code == 409 and "faulted" in refused.json()["detail"]  # until someone clears it
+
+        async def cleared() -> bool:  # the driver re-enables the drive (at 0 A) within a few cycles
+            return (await client.post("/api/v1/catheter/coil/reset")).status_code == 200
+
+        await until(cleared, 5.0)
+        assert system.amplifier.status().fault is None and system.amplifier.status().target_current_a == 0.0
+        assert (await client.get("/api/v1/catheter")).json()["fault"] is None  # a deflection may start again
         system.amplifier.set_current(1.5)
         await settle(system.amplifier, lambda s: s.current_a > 1.45)
         assert (await client.post("/api/v1/estop")).status_code == 200

@@ -14,15 +14,15 @@ import websockets
 
 from armm_server.arm import ArmState
 from armm_server.config import ArmmConfig
-from tests.conftest import config_with, served, served_daemon, until
+from tests.conftest import client_for, config_with, headers_for, served, served_daemon, telemetry_url, until
 
 DOWN = [3.14159265, 0.0, 0.0]
 TARGETS = {"ur10": [-300.0, 280.0, 420.0], "ur5": [320.0, -260.0, 330.0]}
 
 
 async def test_targets_are_reached_as_seen_over_telemetry(config: ArmmConfig) -> None:
-    async with served(config) as (address, _system), httpx.AsyncClient(base_url=f"http://{address}") as client:  # noqa: SIM117
-        async with websockets.connect(f"ws://{address}/ws/telemetry") as ws:
+    async with served(config) as (address, _system), client_for(address, config) as client:  # noqa: SIM117
+        async with websockets.connect(telemetry_url(address, config)) as ws:
             snapshot = json.loads(await ws.recv())
             assert snapshot["type"] == "snapshot" and snapshot["schema"] == 1
             assert snapshot["workspace"]["radius_mm"] == 1300.0
@@ -68,7 +68,7 @@ def in_daemon() -> ArmmConfig:
 
 
 async def test_estop_mid_motion_stops_both_arms_within_one_cycle_and_latches(in_daemon: ArmmConfig) -> None:
-    async with served(in_daemon) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
+    async with served(in_daemon) as (address, system), client_for(address, in_daemon) as client:
         for name, position in TARGETS.items():
             await client.post(f"/api/v1/arms/{name}/target", json={"position_mm": position, "rotvec_rad": DOWN})
         await asyncio.sleep(0.4)
@@ -100,7 +100,7 @@ async def test_a_crashed_task_fails_health_and_leaves_the_arms_safe() -> None:
     # a task of the daemon's own: the arms' loops on its event loop (an arm process's crash is
     # tests/integration/test_arm_process.py's)
     in_process = config_with(simulation={"process": "in_daemon"}, control={"arm_process": "in_process"})
-    async with served(in_process) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
+    async with served(in_process) as (address, system), client_for(address, in_process) as client:
         await asyncio.sleep(0.3)
         assert (await client.get("/health")).status_code == 200
         await client.post("/api/v1/arms/ur10/target", json={"position_mm": TARGETS["ur10"], "rotvec_rad": DOWN})
@@ -134,10 +134,10 @@ async def test_a_crashed_task_fails_health_and_leaves_the_arms_safe() -> None:
 
 async def test_a_client_that_never_reads_costs_the_others_nothing(config: ArmmConfig) -> None:
     async with served_daemon(config) as (address, daemon):
-        stalled = await websockets.connect(f"ws://{address}/ws/telemetry", max_size=None)
+        stalled = await websockets.connect(telemetry_url(address, config), max_size=None)
         try:
             stalled.transport.pause_reading()  # type: ignore[attr-defined]
-            async with websockets.connect(f"ws://{address}/ws/telemetry") as reader:
+            async with websockets.connect(telemetry_url(address, config)) as reader:
                 await reader.recv()
                 built_before = daemon.telemetry.frames_built
                 received = 0
@@ -154,7 +154,7 @@ async def test_a_client_that_never_reads_costs_the_others_nothing(config: ArmmCo
 
 
 async def test_shutdown_stops_the_arms_before_the_tasks(in_daemon: ArmmConfig) -> None:
-    async with served(in_daemon) as (address, system), httpx.AsyncClient(base_url=f"http://{address}") as client:
+    async with served(in_daemon) as (address, system), client_for(address, in_daemon) as client:
         await client.post("/api/v1/arms/ur10/target", json={"position_mm": TARGETS["ur10"], "rotvec_rad": DOWN})
         await asyncio.sleep(0.3)
         controller = controller_of(system, "ur10")
@@ -173,7 +173,7 @@ async def test_a_clean_shutdown_reports_nothing_lost_and_ends_every_link_in_orde
     caplog.set_level(logging.INFO, logger="armm")
     # the client first: building one (its TLS context) blocks this loop for ≈ 80 ms, which the daemon
     # and its embedded simulation, sharing the loop here, would rightly see as a silent tracker
-    async with httpx.AsyncClient() as client, served(config) as (address, system):
+    async with httpx.AsyncClient(headers=headers_for(config)) as client, served(config) as (address, system):
         await client.post(f"http://{address}/api/v1/arms/ur10/target",
                           json={"position_mm": TARGETS["ur10"], "rotvec_rad": DOWN})
         await asyncio.sleep(0.5)

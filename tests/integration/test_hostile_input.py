@@ -62,3 +62,23 @@ async def test_a_wrong_method_on_an_api_path_is_a_405_naming_the_methods_it_take
         assert unknown.status_code == 404 and unknown.json() == {"detail": "Not Found"}
         assert (await client.get("/api/v1/arms")).status_code == 200  # the routes themselves, as before
         assert (await client.get("/")).status_code == 200  # and the dashboard
+
+
+async def test_a_body_that_breaks_the_tracker_frames_is_removed_and_nothing_else_fails(config) -> None:
+    """A body the tracker could not compute a frame for raised in its tick, and the simulation's task
+    group died with both arms; now the frames are skipped, the body that broke them goes."""
+    async with lifespan_client(config) as (client, system):
+        await until(lambda: all(a.sample is not None for a in system.arms.values()), 20.0)
+        added = await client.post("/api/v1/sim/bodies", json={"name": "BAD", "position_mm": [0, 400, 300]})
+        assert added.status_code == 201
+        world = system.sim.world
+
+        def broken(t: float):
+            raise FloatingPointError("a pose no frame can hold")
+
+        world.bodies["BAD"].position_at = broken
+        await until(lambda: "BAD" not in world.bodies, 5.0)
+        assert system.sim.natnet.stats["failed_frames"] >= 3
+        frames = system.sim.natnet.frame_number
+        await until(lambda: system.sim.natnet.frame_number > frames + 10, 2.0)  # streaming again
+        assert (await client.get("/health")).status_code == 200

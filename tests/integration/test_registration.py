@@ -5,12 +5,13 @@ reference points while the camera rig tracks its tool."""
 from __future__ import annotations
 
 import asyncio
+import json
 
 import numpy as np
 import pytest
 
 from planner.se3 import transform_from_rotvec
-from tests.conftest import config_with, lifespan_client, lifespan_daemon
+from tests.conftest import config_with, lifespan_client, lifespan_daemon, until
 
 TRUTH = transform_from_rotvec(np.array([0.12, -0.08, 0.05]), np.array([0.02, -0.03, 0.4]))
 
@@ -151,3 +152,37 @@ async def test_an_automatic_run_can_be_cancelled_and_stops_the_arm(tmp_path) -> 
         response = await client.post("/api/v1/arms/ur10/target", json={"position_mm": [-300, 250, 400],
                                                                         "rotvec_rad": [3.14159265, 0, 0]})
         assert response.status_code == 202, response.text
+
+
+@pytest.mark.parametrize("stored", ["{not json",
+                                    '{"T_O_G": [[1, 0, 0, 50.0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}',
+                                    '{"T_O_G": [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}'],
+                         ids=["corrupted", "implausible", "not-rigid"])
+async def test_an_unusable_stored_registration_keeps_the_daemon_not_ready_until_one_is_accepted(tmp_path,
+                                                                                              stored) -> None:
+    """It was skipped with an event, and the daemon ran on the config's transform with /ready 200:
+    the obstacles would have been placed wrongly near a patient."""
+    store = tmp_path / "registration.json"
+    store.write_text(stored)
+    async with lifespan_client(store_config(tmp_path)) as (client, system):
+        await until(lambda: all(a.sample is not None for a in system.arms.values()), 20.0)
+        ready = await client.get("/ready")
+        assert ready.status_code == 503 and str(store) in ready.json()["detail"]
+        assert ready.json()["registration"]["unusable"] is not None
+        assert store.read_text() == stored  # nothing overwritten by the start
+        accepted = await client.post("/api/v1/registration/workspace/config")
+        assert accepted.status_code == 200 and accepted.json()["source"] == "config (accepted)"
+        assert (await client.get("/ready")).status_code == 200
+        assert [p.name for p in tmp_path.glob("registration.json.unusable-*")]  # kept beside, for a look
+        assert json.loads(store.read_text())["source"] == "config (accepted)"
+
+
+async def test_a_store_that_cannot_be_written_is_a_503_and_the_transform_in_force_stays(tmp_path) -> None:
+    (tmp_path / "registration.json").mkdir()  # was a 500
+    async with lifespan_client(store_config(tmp_path)) as (client, _system):
+        before = (await client.get("/api/v1/registration/workspace")).json()["T_O_G"]
+        pairs = [{"tracker_mm": p, "global_mm": p} for p in ([0, 0, 0], [100, 0, 0], [0, 100, 0], [0, 0, 100],
+                                                               [100, 100, 100])]
+        refused = await client.post("/api/v1/registration/workspace", json={"pairs": pairs})
+        assert refused.status_code == 503 and "cannot be written" in refused.json()["detail"], refused.text
+        assert (await client.get("/api/v1/registration/workspace")).json()["T_O_G"] == before

@@ -27,7 +27,7 @@ from planner.magnetics import (
 
 MODEL = CoilModel()
 AIR = CoilModel(core_radius=0.0)
-MAP = "data/coil_field_map_1A.csv"
+MAP = "armm_server/data/coil_field_map_1A.csv"
 
 
 @pytest.fixture(scope="module")

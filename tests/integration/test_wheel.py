@@ -1,0 +1,90 @@
+"""What the container runs: the wheel built from this tree, installed into a clean venv outside
+it, started as the Dockerfile's CMD starts it (``armm-server --host … --port … --config …``), then
+/health and a move through the API. The package's own files (the dashboard, the camera rig, the
+entry points, the simulators the daemon spawns) must all be in the wheel: nothing may be found
+in the source tree by accident.
+
+The venv reaches the third-party dependencies through a path file naming this venv's
+site-packages (the machine may be offline); the project itself comes from the wheel alone.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import sysconfig
+import time
+import venv
+from pathlib import Path
+
+import httpx
+import yaml
+
+from tests.conftest import CONFIG, ROOT, free_port
+
+
+def test_the_wheel_installed_outside_the_tree_serves_and_moves_an_arm(tmp_path) -> None:
+    built = tmp_path / "wheel"
+    subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", str(ROOT),
+                    "-w", str(built)], check=True, cwd=tmp_path, capture_output=True, timeout=300)
+    (wheel,) = built.glob("armm-*.whl")
+    env_dir = tmp_path / "venv"
+    venv.create(env_dir, with_pip=True)  # ensurepip: offline
+    python = env_dir / "bin" / "python"
+    site = Path(subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
+                               check=True, capture_output=True, text=True).stdout.strip())
+    subprocess.run([str(python), "-m", "pip", "install", "--no-deps", "--no-index", "-q", str(wheel)],
+                   check=True, capture_output=True, timeout=300)
+    # its .pth files too (the robotics wheels put their modules in a prefix of their own); the
+    # project itself is found first, in this venv (checked next)
+    (site / "zz_dependencies.pth").write_text(f"import site; site.addsitedir({sysconfig.get_paths()['purelib']!r})\n")
+    probe = "import json, armm_server, web, simulators; print(json.dumps([m.__file__ for m in (armm_server, web, " \
+            "simulators)]))"
+    where = subprocess.run([str(python), "-c", probe], check=True, capture_output=True, text=True,
+                           cwd=tmp_path).stdout
+    assert all(path.startswith(str(env_dir)) for path in json.loads(where)), where
+
+    data = yaml.safe_load(CONFIG.read_text())
+    data["tracking"]["registration"]["store"] = None
+    data["access"] = {"state_dir": str(tmp_path / "state")}
+    data["simulation"]["tracker"] = {"model": "noise"}  # the camera rig's cost is not what this tests
+    data["cid"]["driver"]["port"] = str(tmp_path / "cid")
+    data["coil"]["driver"]["channel"] = "239.74.163.7"
+    hosts = {"ur10": "127.0.3.2", "ur5": "127.0.3.3"}
+    for name, arm in data["arms"].items():
+        arm["driver"]["host"] = hosts[name]
+    data["tracking"]["driver"]["server"] = "127.0.3.4"
+    config = tmp_path / "config.yaml"
+    config.write_text(yaml.safe_dump(data))
+    port = free_port()
+    log = tmp_path / "daemon.log"
+    daemon = subprocess.Popen([str(env_dir / "bin" / "armm-server"), "--host", "127.0.0.1", "--port", str(port),
+                               "--config", str(config)], cwd=tmp_path, stdout=log.open("w"), stderr=subprocess.STDOUT)
+    try:
+        base = f"http://127.0.0.1:{port}"
+        deadline = time.monotonic() + 90
+        while True:
+            assert daemon.poll() is None, log.read_text()[-3000:]
+            try:
+                if httpx.get(base + "/health", timeout=2).status_code == 200 and \
+                        httpx.get(base + "/ready", timeout=2).status_code == 200:
+                    break
+            except httpx.TransportError:
+                pass
+            assert time.monotonic() < deadline, log.read_text()[-3000:]
+            time.sleep(0.2)
+        token = (tmp_path / "state" / "token").read_text().strip()
+        with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=10) as client:
+            assert "ARMM dashboard" in client.get("/").text  # the static files came with the wheel
+            assert client.post("/api/v1/control").status_code == 200
+            moved = client.post("/api/v1/arms/ur5/target", json={"position_mm": [320.0, -260.0, 330.0],
+                                                                 "rotvec_rad": [3.14159265, 0.0, 0.0]})
+            assert moved.status_code == 202, moved.text
+            deadline = time.monotonic() + 30
+            while client.get("/api/v1/arms/ur5").json()["state"] != "reached":
+                assert time.monotonic() < deadline, client.get("/api/v1/arms/ur5").json()
+                time.sleep(0.2)
+    finally:
+        daemon.terminate()
+        daemon.wait(30)
