@@ -40,6 +40,8 @@ def _parser() -> argparse.ArgumentParser:
     create = token.add_parser("create", help="create a token and print it (once)")
     create.add_argument("name")
     create.add_argument("--role", required=True, choices=[r.name for r in Role])
+    create.add_argument("--expires-days", type=float, default=None,
+                        help="refused after this many days (default: never)")
     token.add_parser("list", help="the tokens' names, roles and creation times")
     revoke = token.add_parser("revoke", help="revoke a token by name (a running daemon sees it at once)")
     revoke.add_argument("name")
@@ -64,14 +66,20 @@ def _offline(args: argparse.Namespace, state_dir: Path) -> int:
         store = TokenStore(state_dir / "tokens.json")
         if args.action == "create":
             try:
-                print(store.create(args.name, Role.parse(args.role)))
+                if args.expires_days is not None and not args.expires_days > 0:
+                    raise ValueError(f"--expires-days must be > 0, not {args.expires_days}")
+                expires = None if args.expires_days is None else time.time() + args.expires_days * 86400.0
+                print(store.create(args.name, Role.parse(args.role), expires))
             except ValueError as error:
                 print(f"armm-server: {error}", file=sys.stderr)
                 return 2
         elif args.action == "list":
             for row in store.list():
                 created = time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(row["created_s"]))
-                print(f"{row['name']:<24} {row['role']:<9} {row['id']}  {created}")
+                expires = row["expires_s"]
+                until = "never" if expires is None else time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(expires))
+                gone = " (expired)" if expires is not None and expires <= time.time() else ""
+                print(f"{row['name']:<24} {row['role']:<9} {row['id']}  {created}  expires {until}{gone}")
         elif not store.revoke(args.name):
             print(f"armm-server: no token named {args.name!r}", file=sys.stderr)
             return 1

@@ -392,6 +392,7 @@ class System:
                 for name, component, run in self._service_tasks:
                     self._spawn(group, name, component, run)
                 self._spawn(group, "lag", None, self.lag.run)
+                self._spawn(group, "devices", None, self._watch_devices)
                 try:
                     yield self
                 finally:
@@ -437,6 +438,36 @@ class System:
             await sim.run()  # type: ignore[attr-defined]
         finally:
             await cancel_and_wait([heartbeat])
+
+    async def _watch_devices(self, period_s: float = 0.05) -> None:
+        """Every change of the coil drive's and the CID's link, and every fault the
+        drive or the servo reports, as an event (and so an audit row): their drivers act on it
+        themselves (0 A, the servo held), but none may go unrecorded."""
+        watched = {"coil amplifier": self.amplifier, "CID": self.cid}  # the tracker: tracking.py says it
+        last: dict[str, tuple[str, str | None]] = {}
+        while True:
+            for name, device in watched.items():
+                status = getattr(device, "status", None)
+                fault = getattr(status(), "fault", None) if callable(status) else None
+                link = device.link  # type: ignore[attr-defined]
+                now = (str(link.state), fault)
+                before = last.get(name)
+                last[name] = now
+                if before is None or before == now:
+                    continue
+                if now[0] != before[0]:
+                    error = f" ({link.last_error})" if link.last_error and now[0] != "connected" else ""
+                    self.events.emit("system", "link", f"{name} link {before[0]} → {now[0]}{error}",
+                                     logging.INFO if now[0] == "connected" else logging.WARNING,
+                                     device=name, state=now[0])
+                if now[1] != before[1]:
+                    if now[1]:
+                        self.events.emit("system", "fault", f"{name} fault: {now[1]}", logging.ERROR,
+                                         device=name, fault=now[1])
+                    else:
+                        self.events.emit("system", "fault", f"{name} fault cleared (was: {before[1]})",
+                                         device=name, fault=None)
+            await asyncio.sleep(period_s)
 
     async def _stop_arms(self, timeout_s: float = 2.0) -> None:
         """Shutdown step 1: decelerate every arm and wait (bounded) until they stand still."""

@@ -15,6 +15,7 @@ goal 0), the misses beside the no-load figure, audit rows written per second and
 growth per hour of such use, and the stolen CPU share of the machine meanwhile.
 
     python -m bench.load [--seconds 60] [--quiet-seconds 20] [--clients 100] [--rate 200]
+                         [--control-rate 500|125]
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ import argparse
 import asyncio
 import contextlib
 import itertools
+import multiprocessing
+import os
 import sqlite3
 import subprocess
 import sys
@@ -36,16 +39,21 @@ import websockets
 import yaml
 
 from bench.common import save
-from bench.control_loop import DOWN, TARGETS, free_port, machine_ticks
+from bench.control_loop import DOWN, TARGETS, cpu_seconds, free_port, machine_ticks
 
 ROOT = Path(__file__).resolve().parent.parent
 READS = ["/api/v1/arms", "/api/v1/arms/ur10", "/api/v1/world", "/api/v1/catheter", "/api/v1/control",
-         "/api/v1/safety", "/api/v1/events?since=0", "/api/v1/objects"]
+         "/api/v1/safety", "/api/v1/events", "/api/v1/objects"]  # events: since the last seen, as a console polls
 
 
-def prepare(tmp: Path) -> tuple[Path, dict[str, str]]:
+def prepare(tmp: Path, control_rate_hz: int) -> tuple[Path, dict[str, str]]:
     data = yaml.safe_load((ROOT / "config.yaml").read_text())
+    for arm in data["arms"].values():
+        arm["control_rate_hz"] = control_rate_hz
     data["tracking"]["registration"]["store"] = None
+    # the tracker by its noise model, as the suites run it: the camera rig's reconstruction takes
+    # ≈ 0.6 of a core at 120 Hz, which on a 2-core host leaves the arm loops short before any load
+    data["simulation"]["tracker"] = {"model": "noise"}
     data["access"] = {"state_dir": str(tmp / "state"), "websocket_clients_per_token": 1000,
                       "websocket_clients_total": 1000}
     path = tmp / "config.yaml"
@@ -59,12 +67,30 @@ def prepare(tmp: Path) -> tuple[Path, dict[str, str]]:
     return path, tokens
 
 
-async def reader(url: str, counts: list[int], index: int, stop: asyncio.Event) -> None:
-    async with websockets.connect(url, max_size=None, open_timeout=30) as ws:
-        while not stop.is_set():
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(ws.recv(), 1.0)
-                counts[index] += 1
+async def _read(url: str, counts: list[int], index: int) -> None:
+    async with websockets.connect(url, max_size=None, open_timeout=60) as ws:
+        async for _ in ws:
+            counts[index] += 1
+
+
+def readers_main(url: str, clients: int, seconds: float, results: multiprocessing.Queue) -> None:
+    """The telemetry clients, in a process of their own (one Python process cannot read 3000
+    frames a second and send 200 requests a second as well): frames each received in ``seconds``
+    after a warm-up."""
+
+    async def main() -> None:
+        counts = [0] * clients
+        tasks = [asyncio.create_task(_read(url, counts, i)) for i in range(clients)]
+        await asyncio.sleep(3.0)
+        before = sum(counts)
+        results.put("started")
+        await asyncio.sleep(seconds)
+        results.put((sum(counts) - before) / clients / seconds)
+        for task in tasks:
+            task.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+
+    asyncio.run(main())
 
 
 async def mover(client: httpx.AsyncClient, stop: asyncio.Event) -> int:
@@ -89,8 +115,11 @@ async def request_load(base: str, tokens: dict[str, str], rate: float, seconds: 
     viewer = {"Authorization": f"Bearer {tokens['viewer']}"}
     operator = {"Authorization": f"Bearer {tokens['engineer']}"}  # the lease holder (the mover's token)
     limits = httpx.Limits(max_connections=64, max_keepalive_connections=64)
+    pending = [0]
+    last_event = [0]
+    in_flight = asyncio.Semaphore(64)  # as many as the pool's connections: httpcore's queue is O(n²) beyond
     async with httpx.AsyncClient(base_url=base, timeout=30, limits=limits) as client:
-        async def one(k: int) -> None:
+        async def one(k: int, scheduled: float) -> None:
             if k % 20 == 0:
                 kind, call = "presence", client.post("/api/v1/control", headers=operator)
                 expected = 200
@@ -100,24 +129,36 @@ async def request_load(base: str, tokens: dict[str, str], rate: float, seconds: 
                                    json={"position_mm": [5000.0, 0.0, 0.0], "rotvec_rad": DOWN})
                 expected = 422
             else:
-                kind, call, expected = "read", client.get(READS[k % len(READS)], headers=viewer), 200
-            t = time.perf_counter()
-            try:
-                response = await call
-                status = response.status_code
-            except httpx.HTTPError as error:
-                status = type(error).__name__
-            latencies[kind].append((time.perf_counter() - t) * 1e3)
+                path = READS[k % len(READS)]
+                if path == "/api/v1/events":
+                    path += f"?since={last_event[0]}"
+                kind, call, expected = "read", client.get(path, headers=viewer), 200
+            async with in_flight:
+                try:
+                    response = await call
+                    status = response.status_code
+                    if status == 200 and "events" in str(response.url):
+                        last_event[0] = max(last_event[0], response.json()["last_seq"])
+                except httpx.HTTPError as error:
+                    status = type(error).__name__
+            # from when it was due (open loop): a request that waited for a free connection waited
+            latencies[kind].append((time.perf_counter() - scheduled) * 1e3)
+            pending[0] -= 1
             if status != expected:
                 errors[f"{kind}: {status}"] = errors.get(f"{kind}: {status}", 0) + 1
 
-        tasks = []
+        tasks: list[asyncio.Task] = []
         start = time.perf_counter()
         for k in range(int(rate * seconds)):
-            delay = start + k / rate - time.perf_counter()
+            due = start + k / rate
+            delay = due - time.perf_counter()
             if delay > 0:
                 await asyncio.sleep(delay)
-            tasks.append(asyncio.create_task(one(k)))
+            if pending[0] >= 1000:  # the daemon fell 5 s behind: not sent
+                errors["not sent: 1000 requests waiting"] = errors.get("not sent: 1000 requests waiting", 0) + 1
+                continue
+            pending[0] += 1
+            tasks.append(asyncio.create_task(one(k, due)))
         await asyncio.gather(*tasks)
         achieved = len(tasks) / (time.perf_counter() - start)
 
@@ -131,6 +172,17 @@ async def request_load(base: str, tokens: dict[str, str], rate: float, seconds: 
     return {"requests_per_s": round(achieved, 1), "latency": {k: summary(v) for k, v in latencies.items()},
             "all": summary([x for v in latencies.values() for x in v]), "errors": errors,
             "error_count": sum(errors.values())}
+
+
+def children(pid: int) -> list[int]:
+    """The daemon's child processes (arm processes, the simulation, the planning worker)."""
+    out = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            with contextlib.suppress(OSError):
+                if int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1]) == pid:
+                    out.append(int(entry.name))
+    return out
 
 
 def misses(diagnostics: dict) -> dict:
@@ -148,7 +200,11 @@ def audit_rows(db: Path) -> int:
 
 
 def audit_bytes(db: Path) -> int:
-    return sum(p.stat().st_size for p in db.parent.glob(db.name + "*"))
+    """The log's own size: its write-ahead log checkpointed into it first (the WAL file is reused
+    in place, a few MB at most, and would read as growth)."""
+    with contextlib.closing(sqlite3.connect(db)) as checkpoint:
+        checkpoint.execute("PRAGMA wal_checkpoint(PASSIVE)")
+    return db.stat().st_size
 
 
 def stolen_share(before: tuple[int, int]) -> float:
@@ -158,7 +214,7 @@ def stolen_share(before: tuple[int, int]) -> float:
 
 async def run(args: argparse.Namespace) -> dict:
     tmp = Path(tempfile.mkdtemp(prefix="armm-load-"))
-    config, tokens = prepare(tmp)
+    config, tokens = prepare(tmp, args.control_rate)
     port = free_port()
     base = f"http://127.0.0.1:{port}"
     daemon = subprocess.Popen([sys.executable, "-m", "armm_server.cli", "--config", str(config), "--port", str(port),
@@ -187,29 +243,36 @@ async def run(args: argparse.Namespace) -> dict:
             quiet_stolen = stolen_share(ticks)
 
             # 2. load
-            counts = [0] * args.clients
             url = f"ws://127.0.0.1:{port}/ws/telemetry?token={tokens['viewer']}"
-            readers = [asyncio.create_task(reader(url, counts, i, stop)) for i in range(args.clients)]
-            await asyncio.sleep(2.0)
+            results: multiprocessing.Queue = multiprocessing.get_context("spawn").Queue()
+            readers = multiprocessing.get_context("spawn").Process(
+                target=readers_main, args=(url, args.clients, args.seconds, results), daemon=True)
+            readers.start()
+            assert await asyncio.to_thread(results.get, True, 120) == "started"
             await client.post("/api/v1/diagnostics/loops/reset")
             rows0, bytes0, t0 = audit_rows(db), audit_bytes(db), time.monotonic()
             ticks = machine_ticks()
-            frames0 = sum(counts)
+            processes = {"daemon": daemon.pid, **{f"child {pid}": pid for pid in children(daemon.pid)},
+                         "REST load generator": os.getpid(), "telemetry clients": readers.pid}
+            cpu0 = {k: cpu_seconds(p) for k, p in processes.items()}
             load = await request_load(base, tokens, args.rate, args.seconds)
             elapsed = time.monotonic() - t0
+            cpu = {k: round((cpu_seconds(p) - cpu0[k]) / elapsed, 2) for k, p in processes.items()}
             loaded = misses((await client.get("/api/v1/diagnostics/loops")).json())
             loaded_stolen = stolen_share(ticks)
-            frames = sum(counts) - frames0
+            per_client = await asyncio.to_thread(results.get, True, 60)
+            readers.join(30)
             rows, size = audit_rows(db) - rows0, audit_bytes(db) - bytes0
             stop.set()
-            await asyncio.gather(moving, *readers, return_exceptions=True)
+            await moving
     finally:
         daemon.terminate()
         daemon.wait(30)
-    return {"seconds": args.seconds, "clients": args.clients, "rate_requested": args.rate,
-            "rest": load, "telemetry_frames_per_client_per_s": round(frames / args.clients / elapsed, 1),
+    return {"seconds": args.seconds, "control_rate_hz": args.control_rate, "clients": args.clients,
+            "rate_requested": args.rate, "rest": load, "telemetry_frames_per_client_per_s": round(per_client, 1),
             "misses_no_load": quiet, "misses_under_load": loaded,
             "cpu_stolen_share": {"no_load": quiet_stolen, "load": loaded_stolen},
+            "cpu_share_of_one_core_under_load": cpu,
             "audit": {"rows_per_s": round(rows / elapsed, 1), "bytes_per_hour": int(size / elapsed * 3600),
                       "mb_per_hour": round(size / elapsed * 3600 / 1e6, 1)}}
 
@@ -219,7 +282,8 @@ def main() -> None:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--quiet-seconds", type=float, default=20.0)
     parser.add_argument("--clients", type=int, default=100)
-    parser.add_argument("--rate", type=float, default=200.0)
+    parser.add_argument("--rate", type=float, default=200.0, help="REST requests a second")
+    parser.add_argument("--control-rate", type=int, default=500, choices=[125, 500], help="the arms' rate (Hz)")
     figures = asyncio.run(run(parser.parse_args()))
     save("load", figures)
 

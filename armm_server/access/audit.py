@@ -196,7 +196,7 @@ class AuditLog:
             if pages * size > self.max_bytes:
                 count, low = db.execute("SELECT count(*), min(seq) FROM audit").fetchone()
                 if count:
-                    cutoff = max(cutoff or 0, low + count // 10)  # a tenth of the rows at a time
+                    cutoff = max(cutoff or 0, low + max(1, count // 10) - 1)  # the oldest tenth at a time
         if not cutoff or cutoff >= self._seq:
             return
         kept = db.execute("SELECT prev_hash FROM audit WHERE seq > ? ORDER BY seq LIMIT 1", (cutoff,)).fetchone()

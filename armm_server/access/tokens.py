@@ -110,7 +110,8 @@ class TokenStore:
 
     def list(self) -> list[dict[str, Any]]:
         self._refresh()
-        return [{"name": r["name"], "role": r["role"], "id": r["id"], "created_s": r["created_s"]}
+        return [{"name": r["name"], "role": r["role"], "id": r["id"], "created_s": r["created_s"],
+                 "expires_s": r.get("expires_s")}
                 for r in sorted(self._rows.values(), key=lambda r: r["created_s"])]
 
     # checking -----------------------------------------------------------------------------------
@@ -121,7 +122,7 @@ class TokenStore:
         self._refresh()
         hit = self._verified.get(hashlib.sha256(token.encode()).digest())
         if hit is not None:
-            return hit
+            return None if _expired(self._rows.get(hit.token_id, {})) else hit
         match = _TOKEN_PATTERN.fullmatch(token)
         if match is None or match.group(1) not in self._rows:
             return None
@@ -144,6 +145,8 @@ class TokenStore:
             return None
         except argon2.exceptions.InvalidHashError:
             return None
+        if _expired(row):
+            return None
         identity = Identity(row["name"], Role.parse(row["role"]), row["id"])
         self._verified[hashlib.sha256(token.encode()).digest()] = identity
         return identity
@@ -160,8 +163,9 @@ class TokenStore:
             write_private(self.path, json.dumps({"version": 1, "tokens": list(rows.values())}, indent=1) + "\n")
         self._refresh()
 
-    def create(self, name: str, role: Role) -> str:
-        """A new token for ``name`` (refused if the name is taken); the secret is returned once."""
+    def create(self, name: str, role: Role, expires_s: float | None = None) -> str:
+        """A new token for ``name`` (refused if the name is taken), valid until the wall-clock time
+        ``expires_s`` if given; the secret is returned once."""
         if not NAME_PATTERN.fullmatch(name):
             raise ValueError(f"token name {name[:64]!r}: letters, digits, '_', '.', '-', at most 64")
         with self._locked() as rows:
@@ -170,7 +174,8 @@ class TokenStore:
             token_id = secrets.token_hex(6)
             secret = secrets.token_urlsafe(32)
             rows[token_id] = {"name": name, "role": role.name, "id": token_id, "hash": _HASHER.hash(secret),
-                              "created_s": round(time.time(), 3)}
+                              "created_s": round(time.time(), 3),
+                              "expires_s": None if expires_s is None else round(float(expires_s), 3)}
         return f"armm.{token_id}.{secret}"
 
     def revoke(self, name: str) -> bool:
@@ -179,6 +184,11 @@ class TokenStore:
             for token_id in gone:
                 del rows[token_id]
         return bool(gone)
+
+
+def _expired(row: dict[str, Any]) -> bool:
+    expires = row.get("expires_s")
+    return expires is not None and time.time() >= expires
 
 
 def local_token(state_dir: Path) -> tuple[str | None, bool]:

@@ -7,6 +7,7 @@ import asyncio
 import contextlib
 import sqlite3
 import stat
+import time
 from pathlib import Path
 
 import pytest
@@ -289,6 +290,8 @@ def test_tokens_from_the_command_line_and_the_first_start(tmp_path, capsys) -> N
     store = TokenStore(state / "tokens.json")
     assert store.verify(eve).role is Role.engineer and store.verify(token).name == "local"
     assert cli_main(["--state-dir", str(state), "token", "create", "eve", "--role", "viewer"]) == 2  # taken
+    for bad in ("../evil", "ünï", "x" * 65, ".hidden"):
+        assert cli_main(["--state-dir", str(state), "token", "create", bad, "--role", "viewer"]) == 2, bad
     assert cli_main(["--state-dir", str(state), "token", "list"]) == 0
     listed = capsys.readouterr().out
     assert "eve" in listed and "engineer" in listed and "local" in listed and eve not in listed
@@ -296,3 +299,15 @@ def test_tokens_from_the_command_line_and_the_first_start(tmp_path, capsys) -> N
     assert store.verify(eve) is None
     assert cli_main(["--state-dir", str(state), "token", "revoke", "eve"]) == 1
     assert store.verify(eve[:-1] + ("A" if eve[-1] != "A" else "B")) is None
+    # tokens that expire: refused from then on, even one verified (and remembered) before
+    assert cli_main(["--state-dir", str(state), "token", "create", "day", "--role", "viewer",
+                     "--expires-days", "1"]) == 0
+    day = capsys.readouterr().out.strip()
+    assert store.verify(day).name == "day"
+    brief = store.create("brief", Role.viewer, expires_s=time.time() + 0.5)
+    assert store.verify(brief).name == "brief"
+    time.sleep(0.6)
+    assert store.verify(brief) is None and store.cached(brief) is None
+    assert store.verify(store.create("past", Role.viewer, expires_s=time.time() - 1)) is None
+    assert cli_main(["--state-dir", str(state), "token", "list"]) == 0
+    assert "(expired)" in capsys.readouterr().out

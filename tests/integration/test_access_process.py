@@ -16,12 +16,15 @@ import pytest
 import yaml
 
 from armm_server.access.audit import verify
+from armm_server.access.roles import Role
+from armm_server.access.tokens import TokenStore
 from tests.conftest import ROOT, free_port, mock_config
 
 
 def write_config(tmp_path: Path) -> Path:
     data = mock_config().model_dump(mode="json")
     data["access"]["state_dir"] = str(tmp_path / "state")
+    data["tracking"]["registration"]["store"] = str(tmp_path / "state" / "registration.json")
     path = tmp_path / "config.yaml"
     path.write_text(yaml.safe_dump(data))
     return path
@@ -53,6 +56,12 @@ def test_kill_9_loses_no_acknowledged_command_and_the_restart_keeps_tokens_and_c
         token = (tmp_path / "state" / "token").read_text().strip()  # the first start's operator token
         assert f"?token={token}" in log.read_text()  # and the dashboard URL printed with it
         acknowledged: dict[int, str] = {}
+        engineer = TokenStore(tmp_path / "state" / "tokens.json").create("eng", Role.engineer)
+        pairs = [{"tracker_mm": p, "global_mm": [p[0] + 10.0, p[1], p[2]]}
+                 for p in ([0, 0, 0], [200, 0, 0], [0, 200, 0], [0, 0, 200], [200, 200, 200])]
+        fitted = httpx.post(f"http://127.0.0.1:{port}/api/v1/registration/workspace", json={"pairs": pairs},
+                            headers={"Authorization": f"Bearer {engineer}"}, timeout=30)
+        assert fitted.status_code == 200, fitted.text
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {token}"}) as client:
             for i in range(40):
                 route = "/api/v1/control" if i % 2 == 0 else "/api/v1/catheter/insert"
@@ -71,6 +80,8 @@ def test_kill_9_loses_no_acknowledged_command_and_the_restart_keeps_tokens_and_c
         with httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {token}"}) as client:
             again = client.post("/api/v1/control")
             assert again.status_code == 200  # the same token, after the restart
+            registration = client.get("/api/v1/registration/workspace").json()
+            assert registration["source"].startswith("stored") and registration["T_O_G"][0][3] == 0.01
             assert int(again.headers["x-armm-audit-seq"]) > max(acknowledged)
         verdict = verify(db)
         assert verdict.ok and verdict.last_seq >= int(again.headers["x-armm-audit-seq"])

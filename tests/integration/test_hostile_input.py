@@ -82,3 +82,21 @@ async def test_a_body_that_breaks_the_tracker_frames_is_removed_and_nothing_else
         frames = system.sim.natnet.frame_number
         await until(lambda: system.sim.natnet.frame_number > frames + 10, 2.0)  # streaming again
         assert (await client.get("/health")).status_code == 200
+
+
+async def test_path_traversal_unicode_and_very_long_names_are_refused_and_change_nothing(config) -> None:
+    async with lifespan_client(config) as (client, _system):
+        for name in ("../../etc/passwd", "a/b", "ÜNICODE-☢", "x" * 65, "", "nul\x00byte"):
+            body = await client.post("/api/v1/sim/bodies", json={"name": name, "position_mm": [0, 400, 300]})
+            assert body.status_code == 422 and body.json()["field"] == "name", (name, body.text)
+            label = await client.post("/api/v1/objects", json={"label": name, "body": "UR5", "kind": "static",
+                                                               "dims_mm": [20, 20, 20]})
+            assert label.status_code == 422, (name, label.text)
+        for path in ("/api/v1/objects/..%2F..%2Fetc%2Fpasswd", "/api/v1/sim/bodies/..%2Fx",
+                     "/api/v1/arms/%E2%98%A2" + "%41" * 3000):
+            gone = await client.delete(path) if "arms" not in path else await client.get(path)
+            assert gone.status_code in (404, 422), (path, gone.text)
+            assert len(gone.text) < 500  # a name is echoed, not a payload
+        assert (await client.get("/api/v1/objects")).json() == []
+        assert (await client.get("/api/v1/sim/bodies")).json() == []
+        assert (await client.get("/health")).status_code == 200
