@@ -284,10 +284,12 @@ class DynamixelCIDDriver(InsertionDeviceDriver):
         self._status = InsertionStatus(length, self._target_m, moving, self._fault)
 
     def _lost(self, error: str) -> None:
-        if self.link.set(LinkState.LOST, error):
-            log.warning("CID servo not answering: %s", error)
         with self._lock:  # a move pending when the link went is void: it holds where it is when it answers
             self._request = (-1, 0)
             self._target_m = self._status.length_m
         s = self._status
+        # the fault first, then the link: a reader that sees the link lost also sees why (a test
+        # caught the link lost with no fault yet, between the two)
         self._status = InsertionStatus(s.length_m, s.length_m, False, f"not answering: {error}")
+        if self.link.set(LinkState.LOST, error):
+            log.warning("CID servo not answering: %s", error)
