@@ -66,7 +66,7 @@ class Guard:
         if not host:
             return False
         name = _hostname(host)
-        return name in self.hosts or name.endswith(self.host_suffixes) if self.host_suffixes else name in self.hosts
+        return name in self.hosts or (bool(self.host_suffixes) and name.endswith(self.host_suffixes))
 
     def origin_allowed(self, origin: str | None, host: str | None) -> bool:
         if origin is None or origin in self.origins:
@@ -177,8 +177,7 @@ class Guard:
                 await _json(send, 503, {"detail": f"the audit log could not record this request ({error}); "
                                                   f"{carried}, with status {status}"})
                 return
-            headers = [*(h for h in headers if h[0].lower() != b"content-length"),
-                       (b"x-armm-audit-seq", str(seq).encode())]
+            headers = [*headers, (b"x-armm-audit-seq", str(seq).encode())]
             if status in _REFUSAL_EVENTS:
                 access.refused(scope["method"], scope["path"][:200], status, detail,
                                None if identity is None else identity.name)

@@ -206,16 +206,3 @@ def local_token(state_dir: Path) -> tuple[str | None, bool]:
     except FileNotFoundError:
         return None, False
     return (token if store.verify(token) is not None else None), False
-
-
-def client_token(explicit: str | None = None, state_dir: Path | None = None) -> str | None:
-    """What a command-line client sends: ``--token``, else ``ARMM_TOKEN``, else the daemon's local
-    token file when the client runs beside it."""
-    if explicit:
-        return explicit
-    if os.environ.get("ARMM_TOKEN"):
-        return os.environ["ARMM_TOKEN"]
-    if state_dir is not None:
-        with contextlib.suppress(OSError):
-            return (state_dir / "token").read_text().strip() or None
-    return None

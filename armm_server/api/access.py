@@ -7,11 +7,10 @@ import asyncio
 from fastapi import APIRouter, Query
 from starlette.requests import HTTPConnection
 
-from ..access.lease import LeaseRefused
 from ..access.roles import Role
 from ..access.tokens import Identity
 from .auth import ENGINEER, OPERATOR, VIEWER, get_access
-from .errors import Refusal, refusals
+from .errors import refusals
 
 router = APIRouter(prefix="/api/v1", tags=["access"], responses=refusals(401, 403))
 
@@ -33,19 +32,13 @@ async def get_control(connection: HTTPConnection, _: Identity = VIEWER) -> dict:
 async def take_control(connection: HTTPConnection, identity: Identity = OPERATOR) -> dict:
     """Take the control lease, or renew it (presence) when already held; 409 naming the holder
     when another operator holds it. An engineer takes it over (an event, and so an audit row)."""
-    try:
-        return get_access(connection).lease.take(identity)
-    except LeaseRefused as refused:
-        raise Refusal(409, str(refused), state=refused.state, holder=refused.holder) from None
+    return get_access(connection).lease.take(identity)  # a LeaseRefused is a 409 (errors.refusal_from)
 
 
 @router.delete("/control", responses=refusals(409))
 async def release_control(connection: HTTPConnection, identity: Identity = OPERATOR) -> dict:
     """Hand the control lease back (an engineer may end another's); 409 when not held."""
-    try:
-        return get_access(connection).lease.release(identity)
-    except LeaseRefused as refused:
-        raise Refusal(409, str(refused), state=refused.state, holder=refused.holder) from None
+    return get_access(connection).lease.release(identity)
 
 
 @router.get("/audit", responses=refusals(422))

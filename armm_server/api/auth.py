@@ -19,7 +19,7 @@ from ..access.lease import LeaseRefused
 from ..access.roles import Role
 from ..access.service import Access
 from ..access.tokens import Identity
-from .errors import Refusal
+from .errors import Refusal, refusal_from
 
 _bearer = HTTPBearer(auto_error=False, bearerFormat="armm.<id>.<secret>",
                      description="a token from `armm-server token create`, or the first-start one in "
@@ -64,7 +64,7 @@ def hold_control(connection: HTTPConnection, identity: Identity) -> Identity:
     try:
         get_access(connection).lease.check(identity)
     except LeaseRefused as refused:
-        raise Refusal(409, str(refused), state=refused.state, holder=refused.holder) from None
+        raise refusal_from(refused) from None
     return identity
 
 

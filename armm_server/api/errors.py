@@ -23,6 +23,7 @@ from typing import Any
 from fastapi import HTTPException
 from pydantic import BaseModel, ConfigDict, Field
 
+from ..access.lease import LeaseRefused
 from ..arm import CommandRefused
 from ..objects import ObjectError
 from ..services.catheter import CatheterRefused
@@ -33,7 +34,7 @@ Limit = str | int | float
 
 #: The service exceptions that are refusals (the app installs one handler for all of them).
 SERVICE_REFUSALS: tuple[type[Exception], ...] = (CommandRefused, CatheterRefused, RegistrationRefused, ObjectError,
-                                                WorkerError)
+                                                WorkerError, LeaseRefused)
 
 # Where pydantic keeps a constraint's bound in an error's ``ctx`` (our own custom errors use
 # ``limit``); the first one present is the limit the value broke.
@@ -146,7 +147,7 @@ def refusal_from(error: Exception, *, state: str | None = None,
         return error
     message = str(error)
     field: str | None = getattr(error, "field", None)
-    if isinstance(error, CommandRefused):
+    if isinstance(error, CommandRefused | LeaseRefused):  # the lease carries its own state and holder
         status = 409
     elif isinstance(error, CatheterRefused):
         status = error.status
