@@ -390,6 +390,10 @@ class SimulationConfig(_Section):
     ur_realtime_priority: int = Field(
         0, ge=0, le=99, description="SCHED_FIFO priority of each simulated UR controller process (ur_process), as "
                                     "a real controller's loop is real-time; 0: normal priority")
+    nice: int = Field(
+        -5, ge=-20, le=19, description="niceness of the simulation process (separate): below 0, a busy host serves the "
+                                      "simulated devices first, as real ones never wait for it (needs CAP_SYS_NICE; "
+                                      "refused, it runs at the daemon's and says so in the log)")
     startup_timeout_s: Positive = Field(30.0, description="every simulated server listens by then, or the start fails")
     ur_arms: list[str] = Field(default_factory=list, description="arms whose UR controllers the daemon simulates")
     tracker: SimulatedTrackerConfig | None = Field(

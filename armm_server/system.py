@@ -75,7 +75,8 @@ class System:
             apart = config.simulation.process == "separate" and "sim" not in kinds
             self.context.sim = load(SIMULATION_PROCESS if apart else SIMULATION)(
                 tracker_to_global=np.array(truth), ur_processes=config.simulation.ur_process,
-                ur_realtime_priority=config.simulation.ur_realtime_priority)
+                ur_realtime_priority=config.simulation.ur_realtime_priority,
+                **({"nice": config.simulation.nice} if apart else {}))
             for name in config.simulation.ur_arms:
                 d = config.arms[name].driver
                 self.context.sim.serve_ur(self._arm_spec(name), d.host,  # type: ignore[attr-defined, union-attr]

@@ -109,9 +109,11 @@ class RemoteSimulation:
     process = "separate"
 
     def __init__(self, tracker_to_global: Any = None, *, ur_processes: bool = False, ur_realtime_priority: int = 0,
-                 call_timeout_s: float = 2.0, stop_timeout_s: float = 5.0, responsive_s: float = 2.0) -> None:
+                 nice: int = 0, call_timeout_s: float = 2.0, stop_timeout_s: float = 5.0,
+                 responsive_s: float = 2.0) -> None:
         self.ur_processes = ur_processes
         self.ur_realtime_priority = ur_realtime_priority
+        self.nice = nice  # the child's niceness (below 0: served before the daemon's other processes)
         self.tracker_to_global = None if tracker_to_global is None else [list(map(float, row))
                                                                          for row in tracker_to_global]
         self.call_timeout_s = call_timeout_s
@@ -234,7 +236,7 @@ class RemoteSimulation:
         self._conn.send(("plan", {"calls": self.calls, "tracker_to_global": self.tracker_to_global,
                                   "ur_processes": self.ur_processes,
                                   "ur_realtime_priority": self.ur_realtime_priority,
-                                  "log_level": level}))
+                                  "nice": self.nice, "log_level": level}))
         loop.add_reader(self._conn.fileno(), self._on_readable)
         try:
             self._pidfd = os.pidfd_open(self._process.pid)
@@ -513,6 +515,19 @@ class _Forward(logging.Handler):
             self.handleError(record)
 
 
+def _renice(nice: int) -> None:
+    """This process (and the controller processes it starts) at ``nice``: the simulated devices stand
+    for hardware with CPUs of its own, so on a shared host they are served before the daemon's
+    other work, as the real ones never wait for it. A refusal (no CAP_SYS_NICE) is logged, not fatal."""
+    if nice == 0:
+        return
+    try:
+        os.setpriority(os.PRIO_PROCESS, 0, nice)
+    except OSError as exc:
+        log.warning("simulation process: niceness %d refused (%s); it runs at %d", nice, exc,
+                    os.getpriority(os.PRIO_PROCESS, 0))
+
+
 def _describe(error: BaseException | None) -> str:
     """What went wrong, in a line: the leaves of an exception group, not the group."""
     if error is None:
@@ -539,6 +554,7 @@ async def _serve(conn: Connection) -> int:
     armm.setLevel(plan["log_level"])
     armm.addHandler(_Forward(outbox))
     armm.propagate = False
+    _renice(int(plan.get("nice") or 0))
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()
     why_stopped = ["stopped"]

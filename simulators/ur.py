@@ -165,6 +165,7 @@ class URSimulator:
         c.advance(periods)
         if c.protective_stop and not was_stopped:
             self._event(f"protective stop: {c.protective_stop_reason}")
+        if c.protective_stop:  # the motion's own, or one triggered from outside between ticks
             self._stop_program("protective stop")
         self.stats["ticks"] += 1
         self._publish()
@@ -197,14 +198,16 @@ class URSimulator:
     def _stop_program(self, why: str) -> None:
         if self.program is None:
             return
-        self._event(f"program {self.program.name} stopped ({why})")
+        # a program the controller stops itself (watchdog, protective stop) is worth a warning
+        self._event(f"program {self.program.name} stopped ({why})",
+                    logging.WARNING if why in ("watchdog", "protective stop") else logging.INFO)
         self.program = None
         self.controller.stopj()
         self.outputs["output_int_register_0"] = 0
 
-    def _event(self, text: str) -> None:
+    def _event(self, text: str, level: int = logging.INFO) -> None:
         self.events.append(text)
-        log.info("%s %s: %s", self.robot_model, self.host, text)
+        log.log(level, "%s %s: %s", self.robot_model, self.host, text)
 
     def values(self, names: set[str] | None = None) -> dict[str, object]:
         """The output fields (all, or ``names``) as a controller would report them now."""

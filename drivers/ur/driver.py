@@ -40,6 +40,16 @@ OUTPUT_RECIPE = ["timestamp", "actual_q", "actual_qd", "target_qd", "robot_mode"
                  "safety_status_bits", "runtime_state", "speed_scaling", "output_int_register_0"]
 
 
+def why_stopped(state: dict) -> str:
+    """The likeliest reason the control program stopped, from the state that showed it stopped: a
+    protective stop shows in the safety status; with the robot's safety normal, the RTDE watchdog
+    (this host sent no command for a watchdog period) or a stop on the controller."""
+    bits = int(state.get("safety_status_bits", 0))  # type: ignore[call-overload]
+    if int(state.get("safety_mode", 0)) == rtde.SAFETY_PROTECTIVE_STOP or bits & rtde.SAFETY_BIT_PROTECTIVE_STOP:  # type: ignore[call-overload]
+        return "protective stop"
+    return "RTDE watchdog or a program stop on the controller; safety normal"
+
+
 class URArmDriver(ArmDriver):
     def __init__(self, spec: ArmSpec, config: URArmDriverConfig, context: DriverContext | None = None) -> None:
         self.spec = spec
@@ -195,8 +205,7 @@ class URArmDriver(ArmDriver):
                         running = state["runtime_state"] == rtde.RUNTIME_PLAYING
                         self._publish(state, controllable=running)
                         if not running:
-                            raise URConnectionError("control program stopped (RTDE watchdog, protective "
-                                                    "stop or a program stop on the controller)")
+                            raise URConnectionError(f"control program stopped ({why_stopped(state)})")
                     self._stop_if_idle()
                     backoff.reset()
             except (URConnectionError, rtde.ProtocolError, OSError) as exc:

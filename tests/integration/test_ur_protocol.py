@@ -143,9 +143,27 @@ async def test_a_program_stopped_on_the_controller_is_a_lost_link_not_a_silent_o
                     break
             assert driver.link.state in (LinkState.LOST, LinkState.RECONNECTING)
             assert "program stopped" in (driver.link.last_error or "")
+            assert "safety normal" in (driver.link.last_error or "")  # not a protective stop
             assert seen_uncontrollable
             driver.command_velocity(np.full(6, 0.1), 1.0)  # no link: dropped, and counted
             assert driver.dropped_commands >= 1
+        finally:
+            await driver.close()
+
+
+async def test_a_protective_stop_is_named_as_the_reason_the_link_was_lost() -> None:
+    async with simulator("127.0.0.18", powered=True) as sim:
+        driver = URArmDriver(arm_spec(), URArmDriverConfig(kind="ur", host="127.0.0.18", reconnect_min_s=5.0))
+        await driver.connect()
+        try:
+            await samples(driver, 10)
+            sim.controller.trigger_protective_stop("test")
+            for _ in range(200):
+                await asyncio.wait_for(driver.next_sample(), 2.0)
+                if driver.link.state != LinkState.CONNECTED:
+                    break
+            assert driver.link.last_error == "control program stopped (protective stop)"
+            assert any("stopped (protective stop)" in e for e in sim.events)
         finally:
             await driver.close()
 
