@@ -1,6 +1,12 @@
 # The ARMM daemon on its embedded simulated hardware (or real hardware with another config).
 #   docker build -t armm . && docker run -p 8000:8000 -v armm-state:/root/.local/state/armm armm
 #   docker run -p 8000:8000 -v $PWD/config.hardware.yaml:/app/config.yaml armm
+# the console's browser libraries, from the npm registry as web/package-lock.json pins them
+FROM node:20-slim AS console
+WORKDIR /web
+COPY web/package.json web/package-lock.json web/.npmrc ./
+RUN npm ci
+
 FROM python:3.11-slim
 WORKDIR /app
 COPY pyproject.toml README.md ./
@@ -9,6 +15,7 @@ COPY drivers ./drivers
 COPY planner ./planner
 COPY simulators ./simulators
 COPY web ./web
+COPY --from=console /web/node_modules ./web/node_modules
 COPY config.yaml config.schema.json ./
 RUN pip install --no-cache-dir .
 # tokens, the first-start token (its dashboard URL is in `docker logs`) and the audit log

@@ -24,7 +24,7 @@ from starlette.routing import compile_path
 from .access.guard import LOOPBACK_HOSTS, Guard
 from .access.roles import Role
 from .api import access, arms, catheter, objects, registration, sim, system, world, ws
-from .api.auth import require
+from .api.auth import refusal_before_the_route, require
 from .api.deps import no_unknown_query
 from .api.errors import (
     DESCRIPTIONS,
@@ -55,7 +55,7 @@ def install_refusal_handlers(app: FastAPI) -> None:
 
     async def invalid(request: Request, error: Exception) -> JSONResponse:
         assert isinstance(error, RequestValidationError)
-        return respond(refusal_from_validation(error.errors()))
+        return respond(await refusal_before_the_route(request) or refusal_from_validation(error.errors()))
 
     async def service_refused(request: Request, error: Exception) -> JSONResponse:
         return respond(refusal_from(error))
@@ -65,7 +65,8 @@ def install_refusal_handlers(app: FastAPI) -> None:
         # is invalid input like any other, answered as the 422 the schema documents
         assert isinstance(error, StarletteHTTPException)
         if error.status_code == 400:
-            return respond(Refusal(422, "request body: not a JSON document (not UTF-8 text)", field="body"))
+            return respond(await refusal_before_the_route(request)
+                           or Refusal(422, "request body: not a JSON document (not UTF-8 text)", field="body"))
         return respond(Refusal(error.status_code, str(error.detail), headers=error.headers))
 
     app.add_exception_handler(StarletteHTTPException, http_error)

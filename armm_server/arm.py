@@ -148,6 +148,27 @@ def build_kinematics(config: ArmConfig) -> ArmKinematics:
                          np.array(config.joint_upper_limits_rad))
 
 
+def parts_mm(collision: ArmCollisionModel) -> list[dict]:
+    """The arm's parts as the planner places them (for the console's 3D view): each capsule's axis
+    ends and radius, the tool's kind, size and pose (rotation, centre), in mm."""
+    out = []
+    for part in collision.parts:
+        if part.radius > 0.0:
+            a, b = part.segment()
+            out.append({"name": part.name, "kind": "capsule", "a_mm": (a * 1e3).round(1).tolist(),
+                        "b_mm": (b * 1e3).round(1).tolist(), "radius_mm": round(part.radius * 1e3, 1)})
+            continue
+        geometry = part.geometry
+        if hasattr(geometry, "halfSide"):
+            kind, size = "box", 2e3 * np.asarray(geometry.halfSide)
+        else:
+            kind, size = "cylinder", np.array([geometry.radius * 1e3, geometry.halfLength * 2e3])
+        out.append({"name": part.name, "kind": kind, "size_mm": size.round(1).tolist(),
+                    "center_mm": (part.pose.translation * 1e3).round(1).tolist(),
+                    "rotation": part.pose.rotation.round(5).tolist()})
+    return out
+
+
 def build_collision_model(config: ArmConfig, kin: ArmKinematics) -> ArmCollisionModel:
     """The arm's convex parts: link capsules and its tool (also built, as a replica, by the other
     arm's process, which places it from shared memory)."""
@@ -623,6 +644,7 @@ class Arm:
         out = self.as_dict()
         step = self.last_result
         out["links_mm"] = (self.kin.chain_points() * 1e3).round(2).tolist()
+        out["parts"] = parts_mm(self.collision)
         out["base_mm"] = list(self.config.base.position_mm)
         closest = min(self.pairs, key=lambda p: p.distance) if self.pairs else None
         out["closest_pair"] = None if closest is None else {

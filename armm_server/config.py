@@ -419,6 +419,10 @@ class RealtimeConfig(_Section):
     cpus: dict[str, list[int]] = Field(default_factory=dict,
                                        description="optional CPU affinity per arm, e.g. {ur10: [1]}")
     lock_memory: bool = Field(True, description="mlockall: no page faults in the loop")
+    nice: int = Field(
+        -10, ge=-20, le=19, description="the arm processes' niceness where they run without SCHED_FIFO (not enabled, "
+                                        "or refused): on a busy host each arm's step is served before the daemon's "
+                                        "other work (needs CAP_SYS_NICE; refused → reported like SCHED_FIFO)")
     daemon_priority: int = Field(
         0, ge=0, le=98, description="with enabled: SCHED_FIFO priority of the daemon itself (its event loop and "
                                     "device threads), below the arm processes'; 0: normal priority. The world "
@@ -473,6 +477,9 @@ class AuditConfig(_Section):
     retention_days: Positive | None = Field(365.0, description="rows older than this are pruned (None: kept)")
     max_mb: Positive | None = Field(1024.0, description="beyond this size the oldest tenth is pruned (None: none)")
     body_max_bytes: int = Field(16_384, ge=256, le=16_777_216, description="request bodies longer are clipped")
+    lock_timeout_s: Positive = Field(
+        10.0, description="how long a write waits for a lock another process holds on the log; then the "
+                          "command's answer is a 503 saying it was carried out but not recorded")
 
 
 class ArmmConfig(BaseSettings):

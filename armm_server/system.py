@@ -119,7 +119,7 @@ class System:
                     {other: block.name for other, block in self.geometry_blocks.items() if other != name},
                     status_rate_hz=max(30.0, config.telemetry.rate_hz),
                     realtime={"enabled": rt.enabled, "priority": rt.priority, "cpus": rt.cpus.get(name),
-                              "lock_memory": rt.lock_memory},
+                              "lock_memory": rt.lock_memory, "nice": rt.nice},
                     log_level=logging.getLevelName(level) if level else "WARNING")
                 self.arms[name] = ProcessArmHandle(name, config, self.events, self.health, spec,
                                                    config.control.startup_timeout_s)

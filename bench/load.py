@@ -15,7 +15,13 @@ goal 0), the misses beside the no-load figure, audit rows written per second and
 growth per hour of such use, and the stolen CPU share of the machine meanwhile.
 
     python -m bench.load [--seconds 60] [--quiet-seconds 20] [--clients 100] [--rate 200]
-                         [--control-rate 500|125]
+                         [--control-rate 500|125] [--url URL --token TOKEN]
+
+``--url`` loads a daemon that is already running (on another machine, say, so that the load's
+own CPU is not taken from the daemon's), with one token for every request (``--token`` or
+``ARMM_TOKEN``; an operator's at least, and it takes the control lease). The bench then **moves
+both arms** of that daemon: only ever against simulated hardware. The audit log's rows a second
+come from the sequence numbers of the answers; its size only from a daemon the bench started.
 """
 
 from __future__ import annotations
@@ -194,11 +200,6 @@ def misses(diagnostics: dict) -> dict:
     return out
 
 
-def audit_rows(db: Path) -> int:
-    with contextlib.closing(sqlite3.connect(db)) as reader_db:
-        return reader_db.execute("SELECT count(*) FROM audit").fetchone()[0]
-
-
 def audit_bytes(db: Path) -> int:
     """The log's own size: its write-ahead log checkpointed into it first (the WAL file is reused
     in place, a few MB at most, and would read as growth)."""
@@ -212,14 +213,29 @@ def stolen_share(before: tuple[int, int]) -> float:
     return round((after[1] - before[1]) / max(after[0] - before[0], 1), 4)
 
 
-async def run(args: argparse.Namespace) -> dict:
+def start_daemon(control_rate_hz: int) -> tuple[subprocess.Popen, str, dict[str, str], Path]:
+    """``armm-server`` on config.yaml's simulated hardware in a state directory of its own."""
     tmp = Path(tempfile.mkdtemp(prefix="armm-load-"))
-    config, tokens = prepare(tmp, args.control_rate)
+    config, tokens = prepare(tmp, control_rate_hz)
     port = free_port()
-    base = f"http://127.0.0.1:{port}"
     daemon = subprocess.Popen([sys.executable, "-m", "armm_server.cli", "--config", str(config), "--port", str(port),
                                "--log-level", "warning"], cwd=ROOT, stdout=subprocess.DEVNULL)
-    db = tmp / "state" / "audit.db"
+    return daemon, f"http://127.0.0.1:{port}", tokens, tmp / "state" / "audit.db"
+
+
+def audit_seq(response: httpx.Response) -> int | None:
+    seq = response.headers.get("x-armm-audit-seq")
+    return None if seq is None else int(seq)
+
+
+async def run(args: argparse.Namespace) -> dict:
+    if args.url:
+        if not args.token:
+            raise SystemExit("--url needs a token: --token or ARMM_TOKEN (an operator's or an engineer's)")
+        daemon, base, db = None, args.url.rstrip("/"), None
+        tokens = {"viewer": args.token, "operator": args.token, "engineer": args.token}
+    else:
+        daemon, base, tokens, db = start_daemon(args.control_rate)
     try:
         headers = {"Authorization": f"Bearer {tokens['engineer']}"}
         async with httpx.AsyncClient(base_url=base, timeout=30, headers=headers) as client:
@@ -230,7 +246,9 @@ async def run(args: argparse.Namespace) -> dict:
                 await asyncio.sleep(0.05)
             else:
                 raise RuntimeError("the daemon was not ready in 60 s")
-            (await client.post("/api/v1/control")).raise_for_status()
+            taken = await client.post("/api/v1/control")
+            if taken.status_code != 200:
+                raise SystemExit(f"the control lease: {taken.status_code} {taken.text}")
             stop = asyncio.Event()
             moving = asyncio.create_task(mover(client, stop))
             await asyncio.sleep(2.0)
@@ -243,17 +261,18 @@ async def run(args: argparse.Namespace) -> dict:
             quiet_stolen = stolen_share(ticks)
 
             # 2. load
-            url = f"ws://127.0.0.1:{port}/ws/telemetry?token={tokens['viewer']}"
+            url = base.replace("http", "ws", 1) + f"/ws/telemetry?token={tokens['viewer']}"
             results: multiprocessing.Queue = multiprocessing.get_context("spawn").Queue()
             readers = multiprocessing.get_context("spawn").Process(
                 target=readers_main, args=(url, args.clients, args.seconds, results), daemon=True)
             readers.start()
             assert await asyncio.to_thread(results.get, True, 120) == "started"
-            await client.post("/api/v1/diagnostics/loops/reset")
-            rows0, bytes0, t0 = audit_rows(db), audit_bytes(db), time.monotonic()
+            seq0 = audit_seq(await client.post("/api/v1/diagnostics/loops/reset"))
+            bytes0, t0 = audit_bytes(db) if db else 0, time.monotonic()
             ticks = machine_ticks()
-            processes = {"daemon": daemon.pid, **{f"child {pid}": pid for pid in children(daemon.pid)},
-                         "REST load generator": os.getpid(), "telemetry clients": readers.pid}
+            processes = {"REST load generator": os.getpid(), "telemetry clients": readers.pid}
+            if daemon is not None:
+                processes |= {"daemon": daemon.pid, **{f"child {pid}": pid for pid in children(daemon.pid)}}
             cpu0 = {k: cpu_seconds(p) for k, p in processes.items()}
             load = await request_load(base, tokens, args.rate, args.seconds)
             elapsed = time.monotonic() - t0
@@ -262,19 +281,25 @@ async def run(args: argparse.Namespace) -> dict:
             loaded_stolen = stolen_share(ticks)
             per_client = await asyncio.to_thread(results.get, True, 60)
             readers.join(30)
-            rows, size = audit_rows(db) - rows0, audit_bytes(db) - bytes0
+            seq1 = audit_seq(await client.post("/api/v1/control"))  # a command: its row's number
+            size = audit_bytes(db) - bytes0 if db else None
             stop.set()
             await moving
     finally:
-        daemon.terminate()
-        daemon.wait(30)
-    return {"seconds": args.seconds, "control_rate_hz": args.control_rate, "clients": args.clients,
+        if daemon is not None:
+            daemon.terminate()
+            daemon.wait(30)
+    rows = (seq1 - seq0) if seq0 is not None and seq1 is not None else None
+    return {"seconds": args.seconds, "control_rate_hz": None if args.url else args.control_rate,
+            "clients": args.clients,
             "rate_requested": args.rate, "rest": load, "telemetry_frames_per_client_per_s": round(per_client, 1),
             "misses_no_load": quiet, "misses_under_load": loaded,
             "cpu_stolen_share": {"no_load": quiet_stolen, "load": loaded_stolen},
             "cpu_share_of_one_core_under_load": cpu,
-            "audit": {"rows_per_s": round(rows / elapsed, 1), "bytes_per_hour": int(size / elapsed * 3600),
-                      "mb_per_hour": round(size / elapsed * 3600 / 1e6, 1)}}
+            "daemon": base if args.url else "started by the bench",
+            "audit": {"rows_per_s": None if rows is None else round(rows / elapsed, 1),
+                      "bytes_per_hour": None if size is None else int(size / elapsed * 3600),
+                      "mb_per_hour": None if size is None else round(size / elapsed * 3600 / 1e6, 1)}}
 
 
 def main() -> None:
@@ -284,6 +309,9 @@ def main() -> None:
     parser.add_argument("--clients", type=int, default=100)
     parser.add_argument("--rate", type=float, default=200.0, help="REST requests a second")
     parser.add_argument("--control-rate", type=int, default=500, choices=[125, 500], help="the arms' rate (Hz)")
+    parser.add_argument("--url", help="a running daemon to load (default: start one on simulated hardware)")
+    parser.add_argument("--token", default=os.environ.get("ARMM_TOKEN"),
+                        help="with --url: the token of every request (default: $ARMM_TOKEN)")
     figures = asyncio.run(run(parser.parse_args()))
     save("load", figures)
 

@@ -176,7 +176,8 @@ class URSimulator:
         # (the program's start counts as a write: watchdog_writes_s is set when it starts)
         if program.watchdog_hz > 0 and now - self.watchdog_writes_s > 1.0 / program.watchdog_hz:
             self._event(f"RTDE watchdog: input_int_register_{program.watchdog_register} not written at "
-                        f"{program.watchdog_hz:g} Hz (last {now - self.watchdog_writes_s:.3f} s before)")
+                        f"{program.watchdog_hz:g} Hz (last {now - self.watchdog_writes_s:.3f} s before)",
+                        logging.WARNING)
             self._stop_program("watchdog")
             return
         command = int(self.inputs["input_int_register_0"])  # type: ignore[call-overload]

@@ -1,4 +1,4 @@
-// ARMM dashboard: follows WS /ws/telemetry and draws the workspace from above.
+// ARMM console: follows WS /ws/telemetry; the panels here, the room in 3D in view3d.js.
 "use strict";
 
 const state = { frame: null, workspace: { center_mm: [0, 0, 0], radius_mm: 1300 }, socket: null, frames: 0,
@@ -20,9 +20,6 @@ function token() { return sessionStorage.getItem(TOKEN_KEY); }
 function authHeaders() { const t = token(); return t ? { Authorization: `Bearer ${t}` } : {}; }
 window.armm = state;  // for the browser tests and for poking around in the console
 
-const colours = { ur10: "#ff9f43", ur5: "#54a0ff" };
-const canvas = document.getElementById("topview");
-const ctx = canvas.getContext("2d");
 
 function setConnection(text) {
   const el = document.getElementById("conn");
@@ -107,60 +104,6 @@ function renderEvents(events) {
   while (list.children.length > 100) list.removeChild(list.lastChild);
 }
 
-function toCanvas(p) {
-  const half = (state.workspace.radius_mm + 150);
-  const s = canvas.width / (2 * half);
-  const c = state.workspace.center_mm;
-  return [(p[0] - c[0] + half) * s, canvas.height - (p[1] - c[1] + half) * s];
-}
-
-function drawWorkspace() {
-  ctx.clearRect(0, 0, canvas.width, canvas.height);
-  const [cx, cy] = toCanvas(state.workspace.center_mm);
-  const r = toCanvas([state.workspace.center_mm[0] + state.workspace.radius_mm, 0, 0])[0] - cx;
-  ctx.strokeStyle = "#2c3440";
-  ctx.setLineDash([6, 6]);
-  ctx.beginPath(); ctx.arc(cx, cy, r, 0, 2 * Math.PI); ctx.stroke();
-  ctx.setLineDash([]);
-  ctx.beginPath(); ctx.moveTo(cx - 8, cy); ctx.lineTo(cx + 8, cy); ctx.moveTo(cx, cy - 8); ctx.lineTo(cx, cy + 8); ctx.stroke();
-}
-
-function drawArm(arm) {
-  const colour = colours[arm.name] || "#c8d6e5";
-  const points = arm.links_mm.map(toCanvas);
-  const [bx, by] = toCanvas(arm.base_mm);
-  ctx.fillStyle = "#3a3f47";
-  ctx.fillRect(bx - 10, by - 10, 20, 20);
-  ctx.strokeStyle = colour;
-  ctx.lineWidth = 4;
-  ctx.beginPath();
-  points.forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y)));
-  ctx.stroke();
-  ctx.lineWidth = 1;
-  const [tx, ty] = toCanvas(arm.tcp.position_mm);
-  ctx.fillStyle = colour;
-  ctx.beginPath(); ctx.arc(tx, ty, 6, 0, 2 * Math.PI); ctx.fill();
-  ctx.fillText(arm.name, tx + 8, ty - 8);
-  if (arm.target) {
-    const [gx, gy] = toCanvas(arm.target.position_mm);
-    ctx.strokeStyle = colour;
-    ctx.lineWidth = 2;
-    ctx.beginPath(); ctx.moveTo(gx - 7, gy - 7); ctx.lineTo(gx + 7, gy + 7); ctx.moveTo(gx + 7, gy - 7); ctx.lineTo(gx - 7, gy + 7); ctx.stroke();
-    ctx.lineWidth = 1;
-  }
-}
-
-function drawBodies(world) {
-  ctx.fillStyle = "#c8d6e5";
-  for (const body of world.bodies) {
-    const [x, y] = toCanvas(body.position_mm);
-    ctx.globalAlpha = body.valid ? 1.0 : 0.35;
-    ctx.fillRect(x - 3, y - 3, 6, 6);
-    ctx.fillText(body.name, x + 5, y + 12);
-  }
-  ctx.globalAlpha = 1.0;
-}
-
 function renderObjects(world) {
   const list = document.getElementById("objects");
   const items = (world.objects || []).map((o) => `${o.label} (${o.kind}${o.is_hand ? ", hand" : ""}${o.lost ? ", LOST" : ""})`);
@@ -175,50 +118,6 @@ function renderObjects(world) {
   }
 }
 
-function hull(points) {  // convex hull (monotone chain) of canvas points, for an OBB seen from above
-  const p = points.slice().sort((a, b) => a[0] - b[0] || a[1] - b[1]);
-  const cross = (o, a, b) => (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]);
-  const lower = [], upper = [];
-  for (const q of p) { while (lower.length >= 2 && cross(lower[lower.length - 2], lower[lower.length - 1], q) <= 0) lower.pop(); lower.push(q); }
-  for (const q of p.reverse()) { while (upper.length >= 2 && cross(upper[upper.length - 2], upper[upper.length - 1], q) <= 0) upper.pop(); upper.push(q); }
-  return lower.slice(0, -1).concat(upper.slice(0, -1));
-}
-
-function drawObjects(world) {
-  for (const o of world.objects || []) {
-    if (!o.obb_vertices_mm) continue;
-    const colour = o.is_hand ? "#ff6b6b" : (o.lost ? "#777" : "#feca57");
-    ctx.strokeStyle = colour;
-    if (!o.is_hand) {
-      const outline = hull(o.obb_vertices_mm.map(toCanvas));
-      ctx.fillStyle = "rgba(254, 202, 87, 0.15)";
-      ctx.beginPath();
-      outline.forEach(([x, y], i) => (i ? ctx.lineTo(x, y) : ctx.moveTo(x, y)));
-      ctx.closePath(); ctx.fill(); ctx.stroke();
-    }
-    const [cx, cy] = toCanvas(o.sphere.center_mm);
-    const r = toCanvas([o.sphere.center_mm[0] + o.sphere.radius_mm, 0, 0])[0] - toCanvas([o.sphere.center_mm[0], 0, 0])[0];
-    ctx.setLineDash([4, 4]);
-    ctx.beginPath(); ctx.arc(cx, cy, r, 0, 2 * Math.PI); ctx.stroke();
-    ctx.setLineDash([]);
-    ctx.fillStyle = colour;
-    ctx.fillText(o.label, cx + 4, cy - 4);
-  }
-}
-
-function drawClosestPairs(arms) {
-  ctx.strokeStyle = "#ff6b6b";
-  ctx.lineWidth = 2;
-  for (const arm of arms) {
-    const pair = arm.closest_pair;
-    if (!pair) continue;
-    const [ax, ay] = toCanvas(pair.p_r_mm);
-    const [bx, by] = toCanvas(pair.p_n_mm);
-    ctx.beginPath(); ctx.moveTo(ax, ay); ctx.lineTo(bx, by); ctx.stroke();
-  }
-  ctx.lineWidth = 1;
-}
-
 function renderCatheter(c) {
   if (!c) return;
   const n = (v, unit, digits = 1) => (v === null || v === undefined ? "–" : `${Number(v).toFixed(digits)} ${unit}`);
@@ -231,32 +130,13 @@ function renderCatheter(c) {
     `${c.insertion_error_pct === null || c.insertion_error_pct === undefined ? "" : ` (error ${c.insertion_error_pct.toFixed(2)} %)`}</div>`;
 }
 
-function drawCatheter(c) {
-  // top view: the coil axis (from the coil towards the tip) and the predicted tip direction
-  if (!c || !c.plan) return;
-  const coil = c.plan.coil.position_mm, axis = c.plan.coil.axis, tip = c.plan.tip_mm, dir = c.plan.tip_direction;
-  const [cx, cy] = toCanvas(coil), [tx, ty] = toCanvas(tip);
-  const [ax, ay] = toCanvas(coil.map((v, i) => v - 120 * axis[i]));  // the coil body behind its face
-  ctx.strokeStyle = "#e1a95f"; ctx.lineWidth = 6;
-  ctx.beginPath(); ctx.moveTo(ax, ay); ctx.lineTo(cx, cy); ctx.stroke();
-  ctx.lineWidth = 1; ctx.setLineDash([3, 3]);
-  ctx.beginPath(); ctx.moveTo(cx, cy); ctx.lineTo(tx, ty); ctx.stroke(); ctx.setLineDash([]);
-  const [ex, ey] = toCanvas(tip.map((v, i) => v + 40 * dir[i]));
-  ctx.strokeStyle = "#7bed9f"; ctx.lineWidth = 2;
-  ctx.beginPath(); ctx.moveTo(tx, ty); ctx.lineTo(ex, ey); ctx.stroke(); ctx.lineWidth = 1;
-  ctx.fillStyle = "#7bed9f"; ctx.beginPath(); ctx.arc(tx, ty, 3, 0, 2 * Math.PI); ctx.fill();
-}
-
 function render(frame) {
   renderArms(frame.arms);
   renderEvents(frame.events);
   document.getElementById("estop-state").textContent = frame.estop ? "ESTOP LATCHED" : "";
-  drawWorkspace();
-  if (frame.world) { renderObjects(frame.world); drawObjects(frame.world); drawBodies(frame.world); }
-  for (const arm of frame.arms) drawArm(arm);
-  drawClosestPairs(frame.arms);
+  if (frame.world) renderObjects(frame.world);
   renderCatheter(frame.catheter);
-  drawCatheter(frame.catheter);
+  if (window.armmView) window.armmView.update(frame);
 }
 
 async function request(method, path, body) {
@@ -276,8 +156,7 @@ document.getElementById("login").onsubmit = (event) => {
   sessionStorage.setItem(TOKEN_KEY, document.getElementById("login-token").value.trim());
   document.getElementById("login").hidden = true;
   refreshAccess();
-  if (!state.socket || state.socket.readyState > 1) if (token()) refreshAccess().then(presence); else presence();
-connect();
+  if (!state.socket || state.socket.readyState > 1) connect();  // a socket refused for its token
 };
 
 function renderControl() {
@@ -323,8 +202,30 @@ async function presence() {
   setTimeout(presence, timeout ? Math.max(250, timeout * 1000 / 3) : 2000);
 }
 
-document.getElementById("estop").onclick = () => post("/api/v1/estop");
-document.getElementById("estop-reset").onclick = () => post("/api/v1/estop/reset");
+// Stopping is one key away, wherever the focus is (Escape; the space bar too, outside a text field);
+// resetting the stop asks first.
+function estop() { return post("/api/v1/estop"); }
+document.getElementById("estop").onclick = estop;
+function typing(el) {
+  return el && (el.isContentEditable || el.tagName === "TEXTAREA" || el.tagName === "SELECT"
+    || (el.tagName === "INPUT" && !["button", "submit", "checkbox", "radio"].includes(el.type)));
+}
+document.addEventListener("keydown", (event) => {
+  if (event.key === "Escape" || (event.key === " " && !typing(document.activeElement))) {
+    event.preventDefault();
+    estop();
+  }
+});
+const confirmReset = document.getElementById("estop-confirm");
+document.getElementById("estop-reset").onclick = () => { confirmReset.hidden = false; };
+document.getElementById("estop-reset-cancel").onclick = () => { confirmReset.hidden = true; };
+document.getElementById("estop-reset-confirm").onclick = async () => {
+  confirmReset.hidden = true;
+  await post("/api/v1/estop/reset");
+};
+for (const button of document.querySelectorAll(".presets button")) {
+  button.onclick = () => window.armmView && window.armmView.preset(button.dataset.view);
+}
 document.getElementById("target-form").onsubmit = async (event) => {
   event.preventDefault();
   const name = document.getElementById("target-arm").value;

@@ -58,9 +58,9 @@ def row_hash(prev_hash: str, row: dict[str, Any]) -> str:
     return hashlib.sha256((prev_hash + content).encode()).hexdigest()
 
 
-def _connect(path: Path) -> sqlite3.Connection:
+def _connect(path: Path, lock_timeout_s: float = 10.0) -> sqlite3.Connection:
     try:
-        db = sqlite3.connect(path, isolation_level=None, check_same_thread=False, timeout=10.0)
+        db = sqlite3.connect(path, isolation_level=None, check_same_thread=False, timeout=lock_timeout_s)
         db.execute("PRAGMA journal_mode=WAL")
         db.execute("PRAGMA synchronous=FULL")
         db.executescript(_SCHEMA)
@@ -80,13 +80,13 @@ class _Pending:
 
 class AuditLog:
     def __init__(self, path: Path, *, retention_days: float | None = None, max_bytes: int | None = None,
-                 body_max_bytes: int = 16384) -> None:
+                 body_max_bytes: int = 16384, lock_timeout_s: float = 10.0) -> None:
         self.path = Path(path)
         self.retention_days = retention_days
         self.max_bytes = max_bytes
         self.body_max_bytes = body_max_bytes
         self.path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-        self._db = _connect(self.path)
+        self._db = _connect(self.path, lock_timeout_s)
         last = self._db.execute("SELECT seq, hash FROM audit ORDER BY seq DESC LIMIT 1").fetchone()
         self._seq, self._hash = (0, GENESIS) if last is None else (last[0], last[1])
         self._queue: queue.SimpleQueue[_Pending | None] = queue.SimpleQueue()

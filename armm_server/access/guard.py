@@ -173,6 +173,8 @@ class Guard:
                     route=scope["path"][:500], body=body.decode("utf-8", "replace") if body else None,
                     status=status, detail=detail)
             except OSError as error:
+                access.unrecorded(scope["method"], scope["path"][:200], status, str(error),
+                                  None if identity is None else identity.name)
                 carried = "it was carried out" if status < 400 else "it was refused"
                 await _json(send, 503, {"detail": f"the audit log could not record this request ({error}); "
                                                   f"{carried}, with status {status}"})

@@ -89,7 +89,7 @@ class Access:
         audit = config.audit
         self.audit = AuditLog(self.state_dir / "audit.db", retention_days=audit.retention_days,
                               max_bytes=None if audit.max_mb is None else int(audit.max_mb * 1e6),
-                              body_max_bytes=audit.body_max_bytes)
+                              body_max_bytes=audit.body_max_bytes, lock_timeout_s=audit.lock_timeout_s)
         self.lease = ControlLease(config.operator.presence_timeout_s, events, on_absent)
         self.failures = FailedAuthentications(access.failed_auth_delay_s, access.failed_auth_max_delay_s)
         self.sockets = SocketCounts(access.websocket_clients_per_token, access.websocket_clients_total)
@@ -123,6 +123,12 @@ class Access:
         the command's own, so the event is not written twice."""
         self.events.emit("api", "refusal", f"{method} {route} refused ({status}): {detail}", logging.WARNING,
                          method=method, route=route, status=status, actor=actor)
+
+    def unrecorded(self, method: str, route: str, status: int, error: str, actor: str | None) -> None:
+        """A request answered without its audit row (the log could not be written): an event, so
+        telemetry and the daemon's log say so, and its own row lands once the log takes writes again."""
+        self.events.emit("audit", "write failed", f"{method} {route} answered {status} but not recorded in the "
+                         f"audit log: {error}", logging.ERROR, method=method, route=route, status=status, actor=actor)
 
     def _event_row(self, event: Event) -> None:
         if event.source == "api" and event.kind == "refusal":

@@ -46,17 +46,58 @@ async def identify(connection: HTTPConnection, token: str | None) -> Identity:
     return identity
 
 
+def check_role(identity: Identity, role: Role) -> Identity:
+    """``identity`` if its role is ``role`` or above; a 403 naming the role needed otherwise."""
+    if identity.role < role:
+        raise Refusal(403, f"this needs the {role} role; {identity.name} is a {identity.role}",
+                      extra={"role_needed": str(role), "role": str(identity.role)})
+    return identity
+
+
 def require(role: Role):
     async def dependency(connection: HTTPConnection,
                          credentials: HTTPAuthorizationCredentials | None = Depends(_bearer)) -> Identity:
-        identity = await identify(connection, None if credentials is None else credentials.credentials)
-        if identity.role < role:
-            raise Refusal(403, f"this needs the {role} role; {identity.name} is a {identity.role}",
-                          extra={"role_needed": str(role), "role": str(identity.role)})
-        return identity
+        return check_role(await identify(connection, None if credentials is None else credentials.credentials), role)
 
     dependency.__name__ = f"require_{role}"
+    dependency.role = role  # type: ignore[attr-defined]  # read by least_role
     return dependency
+
+
+def least_role(route: object) -> Role | None:
+    """The role a route's dependencies require (the highest of them), or None for an open route."""
+    found: list[Role] = []
+
+    def walk(dependant) -> None:
+        for sub in dependant.dependencies:
+            role = getattr(sub.call, "role", None)
+            if role is not None:
+                found.append(role)
+            walk(sub)
+
+    dependant = getattr(route, "dependant", None)
+    if dependant is not None:
+        walk(dependant)
+    return max(found) if found else None
+
+
+async def refusal_before_the_route(connection: HTTPConnection) -> Refusal | None:
+    """The 401 or 403 of a request refused before its route's own dependencies ran (a body that is
+    not JSON is refused while it is read, an unknown query parameter by the app's dependency): a
+    caller without the right token learns that first, as from every other route, and nothing
+    about what the route would accept."""
+    if IDENTITY_KEY in connection.scope:
+        return None
+    role = least_role(connection.scope.get("route"))
+    if role is None:
+        return None
+    scheme, _, token = connection.headers.get("authorization", "").partition(" ")
+    token = token.strip()
+    try:
+        check_role(await identify(connection, token if scheme.lower() == "bearer" and token else None), role)
+    except Refusal as refusal:
+        return refusal
+    return None
 
 
 def hold_control(connection: HTTPConnection, identity: Identity) -> Identity:

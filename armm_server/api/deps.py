@@ -19,6 +19,7 @@ from ..services.catheter import CatheterService
 from ..services.registration import WorkspaceRegistration
 from ..services.telemetry import Telemetry
 from ..system import System
+from .auth import refusal_before_the_route
 from .errors import Refusal, echoed, unprocessable
 
 __all__ = ["get_arm", "get_catheter_service", "get_registration_service", "get_system", "get_telemetry_service",
@@ -52,6 +53,9 @@ async def no_unknown_query(connection: HTTPConnection) -> None:
         known = _query_names[id(route)] = frozenset(_query_aliases(route.dependant))
     unknown = sorted(set(connection.query_params) - known)
     if unknown:
+        refused = await refusal_before_the_route(connection)
+        if refused is not None:
+            raise refused
         takes = ", ".join(sorted(known)) or "none"
         raise Refusal(422, f"query parameter {echoed(unknown[0])!r} is not one this route takes ({takes})",
                       field=echoed(unknown[0]))

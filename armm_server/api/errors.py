@@ -201,7 +201,7 @@ def _problem(error: Mapping[str, Any]) -> RefusalItem:
     if error.get("type") == "json_invalid":
         reason = ctx.get("error") if ctx else None
         at = f" at character {components[0]}" if components else ""
-        return RefusalItem(detail=f"request body: {message}{f' ({reason})' if reason else ''}{at}")
+        return RefusalItem(detail=f"request body: {message}{f' ({reason})' if reason else ''}{at}", field="body")
     where = (field or "request body") + "".join(f"[{k}]" for k in components)
     return RefusalItem(detail=f"{where}: {message}", field=field, limit=_limit_of(ctx))
 

@@ -40,7 +40,7 @@ from .process import ArmProcessSpec
 log = logging.getLogger("armm.arms")
 
 # Keys of Arm.telemetry() that Arm.as_dict() does not have.
-_TELEMETRY_ONLY = ("links_mm", "base_mm", "closest_pair", "hand", "planner", "loop")
+_TELEMETRY_ONLY = ("links_mm", "parts", "base_mm", "closest_pair", "hand", "planner", "loop")
 
 
 class ArmLeft(Exception):
@@ -438,8 +438,8 @@ class ProcessArmHandle(ArmHandle):
         elif kind == "ready":
             self._take_status(message[1])
             realtime = message[1].get("realtime") or {}
-            if realtime.get("requested") and realtime.get("refused"):
-                self.events.emit(self.component, "realtime", f"{self.name}: real-time scheduling not granted: "
+            if realtime.get("refused"):  # SCHED_FIFO asked for, or the niceness without it
+                self.events.emit(self.component, "realtime", f"{self.name}: scheduling not granted: "
                                  + "; ".join(realtime["refused"]), logging.WARNING, **realtime)
             elif realtime.get("granted"):  # what was asked and given: the log's, and /ready's
                 log.info("%s: control process at %s priority %s", self.name, realtime["policy"], realtime["priority"])

@@ -322,7 +322,7 @@ class ArmProcess:
         # it would leave the program without a command for longer than the watchdog allows.
         rt = self.spec.realtime
         self.realtime = apply(bool(rt.get("enabled")), int(rt.get("priority", 80)), rt.get("cpus"),
-                              bool(rt.get("lock_memory", True)))
+                              bool(rt.get("lock_memory", True)), int(rt.get("nice", 0)))
         gc.disable()  # frozen here; the young generation is collected between cycles
         try:
             await arm.driver.connect()

@@ -36,6 +36,7 @@ class RealtimeStatus:
     policy: str = "SCHED_OTHER"
     priority: int = 0
     cpus: list[int] | None = None
+    nice: int = 0  # without SCHED_FIFO: the niceness it runs at
     memory_locked: bool = False
     gc_frozen: bool = False
     refused: list[str] = field(default_factory=list)  # one sentence per refusal, with the fix
@@ -50,8 +51,11 @@ class RealtimeStatus:
         return out
 
 
-def apply(enabled: bool, priority: int, cpus: list[int] | None, lock_memory: bool) -> RealtimeStatus:
-    """Ask for SCHED_FIFO at ``priority``, the CPUs, locked memory; freeze the heap. Never raises."""
+def apply(enabled: bool, priority: int, cpus: list[int] | None, lock_memory: bool, nice: int = 0) -> RealtimeStatus:
+    """Ask for SCHED_FIFO at ``priority``, the CPUs, locked memory; freeze the heap. Without
+    SCHED_FIFO (not asked for, or refused), ``nice``: below 0 the loop still goes before the host's
+    ordinary work when the cores are busy (a browser starting, a build), which at normal priority can
+    keep it waiting past the robot's watchdog. Never raises."""
     status = RealtimeStatus(requested=enabled)
     if cpus:
         try:
@@ -63,6 +67,13 @@ def apply(enabled: bool, priority: int, cpus: list[int] | None, lock_memory: boo
         _fifo(priority, status)
         if lock_memory:
             status.memory_locked = _mlockall(status)
+    if status.policy != "SCHED_FIFO" and nice:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+        except OSError as exc:
+            status.refused.append(f"niceness {nice}: {exc} (grant CAP_SYS_NICE, or a nice limit in "
+                                  "/etc/security/limits.conf)")
+        status.nice = os.getpriority(os.PRIO_PROCESS, 0)
     # The collector is kept out of the cycle: everything built so far lives as long as the process.
     gc.collect()
     gc.freeze()

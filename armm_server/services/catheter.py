@@ -113,6 +113,9 @@ class DeflectionPlan:
                 "field_direction_deg": round(math.degrees(self.field_direction), 3),
                 "field_mt": round(self.field * 1e3, 3), "force_mn": (self.force * 1e3).round(3).tolist(),
                 "tip_mm": (self.tip * 1e3).round(3).tolist(), "tip_direction": self.tip_direction.round(6).tolist(),
+                "base_direction": self.e1.round(6).tolist(),
+                "field_direction": (math.cos(self.field_direction) * self.e1
+                                    + math.sin(self.field_direction) * self.e2).round(6).tolist(),
                 "coil": {"position_mm": (self.coil[:3, 3] * 1e3).round(3).tolist(),
                          "axis": self.coil[:3, 2].round(6).tolist(), "roll_deg": round(math.degrees(self.roll), 1)}}
 

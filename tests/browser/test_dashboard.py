@@ -1,7 +1,9 @@
-"""The dashboard in a real headless Chromium (Debian's package, driven by Playwright)."""
+"""The console in a real headless Chromium (Debian's package, driven by Playwright), its 3D view
+drawn by WebGL on Chromium's software renderer (SwiftShader)."""
 
 from __future__ import annotations
 
+import contextlib
 import re
 import shutil
 
@@ -15,7 +17,32 @@ pytestmark = pytest.mark.browser
 CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
 ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync",
-        "--disable-dev-shm-usage"]
+        "--disable-dev-shm-usage", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
+
+
+def chromium_below_the_daemon(niceness: int = 10) -> None:
+    """Chromium's threads of this test run at ``niceness``. Run as root, its GPU process raises
+    itself to nice -8, and drawing WebGL in software (SwiftShader) there would take the CPU from
+    the daemon under test and from the simulated devices, which a console on another machine
+    never does."""
+    import os
+    from pathlib import Path
+
+    mine = {os.getpid()}
+    for entry in sorted(Path("/proc").glob("[0-9]*"), key=lambda e: int(e.name)):
+        try:
+            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            if ppid in mine:
+                mine.add(int(entry.name))
+        except (OSError, ValueError, IndexError):
+            continue
+    for pid in mine - {os.getpid()}:
+        with contextlib.suppress(OSError):
+            if not (Path(f"/proc/{pid}/comm").read_text().startswith("chrom")):
+                continue
+            for task in Path(f"/proc/{pid}/task").iterdir():
+                with contextlib.suppress(OSError):
+                    os.setpriority(os.PRIO_PROCESS, int(task.name), niceness)
 
 
 @pytest.fixture
@@ -25,6 +52,7 @@ async def browser():
 
     async with async_playwright() as p:
         instance = await p.chromium.launch(executable_path=CHROMIUM, args=ARGS, headless=True)
+        chromium_below_the_daemon()
         try:
             yield instance
         finally:
@@ -32,12 +60,34 @@ async def browser():
 
 
 async def live_page(browser, address: str, config: ArmmConfig):
-    """The dashboard open in a new tab with the suites' token (which holds control), once its
-    telemetry is live."""
+    """The console open in a new tab with the suites' token (which holds control), once its
+    telemetry is live and its 3D view has drawn a frame."""
     page = await browser.new_page()
     await page.goto(f"http://{address}/?token={token_for(config)}")
     await page.wait_for_function("document.getElementById('conn').textContent === 'live'", timeout=10_000)
+    await page.wait_for_function("window.armmView && window.armmView.describe().frames > 0", timeout=10_000)
+    chromium_below_the_daemon()  # its GPU process's threads, now that it draws
     return page
+
+
+async def scene(page) -> dict:
+    """What the 3D view holds now (window.armmView.describe())."""
+    return await page.evaluate("window.armmView.describe()")
+
+
+async def pixels(page) -> dict:
+    """The 3D canvas as drawn: its checksum and the share of it that is not background."""
+    return await page.evaluate("window.armmView.pixels()")
+
+
+COUNT_COLOUR = """([r, g, b, tolerance]) => {
+    const v = window.armmView; v.render();
+    const gl = v.renderer.getContext(), w = gl.drawingBufferWidth, h = gl.drawingBufferHeight;
+    const d = new Uint8Array(w * h * 4); gl.readPixels(0, 0, w, h, gl.RGBA, gl.UNSIGNED_BYTE, d);
+    let n = 0;
+    for (let i = 0; i < d.length; i += 4)
+        if (Math.abs(d[i] - r) + Math.abs(d[i + 1] - g) + Math.abs(d[i + 2] - b) <= tolerance) n++;
+    return n; }"""
 
 
 async def test_dashboard_goes_live_shows_both_arms_and_follows_a_target(config: ArmmConfig, tmp_path,
@@ -55,6 +105,16 @@ async def test_dashboard_goes_live_shows_both_arms_and_follows_a_target(config: 
         link = "document.querySelector('#arm-ur10 .link').textContent"
         await page.wait_for_function(f"{link}.startsWith('connected, ') && !{link}.includes(' 0.0 states')",
                                      timeout=10_000)
+        # the room in 3D: both arms as the planner's capsules and tools, drawn (not a blank canvas)
+        await page.wait_for_function("window.armmView && window.armmView.describe().frames > 0", timeout=10_000)
+        chromium_below_the_daemon()
+        drawn = await scene(page)
+        for name in ("ur10", "ur5"):
+            assert drawn["arms"][name]["parts"].count("capsule") >= 6, drawn["arms"][name]
+        assert "cylinder" in drawn["arms"]["ur10"]["parts"] and "box" in drawn["arms"]["ur5"]["parts"]
+        assert drawn["arms"]["ur10"]["label"].startswith("ur10: idle") and not drawn["arms"]["ur10"]["target"]
+        still = await pixels(page)
+        assert still["drawn"] > 0.05, still
         before = await page.text_content("#arm-ur10 .tcp")
         async with client_for(address, config) as client:
             response = await client.post("/api/v1/arms/ur10/target",
@@ -64,12 +124,18 @@ async def test_dashboard_goes_live_shows_both_arms_and_follows_a_target(config: 
             f"document.querySelector('#arm-ur10 .tcp').textContent !== {before!r}", timeout=10_000)
         await page.wait_for_function("document.querySelector('#arm-ur10 .state').textContent === 'reached'",
                                      timeout=20_000)
-        # the top view drew the TCP marker where telemetry says it is
-        drawn = await page.evaluate("""() => {
-            const arm = window.armm.frame.arms.find(a => a.name === 'ur10');
-            return arm.tcp.position_mm; }""")
-        assert abs(drawn[0] + 300) < 1.5 and abs(drawn[1] - 280) < 1.5
-        await page.screenshot(path=str(tmp_path / "dashboard.png"))
+        # the 3D view followed: the TCP where telemetry says, the target's ghost shown, other pixels
+        drawn = await scene(page)
+        tcp, ghost = drawn["arms"]["ur10"]["tcp_mm"], drawn["arms"]["ur10"]["target_mm"]
+        assert abs(tcp[0] + 300) < 1.5 and abs(tcp[1] - 280) < 1.5 and abs(tcp[2] - 420) < 1.5, tcp
+        assert ghost == [-300, 280, 420] and drawn["arms"]["ur10"]["label"].startswith("ur10: reached")
+        moved = await pixels(page)
+        assert moved["checksum"] != still["checksum"] and moved["drawn"] > 0.05
+        for view in ("top", "ur10", "front"):  # the preset views move the camera
+            await page.click(f".presets button[data-view={view}]")
+            await page.wait_for_timeout(100)
+            assert (await pixels(page))["checksum"] != moved["checksum"], view
+        await page.screenshot(path=str(tmp_path / "console.png"))
         assert not errors, errors
 
 
@@ -111,14 +177,12 @@ async def test_dashboard_draws_obstacles_and_the_closest_pair(config: ArmmConfig
         await page.wait_for_function("document.getElementById('objects').textContent.includes('OBS (static')")
         await page.wait_for_function(
             "document.querySelector('#arm-ur10 .clearance').textContent.includes('OBS')", timeout=15_000)
-        # the OBB is drawn: the canvas has the box's fill colour somewhere
-        drawn = await page.evaluate("""() => {
-            const c = document.getElementById('topview');
-            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-            let n = 0;
-            for (let i = 0; i < d.length; i += 4) if (d[i] > 200 && d[i + 1] > 150 && d[i + 2] < 120) n++;
-            return n; }""")
-        assert drawn > 20
+        # the box and its safety sphere are drawn (its edges in their colour), with the closest pair
+        await page.wait_for_function("window.armmView.describe().arms.ur10.pair", timeout=10_000)
+        drawn = await scene(page)
+        assert drawn["objects"]["OBS"] == {"shown": True, "label": "OBS"}
+        assert drawn["bodies"]["OBS"] == "visible"
+        assert await page.evaluate(COUNT_COLOUR, [0xfe, 0xca, 0x57, 60]) > 20
         await page.screenshot(path=str(tmp_path / "obstacles.png"))
 
 
@@ -138,21 +202,47 @@ async def test_dashboard_deflects_the_catheter_and_shows_the_coil_and_the_tip(co
         shown = re.search(r"predicted tip angle (-?[0-9.]+) °", text)
         assert shown is not None and abs(float(shown.group(1)) - 30.0) < 0.5, text
         assert "mT" in text
-        # the coil axis is drawn in its colour on the top view
-        drawn = await page.evaluate("""() => {
-            const c = document.getElementById('topview');
-            const d = c.getContext('2d').getImageData(0, 0, c.width, c.height).data;
-            for (let i = 0; i < d.length; i += 4) {
-                if (d[i] === 0xe1 && d[i + 1] === 0xa9 && d[i + 2] === 0x5f) return true;
-            }
-            return false; }""")
-        assert drawn
+        # the coil's axis to the tip, the tip's direction and the field there, in 3D
+        await page.wait_for_function("window.armmView.describe().catheter", timeout=10_000)
+        await page.click(".presets button[data-view=ur10]")
+        shown = await page.evaluate("""() => {  // on screen: the view without them differs
+            const v = window.armmView, group = v.catheter.group;
+            const with_ = v.pixels().checksum; group.visible = false;
+            const without = v.pixels().checksum; group.visible = true;
+            return with_ !== without; }""")
+        assert shown
         await page.fill("#insert-length", "10")
         await page.fill("#insert-speed", "10")
         await page.evaluate("document.getElementById('catheter-result').textContent = ''")
         await page.click("#insert")
         await page.wait_for_function("document.getElementById('catheter-result').textContent.includes('202')")
         assert system.cid.status().target_length_m > 0.009
+
+
+async def test_escape_stops_everything_and_the_reset_asks_first(config: ArmmConfig, browser) -> None:
+    async with served(config) as (address, system):
+        page = await live_page(browser, address, config)
+        await page.focus("#target-x")  # typing in a field: the space bar is the field's ...
+        await page.keyboard.press("Space")
+        await page.wait_for_timeout(300)
+        assert not system.estop_latched
+        await page.keyboard.press("Escape")  # ... but Escape stops from anywhere
+        await page.wait_for_function("document.getElementById('estop-state').textContent.includes('ESTOP')")
+        assert system.estop_latched and all(str(a.state) == "estop" for a in system.arms.values())
+        drawn = await scene(page)
+        assert drawn["arms"]["ur10"]["label"].startswith("ur10: estop")  # in words, not by colour alone
+        await page.click("#estop-reset")  # asks first
+        assert await page.is_visible("#estop-confirm") and system.estop_latched
+        await page.click("#estop-reset-cancel")
+        assert not await page.is_visible("#estop-confirm") and system.estop_latched
+        await page.click("#estop-reset")
+        await page.click("#estop-reset-confirm")
+        await page.wait_for_function("document.getElementById('estop-state').textContent === ''")
+        assert not system.estop_latched
+        await page.click("body")
+        await page.keyboard.press("Space")  # no text field has the focus: the space bar stops too
+        await page.wait_for_function("document.getElementById('estop-state').textContent.includes('ESTOP')")
+        assert system.estop_latched
 
 
 async def test_dashboard_logs_in_with_its_token_holds_control_by_presence_and_an_absent_tab_lets_go(

@@ -18,6 +18,7 @@ from armm_server.access.roles import Role
 from armm_server.access.service import FailedAuthentications
 from armm_server.access.tokens import TokenStore, local_token
 from armm_server.cli import main as cli_main
+from armm_server.config import AuditConfig
 from tests.conftest import (
     TEST_ACTOR,
     config_with,
@@ -91,6 +92,30 @@ async def test_a_viewer_may_read_and_stop_and_nothing_else(config) -> None:
         assert (await client.post("/api/v1/estop/reset", headers=operator)).status_code == 200  # no lease needed
         me = (await client.get("/api/v1/access/me", headers=operator)).json()
         assert me == {"name": "test-operator", "role": "operator", "roles": ["viewer", "operator"]}
+
+
+async def test_who_is_asking_comes_before_what_is_wrong_with_the_request(config) -> None:
+    """A body that is not JSON (or not text) and an unknown query parameter are refused before a
+    route's dependencies run: the caller's 401 or 403 still comes first."""
+    async with lifespan_daemon(config) as (client, daemon):
+        target = "/api/v1/arms/ur5/target"
+        broken = {"content": b"{not json", "headers": {"content-type": "application/json"}}
+        not_text = {"content": b"\xff\xfe{", "headers": {"content-type": "application/json"}}
+        for request in (broken, not_text):
+            anonymous = await client.post(target, content=request["content"],
+                                          headers={**request["headers"], "Authorization": ""})
+            assert anonymous.status_code == 401 and anonymous.headers["www-authenticate"].startswith("Bearer")
+            viewer = await client.post(target, content=request["content"],
+                                       headers={**request["headers"], **headers_for(config, Role.viewer)})
+            assert viewer.status_code == 403 and viewer.json()["role_needed"] == "operator"
+            engineer = await client.post(target, content=request["content"], headers=request["headers"])
+            assert engineer.status_code == 422 and engineer.json()["field"] == "body"
+        assert (await client.get("/api/v1/audit?sinse=1", headers={"Authorization": ""})).status_code == 401
+        refused = await client.get("/api/v1/audit?sinse=1", headers=headers_for(config, Role.operator))
+        assert refused.status_code == 403 and refused.json()["role_needed"] == "engineer"
+        misspelt = await client.get("/api/v1/audit?sinse=1")
+        assert misspelt.status_code == 422 and misspelt.json()["field"] == "sinse"
+        assert all(arm.as_dict()["target"] is None for arm in daemon.system.arms.values())
 
 
 async def test_one_operator_in_control_and_an_engineer_may_take_over(config) -> None:
@@ -181,6 +206,30 @@ async def test_every_command_refusal_and_event_is_in_the_chained_audit_log(confi
     with sqlite3.connect(db) as tamper:  # or removes one
         tamper.execute("DELETE FROM audit WHERE seq = ?", (seqs[1],))
     assert verify(db).broken_seq == seqs[1] + 1
+
+
+async def test_a_command_the_audit_log_cannot_record_is_carried_out_answered_503_and_said() -> None:
+    config = mock_config().model_copy(update={"audit": AuditConfig(lock_timeout_s=0.2)})
+    async with lifespan_daemon(config) as (client, daemon):
+        db = Path(config.access.state_dir) / "audit.db"
+        locker = sqlite3.connect(db, isolation_level=None)
+        locker.execute("BEGIN EXCLUSIVE")  # another process holds the log's write lock
+        try:
+            stop = await client.post("/api/v1/estop")
+        finally:
+            locker.execute("ROLLBACK")
+            locker.close()
+        assert stop.status_code == 503 and daemon.system.estop_latched  # the stop was not held back
+        assert "could not record" in stop.json()["detail"] and "carried out, with status 200" in stop.json()["detail"]
+        assert "x-armm-audit-seq" not in stop.headers
+        said = [e for e in daemon.system.events.recent(50) if e.kind == "write failed"]
+        assert said and said[-1].data["route"] == "/api/v1/estop" and said[-1].data["status"] == 200
+        # the log takes writes again: the next command is recorded, and so is the one that was not
+        reset = await client.post("/api/v1/estop/reset")
+        assert reset.status_code == 200 and "x-armm-audit-seq" in reset.headers
+        await until(lambda: any(r["route"] == "write failed"
+                                for r in daemon.access.audit.query(0, 1000)), 5.0)
+    assert verify(db).ok
 
 
 async def test_bodies_beyond_the_cap_are_a_413_and_hosts_are_checked(config) -> None:

@@ -4,6 +4,7 @@ second daemon on a taken address, and one on a corrupted state file, say so in o
 
 from __future__ import annotations
 
+import signal
 import sqlite3
 import ssl
 import subprocess
@@ -18,11 +19,12 @@ import yaml
 from armm_server.access.audit import verify
 from armm_server.access.roles import Role
 from armm_server.access.tokens import TokenStore
-from tests.conftest import ROOT, free_port, mock_config
+from armm_server.config import ArmmConfig
+from tests.conftest import ROOT, config_with, free_port, mock_config
 
 
-def write_config(tmp_path: Path) -> Path:
-    data = mock_config().model_dump(mode="json")
+def write_config(tmp_path: Path, config: ArmmConfig | None = None) -> Path:
+    data = (config or mock_config()).model_dump(mode="json")
     data["access"]["state_dir"] = str(tmp_path / "state")
     data["tracking"]["registration"]["store"] = str(tmp_path / "state" / "registration.json")
     path = tmp_path / "config.yaml"
@@ -35,12 +37,12 @@ def start(config: Path, port: int, log: Path) -> subprocess.Popen:
                              "--log-level", "warning"], cwd=ROOT, stdout=log.open("a"), stderr=subprocess.STDOUT)
 
 
-def wait_ready(port: int, daemon: subprocess.Popen, log: Path) -> None:
+def wait_ready(port: int, daemon: subprocess.Popen, log: Path, path: str = "/health") -> None:
     deadline = time.monotonic() + 60
     while time.monotonic() < deadline:
         assert daemon.poll() is None, log.read_text()
         try:
-            if httpx.get(f"http://127.0.0.1:{port}/health", timeout=2).status_code == 200:
+            if httpx.get(f"http://127.0.0.1:{port}{path}", timeout=2).status_code == 200:
                 return
         except httpx.TransportError:
             pass
@@ -88,6 +90,43 @@ def test_kill_9_loses_no_acknowledged_command_and_the_restart_keeps_tokens_and_c
     finally:
         daemon.kill()
         daemon.wait(10)
+
+
+def test_sigterm_while_moving_stops_the_robots_and_the_audit_log_has_it_all(tmp_path) -> None:
+    """The default run's simulated room (its own process, the arms in theirs), an arm moving, then
+    SIGTERM as systemd or docker stop sends it: a clean exit, and the audit log holds the command,
+    the arm's way out of moving and the daemon's end, with no link reported lost on the way."""
+    config, port, log = write_config(tmp_path, config_with()), free_port(), tmp_path / "daemon.log"
+    daemon = start(config, port, log)
+    try:
+        wait_ready(port, daemon, log, "/ready")
+        token = (tmp_path / "state" / "token").read_text().strip()
+        with httpx.Client(base_url=f"http://127.0.0.1:{port}", headers={"Authorization": f"Bearer {token}"},
+                          timeout=10) as client:
+            assert client.post("/api/v1/control").status_code == 200
+            moved = client.post("/api/v1/arms/ur5/target", json={"position_mm": [320.0, -260.0, 330.0],
+                                                                  "rotvec_rad": [3.14159265, 0.0, 0.0]})
+            assert moved.status_code == 202, moved.text
+            deadline = time.monotonic() + 10
+            while client.get("/api/v1/arms/ur5").json()["state"] != "moving":
+                assert time.monotonic() < deadline, client.get("/api/v1/arms/ur5").text
+                time.sleep(0.05)
+        daemon.terminate()
+        assert daemon.wait(30) in (0, -signal.SIGTERM), log.read_text()  # uvicorn re-raises it, once shut down
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+            daemon.wait(10)
+    db = tmp_path / "state" / "audit.db"
+    with sqlite3.connect(db) as reader:
+        rows = reader.execute("SELECT seq, kind, route, detail, status FROM audit ORDER BY seq").fetchall()
+    command = next(seq for seq, kind, route, _, status in rows
+                   if kind == "command" and route == "/api/v1/arms/ur5/target" and status == 202)
+    details = [detail or "" for seq, kind, _, detail, _ in rows if kind == "event" and seq > command]
+    assert any(d.startswith("ur5: moving → ") for d in details), details
+    assert details[-1] == "daemon stopped", details
+    assert not any("lost" in d or "silent" in d for d in details), details  # an end, not a fault
+    assert verify(db).ok
 
 
 def test_a_taken_address_or_a_corrupted_state_file_is_one_line_and_a_non_zero_exit(tmp_path) -> None:

@@ -110,9 +110,8 @@ def test_fuzz_every_route_without_a_token_is_a_401(operation, daemon) -> None:
         response = case.call(base_url=base, timeout=30)
         if case.path in ("/health", "/ready"):
             assert response.status_code in (200, 503)
-        else:  # a body that is not JSON is refused before anyone is asked who they are
-            assert response.status_code in (401, 422), (case.method, case.formatted_path, response.text)
-            if response.status_code == 401:
-                assert response.headers["www-authenticate"][0].startswith("Bearer")
+        else:  # whatever the body, not JSON even: who is asking comes first
+            assert response.status_code == 401, (case.method, case.formatted_path, response.text)
+            assert response.headers["www-authenticate"][0].startswith("Bearer")  # (a list, in schemathesis)
 
     _fuzz(operation, GenerationMode.POSITIVE, 5, call)

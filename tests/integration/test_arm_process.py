@@ -82,6 +82,29 @@ async def test_each_arm_runs_in_a_control_process_of_its_own() -> None:
     assert os.sched_getscheduler(0) == policy_before  # the daemon stopped: its scheduling is undone
 
 
+async def test_without_fifo_the_arm_processes_go_before_ordinary_work_and_publish_their_parts() -> None:
+    async with lifespan_client(config_with()) as (client, system):  # config.yaml: SCHED_FIFO off
+        await arms_connected(system)
+        ready = (await client.get("/ready")).json()
+        for name, arm in system.arms.items():
+            said = ready["devices"][f"arm:{name}"]["realtime"]
+            assert not said["requested"] and said["policy"] == "SCHED_OTHER"
+            if said["refused"]:  # no CAP_SYS_NICE: said, as an event too
+                assert "niceness -10" in said["refused"][0]
+                assert any(e.kind == "realtime" and name in e.message for e in system.events.recent(100))
+            else:
+                assert said["nice"] == -10 and os.getpriority(os.PRIO_PROCESS, arm.pid) == -10
+        # the planner's parts, placed, for the console's 3D view: capsules along the chain, the tool
+        frame = system.arms["ur10"].telemetry()
+        capsules = [p for p in frame["parts"] if p["kind"] == "capsule"]
+        tool = [p for p in frame["parts"] if p["name"] == "tool"]
+        assert len(capsules) >= 6 and all(p["radius_mm"] > 30 for p in capsules)
+        assert len(tool) == 1 and tool[0]["kind"] == "cylinder" and len(tool[0]["rotation"]) == 3
+        base = np.array(frame["base_mm"])
+        assert min(np.linalg.norm(np.array(p["a_mm"]) - base) for p in capsules) < 200  # from the base up
+        assert "parts" not in (await client.get("/api/v1/arms/ur10")).json()  # telemetry only
+
+
 async def test_estop_reaches_every_arm_process() -> None:
     async with lifespan_client(config_with(simulation={"process": "in_daemon"})) as (client, system):
         await arms_connected(system)

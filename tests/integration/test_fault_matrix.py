@@ -23,6 +23,11 @@ def tracker_silent(system) -> None:
     system.sim.natnet.paused = True
 
 
+def rtde_link_cut(system) -> None:
+    for session in list(system.sim.ur_servers["ur5"].sessions):
+        session.writer.transport.abort()  # the cable is pulled: the controller's watchdog stops the arm
+
+
 def protective_stop(system) -> None:
     controller_of(system, "ur5").trigger_protective_stop("fault matrix")
 
@@ -44,6 +49,7 @@ def crashed_task(system) -> None:
 
 FAULTS = [  # (inject, the event's kind, words of its message)
     (tracker_silent, "link", "tracker silent"),
+    (rtde_link_cut, None, "ur5: moving → standby (link lost)"),
     (protective_stop, None, "protective"),
     (amplifier_fault, "fault", "0x2310"),
     (cid_overload, "fault", "CID"),
@@ -75,7 +81,7 @@ async def test_each_fault_ends_safe_with_an_event_and_an_audit_row(inject, kind,
         event = await until(the_event, 5.0, why=lambda: [e.message for e in system.events.since(seen)[0]])
         if inject in (amplifier_fault, crashed_task):
             await until(lambda: system.amplifier.status().target_current_a == 0.0, 2.0)
-        if inject in (protective_stop, crashed_task):
+        if inject in (rtde_link_cut, protective_stop, crashed_task):
             await until(lambda: np.abs(ur5.qd).max() < 1e-9, 3.0, why=lambda: ur5.qd)  # still
         # (a silent tracker stops an arm only where a lost dynamic obstacle is near it: SPEC §4,
         # tested with the avoidance; here there is none, and the arm goes on to its target)

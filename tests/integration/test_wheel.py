@@ -11,6 +11,7 @@ site-packages (the machine may be offline); the project itself comes from the wh
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 import sysconfig
@@ -76,7 +77,15 @@ def test_the_wheel_installed_outside_the_tree_serves_and_moves_an_arm(tmp_path) 
             time.sleep(0.2)
         token = (tmp_path / "state" / "token").read_text().strip()
         with httpx.Client(base_url=base, headers={"Authorization": f"Bearer {token}"}, timeout=10) as client:
-            assert "ARMM dashboard" in client.get("/").text  # the static files came with the wheel
+            assert "ARMM" in client.get("/").text  # the static files came with the wheel ...
+            page = client.get("/").text
+            modules = [*re.findall(r'"(\./node_modules/[^"]+)"', page),
+                       "./node_modules/three/examples/jsm/controls/OrbitControls.js", "./view3d.js"]
+            for module in modules:  # ... and the console's browser libraries its import map names
+                if module.endswith("/"):
+                    continue
+                served = client.get(module[1:])
+                assert served.status_code == 200 and len(served.content) > 1000, module
             assert client.post("/api/v1/control").status_code == 200
             moved = client.post("/api/v1/arms/ur5/target", json={"position_mm": [320.0, -260.0, 330.0],
                                                                  "rotvec_rad": [3.14159265, 0.0, 0.0]})

@@ -120,11 +120,11 @@ def test_every_problem_of_a_request_is_in_the_sentence_and_the_list() -> None:
     assert body["field"] == "position_mm" and "; colour: Extra inputs are not permitted" in body["detail"]
 
 
-def test_a_body_that_is_not_json_is_refused_with_no_field() -> None:
+def test_a_body_that_is_not_json_is_refused_naming_the_body() -> None:
     body = refusal_from_validation([{"type": "json_invalid", "loc": ("body", 0), "msg": "JSON decode error",
                                      "ctx": {"error": "Expecting value"}}]).body()
     assert body["detail"] == "request body: JSON decode error (Expecting value) at character 0"
-    assert "field" not in body and "limit" not in body
+    assert body["field"] == "body" and "limit" not in body  # as a body that is not even text
 
 
 def test_a_query_parameter_is_named_without_its_source() -> None:
