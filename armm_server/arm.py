@@ -638,6 +638,8 @@ class Arm:
             "control_rate_hz": self.config.control_rate_hz,
             "link": self.driver.link.as_dict(),
             "stream_silent": self._silenced,
+            # the controller executes commands (a UR: its control program runs), as the last state said
+            "program_running": self.sample is not None and bool(self.sample.controllable),
         }
 
     def telemetry(self) -> dict:

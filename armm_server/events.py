@@ -26,6 +26,7 @@ class Event:
     kind: str  # "transition", "fault", "estop", "link", "tracking", ...
     message: str
     data: dict[str, Any] = field(default_factory=dict)
+    level: str = "info"  # debug, info, warning, error, critical: what the console raises as an alarm
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -43,7 +44,8 @@ class EventLog:
 
     def emit(self, source: str, kind: str, message: str, level: int = logging.INFO, **data: Any) -> Event:
         self._seq += 1
-        event = Event(self._seq, time.monotonic_ns(), time.time(), source, kind, message, data)
+        event = Event(self._seq, time.monotonic_ns(), time.time(), source, kind, message, data,
+                      logging.getLevelName(level).lower())
         self._events.append(event)
         log.log(level, message, extra={"event": event.as_dict()})
         for listener in self._listeners:

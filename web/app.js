@@ -1,7 +1,7 @@
 // ARMM console: follows WS /ws/telemetry; the panels here, the room in 3D in view3d.js.
 "use strict";
 
-const state = { frame: null, workspace: { center_mm: [0, 0, 0], radius_mm: 1300 }, socket: null, frames: 0,
+const state = { frame: null, workspace: { center_mm: [0, 0, 0], radius_mm: 1300 }, socket: null, frames: 0, bytes: 0,
                 me: null, control: null };
 
 // The token: from the URL the daemon printed (?token=…), kept for this tab only, and taken out
@@ -35,6 +35,7 @@ function connect() {
   const socket = new WebSocket(`${proto}://${location.host}/ws/telemetry`, ["armm.bearer", token()]);
   state.socket = socket;
   socket.onmessage = (message) => {
+    state.bytes += message.data.length;  // telemetry received, for the bench (characters ≈ bytes: JSON is ASCII)
     const frame = JSON.parse(message.data);
     if (frame.type === "snapshot" && frame.workspace) state.workspace = frame.workspace;
     state.frame = frame;
@@ -66,7 +67,10 @@ function renderArms(arms) {
         <div class="mono">error <span class="error"></span></div>
         <div class="mono">clearance <span class="clearance"></span></div>
         <div class="mono">planner <span class="qp"></span></div>
-        <div class="mono">link <span class="link"></span></div>`;
+        <div class="mono">link <span class="link"></span></div>
+        <div class="lamps"><span class="lamp rtde"></span> <span class="lamp program"></span> <span class="lamp stream"></span></div>
+        <div class="mono">owner <span class="owner"></span></div>
+        <div class="mono">loop <span class="loop"></span></div>`;
       box.appendChild(card);
       const option = document.createElement("option");
       option.value = arm.name;
@@ -91,17 +95,146 @@ function renderArms(arms) {
     linkText.textContent = link ? `${link.state}, ${link.received_per_s} states/s in, ${link.sent_per_s} commands/s out`
       + (link.last_error ? ` (last error: ${link.last_error})` : "") : "-";
     linkText.className = `link ${link ? link.state : ""}`;
+    // lamps: a mark and the words, never colour alone
+    const lamp = (cls, ok, on, off) => {
+      const el = card.querySelector(`.lamp.${cls}`);
+      el.textContent = `${ok ? "●" : "○"} ${ok ? on : off}`;
+      el.className = `lamp ${cls} ${ok ? "on" : "off"}`;
+    };
+    lamp("rtde", link && link.state === "connected", "RTDE connected", `RTDE ${link ? link.state : "unknown"}`);
+    lamp("program", arm.program_running, "program running", "program stopped");
+    lamp("stream", !arm.stream_silent, "states arriving", "state stream silent");
+    card.querySelector(".owner").textContent = arm.owner ? `${arm.owner.holder} (${arm.owner.purpose})` : "none";
+    const l = arm.loop;
+    card.querySelector(".loop").textContent = l ? `period ${l.last_period_ms.toFixed(2)} ms, step ${l.last_step_us} µs `
+      + `(max ${l.max_step_us}), ${l.skipped_samples} skipped, ${l.late_periods} late` : "-";
   }
 }
 
-function renderEvents(events) {
-  const list = document.getElementById("events");
+// ---- events, their filters, and the alarms they raise ----------------------------------------------
+
+const LEVELS = { debug: 0, info: 1, warning: 2, error: 3, critical: 4 };
+const NOT_ALARMS = new Set(["refusal", "alarm ack", "realtime"]);  // a refusal was answered to its caller
+state.events = [];
+state.alarms = [];
+state.sounds = 0;
+
+function isAlarm(e) { return (LEVELS[e.level] ?? 1) >= LEVELS.warning && !NOT_ALARMS.has(e.kind); }
+
+function renderEvents(events, history) {
   for (const e of events || []) {
-    const item = document.createElement("li");
-    item.textContent = `${new Date(e.wall_time_s * 1000).toLocaleTimeString()} ${e.message}`;
-    list.insertBefore(item, list.firstChild);
+    state.events.push(e);
+    if (!history && isAlarm(e)) raiseAlarm(e);
   }
-  while (list.children.length > 100) list.removeChild(list.lastChild);
+  if (state.events.length > 300) state.events.splice(0, state.events.length - 300);
+  const sources = document.getElementById("events-source");
+  const known = new Set([...sources.options].map((o) => o.value));
+  for (const e of events || []) {
+    if (!known.has(e.source)) {
+      known.add(e.source);
+      const option = document.createElement("option");
+      option.value = option.textContent = e.source;
+      sources.appendChild(option);
+    }
+  }
+  if ((events || []).length) drawEvents();
+}
+
+function drawEvents() {
+  const level = LEVELS[document.getElementById("events-level").value] ?? 0;
+  const source = document.getElementById("events-source").value;
+  const list = document.getElementById("events");
+  list.innerHTML = "";
+  const shown = state.events.filter((e) => (LEVELS[e.level] ?? 1) >= level && (!source || e.source === source));
+  for (const e of shown.slice(-100).reverse()) {
+    const item = document.createElement("li");
+    item.className = `event ${e.level}`;
+    // the level in words, not by colour alone
+    item.textContent = `${new Date(e.wall_time_s * 1000).toLocaleTimeString()} ${(e.level || "info").toUpperCase()} `
+      + `[${e.source}] ${e.message}`;
+    list.appendChild(item);
+  }
+}
+document.getElementById("events-level").onchange = drawEvents;
+document.getElementById("events-source").onchange = drawEvents;
+
+let audio = null, lastBeep = 0;
+function beep(level) {
+  const now = performance.now();
+  if (now - lastBeep < 1000) return;  // one sound a second, however many alarms come at once
+  lastBeep = now;
+  state.sounds += 1;
+  try {
+    audio = audio || new AudioContext();
+    if (audio.state === "suspended") audio.resume();
+    const tones = level === "warning" ? [660] : [880, 880];
+    tones.forEach((hz, i) => {
+      const osc = audio.createOscillator(), gain = audio.createGain();
+      osc.frequency.value = hz;
+      gain.gain.value = 0.08;
+      osc.connect(gain).connect(audio.destination);
+      osc.start(audio.currentTime + i * 0.3);
+      osc.stop(audio.currentTime + i * 0.3 + 0.2);
+    });
+  } catch (error) { /* no audio device: the banner still says it */ }
+}
+
+function raiseAlarm(e) {
+  state.alarms.push(e);
+  beep(e.level);
+  renderAlarm();
+}
+
+function renderAlarm() {
+  const banner = document.getElementById("alarm");
+  const open = state.alarms;
+  banner.hidden = open.length === 0;
+  if (!open.length) return;
+  const worst = open.reduce((a, b) => ((LEVELS[b.level] ?? 1) >= (LEVELS[a.level] ?? 1) ? b : a));
+  banner.className = `alarm ${worst.level}`;
+  banner.querySelector(".alarm-kind").textContent = worst.level === "warning" ? "WARNING" : "ALARM";
+  banner.querySelector(".alarm-text").textContent = `[${worst.source}] ${worst.message}`;
+  banner.querySelector(".alarm-more").textContent = open.length > 1 ? `(+${open.length - 1} more)` : "";
+}
+
+document.getElementById("alarm-ack").onclick = async () => {
+  if (!state.alarms.length) return;
+  const through = Math.max(...state.alarms.map((a) => a.seq));
+  const result = await post("/api/v1/alarms/ack", { through_seq: through });
+  if (result.ok) {
+    state.alarms = state.alarms.filter((a) => a.seq > through);
+    renderAlarm();
+  } else {
+    document.querySelector("#alarm .alarm-more").textContent = `acknowledgement refused (${result.status})`;
+  }
+};
+
+// ---- the tracker, body by body --------------------------------------------------------------------
+
+state.bodySince = {};
+function renderTracker(world) {
+  const body = document.querySelector("#tracker tbody");
+  const now = Date.now() / 1000;
+  const rows = [];
+  for (const b of world.bodies || []) {
+    const look = b.lost ? "LOST" : b.valid ? "visible" : "not seen";
+    const was = state.bodySince[b.name];
+    if (!was || was.look !== look) state.bodySince[b.name] = { look, since: now };
+    const since = now - state.bodySince[b.name].since;
+    rows.push([b.name, look, `${since.toFixed(0)} s`, b.valid ? `${b.mean_error_mm.toFixed(3)} mm` : "–"]);
+  }
+  const text = JSON.stringify(rows.map((r) => [r[0], r[1], r[3]]));
+  const seconds = Math.floor(now);
+  if (body.dataset.text === text && body.dataset.second === String(seconds)) return;
+  body.dataset.text = text;
+  body.dataset.second = String(seconds);
+  body.innerHTML = "";
+  for (const r of rows) {
+    const tr = document.createElement("tr");
+    tr.className = r[1] === "visible" ? "" : "stale";
+    for (const cell of r) { const td = document.createElement("td"); td.textContent = cell; tr.appendChild(td); }
+    body.appendChild(tr);
+  }
 }
 
 function renderObjects(world) {
@@ -118,11 +251,15 @@ function renderObjects(world) {
   }
 }
 
+function esc(text) {
+  return String(text).replace(/[&<>"']/g, (ch) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;", "'": "&#39;" })[ch]);
+}
+
 function renderCatheter(c) {
   if (!c) return;
   const n = (v, unit, digits = 1) => (v === null || v === undefined ? "–" : `${Number(v).toFixed(digits)} ${unit}`);
   document.getElementById("catheter").innerHTML =
-    `<div>state <b>${c.state}</b>${c.reason ? ` <small>(${c.reason})</small>` : ""}</div>` +
+    `<div>state <b>${esc(c.state)}</b>${c.reason ? ` <small>(${esc(c.reason)})</small>` : ""}</div>` +
     `<div>coil current <b>${n(c.coil_current_a, "A", 3)}</b> → ${n(c.target_current_a, "A", 3)}</div>` +
     `<div>field at the tip <b>${n(c.field_mt, "mT", 2)}</b></div>` +
     `<div>predicted tip angle <b>${n(c.predicted_angle_deg, "°", 2)}</b></div>` +
@@ -132,11 +269,12 @@ function renderCatheter(c) {
 
 function render(frame) {
   renderArms(frame.arms);
-  renderEvents(frame.events);
+  renderEvents(frame.events, frame.type === "snapshot");  // a snapshot's events are history, not alarms
   document.getElementById("estop-state").textContent = frame.estop ? "ESTOP LATCHED" : "";
-  if (frame.world) renderObjects(frame.world);
+  if (frame.world) { renderObjects(frame.world); renderTracker(frame.world); }
   renderCatheter(frame.catheter);
   if (window.armmView) window.armmView.update(frame);
+  if (window.armmPlots) window.armmPlots.update(frame);
 }
 
 async function request(method, path, body) {
@@ -226,8 +364,22 @@ document.getElementById("estop-reset-confirm").onclick = async () => {
 for (const button of document.querySelectorAll(".presets button")) {
   button.onclick = () => window.armmView && window.armmView.preset(button.dataset.view);
 }
+// the gizmo: starts at the arm's TCP, fills the fields as it is dragged; "move" sends it
+document.getElementById("target-drag").onclick = () => {
+  const view = window.armmView;
+  const name = document.getElementById("target-arm").value;
+  const arm = state.frame && state.frame.arms.find((a) => a.name === name);
+  if (!view || !arm) return;
+  if (view.gizmo) { view.stopGizmo(); return; }
+  view.startGizmo(arm.tcp.position_mm, (p) => {
+    ["x", "y", "z"].forEach((k, i) => { document.getElementById(`target-${k}`).value = p[i]; });
+    document.getElementById("target-result").textContent = "not sent: press move to send it";
+  });
+};
+
 document.getElementById("target-form").onsubmit = async (event) => {
   event.preventDefault();
+  if (window.armmView) window.armmView.stopGizmo();
   const name = document.getElementById("target-arm").value;
   const arm = state.frame && state.frame.arms.find((a) => a.name === name);
   if (!arm) return;
@@ -242,11 +394,39 @@ function showResult(id, result) {
     : `refused (${result.status}): ${typeof result.data.detail === "string" ? result.data.detail : JSON.stringify(result.data.detail)}`;
 }
 
+// A deflection is planned and shown first (in 3D and in numbers); only "confirm" sends it.
+state.preview = null;
+function endPreview() {
+  state.preview = null;
+  document.getElementById("deflect-preview").hidden = true;
+  if (window.armmView) window.armmView.clearPreview();
+}
 document.getElementById("catheter-form").onsubmit = async (event) => {
   event.preventDefault();
   const body = { angle_deg: Number(document.getElementById("deflect-angle").value),
                  standoff_mm: Number(document.getElementById("deflect-standoff").value) };
+  endPreview();
+  const result = await post("/api/v1/catheter/deflect/preview", body);
+  if (!result.ok) { showResult("catheter-result", result); return; }
+  const plan = result.data;
+  state.preview = { body, plan };
+  const force = plan.force_mn.map((f) => f.toFixed(1)).join(", ");
+  document.querySelector("#deflect-preview .preview-text").textContent =
+    `plan: ${plan.current_a.toFixed(3)} A at ${plan.standoff_mm.toFixed(0)} mm, tip ${plan.predicted_angle_deg.toFixed(1)}°, `
+    + `${plan.field_mt.toFixed(1)} mT, force [${force}] mN, coil at [${plan.coil.position_mm.map((v) => v.toFixed(0)).join(", ")}] mm`;
+  document.getElementById("deflect-preview").hidden = false;
+  document.getElementById("catheter-result").textContent = "previewed: confirm to carry it out";
+  if (window.armmView) window.armmView.showPreview(plan);
+};
+document.getElementById("deflect-confirm").onclick = async () => {
+  if (!state.preview) return;
+  const { body } = state.preview;
+  endPreview();
   showResult("catheter-result", await post("/api/v1/catheter/deflect", body));
+};
+document.getElementById("deflect-cancel").onclick = () => {
+  endPreview();
+  document.getElementById("catheter-result").textContent = "preview cancelled: nothing sent";
 };
 document.getElementById("insert").onclick = async () => {
   const body = { length_mm: Number(document.getElementById("insert-length").value),

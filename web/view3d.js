@@ -7,6 +7,7 @@
 // costs the clinician's machine (and the daemon's, in the tests) nothing between frames.
 import * as THREE from "three";
 import { OrbitControls } from "three/addons/controls/OrbitControls.js";
+import { TransformControls } from "three/addons/controls/TransformControls.js";
 import { CSS2DObject, CSS2DRenderer } from "three/addons/renderers/CSS2DRenderer.js";
 
 const ARM_COLOURS = { ur10: 0xff9f43, ur5: 0x54a0ff };
@@ -72,7 +73,9 @@ export class RoomView {
     this.gpu = rendererInfo();
     this.renderer = new THREE.WebGLRenderer({ antialias: !this.gpu.software, preserveDrawingBuffer: true });
     this.renderer.setPixelRatio(this.gpu.software ? 1 : Math.min(window.devicePixelRatio || 1, 2));
-    this.minInterval = this.gpu.software ? 1000 / SOFTWARE_FPS : 0;
+    // ?fps=max: no cap on a software renderer (bench/console.py measures what it could draw)
+    const uncapped = new URLSearchParams(location.search).get("fps") === "max";
+    this.minInterval = this.gpu.software && !uncapped ? 1000 / SOFTWARE_FPS : 0;
     this.lastRender = 0;
     this.renderer.setClearColor(BACKGROUND);
     container.appendChild(this.renderer.domElement);
@@ -410,6 +413,74 @@ export class RoomView {
     setLabel(v.text, `catheter tip${angle}${current}${mt}`);
   }
 
+  // ---- a deflection's plan, before it is confirmed ------------------------------------------------
+
+  showPreview(plan) {
+    this.clearPreview();
+    const group = new THREE.Group();
+    const coil = new THREE.Vector3(...plan.coil.position_mm), tip = new THREE.Vector3(...plan.tip_mm);
+    const axis = new THREE.Vector3(...plan.coil.axis).normalize();
+    const arrow = new THREE.ArrowHelper(axis, coil, Math.max(coil.distanceTo(tip), 30), 0xffffff, 24, 14);
+    const body = new THREE.Mesh(new THREE.CylinderGeometry(45, 45, 120, 24).rotateX(Math.PI / 2),
+                                new THREE.MeshBasicMaterial({ color: 0xffffff, transparent: true, opacity: 0.25 }));
+    body.position.copy(coil).addScaledVector(axis, -60);  // the coil behind its face
+    body.quaternion.setFromUnitVectors(new THREE.Vector3(0, 0, 1), axis);
+    const direction = new THREE.ArrowHelper(new THREE.Vector3(...plan.tip_direction).normalize(), tip, 60, 0xffffff, 14, 8);
+    const text = label(`preview: ${plan.current_a.toFixed(2)} A, tip ${plan.predicted_angle_deg.toFixed(1)}°`, "label3d strong");
+    text.position.copy(coil).add(new THREE.Vector3(0, 0, 60));
+    group.add(arrow, body, direction, text);
+    this.scene.add(group);
+    this.preview = { group, plan };
+    this.requestRender();
+  }
+
+  clearPreview() {
+    if (!this.preview) return;
+    this.scene.remove(this.preview.group);
+    disposeTree(this.preview.group);
+    this.preview = null;
+    this.requestRender();
+  }
+
+  // ---- the target gizmo: drag a position in 3D; nothing is sent until the form's move ----------
+
+  startGizmo(position, onChange) {
+    this.stopGizmo();
+    const marker = new THREE.Mesh(new THREE.SphereGeometry(22, 16, 12),
+                                  new THREE.MeshBasicMaterial({ color: 0xffffff, transparent: true, opacity: 0.5 }));
+    marker.position.set(...position);
+    const gizmo = new TransformControls(this.camera, this.labels.domElement);
+    gizmo.setMode("translate");
+    gizmo.setSize(0.8);
+    gizmo.attach(marker);
+    gizmo.addEventListener("dragging-changed", (event) => { this.controls.enabled = !event.value; });
+    gizmo.addEventListener("objectChange", () => onChange(marker.position.toArray().map((v) => Math.round(v))));
+    gizmo.addEventListener("change", () => this.requestRender());
+    const helper = gizmo.getHelper();
+    this.scene.add(marker, helper);
+    this.gizmo = { gizmo, helper, marker, onChange };
+    this.requestRender();
+  }
+
+  moveGizmo(position) {  // as a drag would (the tests; a keyboard nudge)
+    if (!this.gizmo) return;
+    this.gizmo.marker.position.set(...position);
+    this.gizmo.gizmo.dispatchEvent({ type: "objectChange" });
+    this.requestRender();
+  }
+
+  stopGizmo() {
+    if (!this.gizmo) return;
+    const { gizmo, helper, marker } = this.gizmo;
+    gizmo.detach();
+    gizmo.dispose();
+    this.scene.remove(helper, marker);
+    disposeTree(marker);
+    this.gizmo = null;
+    this.controls.enabled = true;
+    this.requestRender();
+  }
+
   // ---- for the tests and the bench ------------------------------------------------------------
 
   describe() {
@@ -424,7 +495,10 @@ export class RoomView {
     const objects = {};
     for (const [name, v] of this.objects) objects[name] = { shown: v.group.visible, label: v.text.element.textContent };
     return { arms, bodies, objects, catheter: Boolean(this.catheter && this.catheter.group.visible),
-             frames: this.frames, renders: this.renders, renderer: this.gpu };
+             frames: this.frames, renders: this.renders, renderer: this.gpu,
+             gizmo: this.gizmo ? this.gizmo.marker.position.toArray() : null,
+             preview: this.preview ? { coil_mm: this.preview.plan.coil.position_mm,
+                                       current_a: this.preview.plan.current_a } : null };
   }
 
   pixels() {  // the canvas as drawn now: a checksum and the share of pixels that are not background

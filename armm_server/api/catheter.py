@@ -7,7 +7,7 @@ from fastapi import APIRouter, Depends
 
 from ..services.catheter import CatheterRefused, CatheterService
 from ..system import System
-from .auth import ENGINEER, IN_CONTROL, VIEWER
+from .auth import ENGINEER, IN_CONTROL, OPERATOR, VIEWER
 from .deps import get_catheter_service, get_system
 from .errors import Refusal, refusal_from, refusals
 from .models import DeflectBody, InsertBody
@@ -32,6 +32,18 @@ async def deflect(body: DeflectBody, catheter: CatheterService = Depends(get_cat
         raise refusal_from(refused) from None
     return {"state": catheter.state, **plan.as_dict(),
             "predicted_angle_deg": round(float(np.degrees(plan.angle_at(plan.current))), 4)}
+
+
+@router.post("/deflect/preview", dependencies=[OPERATOR], responses=refusals(401, 403, 409, 422))
+async def preview_deflection(body: DeflectBody, catheter: CatheterService = Depends(get_catheter_service)) -> dict:
+    """The plan a deflection with this body would carry out now (coil pose, current, predicted
+    angle, force), without moving anything: for a console to show before it is confirmed."""
+    direction = None if body.direction is None else np.asarray(body.direction)
+    try:
+        plan = await catheter.preview(body.angle_deg, direction, body.standoff_mm)
+    except CatheterRefused as refused:
+        raise refusal_from(refused) from None
+    return {**plan.as_dict(), "predicted_angle_deg": round(float(np.degrees(plan.angle_at(plan.current))), 4)}
 
 
 @router.post("/insert", status_code=202, dependencies=[IN_CONTROL], responses=refusals(409, 422))

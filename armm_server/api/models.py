@@ -171,3 +171,8 @@ class DeflectBody(Body):
 class InsertBody(Body):
     length_mm: Annotated[float, Field(ge=-2000, le=2000, allow_inf_nan=False, strict=True)]
     speed_mm_s: Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)]
+
+
+class AlarmAck(Body):
+    through_seq: Annotated[int, Field(ge=0, le=2**62, strict=True)] = Field(
+        description="every alarm up to this event's sequence number has been seen")

@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 import json
+import logging
 import time
 
 from fastapi import APIRouter, Depends, Query
 from fastapi.responses import JSONResponse
 
+from ..access.tokens import Identity
 from ..config import ArmmConfig
 from ..services.registration import WorkspaceRegistration
 from ..services.telemetry import Telemetry
@@ -15,6 +17,7 @@ from ..system import System
 from .auth import ENGINEER, OPERATOR, VIEWER
 from .deps import get_registration_service, get_system, get_telemetry_service
 from .errors import Refusal, refusals
+from .models import AlarmAck
 
 router = APIRouter(tags=["system"])
 
@@ -62,6 +65,20 @@ async def estop(system: System = Depends(get_system)) -> dict:
     """Every arm stops now, the coil ramps to 0 A, the CID stops; latched until reset. Never refused."""
     system.estop("estop requested over the API", requested_ns=time.monotonic_ns())
     return {"estop": True, "arms": {name: str(arm.state) for name, arm in system.arms.items()}}
+
+
+@router.post("/api/v1/alarms/ack", responses=refusals(401, 403, 422))
+async def acknowledge_alarms(body: AlarmAck, identity: Identity = VIEWER,
+                             system: System = Depends(get_system)) -> dict:
+    """Someone at a console has seen every alarm (event) up to ``through_seq``: an event, so the
+    other consoles and the audit log have who and when. It silences nothing on the daemon's side."""
+    last = system.events.last_seq
+    if body.through_seq > last:
+        raise Refusal(422, f"through_seq: {body.through_seq} is beyond the last event ({last})",
+                      field="through_seq", limit=last)
+    event = system.events.emit("console", "alarm ack", f"alarms through event {body.through_seq} acknowledged by "
+                               f"{identity.name}", logging.INFO, through_seq=body.through_seq, actor=identity.name)
+    return {"through_seq": body.through_seq, "by": identity.name, "seq": event.seq}
 
 
 @router.post("/api/v1/estop/reset", dependencies=[OPERATOR], responses=refusals(401, 403, 409))

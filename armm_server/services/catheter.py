@@ -270,6 +270,13 @@ class CatheterService:
 
     # ---- doing it ------------------------------------------------------------------------------
 
+    async def preview(self, angle_deg: float, direction: np.ndarray | None, standoff_mm: float | None
+                      ) -> DeflectionPlan:
+        """The plan :meth:`deflect` would carry out now (the same search, the same roll), and nothing
+        else: the console shows it before it is confirmed. Refused as the deflection would be."""
+        plan = await self.plan_deflection_off_loop(angle_deg, direction, standoff_mm)
+        return await self._choose_roll(self._arm(), plan)
+
     async def deflect(self, angle_deg: float, direction: np.ndarray | None, standoff_mm: float | None
                       ) -> DeflectionPlan:
         if self.estop_latched():

@@ -10,7 +10,7 @@ import shutil
 import pytest
 
 from armm_server.config import ArmmConfig
-from tests.conftest import client_for, served, token_for
+from tests.conftest import client_for, served, served_daemon, token_for
 
 pytestmark = pytest.mark.browser
 
@@ -105,6 +105,11 @@ async def test_dashboard_goes_live_shows_both_arms_and_follows_a_target(config: 
         link = "document.querySelector('#arm-ur10 .link').textContent"
         await page.wait_for_function(f"{link}.startsWith('connected, ') && !{link}.includes(' 0.0 states')",
                                      timeout=10_000)
+        # its lamps (a mark and the words), its owner, its loop's figures
+        lamps = await page.text_content("#arm-ur10 .lamps") or ""
+        assert "● RTDE connected" in lamps and "● program running" in lamps and "● states arriving" in lamps, lamps
+        assert await page.text_content("#arm-ur10 .owner") == "none"
+        assert (await page.text_content("#arm-ur10 .loop") or "").startswith("period ")
         # the room in 3D: both arms as the planner's capsules and tools, drawn (not a blank canvas)
         await page.wait_for_function("window.armmView && window.armmView.describe().frames > 0", timeout=10_000)
         chromium_below_the_daemon()
@@ -187,15 +192,25 @@ async def test_dashboard_draws_obstacles_and_the_closest_pair(config: ArmmConfig
 
 
 async def test_dashboard_deflects_the_catheter_and_shows_the_coil_and_the_tip(config: ArmmConfig, browser) -> None:
-    async with served(config) as (address, system):
+    async with served_daemon(config) as (address, daemon):
+        system = daemon.system
         page = await live_page(browser, address, config)
         await page.fill("#deflect-angle", "150")
         await page.click("#deflect")
         await page.wait_for_function("document.getElementById('catheter-result').textContent.includes('422')")
         assert "largest tip angle" in (await page.text_content("#catheter-result") or "")
         await page.fill("#deflect-angle", "30")
-        await page.click("#deflect")
+        await page.click("#deflect")  # a preview first: the plan in numbers and in 3D, nothing moves
+        await page.wait_for_selector("#deflect-preview:not([hidden])")
+        previewed = (await scene(page))["preview"]
+        assert previewed is not None and daemon.catheter.plan is None
+        assert "plan: " in (await page.text_content("#deflect-preview") or "")
+        await page.click("#deflect-confirm")
         await page.wait_for_function("document.getElementById('catheter-result').textContent.includes('202')")
+        assert (await scene(page))["preview"] is None
+        carried = daemon.catheter.plan.as_dict()  # what was carried out is what was shown
+        assert carried["current_a"] == previewed["current_a"]
+        assert max(abs(a - b) for a, b in zip(carried["coil"]["position_mm"], previewed["coil_mm"], strict=True)) < 0.01
         await page.wait_for_function("document.getElementById('catheter').textContent.includes('holding')",
                                      timeout=60_000)
         text = await page.text_content("#catheter") or ""
@@ -279,3 +294,85 @@ async def test_dashboard_logs_in_with_its_token_holds_control_by_presence_and_an
             await until(lambda: str(system.arms["ur5"].state) == "standby", 5.0)
             assert system.arms["ur5"].reason == "operator absent"
             assert (await viewer.get("/api/v1/control")).json()["holder"] is None
+
+
+async def test_a_hand_driven_into_an_arm_raises_an_alarm_heard_and_acknowledged(config: ArmmConfig, browser) -> None:
+    """The hand's body near the UR5 while it moves: emergency standby, an alarm banner naming the
+    cause with a sound, the hand and its trigger distance in 3D, the body in the tracker panel; the
+    acknowledgement reaches the daemon as an event (and so the audit log) with who sent it."""
+    from tests.conftest import TEST_ACTOR, until
+
+    async with served(config) as (address, system):
+        page = await live_page(browser, address, config)
+        async with client_for(address, config) as client:
+            moved = await client.post("/api/v1/arms/ur5/target",
+                                      json={"position_mm": [320.0, -260.0, 330.0], "rotvec_rad": [3.14159265, 0, 0]})
+            assert moved.status_code == 202
+            await until(lambda: str(system.arms["ur5"].state) in ("moving", "reached"), 10.0)
+            tcp = (await client.get("/api/v1/arms/ur5")).json()["tcp"]["position_mm"]
+            made = await client.post("/api/v1/sim/bodies",
+                                     json={"name": "GLOVE", "position_mm": [tcp[0], tcp[1], tcp[2] + 150.0]})
+            assert made.status_code == 201
+
+            async def seen() -> bool:
+                world = (await client.get("/api/v1/world")).json()
+                return any(b["name"] == "GLOVE" and b["valid"] for b in world["bodies"])
+
+            await until(seen, 10.0)
+            hand = await client.post("/api/v1/objects", json={"label": "HAND", "body": "GLOVE", "kind": "dynamic",
+                                                               "dims_mm": [80, 80, 80]})
+            assert hand.status_code == 201, hand.text
+        await until(lambda: str(system.arms["ur5"].state) == "emergency_standby", 10.0)
+        await page.wait_for_selector("#alarm:not([hidden])", timeout=10_000)
+        banner = await page.text_content("#alarm") or ""
+        assert "emergency_standby" in banner and "hand" in banner, banner
+        assert "WARNING" in banner or "ALARM" in banner  # in words, not by colour alone
+        assert await page.evaluate("window.armm.sounds") >= 1
+        drawn = await scene(page)
+        assert drawn["objects"]["HAND"]["label"].startswith("HAND (hand, trigger ")
+        assert "emergency_standby" in drawn["arms"]["ur5"]["label"]
+        rows = await page.eval_on_selector_all("#tracker tbody tr", "rows => rows.map(r => r.textContent)")
+        assert any(r.startswith("GLOVEvisible") for r in rows), rows
+        seen_before = system.events.last_seq
+        await page.click("#alarm-ack")
+        await page.wait_for_selector("#alarm", state="hidden", timeout=5_000)
+        acks = [e for e in system.events.since(seen_before)[0] if e.kind == "alarm ack"]
+        assert acks and acks[0].data["actor"] == TEST_ACTOR
+        # the event list, filtered to warnings and above, says each one's level in words
+        await page.select_option("#events-level", "warning")
+        items = await page.eval_on_selector_all("#events li", "items => items.map(i => i.textContent)")
+        assert items and all(" WARNING " in i or " ERROR " in i or " CRITICAL " in i for i in items), items
+
+
+async def test_the_last_60_s_are_plotted_from_the_telemetry(config: ArmmConfig, browser) -> None:
+    async with served(config) as (address, _system):
+        page = await live_page(browser, address, config)
+        await page.wait_for_function("window.armmPlots && window.armmPlots.describe().samples > 60", timeout=15_000)
+        plots = (await page.evaluate("window.armmPlots.describe()"))["plots"]
+        assert set(plots) == {"clearance", "tcp-error", "loop-period", "coil-current", "insertion"}
+        assert set(plots["clearance"]) == {"ur10", "ur5"} and plots["clearance"]["ur10"]["points"] > 60
+        assert plots["loop-period"]["ur10"]["last"] > 0 and plots["coil-current"]["current"]["last"] == 0
+        assert await page.evaluate("document.querySelectorAll('#plots canvas').length") == 5
+
+
+async def test_a_target_dragged_in_3d_is_sent_only_on_move_and_reached(config: ArmmConfig, browser) -> None:
+    from tests.conftest import until
+
+    async with served(config) as (address, system):
+        page = await live_page(browser, address, config)
+        await page.select_option("#target-arm", "ur5")
+        await page.click("#target-drag")
+        start = (await scene(page))["gizmo"]
+        tcp = system.arms["ur5"].as_dict()["tcp"]["position_mm"]
+        assert start is not None and max(abs(a - b) for a, b in zip(start, tcp, strict=True)) < 2.0
+        await page.evaluate("window.armmView.moveGizmo([300, -250, 350])")  # as a drag ends
+        assert [await page.input_value(f"#target-{k}") for k in "xyz"] == ["300", "-250", "350"]
+        assert "not sent" in (await page.text_content("#target-result") or "")
+        await page.wait_for_timeout(500)
+        assert system.arms["ur5"].target is None  # dragging sends nothing
+        await page.click("#target-form button[type=submit]")
+        await page.wait_for_function("document.getElementById('target-result').textContent.includes('(202)')")
+        assert (await scene(page))["gizmo"] is None
+        await until(lambda: str(system.arms["ur5"].state) == "reached", 30.0)
+        reached = system.arms["ur5"].as_dict()["tcp"]["position_mm"]
+        assert max(abs(a - b) for a, b in zip(reached, [300, -250, 350], strict=True)) < 1.5

@@ -36,6 +36,7 @@ OPERATOR_ROUTES = [("POST", "/api/v1/arms/ur5/target", TARGET), ("POST", "/api/v
                    ("POST", "/api/v1/estop/reset", None), ("POST", "/api/v1/control", None),
                    ("DELETE", "/api/v1/control", None),
                    ("POST", "/api/v1/catheter/deflect", {"angle_deg": 20}),
+                   ("POST", "/api/v1/catheter/deflect/preview", {"angle_deg": 20}),
                    ("POST", "/api/v1/catheter/insert", {"length_mm": 5, "speed_mm_s": 2}),
                    ("POST", "/api/v1/objects", {"label": "B", "body": "OBS", "kind": "static", "dims_mm": [9, 9, 9]}),
                    ("DELETE", "/api/v1/objects/B", None), ("POST", "/api/v1/diagnostics/loops/reset", None),
@@ -83,6 +84,13 @@ async def test_a_viewer_may_read_and_stop_and_nothing_else(config) -> None:
         assert all(arm.as_dict()["target"] is None for arm in daemon.system.arms.values())
         assert daemon.access.lease.holder.name == TEST_ACTOR  # the viewer's DELETE took nothing
         assert (await client.get("/api/v1/arms", headers=viewer)).status_code == 200
+        # a viewer may say it has seen the alarms: an event, with who
+        ack = await client.post("/api/v1/alarms/ack", json={"through_seq": daemon.system.events.last_seq},
+                                headers=viewer)
+        assert ack.status_code == 200 and ack.json()["by"] == "test-viewer"
+        assert daemon.system.events.recent(1)[0].kind == "alarm ack"
+        beyond = await client.post("/api/v1/alarms/ack", json={"through_seq": 10**9}, headers=viewer)
+        assert beyond.status_code == 422 and beyond.json()["field"] == "through_seq"
         stop = await client.post("/api/v1/estop", headers=viewer)  # stopping never needs elevation
         assert stop.status_code == 200 and daemon.system.estop_latched
         operator = headers_for(config, Role.operator)

@@ -94,7 +94,7 @@ async def test_quaternion_target_and_speed_limit_accepted(api) -> None:
          "greater than 0"),
         (b'{"position_mm": [300, 0, 300], "rotvec_rad": [3.14, 0, 0], "colour": "red"}', "colour", None,
          "not permitted"),
-        (b'not json', None, None, "JSON"),
+        (b'not json', "body", None, "JSON"),
     ],
 )
 async def test_invalid_targets_are_refused_and_change_nothing(api, body: bytes, field: str | None, limit,
@@ -107,7 +107,7 @@ async def test_invalid_targets_are_refused_and_change_nothing(api, body: bytes, 
     detail = refusal["detail"]
     assert isinstance(detail, str) and words in detail
     assert refusal.get("field") == field and refusal.get("limit") == limit  # the docs/api.md error shape
-    assert field is None or detail.startswith(field)  # the sentence names the field first
+    assert field is None or field in detail.split(":")[0]  # the sentence names the field first
     after = (await client.get("/api/v1/arms/ur5")).json()
     assert after["state"] == before["state"] == "idle" and after["target"] is None
     assert system.arms["ur5"].target is None

@@ -150,7 +150,7 @@ async def test_the_other_resources_refuse_in_the_same_shape(config) -> None:
         since = refused(await client.get("/api/v1/events", params={"since": -1}), 422, frozenset({"errors"}))
         assert (since["field"], since["limit"]) == ("since", 0)
         not_json = refused(await post_json(client, "/api/v1/arms/ur5/target", b"not json"), 422, frozenset({"errors"}))
-        assert not_json["detail"].startswith("request body: JSON decode error") and "field" not in not_json
+        assert not_json["detail"].startswith("request body: JSON decode error") and not_json["field"] == "body"
         assert refused(await client.get("/api/v1/nothing-here"), 404) == {"detail": "Not Found"}
 
 

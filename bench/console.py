@@ -1,0 +1,163 @@
+"""The console in a browser: how fast it draws, whether its memory grows, what telemetry it reads.
+
+Starts ``armm-server`` on config.yaml's simulated hardware (as bench/load.py does), opens the
+console in headless Chromium (Debian's, as the browser tests), moves both arms between targets,
+and measures:
+
+1. the **default scene**: the 3D view's frames drawn per second, its draw time per frame (the
+   CPU side: WebGL work is queued to the GPU process), and the telemetry's bytes per second;
+2. **50 objects**: as many simulated bodies, each registered as an obstacle, the same figures;
+3. **memory** over ``--minutes`` (10 by default) with the 50 objects: the page's JS heap and the
+   browser's processes' resident memory every 10 s, with the growth of the heap between the first
+   and the last minute.
+
+On a host without a GPU (this VM, CI) WebGL is drawn in software (SwiftShader) and the console
+caps itself at 15 frames a second there; the bench measures it uncapped (``?fps=max``), which is
+what a clinician's machine with a GPU would be held to (goal: ≥ 30 fps, no growth).
+
+    python -m bench.console [--minutes 10] [--seconds 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import os
+import shutil
+import time
+from pathlib import Path
+
+import httpx
+
+from bench.common import save
+from bench.control_loop import DOWN, TARGETS
+from bench.load import children, mover, start_daemon
+
+ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync",
+        "--disable-dev-shm-usage", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+        "--enable-precise-memory-info"]
+SAMPLE = """() => { const v = window.armmView; const t = [...v.renderTimes].sort((a, b) => a - b);
+    return { renders: v.renders, frames: window.armm.frames, bytes: window.armm.bytes,
+             heap: performance.memory ? performance.memory.usedJSHeapSize : null,
+             draw_p50_ms: t[Math.floor(t.length / 2)], draw_p99_ms: t[Math.floor(t.length * 0.99)],
+             renderer: v.gpu.name }; }"""
+
+
+def rss_mb(pids: list[int]) -> float:
+    total = 0
+    for pid in pids:
+        with contextlib.suppress(OSError):
+            for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+                if line.startswith("VmRSS:"):
+                    total += int(line.split()[1])
+    return round(total / 1024, 1)
+
+
+def descendants(pid: int) -> list[int]:
+    out, frontier = [], [pid]
+    while frontier:
+        kids = [c for p in frontier for c in children(p)]
+        out += kids
+        frontier = kids
+    return out
+
+
+async def measure(page, seconds: float) -> dict:
+    a = await page.evaluate(SAMPLE)
+    t0 = time.monotonic()
+    await asyncio.sleep(seconds)
+    b = await page.evaluate(SAMPLE)
+    elapsed = time.monotonic() - t0
+    return {"fps": round((b["renders"] - a["renders"]) / elapsed, 1),
+            "telemetry_frames_per_s": round((b["frames"] - a["frames"]) / elapsed, 1),
+            "telemetry_bytes_per_s": int((b["bytes"] - a["bytes"]) / elapsed),
+            "draw_p50_ms": b["draw_p50_ms"], "draw_p99_ms": b["draw_p99_ms"], "renderer": b["renderer"]}
+
+
+async def add_objects(client: httpx.AsyncClient, count: int) -> None:
+    """``count`` simulated bodies on a ring around the room, each an obstacle of its own."""
+    import math
+
+    for k in range(count):
+        angle = 2 * math.pi * k / count
+        position = [1100 * math.cos(angle), 1100 * math.sin(angle), 150.0 + 10 * (k % 5)]
+        (await client.post("/api/v1/sim/bodies", json={"name": f"B{k}", "position_mm": position})).raise_for_status()
+    deadline = time.monotonic() + 60
+    while True:
+        world = (await client.get("/api/v1/world")).json()
+        if sum(b["name"].startswith("B") and b["valid"] for b in world["bodies"]) >= count:
+            break
+        if time.monotonic() > deadline:
+            raise RuntimeError("the simulated bodies were not all seen in 60 s")
+        await asyncio.sleep(0.2)
+    for k in range(count):
+        (await client.post("/api/v1/objects", json={"label": f"B{k}", "body": f"B{k}", "kind": "static",
+                                                     "dims_mm": [60, 60, 120]})).raise_for_status()
+
+
+async def run(args: argparse.Namespace) -> dict:
+    from playwright.async_api import async_playwright
+
+    daemon, base, tokens, _db = start_daemon(500)
+    chromium = shutil.which("chromium") or "/usr/bin/chromium"
+    try:
+        headers = {"Authorization": f"Bearer {tokens['engineer']}"}
+        async with httpx.AsyncClient(base_url=base, timeout=30, headers=headers) as client, \
+                async_playwright() as p:
+            for _ in range(1200):
+                with contextlib.suppress(httpx.TransportError):
+                    if (await client.get("/ready")).status_code == 200:
+                        break
+                await asyncio.sleep(0.05)
+            else:
+                raise RuntimeError("the daemon was not ready in 60 s")
+            (await client.post("/api/v1/control")).raise_for_status()
+            stop = asyncio.Event()
+            moving = asyncio.create_task(mover(client, stop))
+            browser = await p.chromium.launch(executable_path=chromium, args=ARGS, headless=True)
+            page = await browser.new_page(viewport={"width": 1600, "height": 1000})
+            await page.goto(f"{base}/?fps=max&token={tokens['viewer']}")
+            await page.wait_for_function("window.armmView && window.armmView.describe().frames > 0", timeout=30_000)
+            await asyncio.sleep(3.0)
+            default = await measure(page, args.seconds)
+            await add_objects(client, 50)
+            await page.wait_for_function("Object.keys(window.armmView.describe().objects).length >= 50",
+                                         timeout=30_000)
+            await asyncio.sleep(3.0)
+            many = await measure(page, args.seconds)
+            browser_pids = [pid for pid in descendants(os.getpid())
+                            if Path(f"/proc/{pid}/comm").exists()
+                            and Path(f"/proc/{pid}/comm").read_text().startswith("chrom")]
+            memory = []
+            t0 = time.monotonic()
+            while time.monotonic() - t0 < args.minutes * 60:
+                sample = await page.evaluate(SAMPLE)
+                memory.append({"t_s": round(time.monotonic() - t0, 1),
+                               "heap_mb": None if sample["heap"] is None else round(sample["heap"] / 1e6, 2),
+                               "browser_rss_mb": rss_mb(browser_pids)})
+                await asyncio.sleep(10.0)
+            await browser.close()
+            stop.set()
+            await moving
+    finally:
+        daemon.terminate()
+        daemon.wait(30)
+    heaps = [m["heap_mb"] for m in memory if m["heap_mb"] is not None]
+    first, last = heaps[: max(1, len(heaps) // 10)], heaps[-max(1, len(heaps) // 10):]
+    growth = None if not heaps else round(sum(last) / len(last) - sum(first) / len(first), 2)
+    return {"default_scene": default, "with_50_objects": many, "minutes": args.minutes,
+            "heap_growth_mb": growth, "memory": memory, "targets": list(TARGETS), "orientation": DOWN}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--minutes", type=float, default=10.0, help="how long memory is watched")
+    parser.add_argument("--seconds", type=float, default=20.0, help="each frame-rate measurement")
+    figures = asyncio.run(run(parser.parse_args()))
+    save("console", figures)
+
+
+if __name__ == "__main__":
+    main()
