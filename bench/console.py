@@ -8,12 +8,14 @@ and measures:
    CPU side: WebGL work is queued to the GPU process), and the telemetry's bytes per second;
 2. **50 objects**: as many simulated bodies, each registered as an obstacle, the same figures;
 3. **memory** over ``--minutes`` (10 by default) with the 50 objects: the page's JS heap and the
-   browser's processes' resident memory every 10 s, with the growth of the heap between the first
-   and the last minute.
+   browser's processes' resident memory every 10 s, with the growth of the heap from the second
+   minute (the plots' 60 s have filled) to the last.
 
 On a host without a GPU (this VM, CI) WebGL is drawn in software (SwiftShader) and the console
 caps itself at 15 frames a second there; the bench measures it uncapped (``?fps=max``), which is
-what a clinician's machine with a GPU would be held to (goal: ≥ 30 fps, no growth).
+what a clinician's machine with a GPU would be held to (goal: ≥ 30 fps, no growth). Chromium runs
+at nice 10, as in the browser tests: run as root, its GPU process raises itself to −8 and, drawing
+in software, would take the cores from the simulated devices (a console elsewhere never does).
 
     python -m bench.console [--minutes 10] [--seconds 20]
 """
@@ -24,7 +26,6 @@ import argparse
 import asyncio
 import contextlib
 import os
-import shutil
 import time
 from pathlib import Path
 
@@ -32,12 +33,9 @@ import httpx
 
 from bench.common import save
 from bench.control_loop import DOWN, TARGETS
-from bench.load import children, mover, start_daemon
+from bench.load import children, mover, start_daemon, wait_ready
+from tests.browser.chromium import ARGS, CHROMIUM, chromium_below_the_daemon
 
-ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync",
-        "--disable-dev-shm-usage", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-        "--enable-precise-memory-info"]
 SAMPLE = """() => { const v = window.armmView; const t = [...v.renderTimes].sort((a, b) => a - b);
     return { renders: v.renders, frames: window.armm.frames, bytes: window.armm.bytes,
              heap: performance.memory ? performance.memory.usedJSHeapSize : null,
@@ -93,33 +91,34 @@ async def add_objects(client: httpx.AsyncClient, count: int) -> None:
             raise RuntimeError("the simulated bodies were not all seen in 60 s")
         await asyncio.sleep(0.2)
     for k in range(count):
-        (await client.post("/api/v1/objects", json={"label": f"B{k}", "body": f"B{k}", "kind": "static",
-                                                     "dims_mm": [60, 60, 120]})).raise_for_status()
+        for _ in range(50):  # a body the tracker lost a moment ago (a busy host) is refused until seen again
+            made = await client.post("/api/v1/objects", json={"label": f"B{k}", "body": f"B{k}", "kind": "static",
+                                                               "dims_mm": [60, 60, 120]})
+            if made.status_code != 409:
+                break
+            await asyncio.sleep(0.1)
+        made.raise_for_status()
 
 
 async def run(args: argparse.Namespace) -> dict:
     from playwright.async_api import async_playwright
 
     daemon, base, tokens, _db = start_daemon(500)
-    chromium = shutil.which("chromium") or "/usr/bin/chromium"
     try:
         headers = {"Authorization": f"Bearer {tokens['engineer']}"}
         async with httpx.AsyncClient(base_url=base, timeout=30, headers=headers) as client, \
                 async_playwright() as p:
-            for _ in range(1200):
-                with contextlib.suppress(httpx.TransportError):
-                    if (await client.get("/ready")).status_code == 200:
-                        break
-                await asyncio.sleep(0.05)
-            else:
-                raise RuntimeError("the daemon was not ready in 60 s")
+            await wait_ready(client)
             (await client.post("/api/v1/control")).raise_for_status()
             stop = asyncio.Event()
             moving = asyncio.create_task(mover(client, stop))
-            browser = await p.chromium.launch(executable_path=chromium, args=ARGS, headless=True)
+            browser = await p.chromium.launch(executable_path=CHROMIUM, args=[*ARGS, "--enable-precise-memory-info"],
+                                              headless=True)
+            chromium_below_the_daemon()
             page = await browser.new_page(viewport={"width": 1600, "height": 1000})
             await page.goto(f"{base}/?fps=max&token={tokens['viewer']}")
             await page.wait_for_function("window.armmView && window.armmView.describe().frames > 0", timeout=30_000)
+            chromium_below_the_daemon()  # its GPU process's threads too, now that it draws
             await asyncio.sleep(3.0)
             default = await measure(page, args.seconds)
             await add_objects(client, 50)
@@ -144,9 +143,11 @@ async def run(args: argparse.Namespace) -> dict:
     finally:
         daemon.terminate()
         daemon.wait(30)
-    heaps = [m["heap_mb"] for m in memory if m["heap_mb"] is not None]
-    first, last = heaps[: max(1, len(heaps) // 10)], heaps[-max(1, len(heaps) // 10):]
-    growth = None if not heaps else round(sum(last) / len(last) - sum(first) / len(first), 2)
+    # the plots hold 60 s: the heap fills for the first minute by design; growth is the last
+    # minute's mean against the second minute's
+    second = [m["heap_mb"] for m in memory if m["heap_mb"] is not None and 60 <= m["t_s"] < 120]
+    last = [m["heap_mb"] for m in memory if m["heap_mb"] is not None and m["t_s"] >= memory[-1]["t_s"] - 60]
+    growth = round(sum(last) / len(last) - sum(second) / len(second), 2) if second and last else None
     return {"default_scene": default, "with_50_objects": many, "minutes": args.minutes,
             "heap_growth_mb": growth, "memory": memory, "targets": list(TARGETS), "orientation": DOWN}
 

@@ -223,6 +223,16 @@ def start_daemon(control_rate_hz: int) -> tuple[subprocess.Popen, str, dict[str,
     return daemon, f"http://127.0.0.1:{port}", tokens, tmp / "state" / "audit.db"
 
 
+async def wait_ready(client: httpx.AsyncClient, seconds: float = 60.0) -> None:
+    """Until the daemon's /ready is 200 (its devices connected), or a RuntimeError."""
+    for _ in range(int(seconds / 0.05)):
+        with contextlib.suppress(httpx.TransportError):
+            if (await client.get("/ready")).status_code == 200:
+                return
+        await asyncio.sleep(0.05)
+    raise RuntimeError(f"the daemon was not ready in {seconds:g} s")
+
+
 def audit_seq(response: httpx.Response) -> int | None:
     seq = response.headers.get("x-armm-audit-seq")
     return None if seq is None else int(seq)
@@ -239,13 +249,7 @@ async def run(args: argparse.Namespace) -> dict:
     try:
         headers = {"Authorization": f"Bearer {tokens['engineer']}"}
         async with httpx.AsyncClient(base_url=base, timeout=30, headers=headers) as client:
-            for _ in range(1200):
-                with contextlib.suppress(httpx.TransportError):
-                    if (await client.get("/ready")).status_code == 200:
-                        break
-                await asyncio.sleep(0.05)
-            else:
-                raise RuntimeError("the daemon was not ready in 60 s")
+            await wait_ready(client)
             taken = await client.post("/api/v1/control")
             if taken.status_code != 200:
                 raise SystemExit(f"the control lease: {taken.status_code} {taken.text}")

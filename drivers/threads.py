@@ -1,8 +1,15 @@
-"""Driver threads that must keep the normal scheduling policy, whatever their process runs at.
+"""Driver threads that must keep the normal scheduling policy, whatever their process runs at;
+and a process's niceness, given to every one of its threads.
 
 A daemon that makes its threads real-time (SCHED_FIFO) leaves these alone: a thread that waits by
 polling in a loop — dynamixel_sdk's wait for a status packet does — would, real-time, keep
 everything at normal priority on its core from running, the device's own simulator included.
+
+On Linux a niceness belongs to a thread, not to the process: ``setpriority`` on the process reaches
+the calling thread only. A thread left at the old niceness (an outbox, a bus notifier) that is
+preempted while it holds the GIL keeps the niced loop waiting as long as the busy host makes it
+wait: an arm process at −10 whose outbox stayed at 0 took 127 ms over one step with a browser
+drawing on the same cores, past the robot's watchdog. :func:`renice_threads` sets them all.
 """
 
 from __future__ import annotations
@@ -32,3 +39,13 @@ def keep_normal_priority() -> None:
 def release_normal_priority() -> None:
     """Called by such a thread as it ends (its id may be reused)."""
     NORMAL_PRIORITY.discard(threading.get_native_id())
+
+
+def renice_threads(nice: int) -> None:
+    """Every live thread of this process at ``nice`` (those it starts from now on inherit it).
+    Raises OSError (no CAP_SYS_NICE) if the calling thread's is refused; another thread that
+    ends meanwhile is skipped."""
+    os.setpriority(os.PRIO_PROCESS, 0, nice)
+    for task in os.listdir("/proc/self/task"):
+        with contextlib.suppress(OSError, ValueError):
+            os.setpriority(os.PRIO_PROCESS, int(task), nice)

@@ -64,7 +64,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers.base import ArmSpec
-from drivers.threads import normal_priority
+from drivers.threads import normal_priority, renice_threads
 
 log = logging.getLogger("armm.sim.process")
 
@@ -522,7 +522,7 @@ def _renice(nice: int) -> None:
     if nice == 0:
         return
     try:
-        os.setpriority(os.PRIO_PROCESS, 0, nice)
+        renice_threads(nice)  # the outbox's thread too: holding the GIL at the old niceness, it would hold the loop
     except OSError as exc:
         log.warning("simulation process: niceness %d refused (%s); it runs at %d", nice, exc,
                     os.getpriority(os.PRIO_PROCESS, 0))

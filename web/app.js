@@ -179,8 +179,11 @@ function beep(level) {
   } catch (error) { /* no audio device: the banner still says it */ }
 }
 
+const MAX_ALARMS = 200;  // open alarms kept (the newest); the banner counts every one
+state.alarmsDropped = 0;
 function raiseAlarm(e) {
   state.alarms.push(e);
+  if (state.alarms.length > MAX_ALARMS) { state.alarms.shift(); state.alarmsDropped += 1; }
   beep(e.level);
   renderAlarm();
 }
@@ -194,7 +197,8 @@ function renderAlarm() {
   banner.className = `alarm ${worst.level}`;
   banner.querySelector(".alarm-kind").textContent = worst.level === "warning" ? "WARNING" : "ALARM";
   banner.querySelector(".alarm-text").textContent = `[${worst.source}] ${worst.message}`;
-  banner.querySelector(".alarm-more").textContent = open.length > 1 ? `(+${open.length - 1} more)` : "";
+  const more = open.length - 1 + state.alarmsDropped;
+  banner.querySelector(".alarm-more").textContent = more > 0 ? `(+${more} more)` : "";
 }
 
 document.getElementById("alarm-ack").onclick = async () => {
@@ -203,6 +207,7 @@ document.getElementById("alarm-ack").onclick = async () => {
   const result = await post("/api/v1/alarms/ack", { through_seq: through });
   if (result.ok) {
     state.alarms = state.alarms.filter((a) => a.seq > through);
+    state.alarmsDropped = 0;
     renderAlarm();
   } else {
     document.querySelector("#alarm .alarm-more").textContent = `acknowledgement refused (${result.status})`;
@@ -434,5 +439,48 @@ document.getElementById("insert").onclick = async () => {
   showResult("catheter-result", await post("/api/v1/catheter/insert", body));
 };
 
+// ---- registration: the automatic run, point by point, and its figures -------------------------------
+
+function fixed(v, digits) { return v === null || v === undefined ? "–" : Number(v).toFixed(digits); }
+function renderRegistration(r) {
+  const box = document.getElementById("registration");
+  box.innerHTML = "";
+  const line = (text) => { const div = document.createElement("div"); div.textContent = text; box.appendChild(div); };
+  line(`in force: ${r.source}${r.accepted_at ? ` (since ${new Date(r.accepted_at * 1000).toLocaleTimeString()})` : ""}`);
+  if (r.unusable) line(`NOT READY: ${r.unusable}`);
+  const f = r.figures;
+  if (f && f.rms_mm !== undefined) {
+    line(`FRE rms ${fixed(f.rms_mm, 3)} mm (max ${fixed(f.max_mm, 3)}), leave-one-out TRE rms ${fixed(f.loo_tre_rms_mm, 3)} mm `
+      + `(max ${fixed(f.loo_tre_max_mm, 3)}), rotation error ${fixed(f.rotation_error_deg, 4)}°, ${f.pairs} pairs `
+      + `(limits: rms ${r.limits.max_rms_mm} mm, leave-one-out ${r.limits.max_loo_mm} mm)`);
+  }
+  const a = r.auto;
+  if (a.state !== "idle") {
+    line(`automatic run: ${a.state}${a.state === "running" ? `, point ${a.point} of ${a.of}` : ""}`
+      + `, ${a.pairs.length} sampled${a.error ? ` — ${a.error}` : ""}`);
+  }
+  if (r.last_refused) line(`last fit refused: ${r.last_refused.error}`);
+  if (window.armmView) window.armmView.showRegistration(a.state === "idle" ? [] : a.pairs.map((p) => p.global_mm));
+}
+
+async function pollRegistration() {
+  let running = false;
+  if (token()) {
+    const result = await request("GET", "/api/v1/registration/workspace");
+    if (result.ok) { state.registration = result.data; renderRegistration(result.data); running = result.data.auto.state === "running"; }
+  }
+  setTimeout(pollRegistration, running ? 500 : 3000);
+}
+
+document.getElementById("registration-form").onsubmit = async (event) => {
+  event.preventDefault();
+  showResult("registration-result", await post("/api/v1/registration/workspace", { auto: true }));
+  pollRegistration();
+};
+document.getElementById("registration-cancel").onclick = async () => {
+  showResult("registration-result", await request("DELETE", "/api/v1/registration/workspace/auto"));
+};
+
 if (token()) refreshAccess().then(presence); else presence();
+pollRegistration();
 connect();

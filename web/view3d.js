@@ -413,6 +413,25 @@ export class RoomView {
     setLabel(v.text, `catheter tip${angle}${current}${mt}`);
   }
 
+  // ---- the registration's points, as the automatic run samples them ---------------------------------
+
+  showRegistration(points) {
+    const key = JSON.stringify(points);
+    if (this.registration && this.registration.key === key) return;
+    if (this.registration) { this.scene.remove(this.registration.group); disposeTree(this.registration.group); }
+    const group = new THREE.Group();
+    points.forEach((p, i) => {
+      const dot = new THREE.Mesh(new THREE.SphereGeometry(10, 12, 8), new THREE.MeshBasicMaterial({ color: 0x48dbfb }));
+      dot.position.set(...p);
+      const text = label(`#${i + 1}`, "label3d");
+      text.position.set(p[0], p[1], p[2] + 25);
+      group.add(dot, text);
+    });
+    this.scene.add(group);
+    this.registration = { group, key, points: points.length };
+    this.requestRender();
+  }
+
   // ---- a deflection's plan, before it is confirmed ------------------------------------------------
 
   showPreview(plan) {
@@ -497,6 +516,7 @@ export class RoomView {
     return { arms, bodies, objects, catheter: Boolean(this.catheter && this.catheter.group.visible),
              frames: this.frames, renders: this.renders, renderer: this.gpu,
              gizmo: this.gizmo ? this.gizmo.marker.position.toArray() : null,
+             registration_points: this.registration ? this.registration.points : 0,
              preview: this.preview ? { coil_mm: this.preview.plan.coil.position_mm,
                                        current_a: this.preview.plan.current_a } : null };
   }

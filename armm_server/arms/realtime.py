@@ -23,7 +23,7 @@ import sys
 import threading
 from dataclasses import asdict, dataclass, field
 
-from drivers.threads import NORMAL_PRIORITY
+from drivers.threads import NORMAL_PRIORITY, renice_threads
 
 _MCL_CURRENT, _MCL_FUTURE = 1, 2
 
@@ -69,7 +69,7 @@ def apply(enabled: bool, priority: int, cpus: list[int] | None, lock_memory: boo
             status.memory_locked = _mlockall(status)
     if status.policy != "SCHED_FIFO" and nice:
         try:
-            os.setpriority(os.PRIO_PROCESS, 0, nice)
+            renice_threads(nice)  # every thread: one left behind holding the GIL would hold the loop
         except OSError as exc:
             status.refused.append(f"niceness {nice}: {exc} (grant CAP_SYS_NICE, or a nice limit in "
                                   "/etc/security/limits.conf)")

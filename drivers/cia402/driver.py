@@ -7,9 +7,10 @@ towards the target at the slew limit: a current is ramped, never stepped, up and
 
 A cycle whose exchange fails is counted in ``link.missed`` (and logged, at most every 10 s) and
 tried again with the setpoint held; no exchange for :data:`LOST_AFTER_S` and at least two failures in
-a row make the transport one that stops answering (a late SDO reply, or a thread denied the GIL for a
-moment, costs a cycle, not the coil current; over CANopen each failure waits out its 0.1 s SDO
-timeout, so a silent drive is lost on the second, 0.2 s after its last answer).
+a row make the transport one that stops answering (a thread denied the GIL for a moment costs a
+cycle, not the coil current; a reply that comes after its request timed out is read as the next
+request's and that transfer is tried again, costing nothing; over CANopen each failure waits out
+its 0.1 s SDO timeout, so a silent drive is lost on the second, 0.2 s after its last answer).
 
 Faults: a drive in fault, a transport that stops answering, ``ramp_to_zero`` (estop) or
 ``close`` (shutdown) all put the target at 0 A, and a fault also drops the setpoint to 0 (the

@@ -86,6 +86,7 @@ class CANopenTransport(Cia402Transport):
         self.interface, self.channel, self.node_id, self.bitrate = interface, channel, node_id, bitrate
         self.timeout_s = timeout_s
         self.rated_current_a = 0.0
+        self.stale_replies = 0  # replies to an earlier transfer, read as this one's and tried again
         self._network = None
         self._node = None
         self._mode: int | None = None
@@ -119,17 +120,30 @@ class CANopenTransport(Cia402Transport):
         if self.rated_current_a <= 0:
             raise TransportError(f"node {self.node_id} reports a rated current of {self.rated_current_a} A")
 
+    def _transfer(self, what: str, index: int, transfer):
+        """One SDO transfer, tried again once when the answer was another transfer's: a reply that
+        came after its request had timed out (a busy host) sits in canopen's queue and is read as the
+        answer to the next request ("Unexpected response"). The transfers here are idempotent (a
+        read, or a write of a value a cycle writes anyway), so the second try is safe, and a single
+        late reply costs no cycle."""
+        for attempt in (1, 2):
+            try:
+                return transfer()
+            except Exception as exc:
+                if attempt == 1 and "Unexpected response" in str(exc):
+                    self.stale_replies += 1
+                    continue
+                raise TransportError(f"node {self.node_id}: {what} 0x{index:04X}: {exc}") from exc
+        raise AssertionError("unreachable")
+
     def _read(self, index: int) -> int:
-        try:
-            return int(self._node.sdo[index].raw)  # type: ignore[union-attr]
-        except Exception as exc:
-            raise TransportError(f"node {self.node_id}: reading 0x{index:04X}: {exc}") from exc
+        return int(self._transfer("reading", index, lambda: self._node.sdo[index].raw))  # type: ignore[union-attr]
 
     def _write(self, index: int, value: int) -> None:
-        try:
+        def write() -> None:
             self._node.sdo[index].raw = value  # type: ignore[union-attr]
-        except Exception as exc:
-            raise TransportError(f"node {self.node_id}: writing 0x{index:04X}: {exc}") from exc
+
+        self._transfer("writing", index, write)
 
     def exchange(self, controlword: int, target_permille: int, mode: int) -> DriveReading:
         """Three SDO transfers a cycle in the steady state (controlword, statusword, current): the

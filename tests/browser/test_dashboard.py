@@ -3,47 +3,17 @@ drawn by WebGL on Chromium's software renderer (SwiftShader)."""
 
 from __future__ import annotations
 
-import contextlib
 import re
-import shutil
+from pathlib import Path
 
 import pytest
 
 from armm_server.config import ArmmConfig
+from tests.browser.chromium import ARGS, CHROMIUM, chromium_below_the_daemon
+from tests.browser.conftest import console_config
 from tests.conftest import client_for, served, served_daemon, token_for
 
 pytestmark = pytest.mark.browser
-
-CHROMIUM = shutil.which("chromium") or "/usr/bin/chromium"
-ARGS = ["--headless=new", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-        "--disable-background-networking", "--disable-component-update", "--disable-sync",
-        "--disable-dev-shm-usage", "--use-angle=swiftshader", "--enable-unsafe-swiftshader"]
-
-
-def chromium_below_the_daemon(niceness: int = 10) -> None:
-    """Chromium's threads of this test run at ``niceness``. Run as root, its GPU process raises
-    itself to nice -8, and drawing WebGL in software (SwiftShader) there would take the CPU from
-    the daemon under test and from the simulated devices, which a console on another machine
-    never does."""
-    import os
-    from pathlib import Path
-
-    mine = {os.getpid()}
-    for entry in sorted(Path("/proc").glob("[0-9]*"), key=lambda e: int(e.name)):
-        try:
-            ppid = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
-            if ppid in mine:
-                mine.add(int(entry.name))
-        except (OSError, ValueError, IndexError):
-            continue
-    for pid in mine - {os.getpid()}:
-        with contextlib.suppress(OSError):
-            if not (Path(f"/proc/{pid}/comm").read_text().startswith("chrom")):
-                continue
-            for task in Path(f"/proc/{pid}/task").iterdir():
-                with contextlib.suppress(OSError):
-                    os.setpriority(os.PRIO_PROCESS, int(task.name), niceness)
-
 
 @pytest.fixture
 async def browser():
@@ -68,6 +38,16 @@ async def live_page(browser, address: str, config: ArmmConfig):
     await page.wait_for_function("window.armmView && window.armmView.describe().frames > 0", timeout=10_000)
     chromium_below_the_daemon()  # its GPU process's threads, now that it draws
     return page
+
+
+SHOTS = Path(__file__).resolve().parents[2] / "build" / "screenshots"
+
+
+async def shot(page, name: str) -> None:
+    """A screenshot of the console as the test left it, into build/screenshots/ (README: the copies
+    in docs/screenshots/ come from there)."""
+    SHOTS.mkdir(parents=True, exist_ok=True)
+    await page.screenshot(path=str(SHOTS / f"{name}.png"))
 
 
 async def scene(page) -> dict:
@@ -140,7 +120,8 @@ async def test_dashboard_goes_live_shows_both_arms_and_follows_a_target(config: 
             await page.click(f".presets button[data-view={view}]")
             await page.wait_for_timeout(100)
             assert (await pixels(page))["checksum"] != moved["checksum"], view
-        await page.screenshot(path=str(tmp_path / "console.png"))
+        await page.click(".presets button[data-view=front]")
+        await shot(page, "console")
         assert not errors, errors
 
 
@@ -188,7 +169,7 @@ async def test_dashboard_draws_obstacles_and_the_closest_pair(config: ArmmConfig
         assert drawn["objects"]["OBS"] == {"shown": True, "label": "OBS"}
         assert drawn["bodies"]["OBS"] == "visible"
         assert await page.evaluate(COUNT_COLOUR, [0xfe, 0xca, 0x57, 60]) > 20
-        await page.screenshot(path=str(tmp_path / "obstacles.png"))
+        await shot(page, "obstacles")
 
 
 async def test_dashboard_deflects_the_catheter_and_shows_the_coil_and_the_tip(config: ArmmConfig, browser) -> None:
@@ -205,6 +186,7 @@ async def test_dashboard_deflects_the_catheter_and_shows_the_coil_and_the_tip(co
         previewed = (await scene(page))["preview"]
         assert previewed is not None and daemon.catheter.plan is None
         assert "plan: " in (await page.text_content("#deflect-preview") or "")
+        await shot(page, "deflection-preview")
         await page.click("#deflect-confirm")
         await page.wait_for_function("document.getElementById('catheter-result').textContent.includes('202')")
         assert (await scene(page))["preview"] is None
@@ -266,9 +248,9 @@ async def test_dashboard_logs_in_with_its_token_holds_control_by_presence_and_an
     presence renewed while the tab holds control; once the tab is closed, the lease lapses and the
     moving arm goes to standby ('operator absent')."""
     from armm_server.access.roles import Role
-    from tests.conftest import config_with, until
+    from tests.conftest import until
 
-    config = config_with(operator={"presence_timeout_s": 1.5})
+    config = console_config(operator={"presence_timeout_s": 1.5})
     async with served(config) as (address, system):
         async with client_for(address, config) as client:
             await client.delete("/api/v1/control")  # the suites' token lets go: the tab takes control
@@ -325,9 +307,12 @@ async def test_a_hand_driven_into_an_arm_raises_an_alarm_heard_and_acknowledged(
         await until(lambda: str(system.arms["ur5"].state) == "emergency_standby", 10.0)
         await page.wait_for_selector("#alarm:not([hidden])", timeout=10_000)
         banner = await page.text_content("#alarm") or ""
-        assert "emergency_standby" in banner and "hand" in banner, banner
         assert "WARNING" in banner or "ALARM" in banner  # in words, not by colour alone
+        # the banner names the worst of the open alarms; the arm's is among them
+        raised = await page.evaluate("window.armm.alarms.map(a => a.message)")
+        assert any("emergency_standby" in m and "hand" in m for m in raised), raised
         assert await page.evaluate("window.armm.sounds") >= 1
+        await shot(page, "alarm")
         drawn = await scene(page)
         assert drawn["objects"]["HAND"]["label"].startswith("HAND (hand, trigger ")
         assert "emergency_standby" in drawn["arms"]["ur5"]["label"]
@@ -376,3 +361,31 @@ async def test_a_target_dragged_in_3d_is_sent_only_on_move_and_reached(config: A
         await until(lambda: str(system.arms["ur5"].state) == "reached", 30.0)
         reached = system.arms["ur5"].as_dict()["tcp"]["position_mm"]
         assert max(abs(a - b) for a, b in zip(reached, [300, -250, 350], strict=True)) < 1.5
+
+
+async def test_the_registration_run_shows_its_points_in_3d_and_its_figures(browser, tmp_path) -> None:
+    """The automatic run started from the console: its points appear in 3D as the UR10 samples
+    them, and when it ends the fit's FRE, leave-one-out TRE and rotation error are shown."""
+    from tests.integration.test_registration import TRUTH
+
+    points = [[-450, -200, 300], [-250, -200, 450], [-350, 250, 300], [-250, 150, 350]]
+    config = console_config(tracking={"registration": {"store": str(tmp_path / "registration.json"),
+                                                    "reference_points_mm": points, "speed_mm_s": 250.0,
+                                                    "samples": 6, "settle_s": 0.5}})
+    config = config.model_copy(update={"simulation": config.simulation.model_copy(
+        update={"tracker_to_global": TRUTH.tolist()})})
+    async with served(config) as (address, _system):
+        page = await live_page(browser, address, config)
+        await page.wait_for_function("document.getElementById('registration').textContent.includes('in force')")
+        await page.click("#registration-start")
+        await page.wait_for_function("document.getElementById('registration-result').textContent.includes('(202)')")
+        await page.wait_for_function("window.armmView.describe().registration_points >= 2", timeout=60_000)
+        await page.wait_for_function("document.getElementById('registration').textContent.includes('FRE rms')",
+                                     timeout=90_000)
+        text = await page.text_content("#registration") or ""
+        assert "in force: auto" in text and "leave-one-out TRE rms" in text and "rotation error" in text, text
+        assert "automatic run: done" in text and "4 sampled" in text, text
+        fre = float(re.search(r"FRE rms ([0-9.]+) mm", text).group(1))
+        assert fre < 1.0
+        assert (await scene(page))["registration_points"] == 4
+        await shot(page, "registration")

@@ -93,7 +93,9 @@ async def test_without_fifo_the_arm_processes_go_before_ordinary_work_and_publis
                 assert "niceness -10" in said["refused"][0]
                 assert any(e.kind == "realtime" and name in e.message for e in system.events.recent(100))
             else:
-                assert said["nice"] == -10 and os.getpriority(os.PRIO_PROCESS, arm.pid) == -10
+                assert said["nice"] == -10
+                threads = [int(t) for t in os.listdir(f"/proc/{arm.pid}/task")]  # each: a niceness is a thread's
+                assert len(threads) > 1 and all(os.getpriority(os.PRIO_PROCESS, t) == -10 for t in threads)
         # the planner's parts, placed, for the console's 3D view: capsules along the chain, the tool
         frame = system.arms["ur10"].telemetry()
         capsules = [p for p in frame["parts"] if p["kind"] == "capsule"]

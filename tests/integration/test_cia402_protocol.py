@@ -150,3 +150,35 @@ async def test_in_the_daemon_an_amplifier_fault_shows_in_the_catheter_status_and
         assert (await client.post("/api/v1/estop")).status_code == 200
         await settle(system.amplifier, lambda s: abs(s.current_a) < 0.02)
         assert system.amplifier.status().target_current_a == 0.0
+
+
+async def test_a_late_reply_to_an_earlier_transfer_costs_no_cycle() -> None:
+    """A reply that arrives after its request timed out (a busy host) is read by canopen as the
+    answer to the next request. The transport tries that transfer again: no cycle is missed, the
+    link stays up and the current follows its ramp."""
+    async with drive() as (driver, _simulator):
+        sdo = driver.transport._node.sdo
+        send = sdo.send_request
+        injected, last_cycle = [0], [-1]
+
+        def late_reply_after(request: bytes) -> None:
+            command = request[0] & 0xE0
+            due = driver.cycles % 7 == 3 and driver.cycles != last_cycle[0]
+            if command in (0x20, 0x40) and injected[0] < 5 and due:
+                injected[0] += 1
+                last_cycle[0] = driver.cycles  # one late reply in a cycle
+                # the earlier transfer's reply, there before this one's (canopen emptied the queue
+                # just before sending): an upload's answer to a download, or the reverse
+                stale = b"\x4b" if command == 0x20 else b"\x60"
+                sdo.responses.put(stale + bytes(request[1:4]) + b"\x00\x00\x00\x00")
+            send(request)
+
+        missed = driver.link.missed
+        sdo.send_request = late_reply_after
+        driver.set_current(2.0)
+        await settle(driver, lambda s: abs(s.current_a - 2.0) < 0.05)
+        while injected[0] < 5:
+            await asyncio.sleep(0.02)
+        sdo.send_request = send
+        assert driver.transport.stale_replies == 5
+        assert driver.link.missed == missed and driver.link.state == LinkState.CONNECTED and driver.fault is None

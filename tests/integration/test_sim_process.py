@@ -34,7 +34,8 @@ async def test_the_default_run_serves_every_device_from_a_process_of_its_own(cap
         assert sim.served["amplifier"] == "udp_multicast:239.74.163.1"
         # served first on a busy host (simulation.nice), or the refusal said in the log
         refused = any("niceness -5 refused" in r.getMessage() for r in caplog.records)
-        assert sim.nice == -5 and (refused or os.getpriority(os.PRIO_PROCESS, sim.pid) == -5)
+        threads = [int(t) for t in os.listdir(f"/proc/{sim.pid}/task")]  # each: a niceness is a thread's
+        assert sim.nice == -5 and (refused or all(os.getpriority(os.PRIO_PROCESS, t) == -5 for t in threads))
 
         async def ready() -> bool:
             return (await client.get("/ready")).status_code == 200

@@ -1,0 +1,27 @@
+"""The browser tests' room: config.yaml's, its arms at 125 Hz (a CB3's rate) instead of 500.
+
+Chromium drawing the 3D view in software (no GPU here) takes about a core; beside it, two arm
+loops and their simulated controllers at 500 Hz leave the simulated devices short of CPU on a
+2-core host, and a stall past the robot's 100 ms watchdog stops an arm the test is watching. The
+console is what these tests are about; the loops at 500 Hz are tested without a browser."""
+
+from __future__ import annotations
+
+import pytest
+
+from armm_server.config import ArmmConfig
+from tests.conftest import config_with
+
+CONSOLE_RATE_HZ = 125
+
+
+def console_config(**changes: object) -> ArmmConfig:
+    """:func:`tests.conftest.config_with`, the arms at :data:`CONSOLE_RATE_HZ`."""
+    arms = {name: {**arm, "control_rate_hz": CONSOLE_RATE_HZ}
+            for name, arm in config_with().model_dump()["arms"].items()}
+    return config_with(**{"arms": arms, **changes})
+
+
+@pytest.fixture
+def config() -> ArmmConfig:
+    return console_config()
