@@ -7,7 +7,8 @@ and measures:
 1. the **default scene**: the 3D view's frames drawn per second, its draw time per frame (the
    CPU side: WebGL work is queued to the GPU process), and the telemetry's bytes per second;
 2. **50 objects**: as many simulated bodies, each registered as an obstacle, the same figures;
-3. **memory** over ``--minutes`` (10 by default) with the 50 objects: the page's JS heap and the
+3. **memory** over ``--minutes`` (10 by default) with the 50 objects: the page's live JS heap
+   (after a full collection, ``--js-flags=--expose-gc``) and the
    browser's processes' resident memory every 10 s, with the growth of the heap from the second
    minute (the plots' 60 s have filled) to the last.
 
@@ -36,7 +37,8 @@ from bench.control_loop import DOWN, TARGETS
 from bench.load import children, mover, start_daemon, wait_ready
 from tests.browser.chromium import ARGS, CHROMIUM, chromium_below_the_daemon
 
-SAMPLE = """() => { const v = window.armmView; const t = [...v.renderTimes].sort((a, b) => a - b);
+SAMPLE = """() => { if (window.gc) window.gc();  // the live heap, not garbage yet to be collected
+    const v = window.armmView; const t = [...v.renderTimes].sort((a, b) => a - b);
     return { renders: v.renders, frames: window.armm.frames, bytes: window.armm.bytes,
              heap: performance.memory ? performance.memory.usedJSHeapSize : null,
              draw_p50_ms: t[Math.floor(t.length / 2)], draw_p99_ms: t[Math.floor(t.length * 0.99)],
@@ -112,7 +114,8 @@ async def run(args: argparse.Namespace) -> dict:
             (await client.post("/api/v1/control")).raise_for_status()
             stop = asyncio.Event()
             moving = asyncio.create_task(mover(client, stop))
-            browser = await p.chromium.launch(executable_path=CHROMIUM, args=[*ARGS, "--enable-precise-memory-info"],
+            browser = await p.chromium.launch(executable_path=CHROMIUM, args=[*ARGS, "--enable-precise-memory-info",
+                                                                             "--js-flags=--expose-gc"],
                                               headless=True)
             chromium_below_the_daemon()
             page = await browser.new_page(viewport={"width": 1600, "height": 1000})

@@ -78,6 +78,10 @@ def object_dictionary():
     return od
 
 
+#: canopen's words for an answer that was another transfer's: of another kind, or for another object
+LATE_REPLY = ("Unexpected response", "Node returned a value for")
+
+
 class CANopenTransport(Cia402Transport):
     """SDO exchanges with a CiA 402 node on any python-can bus (virtual, socketcan, udp_multicast…)."""
 
@@ -123,14 +127,14 @@ class CANopenTransport(Cia402Transport):
     def _transfer(self, what: str, index: int, transfer):
         """One SDO transfer, tried again once when the answer was another transfer's: a reply that
         came after its request had timed out (a busy host) sits in canopen's queue and is read as the
-        answer to the next request ("Unexpected response"). The transfers here are idempotent (a
+        answer to the next request (:data:`LATE_REPLY`). The transfers here are idempotent (a
         read, or a write of a value a cycle writes anyway), so the second try is safe, and a single
         late reply costs no cycle."""
         for attempt in (1, 2):
             try:
                 return transfer()
             except Exception as exc:
-                if attempt == 1 and "Unexpected response" in str(exc):
+                if attempt == 1 and any(words in str(exc) for words in LATE_REPLY):
                     self.stale_replies += 1
                     continue
                 raise TransportError(f"node {self.node_id}: {what} 0x{index:04X}: {exc}") from exc

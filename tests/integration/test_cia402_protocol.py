@@ -168,9 +168,16 @@ async def test_a_late_reply_to_an_earlier_transfer_costs_no_cycle() -> None:
                 injected[0] += 1
                 last_cycle[0] = driver.cycles  # one late reply in a cycle
                 # the earlier transfer's reply, there before this one's (canopen emptied the queue
-                # just before sending): an upload's answer to a download, or the reverse
-                stale = b"\x4b" if command == 0x20 else b"\x60"
-                sdo.responses.put(stale + bytes(request[1:4]) + b"\x00\x00\x00\x00")
+                # just before sending): an upload's answer to a download, a download's to an upload,
+                # or an upload's for another object
+                where = bytes(request[1:4])
+                if command == 0x20:
+                    stale = b"\x4b"
+                elif injected[0] % 2:
+                    stale = b"\x60"
+                else:  # an upload's answer for another object ("Node returned a value for … instead")
+                    stale, where = b"\x4b", bytes([request[1] ^ 0x01, request[2], request[3]])
+                sdo.responses.put(stale + where + b"\x00\x00\x00\x00")
             send(request)
 
         missed = driver.link.missed
