@@ -201,11 +201,25 @@ class TrackingConfig(_Section):
     tracker_to_global: list[list[Finite]] = Field(
         default_factory=lambda: np.eye(4).tolist(), description="T_O^G, until a registration replaces it"
     )
+    camera_rig_file: str | None = Field(
+        None, description="the cameras the console draws: a rig file (drivers/natnet/rig.py's format, in {G}); "
+                          "unset: the simulated tracker's rig when it is simulated by its cameras, else none")
 
     @field_validator("tracker_to_global")
     @classmethod
     def _rigid(cls, value: list[list[float]]) -> list[list[float]]:
         return _check_rigid(value)
+
+    @field_validator("camera_rig_file")
+    @classmethod
+    def _rig_readable(cls, value: str | None) -> str | None:
+        if value is not None:
+            from drivers.natnet.rig import read_rig
+
+            if not Path(value).is_file():
+                raise ValueError(f"camera_rig_file {value!r} does not exist")
+            read_rig(value)  # a ValueError naming the camera at fault
+        return value
 
 
 def _check_rigid(value: list[list[float]]) -> list[list[float]]:

@@ -39,11 +39,14 @@ class Daemon:
             config.tracking.registration, np.array(config.tracking.tracker_to_global), arms=system.arms,
             tracking=system.tracking, objects=system.objects, events=system.events, start_job=system.start_job,
             coil_live=self._coil_live, worker=system.worker)
+        system.tracking.add_users(self.catheter.bodies_used)
+        system.tracking.add_users(self.registration.bodies_used)
         system.tracking.set_registration(self.registration.T)  # a stored registration outranks the config's
         ws = config.workspace
         self.telemetry = Telemetry(
             config.telemetry.rate_hz, self._sample,
-            {"workspace": {"center_mm": list(ws.center_mm), "radius_mm": ws.radius_mm, "floor_z_mm": ws.floor_z_mm}},
+            {"workspace": {"center_mm": list(ws.center_mm), "radius_mm": ws.radius_mm, "floor_z_mm": ws.floor_z_mm},
+             "cameras": system.camera_rig},
             system.events, system.health)
         system.on_estop(self.catheter.stop)  # the coil current ramps to 0, the CID stops, a deflection ends
         system.on_shutdown(self.catheter.close)

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import gc
 import logging
 import sys
@@ -37,6 +38,7 @@ from drivers.base import (
     LinkState,
     TrackerDriver,
 )
+from drivers.natnet.rig import read_rig
 from drivers.registry import SIMULATION, SIMULATION_PROCESS, driver_class, load
 from planner.avoidance import ObstacleSet
 
@@ -159,6 +161,7 @@ class System:
         self.objects = ObjectRegistry(config.hand.label, hand_radius_m=config.hand.radius_mm * 1e-3)
         for arm in self.local_arms.values():
             arm.obstacle_source = self._obstacles_for
+        self.tracking.add_users(self._bodies_followed)
         self.started_ns = time.monotonic_ns()
         self.lag = LagProbe()
         self._tasks: list[asyncio.Task] = []
@@ -495,9 +498,25 @@ class System:
 
     # ---- views --------------------------------------------------------------------------------
 
+    @functools.cached_property
+    def camera_rig(self) -> list[dict]:
+        """The tracker's cameras for the console (tracking.camera_rig_file, or the simulated rig)."""
+        path = self.config.tracking.camera_rig_file
+        simulated = self.config.simulation.tracker
+        if path is None and (simulated is None or simulated.model != "cameras"):
+            return []
+        cameras, _ = read_rig(path or (simulated.rig_file if simulated is not None else None))
+        return [c.as_dict() for c in cameras]
+
+    def _bodies_followed(self) -> list[tuple[str, str]]:
+        """The bodies the dynamic obstacles and the hand follow (a static one was placed once)."""
+        return [(o.obstacle.body, f"{'hand' if o.obstacle.is_hand else 'obstacle'} {label}")
+                for label, o in self.objects.objects.items() if o.obstacle.dynamic]
+
     def world_dict(self) -> dict:
         world = self.tracking.world.value
         assert world is not None
+        in_use = self.tracking.in_use()
         return {"stamp_ns": world.stamp_ns, "frame_number": world.frame_number,
-                "bodies": [b.as_dict() for b in world.bodies.values()],
+                "bodies": [{**b.as_dict(), "in_use": in_use.get(b.name, [])} for b in world.bodies.values()],
                 "objects": [self.objects.describe(label, world) for label in self.objects.objects]}

@@ -5,6 +5,11 @@ unseen for ``lost_after_s`` (default 50 ms, 6 frames), and a velocity from a con
 least-squares fit over the last few valid frames (stamped with the tracker's own clock), which
 the planner's moving-obstacle feed-forward uses. The model is immutable and published whole, so
 a reader always sees one consistent frame.
+
+Some bodies are *in use*: a dynamic obstacle or the hand follows one, the catheter's base rides on
+one, an automatic registration samples one. Whoever uses a body says so (:meth:`TrackingTask.
+add_users`); a body in use that is lost is an error, not a warning, and names what it stops, and
+the world's view lists each body's uses (the console's watchdog sounds while one is not updating).
 """
 
 from __future__ import annotations
@@ -13,6 +18,7 @@ import asyncio
 import logging
 import time
 from collections import deque
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -97,7 +103,20 @@ class TrackingTask:
         self.world: Latest[WorldModel] = Latest(WorldModel(time.monotonic_ns(), 0, 0.0))
         self._filters: dict[str, ConstantVelocityFilter] = {}
         self._silent = False
+        self._users: list[Callable[[], Iterable[tuple[str, str]]]] = []
         health.register(COMPONENT)
+
+    def add_users(self, users: Callable[[], Iterable[tuple[str, str]]]) -> None:
+        """A source of ``(body, what uses it)`` pairs, asked each time (uses come and go)."""
+        self._users.append(users)
+
+    def in_use(self) -> dict[str, list[str]]:
+        """Each body in use now, and what uses it."""
+        out: dict[str, list[str]] = {}
+        for users in self._users:
+            for body, what in users():
+                out.setdefault(body, []).append(what)
+        return out
 
     @property
     def silent(self) -> bool:
@@ -141,10 +160,18 @@ class TrackingTask:
         for name, body in world.bodies.items():
             lost = (now_ns - body.last_seen_ns) / 1e9 > self.lost_after_s
             if lost and not body.lost:
-                self.events.emit(COMPONENT, "tracking", f"body {name} lost", logging.WARNING, body=name)
+                self._report_lost(name)
             bodies[name] = BodyState(name, body.position, body.rotation, False, lost,
                                      np.zeros(3) if lost else body.velocity, body.last_seen_ns, body.mean_error)
         return WorldModel(now_ns, world.frame_number, world.device_time_s, bodies)
+
+    def _report_lost(self, name: str) -> None:
+        uses = self.in_use().get(name)
+        if uses:
+            self.events.emit(COMPONENT, "tracking", f"body {name} lost while in use ({', '.join(uses)})",
+                             logging.ERROR, body=name, in_use=uses)
+        else:
+            self.events.emit(COMPONENT, "tracking", f"body {name} lost", logging.WARNING, body=name)
 
     def ingest(self, frame: TrackerFrame) -> WorldModel:
         """Fold one tracker frame into a new WorldModel (pure apart from the filters and events)."""

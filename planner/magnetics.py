@@ -480,6 +480,22 @@ class DeflectionModel:
         return (np.array([(1.0 - self.gamma) * L, 0.0]) + self.gamma * L * np.array([math.cos(Theta), math.sin(Theta)])
                 + 0.5 * self.magnet_length * np.array([math.cos(theta), math.sin(theta)]))
 
+    def shape(self, theta: float, samples: int = 16) -> np.ndarray:
+        """The segment's predicted centreline at tip angle θ, in the bending plane (m; base at the
+        origin, along x): the beam as a circular arc of length L turning through θ (the exact
+        shape under the pure end moment the pseudo-rigid-body constants are fitted to; its end
+        lies within 1 % of L of the model's link end up to 75°), then the magnet straight along θ.
+        ``samples`` points on the arc, then the magnet's far end: for drawing the bend."""
+        L = self.free_length
+        s = np.linspace(0.0, L, samples)
+        if abs(theta) < 1e-9:
+            arc = np.column_stack([s, np.zeros_like(s)])
+        else:
+            k = theta / L  # curvature
+            arc = np.column_stack([np.sin(k * s) / k, (1.0 - np.cos(k * s)) / k])
+        end = arc[-1] + self.magnet_length * np.array([math.cos(theta), math.sin(theta)])
+        return np.vstack([arc, end])
+
     def loads(self, theta: float, Theta: float, current: float, beta: float, B1: np.ndarray, G1: np.ndarray
               ) -> float:
         """Moment about the pivot (N·m) of the magnet's torque and force at tip angle θ."""

@@ -32,18 +32,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from drivers.base import BodySample
+from drivers.natnet.rig import read_rig
 from planner.arm_geometry import ur_capsules
 from planner.kinematics import ArmKinematics
 from planner.labelling import MarkerTemplate, label
 from planner.se3 import invert_transform
 from planner.triangulation import Camera, CameraSet, triangulate
 from simulators.world import SimWorld
-
-RIGS = Path(__file__).resolve().parent / "rigs"
-DEFAULT_RIG = RIGS / "armm-flex13x8.yaml"
 
 
 @dataclass(frozen=True)
@@ -63,16 +60,10 @@ class ErrorModel:
 
 
 def load_rig(path: str | Path | None = None) -> tuple[list[Camera], dict]:
-    """The cameras of a rig file (and the file's other keys)."""
-    data = yaml.safe_load(Path(path or DEFAULT_RIG).read_text())
-    defaults = data.get("defaults", {})
-    cameras = []
-    for spec in data["cameras"]:
-        s = {**defaults, **spec}
-        cameras.append(Camera.looking_at(
-            str(s["name"]), np.array(s["position_m"], dtype=float), np.array(s["target_m"], dtype=float),
-            float(s.get("fov_h_deg", 56.0)), float(s.get("fov_v_deg", 46.0)), int(s.get("width", 1280)),
-            int(s.get("height", 1024)), max_range=float(s.get("max_range_m", 6.0))))
+    """The cameras of a rig file (drivers.natnet.rig's format; its default rig when None)."""
+    specs, data = read_rig(path)
+    cameras = [Camera.looking_at(c.name, np.array(c.position_m), np.array(c.target_m), c.fov_h_deg, c.fov_v_deg,
+                                 c.width, c.height, max_range=c.max_range_m) for c in specs]
     return cameras, data
 
 

@@ -37,7 +37,7 @@ function connect() {
   socket.onmessage = (message) => {
     state.bytes += message.data.length;  // telemetry received, for the bench (characters ≈ bytes: JSON is ASCII)
     const frame = JSON.parse(message.data);
-    if (frame.type === "snapshot" && frame.workspace) state.workspace = frame.workspace;
+    if (frame.type === "snapshot") { state.workspace = frame.workspace || state.workspace; state.cameras = frame.cameras || []; }
     state.frame = frame;
     state.frames += 1;
     setConnection("live");
@@ -70,8 +70,19 @@ function renderArms(arms) {
         <div class="mono">link <span class="link"></span></div>
         <div class="lamps"><span class="lamp rtde"></span> <span class="lamp program"></span> <span class="lamp stream"></span></div>
         <div class="mono">owner <span class="owner"></span></div>
-        <div class="mono">loop <span class="loop"></span></div>`;
+        <div class="mono">loop <span class="loop"></span></div>
+        <div class="arm-commands"><button type="button" class="standby" title="stop where it is, keep the target">standby</button>
+          <button type="button" class="resume" title="carry on to the target (from standby, stalled, or emergency standby once the hand is clear)">resume</button>
+          <button type="button" class="restart" title="bring a faulted arm's control process back (idle, no target)">restart</button>
+          <span class="command-result result"></span></div>`;
       box.appendChild(card);
+      for (const command of ["standby", "resume", "restart"]) {
+        card.querySelector(`button.${command}`).onclick = async () => {
+          const result = await post(`/api/v1/arms/${arm.name}/${command}`);
+          card.querySelector(".command-result").textContent = result.ok ? `${command}: accepted (${result.status})`
+            : `${command} refused (${result.status}): ${detailText(result.data.detail)}`;
+        };
+      }
       const option = document.createElement("option");
       option.value = arm.name;
       option.textContent = arm.name;
@@ -105,6 +116,10 @@ function renderArms(arms) {
     lamp("program", arm.program_running, "program running", "program stopped");
     lamp("stream", !arm.stream_silent, "states arriving", "state stream silent");
     card.querySelector(".owner").textContent = arm.owner ? `${arm.owner.holder} (${arm.owner.purpose})` : "none";
+    const can = { standby: !["estop", "fault", "standby"].includes(arm.state),
+                  resume: ["standby", "stalled", "emergency_standby"].includes(arm.state),
+                  restart: arm.state === "fault" };
+    for (const [command, ok] of Object.entries(can)) card.querySelector(`button.${command}`).disabled = !ok;
     const l = arm.loop;
     card.querySelector(".loop").textContent = l ? `period ${l.last_period_ms.toFixed(2)} ms, step ${l.last_step_us} µs `
       + `(max ${l.max_step_us}), ${l.skipped_samples} skipped, ${l.late_periods} late` : "-";
@@ -164,10 +179,13 @@ function beep(level) {
   if (now - lastBeep < 1000) return;  // one sound a second, however many alarms come at once
   lastBeep = now;
   state.sounds += 1;
+  play(level === "warning" ? [660] : [880, 880]);
+}
+
+function play(tones) {
   try {
     audio = audio || new AudioContext();
     if (audio.state === "suspended") audio.resume();
-    const tones = level === "warning" ? [660] : [880, 880];
     tones.forEach((hz, i) => {
       const osc = audio.createOscillator(), gain = audio.createGain();
       osc.frequency.value = hz;
@@ -216,19 +234,37 @@ document.getElementById("alarm-ack").onclick = async () => {
 
 // ---- the tracker, body by body --------------------------------------------------------------------
 
+// The watchdog (as SlicerIGT's): a body in use (a dynamic obstacle or the hand follows it, the
+// catheter's base rides on it, the automatic registration samples it) that stops updating is
+// marked in its row and sounds every WATCHDOG_REPEAT_S until it updates again or nobody uses it.
+const WATCHDOG_AFTER_S = 0.2, WATCHDOG_REPEAT_S = 2.0;
 state.bodySince = {};
+state.watchdog = { stale: [], sounds: 0, lastSound: 0 };
 function renderTracker(world) {
   const body = document.querySelector("#tracker tbody");
   const now = Date.now() / 1000;
-  const rows = [];
+  const rows = [], stale = [];
   for (const b of world.bodies || []) {
     const look = b.lost ? "LOST" : b.valid ? "visible" : "not seen";
     const was = state.bodySince[b.name];
     if (!was || was.look !== look) state.bodySince[b.name] = { look, since: now };
     const since = now - state.bodySince[b.name].since;
-    rows.push([b.name, look, `${since.toFixed(0)} s`, b.valid ? `${b.mean_error_mm.toFixed(3)} mm` : "–"]);
+    const uses = b.in_use || [];
+    let use = uses.length ? `in use: ${uses.join(", ")}` : "";
+    if (uses.length && look !== "visible" && since >= WATCHDOG_AFTER_S) {
+      stale.push(b.name);
+      use = `NOT UPDATING ${since.toFixed(1)} s — ${use}`;
+    }
+    rows.push([b.name, look, `${since.toFixed(0)} s`, b.valid ? `${b.mean_error_mm.toFixed(3)} mm` : "–", use]);
   }
-  const text = JSON.stringify(rows.map((r) => [r[0], r[1], r[3]]));
+  const w = state.watchdog;
+  w.stale = stale;
+  if (stale.length && now - w.lastSound >= WATCHDOG_REPEAT_S) {
+    w.lastSound = now;
+    w.sounds += 1;
+    play([520, 390]);  // falling: a body gone, unlike the alarms' tones
+  }
+  const text = JSON.stringify(rows.map((r) => [r[0], r[1], r[3], r[4].replace(/[0-9.]+ s —/, "")]));
   const seconds = Math.floor(now);
   if (body.dataset.text === text && body.dataset.second === String(seconds)) return;
   body.dataset.text = text;
@@ -236,7 +272,7 @@ function renderTracker(world) {
   body.innerHTML = "";
   for (const r of rows) {
     const tr = document.createElement("tr");
-    tr.className = r[1] === "visible" ? "" : "stale";
+    tr.className = r[4].startsWith("NOT UPDATING") ? "stale watchdog" : r[1] === "visible" ? "" : "stale";
     for (const cell of r) { const td = document.createElement("td"); td.textContent = cell; tr.appendChild(td); }
     body.appendChild(tr);
   }
@@ -390,13 +426,13 @@ document.getElementById("target-form").onsubmit = async (event) => {
   if (!arm) return;
   const position_mm = ["x", "y", "z"].map((k) => Number(document.getElementById(`target-${k}`).value));
   const result = await post(`/api/v1/arms/${name}/target`, { position_mm, rotvec_rad: arm.tcp.rotvec_rad });
-  document.getElementById("target-result").textContent = result.ok ? `accepted (${result.status})`
-    : `refused (${result.status}): ${typeof result.data.detail === "string" ? result.data.detail : JSON.stringify(result.data.detail)}`;
+  showResult("target-result", result);
 };
 
+function detailText(detail) { return typeof detail === "string" ? detail : JSON.stringify(detail); }
 function showResult(id, result) {
   document.getElementById(id).textContent = result.ok ? `accepted (${result.status})`
-    : `refused (${result.status}): ${typeof result.data.detail === "string" ? result.data.detail : JSON.stringify(result.data.detail)}`;
+    : `refused (${result.status}): ${detailText(result.data.detail)}`;
 }
 
 // A deflection is planned and shown first (in 3D and in numbers); only "confirm" sends it.

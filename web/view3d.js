@@ -1,7 +1,8 @@
 // The room in 3D as the daemon sees it: the arms as the planner's capsules and tools at their live
 // joint angles, targets as ghost poses, tracked bodies, registered obstacles (box and safety
-// sphere), the hand and its trigger distance, each arm's closest pair, the coil and the field at
-// the catheter tip, the workspace hemisphere and the floor. Units: mm, in {G} (z up).
+// sphere), the hand and its trigger distance, each arm's closest pair, the coil, the field at the
+// catheter tip and its predicted bend, the tracker's cameras, the workspace hemisphere and the
+// floor. Units: mm, in {G} (z up).
 //
 // Drawn on demand (a telemetry frame, a camera move), not in a render loop: a console left open
 // costs the clinician's machine (and the daemon's, in the tests) nothing between frames.
@@ -57,6 +58,7 @@ function disposeTree(object) {
 // pixel on the CPU the daemon may share, so the view draws lighter there (no antialiasing, one
 // pixel per CSS pixel, at most SOFTWARE_FPS frames a second).
 const SOFTWARE_FPS = 15;
+const FRUSTUM_MM = 600;
 export function rendererInfo() {
   const probe = document.createElement("canvas").getContext("webgl2");
   if (!probe) return { name: "none", software: true };
@@ -138,6 +140,33 @@ export class RoomView {
     this.requestRender();
   }
 
+  // The tracker's cameras: each a pyramid of its field of view, cut at FRUSTUM_MM (its full
+  // range, metres away, would hide the room), its apex at the lens.
+  setCameras(cameras) {
+    const key = JSON.stringify(cameras);
+    if (this.cameras && this.cameras.key === key) return;
+    if (this.cameras) { this.scene.remove(this.cameras.group); disposeTree(this.cameras.group); }
+    const group = new THREE.Group();
+    const depth = FRUSTUM_MM;
+    for (const c of cameras) {
+      const at = new THREE.Vector3(...c.position_mm);
+      const [x, y, z] = c.axes.map((row) => new THREE.Vector3(...row));
+      const sx = Math.tan((c.fov_h_deg * Math.PI) / 360), sy = Math.tan((c.fov_v_deg * Math.PI) / 360);
+      const corners = [[-1, -1], [1, -1], [1, 1], [-1, 1]].map(([i, j]) => at.clone()
+        .addScaledVector(z, depth).addScaledVector(x, i * sx * depth).addScaledVector(y, j * sy * depth));
+      const points = [];
+      corners.forEach((corner, k) => points.push(at, corner, corner, corners[(k + 1) % 4]));
+      const lines = new THREE.LineSegments(new THREE.BufferGeometry().setFromPoints(points),
+                                           new THREE.LineBasicMaterial({ color: 0x8395a7, transparent: true, opacity: 0.6 }));
+      const text = label(`camera ${c.name}`, "label3d dim");
+      text.position.copy(at).add(new THREE.Vector3(0, 0, 60));
+      group.add(lines, text);
+    }
+    this.scene.add(group);
+    this.cameras = { group, key, count: cameras.length };
+    this.requestRender();
+  }
+
   preset(name) {
     const c = this.workspace.center_mm, r = this.workspace.radius_mm;
     const look = new THREE.Vector3(c[0], c[1], c[2] + 300);
@@ -190,6 +219,7 @@ export class RoomView {
 
   update(frame) {
     if (frame.workspace) this.setWorkspace(frame.workspace);
+    if (frame.cameras) this.setCameras(frame.cameras);
     for (const arm of frame.arms || []) this.updateArm(arm);
     if (frame.world) { this.updateBodies(frame.world.bodies || []); this.updateObjects(frame.world.objects || [], frame.arms || []); }
     this.updateCatheter(frame.catheter);
@@ -380,7 +410,7 @@ export class RoomView {
       const tipDirection = new THREE.ArrowHelper(new THREE.Vector3(1, 0, 0), new THREE.Vector3(), 60, 0x7bed9f, 14, 8);
       const field = new THREE.ArrowHelper(new THREE.Vector3(1, 0, 0), new THREE.Vector3(), 60, 0x48dbfb, 14, 8);
       const tip = new THREE.Mesh(new THREE.SphereGeometry(5, 12, 8), new THREE.MeshBasicMaterial({ color: 0x7bed9f }));
-      const bend = new THREE.Line(new THREE.BufferGeometry(), new THREE.LineDashedMaterial({ color: 0x7bed9f, dashSize: 6, gapSize: 4 }));
+      const bend = new THREE.Line(new THREE.BufferGeometry(), new THREE.LineBasicMaterial({ color: 0x7bed9f }));
       const text = label("", "label3d");
       group.add(coilAxis, tipDirection, field, tip, bend, text);
       this.scene.add(group);
@@ -401,10 +431,13 @@ export class RoomView {
       v.field.position.copy(tip);
       v.field.setDirection(new THREE.Vector3(...plan.field_direction).normalize());
     } else v.field.visible = false;
-    if (plan.base_direction) {  // the catheter's straight line to the tip, then its predicted bend
-      const base = new THREE.Vector3(...plan.base_direction).normalize();
-      v.bend.geometry.setFromPoints([tip.clone().addScaledVector(base, -80), tip]);
+    // the segment's predicted bend at the measured current (the coil held where the plan put it)
+    const shape = c.predicted_shape_mm || plan.shape_mm;
+    v.bend.visible = Boolean(shape && shape.length > 1);
+    if (v.bend.visible) {
+      v.bend.geometry.setFromPoints(shape.map((p) => new THREE.Vector3(...p)));
       v.bend.computeLineDistances();
+      v.shape = shape;
     }
     v.text.position.copy(tip).add(new THREE.Vector3(0, 0, 30));
     const current = c.coil_current_a == null ? "" : `, ${c.coil_current_a.toFixed(2)} A`;
@@ -445,6 +478,12 @@ export class RoomView {
     body.position.copy(coil).addScaledVector(axis, -60);  // the coil behind its face
     body.quaternion.setFromUnitVectors(new THREE.Vector3(0, 0, 1), axis);
     const direction = new THREE.ArrowHelper(new THREE.Vector3(...plan.tip_direction).normalize(), tip, 60, 0xffffff, 14, 8);
+    if (plan.shape_mm && plan.shape_mm.length > 1) {  // the bend the plan predicts, dashed until it is real
+      const bend = new THREE.Line(new THREE.BufferGeometry().setFromPoints(plan.shape_mm.map((p) => new THREE.Vector3(...p))),
+                                  new THREE.LineDashedMaterial({ color: 0xffffff, dashSize: 5, gapSize: 3 }));
+      bend.computeLineDistances();
+      group.add(bend);
+    }
     const text = label(`preview: ${plan.current_a.toFixed(2)} A, tip ${plan.predicted_angle_deg.toFixed(1)}°`, "label3d strong");
     text.position.copy(coil).add(new THREE.Vector3(0, 0, 60));
     group.add(arrow, body, direction, text);
@@ -488,6 +527,20 @@ export class RoomView {
     this.requestRender();
   }
 
+  gizmoHandle(axis = "X") {  // where the gizmo's handle for an axis is on screen (client px): a test drags it
+    if (!this.gizmo) return null;
+    this.render();  // the handles are sized for the camera's distance as they are drawn
+    const picker = this.gizmo.gizmo._gizmo.picker.translate;  // the invisible shapes the pointer hits
+    const handle = picker.children.find((child) => child.name === axis);
+    if (!handle) return null;
+    // three.js bakes a handle's offset into its geometry: its middle is its geometry's
+    if (!handle.geometry.boundingBox) handle.geometry.computeBoundingBox();
+    const at = handle.geometry.boundingBox.getCenter(new THREE.Vector3()).applyMatrix4(handle.matrixWorld)
+      .project(this.camera);
+    const rect = this.labels.domElement.getBoundingClientRect();
+    return { x: rect.left + (at.x + 1) / 2 * rect.width, y: rect.top + (1 - at.y) / 2 * rect.height };
+  }
+
   stopGizmo() {
     if (!this.gizmo) return;
     const { gizmo, helper, marker } = this.gizmo;
@@ -513,12 +566,16 @@ export class RoomView {
     for (const [name, v] of this.bodies) bodies[name] = v.look;
     const objects = {};
     for (const [name, v] of this.objects) objects[name] = { shown: v.group.visible, label: v.text.element.textContent };
-    return { arms, bodies, objects, catheter: Boolean(this.catheter && this.catheter.group.visible),
+    const c = this.catheter;
+    return { arms, bodies, objects, catheter: Boolean(c && c.group.visible),
+             bend_mm: c && c.group.visible && c.bend.visible ? c.shape : null,
              frames: this.frames, renders: this.renders, renderer: this.gpu,
              gizmo: this.gizmo ? this.gizmo.marker.position.toArray() : null,
+             cameras: this.cameras ? this.cameras.count : 0,
              registration_points: this.registration ? this.registration.points : 0,
              preview: this.preview ? { coil_mm: this.preview.plan.coil.position_mm,
-                                       current_a: this.preview.plan.current_a } : null };
+                                       current_a: this.preview.plan.current_a,
+                                       bend_points: (this.preview.plan.shape_mm || []).length } : null };
   }
 
   pixels() {  // the canvas as drawn now: a checksum and the share of pixels that are not background

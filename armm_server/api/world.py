@@ -1,4 +1,4 @@
-"""/api/v1/world: the tracked bodies in {G} and the registered objects."""
+"""/api/v1/world: the tracked bodies in {G} and the registered objects; the tracker's cameras."""
 
 from __future__ import annotations
 
@@ -16,3 +16,8 @@ router = APIRouter(prefix="/api/v1", tags=["world"], responses=refusals(401, 403
 async def get_world(system: System = Depends(get_system)) -> dict:
     return system.world_dict()
 
+
+
+@router.get("/world/cameras", dependencies=[VIEWER])
+async def get_cameras(system: System = Depends(get_system)) -> list[dict]:
+    return system.camera_rig

@@ -100,6 +100,13 @@ class DeflectionPlan:
     ramp: np.ndarray = field(default_factory=lambda: np.zeros(1))  # A: the current ramp, 0 → current
     path: np.ndarray = field(default_factory=lambda: np.zeros(1))  # rad: the tip angle along it, coil held
     coil_plane: np.ndarray = field(default_factory=lambda: np.zeros(2))  # m: the coil face in the plane
+    anchor: np.ndarray = field(default_factory=lambda: np.zeros(3))  # the segment's base, {G}
+    shape: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))  # m, in the plane: the bend planned
+
+    def in_room(self, plane_points: np.ndarray) -> np.ndarray:
+        """Points of the bending plane (m, base at the origin) in {G}, in mm: for drawing."""
+        points = self.anchor + plane_points[:, :1] * self.e1 + plane_points[:, 1:2] * self.e2
+        return (points * 1e3).round(2)
 
     def angle_at(self, current: float) -> float:
         """The tip angle (rad) the held coil gives at a measured current (along the ramp's path)."""
@@ -113,7 +120,8 @@ class DeflectionPlan:
                 "field_direction_deg": round(math.degrees(self.field_direction), 3),
                 "field_mt": round(self.field * 1e3, 3), "force_mn": (self.force * 1e3).round(3).tolist(),
                 "tip_mm": (self.tip * 1e3).round(3).tolist(), "tip_direction": self.tip_direction.round(6).tolist(),
-                "base_direction": self.e1.round(6).tolist(),
+                "base_direction": self.e1.round(6).tolist(), "base_mm": (self.anchor * 1e3).round(3).tolist(),
+                "shape_mm": self.in_room(self.shape).tolist(),
                 "field_direction": (math.cos(self.field_direction) * self.e1
                                     + math.sin(self.field_direction) * self.e2).round(6).tolist(),
                 "coil": {"position_mm": (self.coil[:3, 3] * 1e3).round(3).tolist(),
@@ -161,6 +169,10 @@ class CatheterService:
                 worker.preload(kinematics_spec(self._arm().config))
 
     # ---- geometry ------------------------------------------------------------------------------
+
+    def bodies_used(self) -> list[tuple[str, str]]:
+        """The tracked body the segment's base rides on, if any (TrackingTask.add_users)."""
+        return [] if self.config.anchor_body is None else [(self.config.anchor_body, "catheter base")]
 
     def frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The segment's base point and its bending plane (e1 along the catheter, e2 the +angle side), {G}."""
@@ -266,7 +278,7 @@ class CatheterService:
         force = force_plane[0] * e1 + force_plane[1] * e2
         return DeflectionPlan(theta, current, standoff, beta, tip, tip_direction, coil,
                               abs(current * ask.B1[2]), force, e1=e1, e2=e2, ramp=ramp, path=path,
-                              coil_plane=best.coil)
+                              coil_plane=best.coil, anchor=ask.anchor, shape=self.model.shape(theta))
 
     # ---- doing it ------------------------------------------------------------------------------
 
@@ -525,6 +537,7 @@ class CatheterService:
         return {"coil_current_a": round(amp.current_a, 4), "target_current_a": round(amp.target_current_a, 4),
                 "field_mt": field,
                 "predicted_angle_deg": None if plan is None else round(self.predicted_angle_deg(), 3),
+                "predicted_shape_mm": None if plan is None else self._predicted_shape(plan, amp.current_a),
                 "force_mn": force,
                 "insertion_length_mm": round(cid.length_m * 1e3, 3),
                 "commanded_length_mm": round(cid.target_length_m * 1e3, 3),
@@ -532,6 +545,11 @@ class CatheterService:
                 "cid_moving": cid.moving,
                 "state": state, "reason": self.reason, "fault": amp.fault or cid.fault,
                 "plan": None if plan is None else plan.as_dict()}
+
+    def _predicted_shape(self, plan: DeflectionPlan, current: float) -> list:
+        """The segment's centreline (mm, {G}) the measured current gives with the coil held where
+        the plan put it: the console draws the bend as it happens."""
+        return plan.in_room(self.model.shape(plan.angle_at(current), samples=12)).tolist()
 
     def _at_tip(self, plan: DeflectionPlan, current: float) -> tuple[np.ndarray, np.ndarray]:
         """Field (T, in the coil's frame) and force (N, in the bending plane) at the magnet, where

@@ -298,6 +298,10 @@ class WorkspaceRegistration:
 
     # ---- automatic -----------------------------------------------------------------------------
 
+    def bodies_used(self) -> list[tuple[str, str]]:
+        """The calibration tool's body while the automatic run samples it (TrackingTask.add_users)."""
+        return [(self.config.body, "automatic registration")] if self.auto.state == "running" else []
+
     def start_auto(self) -> AutoRun:
         if self._task is not None and not self._task.done():
             raise RegistrationRefused("auto", "an automatic registration is already running")

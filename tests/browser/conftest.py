@@ -10,16 +10,19 @@ from __future__ import annotations
 import pytest
 
 from armm_server.config import ArmmConfig
+from drivers.natnet.rig import DEFAULT_RIG
 from tests.conftest import config_with
 
 CONSOLE_RATE_HZ = 125
 
 
 def console_config(**changes: object) -> ArmmConfig:
-    """:func:`tests.conftest.config_with`, the arms at :data:`CONSOLE_RATE_HZ`."""
-    arms = {name: {**arm, "control_rate_hz": CONSOLE_RATE_HZ}
-            for name, arm in config_with().model_dump()["arms"].items()}
-    return config_with(**{"arms": arms, **changes})
+    """:func:`tests.conftest.config_with`, the arms at :data:`CONSOLE_RATE_HZ`, and the bundled
+    camera rig for the console to draw (the suites' simulated tracker is the noise model)."""
+    base = config_with().model_dump()
+    arms = {name: {**arm, "control_rate_hz": CONSOLE_RATE_HZ} for name, arm in base["arms"].items()}
+    tracking = {**base["tracking"], "camera_rig_file": str(DEFAULT_RIG)}
+    return config_with(**{"arms": arms, "tracking": tracking, **changes})
 
 
 @pytest.fixture

@@ -97,6 +97,7 @@ async def test_dashboard_goes_live_shows_both_arms_and_follows_a_target(config: 
         for name in ("ur10", "ur5"):
             assert drawn["arms"][name]["parts"].count("capsule") >= 6, drawn["arms"][name]
         assert "cylinder" in drawn["arms"]["ur10"]["parts"] and "box" in drawn["arms"]["ur5"]["parts"]
+        assert drawn["cameras"] == 8  # the simulated rig's eight cameras, each its field of view
         assert drawn["arms"]["ur10"]["label"].startswith("ur10: idle") and not drawn["arms"]["ur10"]["target"]
         still = await pixels(page)
         assert still["drawn"] > 0.05, still
@@ -140,6 +141,18 @@ async def test_dashboard_form_sends_a_target_and_shows_refusals(config: ArmmConf
         # "(202)", not "202": the refusal above reads "… is 2022.4 mm from the workspace centre …"
         await page.wait_for_function("document.getElementById('target-result').textContent.includes('(202)')")
         assert system.arms["ur5"].target is not None
+        # the arm's own buttons: standby holds it (target kept), resume carries on to the target
+        from tests.conftest import until
+
+        await until(lambda: str(system.arms["ur5"].state) in ("moving", "reached"), 10.0)
+        await page.click("#arm-ur5 button.standby")
+        await until(lambda: str(system.arms["ur5"].state) == "standby", 5.0)
+        assert system.arms["ur5"].target is not None
+        await page.wait_for_function("document.querySelector('#arm-ur5 .state').textContent === 'standby'")
+        assert await page.is_disabled("#arm-ur5 button.standby") and await page.is_disabled("#arm-ur5 button.restart")
+        await page.click("#arm-ur5 button.resume")
+        await until(lambda: str(system.arms["ur5"].state) in ("moving", "reached"), 5.0)
+        assert "resume: accepted (202)" in (await page.text_content("#arm-ur5 .command-result") or "")
         await page.click("#estop")
         await page.wait_for_function("document.getElementById('estop-state').textContent.includes('ESTOP')")
         assert system.estop_latched
@@ -185,6 +198,7 @@ async def test_dashboard_deflects_the_catheter_and_shows_the_coil_and_the_tip(co
         await page.wait_for_selector("#deflect-preview:not([hidden])")
         previewed = (await scene(page))["preview"]
         assert previewed is not None and daemon.catheter.plan is None
+        assert previewed["bend_points"] >= 10  # the planned bend, drawn before anything moves
         assert "plan: " in (await page.text_content("#deflect-preview") or "")
         await shot(page, "deflection-preview")
         await page.click("#deflect-confirm")
@@ -201,6 +215,12 @@ async def test_dashboard_deflects_the_catheter_and_shows_the_coil_and_the_tip(co
         assert "mT" in text
         # the coil's axis to the tip, the tip's direction and the field there, in 3D
         await page.wait_for_function("window.armmView.describe().catheter", timeout=10_000)
+        # the bend as the measured current makes it: from the segment's base to past the tip
+        bend = (await scene(page))["bend_mm"]
+        live = daemon.catheter.status()["predicted_shape_mm"]
+        assert bend is not None and len(bend) == len(live)
+        assert max(abs(a - b) for a, b in zip(bend[0], carried["base_mm"], strict=True)) < 0.01
+        assert max(abs(a - b) for a, b in zip(bend[-1], live[-1], strict=True)) < 1.0
         await page.click(".presets button[data-view=ur10]")
         shown = await page.evaluate("""() => {  // on screen: the view without them differs
             const v = window.armmView, group = v.catheter.group;
@@ -319,14 +339,57 @@ async def test_a_hand_driven_into_an_arm_raises_an_alarm_heard_and_acknowledged(
         rows = await page.eval_on_selector_all("#tracker tbody tr", "rows => rows.map(r => r.textContent)")
         assert any(r.startswith("GLOVEvisible") for r in rows), rows
         seen_before = system.events.last_seq
+        through = await page.evaluate("Math.max(...window.armm.alarms.map(a => a.seq))")
         await page.click("#alarm-ack")
-        await page.wait_for_selector("#alarm", state="hidden", timeout=5_000)
+        # the alarms acknowledged are gone (the banner hides, unless a newer one came meanwhile:
+        # on a loaded host the room can stall and raise one, and that one stays)
+        await page.wait_for_function(f"window.armm.alarms.every(a => a.seq > {through})", timeout=5_000)
+        if not await page.evaluate("window.armm.alarms.length"):
+            assert await page.is_hidden("#alarm")
         acks = [e for e in system.events.since(seen_before)[0] if e.kind == "alarm ack"]
         assert acks and acks[0].data["actor"] == TEST_ACTOR
         # the event list, filtered to warnings and above, says each one's level in words
         await page.select_option("#events-level", "warning")
         items = await page.eval_on_selector_all("#events li", "items => items.map(i => i.textContent)")
         assert items and all(" WARNING " in i or " ERROR " in i or " CRITICAL " in i for i in items), items
+
+
+async def test_a_body_in_use_that_stops_updating_is_marked_and_heard_until_it_is_not_used(
+        config: ArmmConfig, browser) -> None:
+    """The tracker panel's watchdog: a body a dynamic obstacle follows goes out of sight; its row
+    says it is not updating and what uses it, a sound repeats, and the daemon's alarm names the
+    use; once the obstacle is removed the body is no longer in use and the sound stops."""
+    from tests.conftest import until
+
+    async with served(config) as (address, _system):
+        page = await live_page(browser, address, config)
+        async with client_for(address, config) as client:
+            made = await client.post("/api/v1/sim/bodies", json={"name": "DRAPE", "position_mm": [0.0, 500.0, 300.0]})
+            assert made.status_code == 201
+
+            async def seen() -> bool:
+                world = (await client.get("/api/v1/world")).json()
+                return any(b["name"] == "DRAPE" and b["valid"] for b in world["bodies"])
+
+            await until(seen, 10.0)
+            followed = await client.post("/api/v1/objects", json={"label": "TRAY", "body": "DRAPE",
+                                                                   "kind": "dynamic", "dims_mm": [200, 100, 50]})
+            assert followed.status_code == 201, followed.text
+            row = "[...document.querySelectorAll('#tracker tbody tr')].find(r => r.cells[0].textContent === 'DRAPE')"
+            await page.wait_for_function(f"{row} && {row}.cells[4].textContent === 'in use: obstacle TRAY'",
+                                         timeout=10_000)
+            assert (await client.delete("/api/v1/sim/bodies/DRAPE")).status_code == 200
+            await page.wait_for_function(f"{row}.cells[4].textContent.startsWith('NOT UPDATING')", timeout=10_000)
+            assert "obstacle TRAY" in await page.evaluate(f"{row}.cells[4].textContent")
+            await page.wait_for_function("window.armm.watchdog.sounds >= 2", timeout=10_000)  # it repeats
+            raised = await page.evaluate("window.armm.alarms.map(a => a.message)")
+            assert "body DRAPE lost while in use (obstacle TRAY)" in raised, raised
+            await shot(page, "tracker-watchdog")
+            assert (await client.delete("/api/v1/objects/TRAY")).status_code in (200, 204)
+            await page.wait_for_function("window.armm.watchdog.stale.length === 0", timeout=10_000)
+            quiet = await page.evaluate("window.armm.watchdog.sounds")
+            await page.wait_for_timeout(2500)
+            assert await page.evaluate("window.armm.watchdog.sounds") == quiet
 
 
 async def test_the_last_60_s_are_plotted_from_the_telemetry(config: ArmmConfig, browser) -> None:
@@ -350,9 +413,20 @@ async def test_a_target_dragged_in_3d_is_sent_only_on_move_and_reached(config: A
         start = (await scene(page))["gizmo"]
         tcp = system.arms["ur5"].as_dict()["tcp"]["position_mm"]
         assert start is not None and max(abs(a - b) for a, b in zip(start, tcp, strict=True)) < 2.0
-        await page.evaluate("window.armmView.moveGizmo([300, -250, 350])")  # as a drag ends
+        await page.evaluate("window.armmView.moveGizmo([300, -250, 350])")  # a nudge, as the keyboard would
         assert [await page.input_value(f"#target-{k}") for k in "xyz"] == ["300", "-250", "350"]
         assert "not sent" in (await page.text_content("#target-result") or "")
+        # then a real drag with the mouse: the gizmo's x handle, pulled sideways on screen
+        await page.click(".presets button[data-view=front]")
+        handle = await page.evaluate("window.armmView.gizmoHandle('X')")
+        assert handle is not None
+        await page.mouse.move(handle["x"], handle["y"])
+        await page.mouse.down()
+        await page.mouse.move(handle["x"] - 40, handle["y"], steps=8)
+        await page.mouse.up()
+        dragged = [float(await page.input_value(f"#target-{k}")) for k in "xyz"]
+        assert dragged[1:] == [-250, 350] and 15 < abs(dragged[0] - 300) < 200, dragged  # along x only
+        assert max(abs(a - b) for a, b in zip((await scene(page))["gizmo"], dragged, strict=True)) <= 0.5
         await page.wait_for_timeout(500)
         assert system.arms["ur5"].target is None  # dragging sends nothing
         await page.click("#target-form button[type=submit]")
@@ -360,7 +434,7 @@ async def test_a_target_dragged_in_3d_is_sent_only_on_move_and_reached(config: A
         assert (await scene(page))["gizmo"] is None
         await until(lambda: str(system.arms["ur5"].state) == "reached", 30.0)
         reached = system.arms["ur5"].as_dict()["tcp"]["position_mm"]
-        assert max(abs(a - b) for a, b in zip(reached, [300, -250, 350], strict=True)) < 1.5
+        assert max(abs(a - b) for a, b in zip(reached, dragged, strict=True)) < 1.5
 
 
 async def test_the_registration_run_shows_its_points_in_3d_and_its_figures(browser, tmp_path) -> None:

@@ -165,7 +165,9 @@ async def test_world_reports_the_tool_bodies(api) -> None:
     world = await wait_for(bodies)
     assert world["objects"] == [] and world["stamp_ns"] > 0
     body = next(b for b in world["bodies"] if b["name"] == "UR5")
-    assert body["valid"] and not body["lost"] and len(body["velocity_mm_s"]) == 3
+    assert body["valid"] and not body["lost"] and len(body["velocity_mm_s"]) == 3 and body["in_use"] == []
+    # the suites' tracker is the noise model, without cameras, and no rig file is configured
+    assert (await client.get("/api/v1/world/cameras")).json() == []
 
 
 async def test_sim_bodies_lifecycle(api) -> None:

@@ -60,6 +60,16 @@ async def test_deflect_to_30_degrees_then_insert_20_mm(config) -> None:
         assert np.abs(np.diff(currents)).max() < 0.25  # 10 A/s: no jump
         assert state["predicted_angle_deg"] == pytest.approx(30.0, abs=0.5)
         assert state["field_mt"] > 0 and len(state["force_mn"]) == 3
+        # the bend drawn: from the segment's base along the catheter, ending past the predicted tip
+        # (the magnet's centre, half a magnet from the far end) turned through 30°
+        shape = np.array(state["predicted_shape_mm"])
+        np.testing.assert_allclose(shape[0], plan["base_mm"], atol=0.01)
+        np.testing.assert_allclose(shape[-1], plan["shape_mm"][-1], atol=1.0)  # the current reached: the plan's bend
+        assert np.linalg.norm(shape[-2] - plan["tip_mm"]) < 6.0  # the arc's end, ≤ half a magnet + 1 % of L
+        along = (shape[1] - shape[0]) / np.linalg.norm(shape[1] - shape[0])
+        assert along @ np.array(plan["base_direction"]) > 0.99
+        last = (shape[-1] - shape[-2]) / np.linalg.norm(shape[-1] - shape[-2])
+        assert np.degrees(np.arccos(np.clip(last @ plan["tip_direction"], -1, 1))) < 1.0
         start = state["insertion_length_mm"]
         response = await client.post("/api/v1/catheter/insert", json={"length_mm": 20.0, "speed_mm_s": 10.0})
         assert response.status_code == 202, response.text

@@ -226,3 +226,33 @@ def test_a_moving_body_gets_its_velocity_from_the_rigs_frames() -> None:
     v = np.mean(velocities, axis=0)
     np.testing.assert_allclose(v, [0.2, 0.0, 0.0], atol=0.006)
     assert np.std(np.array(velocities)[:, 0]) < 0.05
+
+
+def test_the_rig_file_gives_the_console_the_cameras_the_simulator_builds(tmp_path) -> None:
+    """The rig as the daemon sends it (drivers.natnet.rig) and as the simulator builds it
+    (planner.triangulation.Camera): the same rotations, and a frustum corner as the console
+    draws it (centre ± tan(fov/2) along the image axes) lands on the image's corner."""
+    from drivers.natnet.rig import read_rig
+
+    specs, _ = read_rig()
+    cameras, _ = load_rig()
+    assert [s.name for s in specs] == [c.name for c in cameras]
+    for spec, camera in zip(specs, cameras, strict=True):
+        shown = spec.as_dict()
+        np.testing.assert_allclose(shown["axes"], camera.R, atol=1e-6)
+        np.testing.assert_allclose(np.array(shown["position_mm"]) * 1e-3, camera.center, atol=1e-4)
+        x, y, z = np.array(shown["axes"])
+        sx, sy = np.tan(np.radians(shown["fov_h_deg"] / 2)), np.tan(np.radians(shown["fov_v_deg"] / 2))
+        corner = camera.center + 0.6 * (z + sx * x + sy * y)
+        uv, _ = camera.project(corner[None])
+        np.testing.assert_allclose(uv[0], [camera.width, camera.height], atol=0.05)
+    bad = tmp_path / "rig.yaml"
+    bad.write_text("cameras:\n  - {name: A, position_m: [0, 0, 1], target_m: [0, 0, 1]}\n")
+    with pytest.raises(ValueError, match="its target is its own position"):
+        read_rig(bad)
+    bad.write_text("cameras:\n  - {name: A, position_m: [0, 0, .nan], target_m: [0, 0, 0]}\n")
+    with pytest.raises(ValueError, match="camera 1 of the rig file"):
+        read_rig(bad)
+    bad.write_text("cameras: []\n")
+    with pytest.raises(ValueError, match="non-empty 'cameras' list"):
+        read_rig(bad)

@@ -57,6 +57,7 @@ def test_shipped_configs_validate() -> None:
         (lambda d: d["arms"]["ur5"]["driver"].update(host="10.0.0.5"), "serves a loopback address"),
         (lambda d: d["arms"]["ur5"]["driver"].update(host="127.0.0.2"), "an address of its own"),
         (lambda d: d["control"]["realtime"].update(daemon_priority=80), "must be below the arm processes'"),
+        (lambda d: d["tracking"].update(camera_rig_file="/nowhere/rig.yaml"), "tracking.camera_rig_file"),
     ],
 )
 def test_bad_config_names_the_key(tmp_path: Path, mutate, key: str) -> None:

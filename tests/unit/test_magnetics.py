@@ -238,3 +238,26 @@ def test_a_held_coil_brings_the_tip_to_the_planned_angle_only_when_the_plan_is_s
         assert np.all(np.diff(path[np.isfinite(path)]) >= -1e-9)  # the tip bends further as the current rises
     assert outcomes[20.0] == pytest.approx(60.0, abs=0.05)
     assert outcomes[45.0] < 20.0
+
+
+@pytest.mark.parametrize("angle_deg", [0.0, 15.0, -40.0, 75.0])
+def test_the_drawn_bend_is_an_arc_of_the_free_length_ending_at_the_tip_angle(angle_deg: float) -> None:
+    """The shape drawn for a deflection: its length is the free length plus the magnet, it leaves
+    the base along x and ends along θ, and its arc ends where the pseudo-rigid-body link does
+    (Howell's end-moment constants: within 1 % of L up to 75°) — the magnet's centre then within that of
+    magnet_position()."""
+    model = DeflectionModel()
+    theta = math.radians(angle_deg)
+    points = model.shape(theta, samples=400)
+    arc, end = points[:-1], points[-1]
+    steps = np.diff(arc, axis=0)
+    assert np.linalg.norm(steps, axis=1).sum() == pytest.approx(model.free_length, rel=1e-5)
+    first, last = steps[0] / np.linalg.norm(steps[0]), steps[-1] / np.linalg.norm(steps[-1])
+    assert first == pytest.approx([1.0, 0.0], abs=1e-2)
+    assert math.atan2(last[1], last[0]) == pytest.approx(theta, abs=math.radians(0.3))
+    assert np.linalg.norm(end - arc[-1]) == pytest.approx(model.magnet_length)
+    Theta, L, gamma = theta / model.c_theta, model.free_length, model.gamma
+    link_end = np.array([(1 - gamma) * L + gamma * L * math.cos(Theta), gamma * L * math.sin(Theta)])
+    assert np.linalg.norm(arc[-1] - link_end) < 0.01 * L
+    centre = arc[-1] + 0.5 * model.magnet_length * np.array([math.cos(theta), math.sin(theta)])
+    assert np.linalg.norm(centre - model.magnet_position(theta)) < 0.01 * L

@@ -66,6 +66,27 @@ async def test_unseen_body_becomes_lost_then_recovers() -> None:
         await asyncio.gather(runner, return_exceptions=True)
 
 
+async def test_a_body_in_use_that_is_lost_is_an_error_naming_its_uses() -> None:
+    """Two users say which bodies they use; losing one of those is an error that names them,
+    losing a body nobody uses stays a warning; the uses are asked anew each time."""
+    events = EventLog()
+    task = TrackingTask(MockTracker(), np.eye(4), 0.05, 5, events, Health())
+    uses = {"GLOVE": "hand HAND"}
+    task.add_users(lambda: list(uses.items()))
+    task.add_users(lambda: [("GLOVE", "automatic registration"), ("CATH", "catheter base")])
+    assert task.in_use() == {"GLOVE": ["hand HAND", "automatic registration"], "CATH": ["catheter base"]}
+    tracker: MockTracker = task.driver  # type: ignore[assignment]
+    tracker.push_frame([BodySample(n, np.zeros(3), np.eye(3), True) for n in ("GLOVE", "CATH", "SPARE")])
+    task.world.publish(task.ingest(tracker._frames.value))  # type: ignore[arg-type]
+    uses.clear()
+    task.world.publish(task._age(task.world.value, time.monotonic_ns() + 10**9))  # type: ignore[arg-type]
+    lost = {e.data["body"]: e for e in events.recent() if "lost" in e.message}
+    assert lost["CATH"].message == "body CATH lost while in use (catheter base)"
+    assert lost["CATH"].level == "error" and lost["CATH"].data["in_use"] == ["catheter base"]
+    assert lost["GLOVE"].message == "body GLOVE lost while in use (automatic registration)"
+    assert lost["SPARE"].message == "body SPARE lost" and lost["SPARE"].level == "warning"
+
+
 async def test_a_stalled_event_loop_is_not_a_silent_tracker() -> None:
     """After the loop stalls past the silence timeout, the frame that came during the stall and the
     timeout are due together and the timeout may run first: that is the loop's lateness, not the

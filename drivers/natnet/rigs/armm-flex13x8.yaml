@@ -2,7 +2,8 @@
 # the paper's Figure 2 (SPEC §4). Positions and aim points in {G} (m; z up, the arms' bases at
 # x = ±0.65 m on the floor, the patient table between them). Cameras 1 and 5 sit low at the
 # patient, 3 and 7 face the manipulators, 2, 4, 6 and 8 look down over everything from the truss
-# corners. Loaded by simulators/camera_rig.py; `simulation.tracker.rig_file` names another file.
+# corners. Read by drivers/natnet/rig.py, for the simulated tracker (`simulation.tracker.rig_file`
+# names another file) and for the console's drawing of the cameras (`tracking.camera_rig_file`).
 defaults:
   fov_h_deg: 56.0
   fov_v_deg: 46.0
