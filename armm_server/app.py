@@ -23,7 +23,7 @@ from starlette.routing import compile_path
 
 from .access.guard import LOOPBACK_HOSTS, Guard
 from .access.roles import Role
-from .api import access, arms, catheter, objects, registration, sim, system, world, ws
+from .api import access, arms, catheter, metrics, objects, registration, sim, system, world, ws
 from .api.auth import refusal_before_the_route, require
 from .api.deps import no_unknown_query
 from .api.errors import (
@@ -93,6 +93,7 @@ def create_app(config: ArmmConfig, served_host: str | None = None) -> FastAPI:
         app.state.catheter = daemon.catheter
         app.state.registration = daemon.registration
         app.state.telemetry = daemon.telemetry
+        app.state.metrics = daemon.metrics
         app.state.access = daemon.access
         async with daemon.running():
             yield
@@ -108,7 +109,7 @@ def create_app(config: ArmmConfig, served_host: str | None = None) -> FastAPI:
 
     install_refusal_handlers(app)
     install_openapi(app)
-    for module in (access, arms, catheter, objects, registration, system, world, sim, ws):
+    for module in (access, arms, catheter, metrics, objects, registration, system, world, sim, ws):
         app.include_router(module.router)
     install_api_fallback(app)
     app.mount("/", StaticFiles(directory=web_root(), html=True), name="web")

@@ -32,6 +32,7 @@ from planner.step import FreeSpaceGains, ProgressMonitor, Target
 from .config import ArmConfig, ArmmConfig, HandConfig, PlannerConfig
 from .events import EventLog
 from .health import Health
+from .histogram import LATENCY_BOUNDS_S, PERIOD_BOUNDS_S, STEP_BOUNDS_S, Histogram
 from .safety import SeparationDistance, protective_separation
 
 # What an arm's step needs of the world: obstacle inputs, which of them are lost, the stamp
@@ -110,6 +111,10 @@ class LoopStats:
         self.last_period_ns = 0
         self._periods = np.zeros(self.WINDOW, dtype=np.int64)
         self._steps = np.zeros(self.WINDOW, dtype=np.int64)
+        # since the last reset, for /metrics: the period, the step, tracker frame → command
+        self.period_histogram = Histogram(PERIOD_BOUNDS_S)
+        self.step_histogram = Histogram(STEP_BOUNDS_S)
+        self.latency_histogram = Histogram(LATENCY_BOUNDS_S)
 
     def record(self, period_ns: int, step_ns: int) -> None:
         i = self.cycles % self.WINDOW
@@ -119,6 +124,9 @@ class LoopStats:
         self.last_period_ns = period_ns
         self.last_step_ns = step_ns
         self.max_step_ns = max(self.max_step_ns, step_ns)
+        if period_ns > 0:  # the first cycle has no period
+            self.period_histogram.record(period_ns * 1e-9)
+        self.step_histogram.record(step_ns * 1e-9)
         if period_ns > 1.5 * self.nominal_ns:
             self.late += 1
 
@@ -134,7 +142,9 @@ class LoopStats:
                 "answered_late": self.answered_late, "robot_missed_periods": self.robot_missed_periods,
                 "nominal_period_ms": self.nominal_ns / 1e6,
                 "period_ms": {"p50": pct(periods, 50), "p99": pct(periods, 99), "max": pct(periods, 100)},
-                "step_us": {"p50": pct(steps, 50), "p99": pct(steps, 99), "max": pct(steps, 100)}}
+                "step_us": {"p50": pct(steps, 50), "p99": pct(steps, 99), "max": pct(steps, 100)},
+                "histograms": {"period_s": self.period_histogram.as_dict(), "step_s": self.step_histogram.as_dict(),
+                               "frame_to_command_s": self.latency_histogram.as_dict()}}
 
 
 def pose_transform(position_mm: tuple[float, ...], rotvec_rad: tuple[float, ...]) -> np.ndarray:
@@ -500,6 +510,7 @@ class Arm:
 
     def _record_latency(self, latency_ns: int) -> None:
         self._latencies[self._latency_count % self._latencies.size] = latency_ns * 1e-9
+        self.stats.latency_histogram.record(latency_ns * 1e-9)
         self._latency_count += 1
         if self._latency_count % 256 == 0:  # refresh the SSM figure a few times a second
             window = self._latencies[: min(self._latency_count, self._latencies.size)]

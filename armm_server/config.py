@@ -318,6 +318,21 @@ class CatheterConfig(_Section):
         return self
 
 
+class OpenIGTLinkConfig(_Section):
+    """The OpenIGTLink server (3D Slicer's OpenIGTLinkIF connects to it as a client, as to PLUS):
+    a TRANSFORM for every tracked body, each arm's TCP and the catheter tip, at the tracker's
+    rate, and the daemon's state as a STRING (armm_server/services/igtlink.py)."""
+
+    enabled: bool = True
+    host: str = Field("127.0.0.1", description="the address to listen on (0.0.0.0: every interface)")
+    port: int = Field(18944, ge=0, le=65535, description="OpenIGTLink's registered port; 0: any free port")
+    reference: str = Field("Reference", pattern=r"^[A-Za-z0-9]{1,9}$",
+                           description="the frame the transforms are in ({G}): '<Tool>To<reference>'")
+    state_rate_hz: float = Field(2.0, gt=0, le=30, allow_inf_nan=False, description="the state STRING's rate")
+    max_clients: int = Field(8, ge=1, le=64)
+    max_queued_bytes: int = Field(1 << 20, ge=4096, description="a client further behind misses frames")
+
+
 class TelemetryConfig(_Section):
     rate_hz: float = Field(30.0, gt=0, le=120, allow_inf_nan=False)
     event_history: int = Field(500, ge=10, le=100_000)
@@ -510,6 +525,7 @@ class ArmmConfig(BaseSettings):
     cid: CIDConfig
     catheter: CatheterConfig = CatheterConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
+    openigtlink: OpenIGTLinkConfig = OpenIGTLinkConfig()
     health: HealthConfig = HealthConfig()
     hand: HandConfig = HandConfig()
     simulation: SimulationConfig = SimulationConfig()

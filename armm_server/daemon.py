@@ -5,7 +5,8 @@ The System (system.py) builds the drivers and runs the tasks; it knows no servic
 (services/) are each given the handles and holders they use, never the System. This module
 builds both, hands each service its part of the System, and hooks the services on to it: the
 catheter ends its deflection on an estop, both it and the registration end what they started at
-shutdown (before the arms stop), telemetry runs as one of the System's supervised tasks. The
+shutdown (before the arms stop), telemetry and the OpenIGTLink server run as the System's
+supervised tasks. The
 app's lifespan (app.py) runs a :class:`Daemon`; the API reaches the services through
 ``app.state`` (api/deps.py), not through the System.
 """
@@ -22,6 +23,8 @@ from .access.service import Access
 from .arm import TRACKING_STATES, ArmState
 from .config import ArmmConfig
 from .services.catheter import CatheterService
+from .services.igtlink import OpenIGTLinkServer
+from .services.metrics import Metrics
 from .services.registration import WorkspaceRegistration
 from .services.telemetry import Telemetry
 from .system import System
@@ -54,6 +57,23 @@ class Daemon:
         system.add_task("telemetry", "telemetry", self.telemetry.run)
         self.access = Access(config, system.events, self._operator_absent)
         system.add_task("access:lease", "access", self.access.lease.watch)
+        self.metrics = Metrics(arms=system.arms, devices=system.devices, tracking=system.tracking,
+                               events=system.events, lag=system.lag, estop_latched=lambda: system.estop_latched,
+                               telemetry=self.telemetry, catheter=self.catheter)
+        self.igtlink: OpenIGTLinkServer | None = None
+        if config.openigtlink.enabled:
+            self.igtlink = OpenIGTLinkServer(config.openigtlink, world=system.tracking.world, arms=system.arms,
+                                             catheter_tip=self.catheter.tip_pose, state=self._state_summary,
+                                             events=system.events)
+            system.add_task("openigtlink", None, self.igtlink.run)
+
+    def _state_summary(self) -> dict:
+        """What the daemon is doing, in a few words per part (OpenIGTLink's state STRING)."""
+        catheter = self.catheter
+        return {"estop": self.system.estop_latched,
+                "arms": {name: {"state": str(arm.state), "reason": arm.reason}
+                         for name, arm in self.system.arms.items()},
+                "catheter": {"state": catheter.state, "reason": catheter.reason}}
 
     def _operator_absent(self, reason: str = OPERATOR_ABSENT) -> None:
         """The lease holder's presence lapsed: every arm that follows a target holds still, the

@@ -37,6 +37,7 @@ class EventLog:
         self._events: deque[Event] = deque(maxlen=history)
         self._seq = 0
         self._listeners: list[Callable[[Event], None]] = []
+        self.counts: dict[tuple[str, str, str], int] = {}  # events by (source, kind, level) since the start
 
     @property
     def last_seq(self) -> int:
@@ -47,6 +48,8 @@ class EventLog:
         event = Event(self._seq, time.monotonic_ns(), time.time(), source, kind, message, data,
                       logging.getLevelName(level).lower())
         self._events.append(event)
+        key = (source, kind, event.level)
+        self.counts[key] = self.counts.get(key, 0) + 1
         log.log(level, message, extra={"event": event.as_dict()})
         for listener in self._listeners:
             try:

@@ -33,6 +33,7 @@ class LinkHealth:
     sent: int = 0
     skipped: int = 0  # samples overwritten by a newer one before anybody read them
     missed: int = 0  # requests that got no (or a garbled) reply in time and were asked again
+    connects: int = 0  # times the link came up (the reconnects: all but the first)
     _mark: tuple | None = field(default=None, init=False, repr=False)  # for rates(): (t, received, sent, rx, tx)
 
     def set(self, state: LinkState, error: str | None = None) -> bool:
@@ -40,6 +41,8 @@ class LinkHealth:
         if state == self.state and error is None:
             return False
         changed = state != self.state
+        if changed and state == LinkState.CONNECTED:
+            self.connects += 1
         self.state = state
         self.since_ns = time.monotonic_ns() if changed else self.since_ns
         if error is not None:
@@ -64,7 +67,8 @@ class LinkHealth:
         rx, tx = self.rates()
         return {"state": str(self.state), "last_error": self.last_error,
                 "since_ns": self.since_ns, "received": self.received, "sent": self.sent, "skipped": self.skipped,
-                "missed": self.missed, "received_per_s": round(rx, 1), "sent_per_s": round(tx, 1)}
+                "missed": self.missed, "reconnects": max(self.connects - 1, 0),
+                "received_per_s": round(rx, 1), "sent_per_s": round(tx, 1)}
 
 
 @dataclass(frozen=True)

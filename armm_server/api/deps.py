@@ -16,14 +16,15 @@ from starlette.requests import HTTPConnection
 
 from ..arms.handle import ArmHandle
 from ..services.catheter import CatheterService
+from ..services.metrics import Metrics
 from ..services.registration import WorkspaceRegistration
 from ..services.telemetry import Telemetry
 from ..system import System
 from .auth import refusal_before_the_route
 from .errors import Refusal, echoed, unprocessable
 
-__all__ = ["get_arm", "get_catheter_service", "get_registration_service", "get_system", "get_telemetry_service",
-           "unprocessable"]
+__all__ = ["get_arm", "get_catheter_service", "get_metrics_service", "get_registration_service", "get_system",
+           "get_telemetry_service", "unprocessable"]
 
 
 async def get_system(connection: HTTPConnection) -> System:
@@ -40,6 +41,10 @@ async def get_registration_service(connection: HTTPConnection) -> WorkspaceRegis
 
 async def get_telemetry_service(connection: HTTPConnection) -> Telemetry:
     return connection.app.state.telemetry
+
+
+async def get_metrics_service(connection: HTTPConnection) -> Metrics:
+    return connection.app.state.metrics
 
 
 async def no_unknown_query(connection: HTTPConnection) -> None:

@@ -299,7 +299,8 @@ class LocalArmHandle(ArmHandle):
     async def diagnostics(self) -> dict:
         arm = self.arm
         return {"stats": arm.stats.summary(), "frame_to_command_ms": arm.latency_summary(),
-                "skipped_samples": arm.driver.link.skipped, "link": arm.driver.link.as_dict(),
+                "skipped_samples": arm.driver.link.skipped, "qp_failures": arm.qp_failures,
+                "link": arm.driver.link.as_dict(),
                 "estop_to_stop_ms": latency_summary_ms(np.array(self._estop_latencies[-1024:])),
                 "realtime": None, "pid": os.getpid()}
 
@@ -668,7 +669,8 @@ class ProcessArmHandle(ArmHandle):
 
     async def diagnostics(self) -> dict:
         if not self.alive:
-            return {"stats": None, "frame_to_command_ms": None, "skipped_samples": 0, "link": self.link(),
+            return {"stats": None, "frame_to_command_ms": None, "skipped_samples": 0, "qp_failures": 0,
+                    "link": self.link(),
                     "estop_to_stop_ms": None, "realtime": None, "pid": None}
         return await self._call("diagnostics")
 

@@ -284,7 +284,8 @@ class ArmProcess:
         arm = self.arm
         n = min(self._estops, self._estop_latencies.size)
         return {"stats": arm.stats.summary(), "frame_to_command_ms": arm.latency_summary(),
-                "skipped_samples": arm.driver.link.skipped, "link": arm.driver.link.as_dict(),
+                "skipped_samples": arm.driver.link.skipped, "qp_failures": arm.qp_failures,
+                "link": arm.driver.link.as_dict(),
                 "estop_to_stop_ms": latency_summary_ms(self._estop_latencies[:n]),
                 "realtime": self.realtime.as_dict(), "pid": os.getpid(),
                 "shared_memory": {"world_torn_retries": self.world.torn_retries,

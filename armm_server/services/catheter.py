@@ -128,6 +128,18 @@ class DeflectionPlan:
                          "axis": self.coil[:3, 2].round(6).tolist(), "roll_deg": round(math.degrees(self.roll), 1)}}
 
 
+def tip_frame(anchor: np.ndarray, e1: np.ndarray, e2: np.ndarray, theta: float, plane_point: np.ndarray
+              ) -> np.ndarray:
+    """A pose (4×4, m) at a point of the bending plane, its z along the tip at angle θ, its y the
+    plane's normal."""
+    z = math.cos(theta) * e1 + math.sin(theta) * e2
+    y = np.cross(e1, e2)
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2] = np.cross(y, z), y, z
+    T[:3, 3] = anchor + plane_point[0] * e1 + plane_point[1] * e2
+    return T
+
+
 class CatheterService:
     """The coil and the CID, coordinated. Given what it uses: the arms (it steers the one that
     carries the coil), the amplifier and CID drivers, the tracked world (for a tracked catheter
@@ -545,6 +557,15 @@ class CatheterService:
                 "cid_moving": cid.moving,
                 "state": state, "reason": self.reason, "fault": amp.fault or cid.fault,
                 "plan": None if plan is None else plan.as_dict()}
+
+    def tip_pose(self) -> np.ndarray | None:
+        """The predicted tip (the magnet's centre) at the measured current with the coil held
+        where the plan put it: 4×4 in {G}, m, z along the tip; None without a plan."""
+        plan = self.plan
+        if plan is None:
+            return None
+        theta = plan.angle_at(self.amplifier.status().current_a)
+        return tip_frame(plan.anchor, plan.e1, plan.e2, theta, self.model.magnet_position(theta))
 
     def _predicted_shape(self, plan: DeflectionPlan, current: float) -> list:
         """The segment's centreline (mm, {G}) the measured current gives with the coil held where

@@ -14,13 +14,19 @@ from drivers.natnet.rig import DEFAULT_RIG
 from tests.conftest import config_with
 
 CONSOLE_RATE_HZ = 125
+# the control program's watchdog (10 Hz by default): a stall of the room of 100–250 ms while
+# Chromium draws would stop the program, and the arm the test watches with it
+CONSOLE_WATCHDOG_HZ = 4.0
 
 
 def console_config(**changes: object) -> ArmmConfig:
-    """:func:`tests.conftest.config_with`, the arms at :data:`CONSOLE_RATE_HZ`, and the bundled
-    camera rig for the console to draw (the suites' simulated tracker is the noise model)."""
+    """:func:`tests.conftest.config_with`, the arms at :data:`CONSOLE_RATE_HZ` with their control
+    program's watchdog at :data:`CONSOLE_WATCHDOG_HZ`, and the bundled camera rig for the console
+    to draw (the suites' simulated tracker is the noise model)."""
     base = config_with().model_dump()
-    arms = {name: {**arm, "control_rate_hz": CONSOLE_RATE_HZ} for name, arm in base["arms"].items()}
+    arms = {name: {**arm, "control_rate_hz": CONSOLE_RATE_HZ,
+                   "driver": {**arm["driver"], "watchdog_hz": CONSOLE_WATCHDOG_HZ}}
+            for name, arm in base["arms"].items()}
     tracking = {**base["tracking"], "camera_rig_file": str(DEFAULT_RIG)}
     return config_with(**{"arms": arms, "tracking": tracking, **changes})
 

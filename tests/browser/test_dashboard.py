@@ -151,8 +151,9 @@ async def test_dashboard_form_sends_a_target_and_shows_refusals(config: ArmmConf
         await page.wait_for_function("document.querySelector('#arm-ur5 .state').textContent === 'standby'")
         assert await page.is_disabled("#arm-ur5 button.standby") and await page.is_disabled("#arm-ur5 button.restart")
         await page.click("#arm-ur5 button.resume")
-        await until(lambda: str(system.arms["ur5"].state) in ("moving", "reached"), 5.0)
-        assert "resume: accepted (202)" in (await page.text_content("#arm-ur5 .command-result") or "")
+        await page.wait_for_function(
+            "document.querySelector('#arm-ur5 .command-result').textContent === 'resume: accepted (202)'")
+        assert str(system.arms["ur5"].state) in ("moving", "reached")
         await page.click("#estop")
         await page.wait_for_function("document.getElementById('estop-state').textContent.includes('ESTOP')")
         assert system.estop_latched
