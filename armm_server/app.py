@@ -23,7 +23,7 @@ from starlette.routing import compile_path
 
 from .access.guard import LOOPBACK_HOSTS, Guard
 from .access.roles import Role
-from .api import access, arms, catheter, metrics, objects, registration, sim, system, world, ws
+from .api import access, arms, catheter, metrics, objects, recordings, registration, sim, system, world, ws
 from .api.auth import refusal_before_the_route, require
 from .api.deps import no_unknown_query
 from .api.errors import (
@@ -94,6 +94,7 @@ def create_app(config: ArmmConfig, served_host: str | None = None) -> FastAPI:
         app.state.registration = daemon.registration
         app.state.telemetry = daemon.telemetry
         app.state.metrics = daemon.metrics
+        app.state.recorder = daemon.recorder
         app.state.access = daemon.access
         async with daemon.running():
             yield
@@ -109,7 +110,7 @@ def create_app(config: ArmmConfig, served_host: str | None = None) -> FastAPI:
 
     install_refusal_handlers(app)
     install_openapi(app)
-    for module in (access, arms, catheter, metrics, objects, registration, system, world, sim, ws):
+    for module in (access, arms, catheter, metrics, objects, recordings, registration, system, world, sim, ws):
         app.include_router(module.router)
     install_api_fallback(app)
     app.mount("/", StaticFiles(directory=web_root(), html=True), name="web")

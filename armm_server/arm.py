@@ -521,6 +521,11 @@ class Arm:
             # a frame's latency, then a frame interval until the next one, then one robot period
             self.planner.latency_s = reaction
 
+    @property
+    def world_stamp_ns(self) -> int:
+        """The arrival of the tracker frame the last command was computed from (0: none yet)."""
+        return self._world_stamp_ns
+
     def latency_summary(self) -> dict:
         """Tracker frame (its arrival at the daemon) → the first command computed from it, over the
         recent window of frames, ms. (A command between two frames uses the last one: its age is this

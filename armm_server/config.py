@@ -28,6 +28,7 @@ from drivers.config import (
     DynamixelCIDDriverConfig,
     MockDriverConfig,
     NatNetTrackerDriverConfig,
+    ReplayTrackerDriverConfig,
     SimAmplifierDriverConfig,
     SimArmDriverConfig,
     SimCIDDriverConfig,
@@ -44,7 +45,8 @@ Vec6 = tuple[Finite, Finite, Finite, Finite, Finite, Finite]
 PositiveVec6 = tuple[Positive, Positive, Positive, Positive, Positive, Positive]
 
 ArmDriverConfig = Annotated[MockDriverConfig | SimArmDriverConfig | URArmDriverConfig, Field(discriminator="kind")]
-TrackerDriverConfig = Annotated[MockDriverConfig | SimTrackerDriverConfig | NatNetTrackerDriverConfig,
+TrackerDriverConfig = Annotated[MockDriverConfig | SimTrackerDriverConfig | NatNetTrackerDriverConfig
+                                | ReplayTrackerDriverConfig,
                                 Field(discriminator="kind")]
 AmplifierDriverConfig = Annotated[MockDriverConfig | SimAmplifierDriverConfig | Cia402AmplifierDriverConfig,
                                   Field(discriminator="kind")]
@@ -333,6 +335,24 @@ class OpenIGTLinkConfig(_Section):
     max_queued_bytes: int = Field(1 << 20, ge=4096, description="a client further behind misses frames")
 
 
+class RecordingConfig(_Section):
+    """MCAP recordings (API: /api/v1/recordings; armm_server/services/recording.py)."""
+
+    directory: str = Field("~/.local/share/armm/recordings", description="where the files go")
+    max_file_mb: float = Field(1024.0, ge=1, le=1e6, allow_inf_nan=False,
+                               description="a file this large is finished and the next begun")
+    chunk_s: float = Field(1.0, gt=0, le=60, allow_inf_nan=False,
+                           description="the open chunk is written at least this often: what a crash may lose")
+    chunk_bytes: int = Field(4 << 20, ge=1 << 12, le=1 << 30, description="a chunk's size before compression")
+    compression: Literal["zstd", "lz4", "none"] = "zstd"
+    queue_limit: int = Field(200_000, ge=1000, description="messages waiting for the writer; beyond, dropped")
+    catheter_hz: float = Field(20.0, gt=0, le=200, allow_inf_nan=False,
+                               description="the catheter's sampling (and the arms' rings' draining) rate")
+    scene_hz: float = Field(10.0, gt=0, le=120, allow_inf_nan=False,
+                            description="the /scene topic's rate (at most the telemetry's)")
+    writer_nice: int = Field(10, ge=0, le=19, description="the writer thread's niceness")
+
+
 class TelemetryConfig(_Section):
     rate_hz: float = Field(30.0, gt=0, le=120, allow_inf_nan=False)
     event_history: int = Field(500, ge=10, le=100_000)
@@ -526,6 +546,7 @@ class ArmmConfig(BaseSettings):
     catheter: CatheterConfig = CatheterConfig()
     telemetry: TelemetryConfig = TelemetryConfig()
     openigtlink: OpenIGTLinkConfig = OpenIGTLinkConfig()
+    recording: RecordingConfig = RecordingConfig()
     health: HealthConfig = HealthConfig()
     hand: HandConfig = HandConfig()
     simulation: SimulationConfig = SimulationConfig()

@@ -25,6 +25,7 @@ from .config import ArmmConfig
 from .services.catheter import CatheterService
 from .services.igtlink import OpenIGTLinkServer
 from .services.metrics import Metrics
+from .services.recording import Recorder, file_contents
 from .services.registration import WorkspaceRegistration
 from .services.telemetry import Telemetry
 from .system import System
@@ -60,6 +61,13 @@ class Daemon:
         self.metrics = Metrics(arms=system.arms, devices=system.devices, tracking=system.tracking,
                                events=system.events, lag=system.lag, estop_latched=lambda: system.estop_latched,
                                telemetry=self.telemetry, catheter=self.catheter)
+        self.recorder = Recorder(config.recording, rings=system.cycle_rings, arms=system.arms, tracking=system.tracking,
+                                 telemetry=self.telemetry, catheter=self.catheter, events=system.events,
+                                 file_contents=file_contents(config.model_dump_json(), self.registration.as_dict,
+                                                             system.camera_rig))
+        self.access.audit.subscribe(self.recorder.on_command)
+        system.add_task("recording", None, self.recorder.run)
+        system.on_shutdown(self.recorder.close)  # the open file finished before the devices close
         self.igtlink: OpenIGTLinkServer | None = None
         if config.openigtlink.enabled:
             self.igtlink = OpenIGTLinkServer(config.openigtlink, world=system.tracking.world, arms=system.arms,

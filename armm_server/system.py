@@ -31,6 +31,7 @@ import numpy as np
 
 from drivers.base import (
     ArmDriver,
+    ArmSample,
     ArmSpec,
     CoilAmplifierDriver,
     DriverContext,
@@ -43,6 +44,7 @@ from drivers.registry import SIMULATION, SIMULATION_PROCESS, driver_class, load
 from planner.avoidance import ObstacleSet
 
 from .arm import Arm, arm_spec, build_collision_model, build_kinematics
+from .arms.cycles import CycleRing
 from .arms.handle import ArmHandle, LocalArmHandle, ProcessArmHandle, process_context
 from .arms.others import OtherArmParts
 from .arms.process import ArmProcessSpec
@@ -111,6 +113,8 @@ class System:
             for name, arm_config in config.arms.items():
                 parts = len(build_collision_model(arm_config, build_kinematics(arm_config)).parts)
                 self.geometry_blocks[name] = ArmGeometryWriter(parts)
+        # every arm's cycles for a recording (arms/cycles.py): the daemon's, like the blocks above
+        self.cycle_rings: dict[str, CycleRing] = {name: CycleRing() for name in config.arms}
         rt = config.control.realtime
         level = logging.getLogger("armm").level
         for name, arm_config in config.arms.items():
@@ -122,7 +126,8 @@ class System:
                     status_rate_hz=max(30.0, config.telemetry.rate_hz),
                     realtime={"enabled": rt.enabled, "priority": rt.priority, "cpus": rt.cpus.get(name),
                               "lock_memory": rt.lock_memory, "nice": rt.nice},
-                    log_level=logging.getLevelName(level) if level else "WARNING")
+                    log_level=logging.getLevelName(level) if level else "WARNING",
+                    cycle_ring=self.cycle_rings[name].name)
                 self.arms[name] = ProcessArmHandle(name, config, self.events, self.health, spec,
                                                    config.control.startup_timeout_s)
                 continue
@@ -138,10 +143,7 @@ class System:
             self._replicas[name] = (ArmGeometryReader(self.geometry_blocks[name].name, replica),
                                     OtherArmParts(name, replica))
         for name, arm in self.local_arms.items():
-            if name in self.geometry_blocks:  # an arm process avoids this one too
-                block = self.geometry_blocks[name]
-                arm.on_stepped = lambda sample, arm=arm, block=block: block.write(
-                    arm.collision, arm.honours_rows, sample.arrival_ns)
+            arm.on_stepped = self._after_step(arm, self.geometry_blocks.get(name), self.cycle_rings[name])
         self.tracker: TrackerDriver = driver_class("tracker", config.tracking.driver.kind)(
             config.tracking.driver, self.context)
         self.tracking = TrackingTask(self.tracker, np.array(config.tracking.tracker_to_global),
@@ -170,6 +172,16 @@ class System:
         self._service_tasks: list[tuple[str, str | None, Callable[[], Awaitable[None]]]] = []
         self._estop_hooks: list[Callable[[str], None]] = []
         self._shutdown_hooks: list[Callable[[], Awaitable[None]]] = []
+
+    @staticmethod
+    def _after_step(arm: Arm, block: ArmGeometryWriter | None, ring: CycleRing) -> Callable[[ArmSample], None]:
+        """What a local arm does after each command: its parts for the arm processes that avoid
+        it (when there are any), its cycle for a recording (when one asks)."""
+        def after(sample: ArmSample) -> None:
+            if block is not None:
+                block.write(arm.collision, arm.honours_rows, sample.arrival_ns)
+            ring.append_cycle(arm, sample)
+        return after
 
     def _uses_simulation(self) -> bool:
         kinds = [a.driver.kind for a in self.config.arms.values()]
@@ -492,6 +504,9 @@ class System:
             block.close()
         if self.world_block is not None:
             self.world_block.close()
+        for ring in self.cycle_rings.values():
+            ring.close()
+        self.cycle_rings.clear()
         self._replicas.clear()
         self.geometry_blocks.clear()
         self.world_block = None

@@ -31,6 +31,7 @@ from .events import EventLog
 from .health import Health
 
 COMPONENT = "tracking"
+log = logging.getLogger("armm.tracking")
 
 
 @dataclass(frozen=True, slots=True)
@@ -104,7 +105,13 @@ class TrackingTask:
         self._filters: dict[str, ConstantVelocityFilter] = {}
         self._silent = False
         self._users: list[Callable[[], Iterable[tuple[str, str]]]] = []
+        self._frame_listeners: list[Callable[[TrackerFrame, WorldModel], None]] = []
         health.register(COMPONENT)
+
+    def add_frame_listener(self, listener: Callable[[TrackerFrame, WorldModel], None]) -> None:
+        """``listener(frame, world)`` after every frame is ingested (a recording), on the event loop:
+        it must not block. Its failure is logged, never the tracking's."""
+        self._frame_listeners.append(listener)
 
     def add_users(self, users: Callable[[], Iterable[tuple[str, str]]]) -> None:
         """A source of ``(body, what uses it)`` pairs, asked each time (uses come and go)."""
@@ -142,7 +149,13 @@ class TrackingTask:
             if self._silent:
                 self._silent = False
                 self.events.emit(COMPONENT, "link", "tracker frames resumed")
-            self.world.publish(self.ingest(frame))
+            world = self.ingest(frame)
+            self.world.publish(world)
+            for listener in self._frame_listeners:
+                try:
+                    listener(frame, world)
+                except Exception:
+                    log.exception("tracker frame listener %r failed", listener)
 
     def _on_silence(self) -> None:
         if self.world.value is None or self.world.value.frame_number == 0:

@@ -84,6 +84,17 @@ class SimTrackerDriverConfig(_Strict):
     seed: int = 0
 
 
+class ReplayTrackerDriverConfig(_Strict):
+    """A recording's tracker frames played back (drivers/replay.py): a lab run rerun on simulated arms."""
+
+    kind: Literal["replay"]
+    file: str = Field(..., description="an MCAP recording of the daemon (its /tracker/frames topic)")
+    speed: PositiveFloat = Field(1.0, le=100.0, description="× the recorded timing")
+    loop: bool = Field(False, description="start again at the end (else the link is lost there)")
+    start_s: NonNegativeFloat = Field(0.0, description="skip this much of the recording")
+    rate_hz: PositiveFloat = Field(120.0, description="the recorded tracker's frame rate (nominal)")
+
+
 class Cia402AmplifierDriverConfig(_Strict):
     """A CiA 402 drive (Copley XEL class) in a torque/current mode, over CANopen or EtherCAT."""
 

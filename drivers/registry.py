@@ -14,7 +14,7 @@ DRIVERS: dict[str, dict[str, str]] = {
     "arm": {"mock": "drivers.mock:MockArm", "sim": "simulators.embedded:SimArmDriver",
             "ur": "drivers.ur.driver:URArmDriver"},
     "tracker": {"mock": "drivers.mock:MockTracker", "sim": "simulators.embedded:SimTrackerDriver",
-                "natnet": "drivers.natnet.driver:NatNetTrackerDriver"},
+                "natnet": "drivers.natnet.driver:NatNetTrackerDriver", "replay": "drivers.replay:ReplayTracker"},
     "amplifier": {"mock": "drivers.mock:MockAmplifier", "sim": "simulators.embedded:SimAmplifierDriver",
                   "cia402": "drivers.cia402.driver:Cia402AmplifierDriver"},
     "cid": {"mock": "drivers.mock:MockInsertionDevice", "sim": "simulators.embedded:SimInsertionDevice",

@@ -62,10 +62,12 @@ TEST_ACTOR = "test-engineer"
 
 def _private_store(data: dict) -> dict:
     """Never the user's files nor ports: each test's daemon keeps T_O^G nowhere (or where it says),
-    its tokens and audit log in a state directory of its own, and serves OpenIGTLink on a free port."""
+    its tokens and audit log in a state directory of its own, its recordings in another, and serves
+    OpenIGTLink on a free port."""
     data["tracking"]["registration"]["store"] = None
     data.setdefault("access", {})["state_dir"] = tempfile.mkdtemp(dir=_STATE_ROOT)
     data.setdefault("openigtlink", {})["port"] = 0  # any free port: a daemon a user runs may hold 18944
+    data.setdefault("recording", {})["directory"] = tempfile.mkdtemp(dir=_STATE_ROOT)
     return data
 
 

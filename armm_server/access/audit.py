@@ -27,7 +27,7 @@ import queue
 import sqlite3
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -93,6 +93,11 @@ class AuditLog:
         self._thread: threading.Thread | None = None
         self.rows_written = 0
         self.failed: str | None = None  # the last write error, until a write succeeds
+        self._listeners: list[Callable[[dict[str, Any]], None]] = []
+
+    def subscribe(self, listener: Callable[[dict[str, Any]], None]) -> None:
+        """``listener(row)`` with every request row as it is recorded (a recording's commands)."""
+        self._listeners.append(listener)
 
     # writing ---------------------------------------------------------------------------------------
 
@@ -118,7 +123,13 @@ class AuditLog:
         """Append a row and wait until it is committed; its sequence number."""
         loop = asyncio.get_running_loop()
         done: asyncio.Future[int] = loop.create_future()
-        self._queue.put(_Pending(self._clip(row), done, loop))
+        row = self._clip(row)
+        self._queue.put(_Pending(row, done, loop))
+        for listener in self._listeners:
+            try:
+                listener(row)
+            except Exception:
+                log.exception("audit listener %r failed", listener)
         return await done
 
     def note(self, **row: Any) -> None:

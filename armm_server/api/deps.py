@@ -17,14 +17,15 @@ from starlette.requests import HTTPConnection
 from ..arms.handle import ArmHandle
 from ..services.catheter import CatheterService
 from ..services.metrics import Metrics
+from ..services.recording import Recorder
 from ..services.registration import WorkspaceRegistration
 from ..services.telemetry import Telemetry
 from ..system import System
 from .auth import refusal_before_the_route
 from .errors import Refusal, echoed, unprocessable
 
-__all__ = ["get_arm", "get_catheter_service", "get_metrics_service", "get_registration_service", "get_system",
-           "get_telemetry_service", "unprocessable"]
+__all__ = ["get_arm", "get_catheter_service", "get_metrics_service", "get_recorder", "get_registration_service",
+           "get_system", "get_telemetry_service", "unprocessable"]
 
 
 async def get_system(connection: HTTPConnection) -> System:
@@ -45,6 +46,10 @@ async def get_telemetry_service(connection: HTTPConnection) -> Telemetry:
 
 async def get_metrics_service(connection: HTTPConnection) -> Metrics:
     return connection.app.state.metrics
+
+
+async def get_recorder(connection: HTTPConnection) -> Recorder:
+    return connection.app.state.recorder
 
 
 async def no_unknown_query(connection: HTTPConnection) -> None:

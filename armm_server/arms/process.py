@@ -46,6 +46,7 @@ from planner.avoidance import ObstacleSet
 
 from ..arm import Arm, CommandRefused, arm_spec, build_collision_model, build_kinematics
 from ..config import ArmmConfig
+from .cycles import CycleRing
 from .latency import latency_summary_ms
 from .others import OtherArmParts
 from .realtime import RealtimeStatus, apply
@@ -72,6 +73,7 @@ class ArmProcessSpec:
     status_rate_hz: float = 30.0
     realtime: dict[str, Any] = field(default_factory=dict)  # enabled, priority, cpus, lock_memory
     log_level: str = "INFO"
+    cycle_ring: str | None = None  # the daemon's ring for this arm's cycles (arms/cycles.py)
 
 
 class Outbox:
@@ -169,6 +171,7 @@ class ArmProcess:
                        LocalHealth(), config.hand, tracker_rate)  # type: ignore[arg-type]
         self.world = WorldReader(spec.world_block)
         self.geometry = ArmGeometryWriter(len(self.arm.collision.parts), spec.own_block, create=False)
+        self.cycles = None if spec.cycle_ring is None else CycleRing(spec.cycle_ring, create=False)
         self.others: list[tuple[ArmGeometryReader, OtherArmParts]] = []
         for other, block in spec.others.items():
             replica = build_collision_model(config.arms[other], build_kinematics(config.arms[other]))
@@ -197,6 +200,8 @@ class ArmProcess:
 
     def _after_step(self, sample: Any) -> None:
         self.geometry.write(self.arm.collision, self.arm.honours_rows, sample.arrival_ns)
+        if self.cycles is not None:
+            self.cycles.append_cycle(self.arm, sample)
         now = time.monotonic_ns()
         if now - self._last_status_ns >= self._status_period_ns:
             self._send_status()
@@ -351,6 +356,8 @@ class ArmProcess:
                 log.exception("closing the %s driver failed", arm.name)
             self.geometry.close()
             self.world.close()
+            if self.cycles is not None:
+                self.cycles.close()
             for reader, _ in self.others:
                 reader.close()
         if outcome == "parent-gone":

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import logging
 import time
 from collections.abc import Callable
 from typing import TYPE_CHECKING
@@ -25,6 +26,7 @@ if TYPE_CHECKING:
     from ..health import Health
 
 SCHEMA = 1
+log = logging.getLogger("armm.telemetry")
 
 
 class Telemetry:
@@ -43,7 +45,13 @@ class Telemetry:
         self.frames: Latest[str] = Latest()
         self.clients = 0
         self.frames_built = 0
+        self._frame_listeners: list[Callable[[dict], None]] = []
         health.register("telemetry", max_silence_s=max(0.5, 5.0 / rate_hz))
+
+    def add_frame_listener(self, listener: Callable[[dict], None]) -> None:
+        """``listener(frame)`` with each frame built (a recording's scene), before it is sent; the
+        frame is not changed afterwards. On the event loop: it must not block."""
+        self._frame_listeners.append(listener)
 
     def frame(self, kind: str = "telemetry") -> dict:
         return {"type": kind, "schema": SCHEMA, "stamp_ns": time.monotonic_ns(), **self.sample()}
@@ -61,7 +69,13 @@ class Telemetry:
         period = 1.0 / self.rate_hz
         deadline = loop.time()
         while True:
-            text = json.dumps(self.frame(), separators=(",", ":"))
+            frame = self.frame()
+            for listener in self._frame_listeners:
+                try:
+                    listener(frame)
+                except Exception:
+                    log.exception("telemetry frame listener %r failed", listener)
+            text = json.dumps(frame, separators=(",", ":"))
             self.frames.publish(text[:-1])
             self.frames_built += 1
             self.health.beat("telemetry")

@@ -39,10 +39,12 @@ async def test_deflect_to_30_degrees_then_insert_20_mm(config) -> None:
         plan = response.json()
         assert abs(plan["current_a"]) <= 6.0 and 20.0 <= plan["standoff_mm"] <= 200.0
         currents: list[float] = []
+        times: list[float] = []
 
         async def record() -> None:  # the measured current, sampled much faster than it ramps
             while True:
                 currents.append(system.amplifier.status().current_a)
+                times.append(asyncio.get_running_loop().time())
                 await asyncio.sleep(0.002)
 
         recorder = asyncio.create_task(record())
@@ -57,7 +59,13 @@ async def test_deflect_to_30_degrees_then_insert_20_mm(config) -> None:
         assert state["coil_current_a"] == pytest.approx(plan["current_a"], abs=0.05)
         between = [c for c in currents if 0.05 < abs(c) < abs(plan["current_a"]) - 0.05]
         assert len(between) >= 3  # it passed through intermediate values
-        assert np.abs(np.diff(currents)).max() < 0.25  # 10 A/s: no jump
+        # 10 A/s, no jump: each change of the measured value (the drive reports it every ≈ 12 ms,
+        # its reports reaching the daemon up to a report late) no larger than the slew over the
+        # time since the previous change and one report, however late the sampler woke
+        values, stamps = np.array(currents), np.array(times)
+        changed = np.flatnonzero(np.diff(values)) + 1
+        steps, spans = np.abs(np.diff(values[changed])), np.diff(stamps[changed])
+        assert len(steps) >= 3 and np.all(steps <= 10.0 * 1.25 * (spans + 0.015) + 0.02), (steps.max(), spans.min())
         assert state["predicted_angle_deg"] == pytest.approx(30.0, abs=0.5)
         assert state["field_mt"] > 0 and len(state["force_mn"]) == 3
         # the bend drawn: from the segment's base along the catheter, ending past the predicted tip

@@ -172,7 +172,12 @@ async def test_an_unusable_stored_registration_keeps_the_daemon_not_ready_until_
         assert store.read_text() == stored  # nothing overwritten by the start
         accepted = await client.post("/api/v1/registration/workspace/config")
         assert accepted.status_code == 200 and accepted.json()["source"] == "config (accepted)"
-        assert (await client.get("/ready")).status_code == 200
+        assert (await client.get("/ready")).json()["registration"]["unusable"] is None
+
+        async def ready() -> bool:  # the registration no longer holds it (a loaded host's link may flicker)
+            return (await client.get("/ready")).status_code == 200
+
+        await until(ready, 10.0)
         assert [p.name for p in tmp_path.glob("registration.json.unusable-*")]  # kept beside, for a look
         assert json.loads(store.read_text())["source"] == "config (accepted)"
 
