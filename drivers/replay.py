@@ -92,8 +92,9 @@ class ReplayTracker(TrackerDriver):
             while item is not None:
                 t, _recorded_number, bodies = item
                 delay = wall0 + (t - t0) / speed - time.monotonic()
-                if delay > 0:
-                    await asyncio.sleep(delay)
+                # never a burst without yielding: the tracking task reads each frame (a frame it
+                # did not read before the next is counted skipped, as with a real tracker)
+                await asyncio.sleep(max(delay, 0.0))
                 number += 1
                 self._frames.publish(TrackerFrame(number, wall0 + (t - t0) / speed, time.monotonic_ns(),
                                                   tuple(bodies)))
