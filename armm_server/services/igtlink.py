@@ -32,6 +32,7 @@ import numpy as np
 import pyigtl
 
 from drivers.latest import Latest
+from planner.se3 import make_transform
 
 if TYPE_CHECKING:
     from ..arms.handle import ArmHandle
@@ -56,13 +57,6 @@ def device_name(tool: str, reference: str, taken: Mapping[str, str] | None = Non
             if taken.get(candidate, tool) == tool:
                 return candidate
     return name
-
-
-def transform_mm(rotation: np.ndarray, position_m: np.ndarray) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = rotation
-    T[:3, 3] = np.asarray(position_m) * 1e3
-    return T
 
 
 @dataclass
@@ -202,14 +196,14 @@ class OpenIGTLinkServer:
 
         for name, body in world.bodies.items():
             if body.valid:
-                add(name, f"tracked body {name}", transform_mm(body.rotation, body.position))
+                add(name, f"tracked body {name}", make_transform(body.position * 1e3, body.rotation))
         for name, arm in self.arms.items():
             if arm.sample is not None:
                 tcp = arm.kin.tcp_pose()
-                add(f"{name.upper()}Tcp", f"{name}'s TCP", transform_mm(tcp[:3, :3], tcp[:3, 3]))
+                add(f"{name.upper()}Tcp", f"{name}'s TCP", make_transform(tcp[:3, 3] * 1e3, tcp[:3, :3]))
         tip = self.catheter_tip()
         if tip is not None:
-            add("CathTip", "the catheter tip (predicted)", transform_mm(tip[:3, :3], tip[:3, 3]))
+            add("CathTip", "the catheter tip (predicted)", make_transform(tip[:3, 3] * 1e3, tip[:3, :3]))
         state = self._state_message(stamp)
         if state is not None:
             packets.append(state)

@@ -27,6 +27,8 @@ from typing import TYPE_CHECKING, Any
 
 from mcap.reader import make_reader
 
+from planner.se3 import make_transform
+
 from . import recording_topics as topics
 from .mcap_file import RecordingWriter, Topic
 
@@ -180,7 +182,7 @@ class Recorder:
         stamp = frame.arrival_ns
         self._put(session, "tracker", topics.TRACKER, stamp, frame)
         self._put(session, "tracker", topics.WORLD, stamp, world)
-        poses = {name: _pose(b.rotation, b.position) for name, b in world.bodies.items() if b.valid}
+        poses = {name: make_transform(b.position, b.rotation) for name, b in world.bodies.items() if b.valid}
         for name, arm in self.arms.items():
             if arm.sample is not None:
                 poses[f"{name}/tcp"] = arm.kin.tcp_pose().copy()
@@ -247,14 +249,6 @@ class Recorder:
             stamps = cycles.column("arrival_ns")
             for stamp, ints, floats in zip(stamps.tolist(), cycles.ints.tolist(), cycles.floats.tolist(), strict=True):
                 session.writer.put(topic, session.wall_ns(stamp), (ints, floats))
-
-
-def _pose(rotation: Any, position: Any) -> Any:
-    import numpy as np
-
-    T = np.eye(4)
-    T[:3, :3], T[:3, 3] = rotation, position
-    return T
 
 
 def summarise(name: str, files: list[Path]) -> dict:

@@ -14,13 +14,13 @@ The encoders run on the recording's writer thread, never on the event loop or an
 from __future__ import annotations
 
 import functools
-import math
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
 
-from planner.se3 import matrix_to_rotvec
+from planner.magnetics import rotation_between
+from planner.se3 import matrix_to_quat_wxyz
 
 from ..arms.cycles import FLOAT_SLICES, INT_FIELDS, state_name
 from .mcap_file import Topic, json_topic
@@ -31,13 +31,8 @@ GROUPS = ("tracker", "arms", "scene", "catheter", "events", "commands")
 
 
 def _quat_xyzw(R: np.ndarray) -> list[float]:
-    rv = matrix_to_rotvec(np.asarray(R))
-    angle = float(np.linalg.norm(rv))
-    if angle < 1e-12:
-        return [0.0, 0.0, 0.0, 1.0]
-    axis = rv / angle
-    s = math.sin(angle / 2)
-    return [float(axis[0] * s), float(axis[1] * s), float(axis[2] * s), math.cos(angle / 2)]
+    w, x, y, z = matrix_to_quat_wxyz(R)
+    return [float(x), float(y), float(z), float(w)]
 
 
 # ---- the tracker ------------------------------------------------------------------------------------
@@ -172,22 +167,15 @@ def _sphere(centre: Any, radius: float, colour: Any) -> Any:
     return fm.SpherePrimitive(pose=_pose(centre, [0, 0, 0, 1]), size=size, color=colour)
 
 
-def _segment_pose(a: np.ndarray, b: np.ndarray) -> tuple[list[float], list[float], float]:
-    """Centre, the rotation taking z to a→b (xyzw), the length."""
+def _segment_pose(a: np.ndarray, b: np.ndarray, along: tuple[float, float, float] = (0.0, 0.0, 1.0)
+                  ) -> tuple[list[float], list[float], float]:
+    """Centre, the rotation taking ``along`` (a cylinder's z; an arrow's x) to a→b (xyzw), the length."""
     d = b - a
     length = float(np.linalg.norm(d))
     centre = ((a + b) / 2).tolist()
     if length < 1e-9:
         return centre, [0.0, 0.0, 0.0, 1.0], 0.0
-    z = d / length
-    axis = np.cross([0.0, 0.0, 1.0], z)
-    s, c = float(np.linalg.norm(axis)), float(z[2])
-    if s < 1e-9:
-        return centre, ([0.0, 0.0, 0.0, 1.0] if c > 0 else [1.0, 0.0, 0.0, 0.0]), length
-    angle = math.atan2(s, c)
-    axis = axis / s
-    h = math.sin(angle / 2)
-    return centre, [float(axis[0] * h), float(axis[1] * h), float(axis[2] * h), math.cos(angle / 2)], length
+    return centre, _quat_xyzw(rotation_between(np.array(along), d)), length
 
 
 def scene_update(wall_ns: int, frame: Mapping[str, Any]) -> Any:
@@ -247,7 +235,8 @@ def scene_update(wall_ns: int, frame: Mapping[str, Any]) -> Any:
         entities.append(fm.SceneEntity(
             timestamp=stamp, frame_id=ROOM, id="coil",
             cylinders=[_cylinder(centre, quat, 0.045, 0.12, _colour((0.88, 0.66, 0.37), 0.6))],
-            arrows=[fm.ArrowPrimitive(pose=_pose(tip, _segment_pose(tip, tip + np.array(plan["tip_direction"]))[1]),
+            arrows=[fm.ArrowPrimitive(pose=_pose(tip, _segment_pose(tip, tip + np.array(plan["tip_direction"]),
+                                                                    along=(1.0, 0.0, 0.0))[1]),
                                       shaft_length=0.04, shaft_diameter=0.003, head_length=0.012, head_diameter=0.008,
                                       color=_colour((0.48, 0.93, 0.62), 1.0))]))
     return fm.SceneUpdate(entities=entities)
