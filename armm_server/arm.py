@@ -35,6 +35,12 @@ from .health import Health
 from .histogram import LATENCY_BOUNDS_S, PERIOD_BOUNDS_S, STEP_BOUNDS_S, Histogram
 from .safety import SeparationDistance, protective_separation
 
+# What a cycle asked of the planner (Arm.planned; a recording keeps it: services/rerun.py re-runs it)
+NOT_PLANNED, PLANNED_STEP, PLANNED_RETREAT = 0, 1, 2
+
+# How far inside the robot's joint limits the planner stops a joint (rad)
+JOINT_LIMIT_MARGIN_RAD = 0.01
+
 # What an arm's step needs of the world: obstacle inputs, which of them are lost, the stamp
 # (monotonic ns) of the tracker frame they come from.
 ObstacleSource = Callable[["Arm"], tuple[ObstacleSet, dict[str, bool], int]]
@@ -204,6 +210,36 @@ def arm_spec(config: ArmmConfig, name: str) -> ArmSpec:
     )
 
 
+def planner_terms(config: ArmConfig, planner: PlannerConfig) -> tuple[JointLimits, FreeSpaceGains, AvoidanceGains]:
+    """An arm's joint limits and planner gains from its configuration (SI units), as its loop and
+    an offline re-run of its recorded cycles (armm_server/services/rerun.py) both build them."""
+    lower = np.array(config.joint_lower_limits_rad)
+    upper = np.array(config.joint_upper_limits_rad)
+    # The planner stops a joint JOINT_LIMIT_MARGIN_RAD inside the robot's limits: a joint
+    # braked onto its limit converges on it, and the robot protective-stops at the limit itself.
+    limits = JointLimits(np.array(config.joint_velocity_limits_rad_s),
+                         np.array(config.joint_acceleration_limits_rad_s2),
+                         lower + JOINT_LIMIT_MARGIN_RAD, upper - JOINT_LIMIT_MARGIN_RAD)
+    gains = FreeSpaceGains(
+        K_a=planner.attraction_speed_mm_s * 1e-3,
+        r_g=planner.goal_radius_mm * 1e-3,
+        K_omega=planner.orientation_gain_1_s,
+        omega_max=planner.max_angular_speed_rad_s,
+        v_tcp_max=planner.max_tcp_speed_mm_s * 1e-3,
+        sigma_0=planner.singular_value_threshold,
+        lambda_max=planner.max_damping,
+        reached_position=planner.reached_tolerance_mm * 1e-3,
+        reached_angle=np.deg2rad(planner.reached_tolerance_deg),
+    )
+    avoid = AvoidanceGains(
+        r_c=planner.critical_radius_mm * 1e-3, K_n=planner.repulsion_normal_mm_s * 1e-3,
+        K_t=planner.repulsion_tangent_mm_s * 1e-3, r1=planner.inner_margin_mm * 1e-3,
+        r2=planner.outer_margin_mm * 1e-3, rows_within=planner.damper_range_mm * 1e-3,
+        v_approach_max=planner.max_approach_speed_mm_s * 1e-3, v_recover=planner.recovery_speed_mm_s * 1e-3,
+        qp_solver=planner.qp_solver)
+    return limits, gains, avoid
+
+
 class Arm:
     def __init__(self, name: str, config: ArmConfig, planner: PlannerConfig, driver: ArmDriver,
                  events: EventLog, health: Health, hand: HandConfig | None = None,
@@ -218,30 +254,7 @@ class Arm:
         self.step_dt = self.dt  # the period this step's acceleration bound covers (see _held_for)
         self.cycle = Cycle(self.dt, self.dt)  # what this step's command is in for (see _held_for)
         self.kin = build_kinematics(config)
-        lower = np.array(config.joint_lower_limits_rad)
-        upper = np.array(config.joint_upper_limits_rad)
-        # The planner stops a joint JOINT_LIMIT_MARGIN_RAD inside the robot's limits: a joint
-        # braked onto its limit converges on it, and the robot protective-stops at the limit itself.
-        self.limits = JointLimits(np.array(config.joint_velocity_limits_rad_s),
-                                  np.array(config.joint_acceleration_limits_rad_s2),
-                                  lower + self.JOINT_LIMIT_MARGIN_RAD, upper - self.JOINT_LIMIT_MARGIN_RAD)
-        self.gains = FreeSpaceGains(
-            K_a=planner.attraction_speed_mm_s * 1e-3,
-            r_g=planner.goal_radius_mm * 1e-3,
-            K_omega=planner.orientation_gain_1_s,
-            omega_max=planner.max_angular_speed_rad_s,
-            v_tcp_max=planner.max_tcp_speed_mm_s * 1e-3,
-            sigma_0=planner.singular_value_threshold,
-            lambda_max=planner.max_damping,
-            reached_position=planner.reached_tolerance_mm * 1e-3,
-            reached_angle=np.deg2rad(planner.reached_tolerance_deg),
-        )
-        self.avoid = AvoidanceGains(
-            r_c=planner.critical_radius_mm * 1e-3, K_n=planner.repulsion_normal_mm_s * 1e-3,
-            K_t=planner.repulsion_tangent_mm_s * 1e-3, r1=planner.inner_margin_mm * 1e-3,
-            r2=planner.outer_margin_mm * 1e-3, rows_within=planner.damper_range_mm * 1e-3,
-            v_approach_max=planner.max_approach_speed_mm_s * 1e-3, v_recover=planner.recovery_speed_mm_s * 1e-3,
-            qp_solver=planner.qp_solver)
+        self.limits, self.gains, self.avoid = planner_terms(config, planner)
         self.collision = build_collision_model(config, self.kin)
         self.collision.set_backend(planner.distance_backend)
         self.planner = AvoidancePlanner(self.kin, self.collision, self.limits, self.gains, self.avoid)
@@ -249,6 +262,14 @@ class Arm:
         self.pairs: list[Proximity] = []
         # this cycle's command came from the planner and keeps its damper rows (see ObstacleInput.reciprocal)
         self.honours_rows = False
+        # This cycle's planner call (NOT_PLANNED, PLANNED_STEP, PLANNED_RETREAT), the command it
+        # started from, and the other arm's parts it saw (the arrival of the robot state they were
+        # placed from, whether that arm kept its rows): what a recording needs to give an offline
+        # re-run of the planner the same inputs. Set by the obstacle source for other_seen.
+        self.planned = NOT_PLANNED
+        self.qd_prev = np.zeros(6)
+        self.plan_latency_s = 0.0  # the planner's latency_s for this cycle (a latency recorded after may change it)
+        self.other_seen: tuple[int, bool] = (0, False)
         self._silenced = False  # this task found the state stream silent and has not seen it back
         self.last_result: AvoidanceResult | None = None
         self.qp_failures = 0
@@ -446,6 +467,7 @@ class Arm:
             self._silenced = False
             self.events.emit(self.component, "link", f"{self.name}: robot state stream back")
         self.sample = sample
+        self.planned = NOT_PLANNED
         self.kin.update(sample.q)
         if sample.protective_stop and self.state not in (ArmState.FAULT, ArmState.ESTOP):
             self.fault("protective stop reported by the robot")
@@ -466,6 +488,7 @@ class Arm:
             self._watch_tracking(lost, obstacles)
             if self.state == ArmState.EMERGENCY_STANDBY:
                 hands = {o.name for o in obstacles if o.is_hand}
+                self._planning(PLANNED_RETREAT)
                 self._command(self.planner.retreat(hands, obstacles, self.qd_command, self.step_dt,
                                                                 self.pairs, self.cycle))
             elif self.state in TRACKING_STATES and self.target is not None:
@@ -483,7 +506,7 @@ class Arm:
         if self.on_stepped is not None:
             self.on_stepped(sample)
 
-    JOINT_LIMIT_MARGIN_RAD = 0.01
+    JOINT_LIMIT_MARGIN_RAD = JOINT_LIMIT_MARGIN_RAD
     MAX_HELD_PERIODS = 4
     MAX_HOLD_S = 0.1  # the UR control program's watchdog (10 Hz) stops a robot left on one command
 
@@ -613,8 +636,13 @@ class Arm:
         self.driver.command_velocity(result.qd, self.max_acceleration)
         return True
 
+    def _planning(self, kind: int) -> None:
+        """What this cycle's planner call is given beyond the state (a recording keeps it)."""
+        self.planned, self.qd_prev, self.plan_latency_s = kind, self.qd_command, self.planner.latency_s
+
     def _track(self, sample: ArmSample, obstacles: ObstacleSet) -> None:
         assert self.target is not None
+        self._planning(PLANNED_STEP)
         result = self.planner.step(self.target, obstacles, self.qd_command, self.step_dt, self.pairs,
                                    self.cycle)
         if self.state == ArmState.MOVING:

@@ -66,6 +66,7 @@ class Daemon:
                                  file_contents=file_contents(config.model_dump_json(), self.registration.as_dict,
                                                              system.camera_rig))
         self.access.audit.subscribe(self.recorder.on_command)
+        system.add_world_listener(self.recorder.on_world)
         system.add_task("recording", None, self.recorder.run)
         system.on_shutdown(self.recorder.close)  # the open file finished before the devices close
         self.igtlink: OpenIGTLinkServer | None = None

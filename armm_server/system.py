@@ -49,7 +49,7 @@ from .arms.handle import ArmHandle, LocalArmHandle, ProcessArmHandle, process_co
 from .arms.others import OtherArmParts
 from .arms.process import ArmProcessSpec
 from .arms.realtime import RealtimeStatus, apply_to_daemon, restore
-from .arms.shm import ArmGeometryReader, ArmGeometryWriter, WorldWriter
+from .arms.shm import ArmGeometryReader, ArmGeometryWriter, ObstacleRecord, WorldWriter
 from .config import ArmmConfig
 from .events import EventLog
 from .health import Health
@@ -171,6 +171,7 @@ class System:
         # the services' hooks (see the module's docstring), in the order they were added
         self._service_tasks: list[tuple[str, str | None, Callable[[], Awaitable[None]]]] = []
         self._estop_hooks: list[Callable[[str], None]] = []
+        self._world_listeners: list[Callable[[list[ObstacleRecord], int], None]] = []
         self._shutdown_hooks: list[Callable[[], Awaitable[None]]] = []
 
     @staticmethod
@@ -182,6 +183,22 @@ class System:
                 block.write(arm.collision, arm.honours_rows, sample.arrival_ns)
             ring.append_cycle(arm, sample)
         return after
+
+    def add_world_listener(self, listener: Callable[[list[ObstacleRecord], int], None]) -> None:
+        """``listener(records, stamp_ns)``: the objects as every arm's step sees them, each time that
+        changes (each write of the arm processes' world; with the arms on this loop, each tracker
+        frame), on the event loop. A recording keeps them for an offline re-run of the planner."""
+        self._world_listeners.append(listener)
+        if self.world_block is None and len(self._world_listeners) == 1:
+            self.tracking.add_frame_listener(
+                lambda frame, world: self._tell_world(self.objects.records(world), world.stamp_ns))
+
+    def _tell_world(self, records: list[ObstacleRecord], stamp_ns: int) -> None:
+        for listener in self._world_listeners:
+            try:
+                listener(records, stamp_ns)
+            except Exception:
+                log.exception("a world listener failed")
 
     def _uses_simulation(self) -> bool:
         kinds = [a.driver.kind for a in self.config.arms.values()]
@@ -234,12 +251,15 @@ class System:
         assert world is not None
         objects, lost = self.objects.inputs(world)
         others = []
+        arm.other_seen = (0, False)
         for name, other in self.local_arms.items():
             if other is not arm and other.sample is not None:
                 others.append(self._local_parts[name].current(other.honours_rows))
+                arm.other_seen = (other.sample.arrival_ns, other.honours_rows)
         for reader, parts in self._replicas.values():
             if reader.read():
                 others.append(parts.current(reader.honours_rows))
+                arm.other_seen = (reader.stamp_ns, reader.honours_rows)
         return ObstacleSet.join(objects, *others), lost, world.stamp_ns
 
     async def _publish_world(self) -> None:
@@ -256,8 +276,10 @@ class System:
             self.health.beat("world")
             if world is None or (world is written and self.objects.version == objects_version):
                 continue
-            block.write(self.objects.records(world), world.stamp_ns)
+            records = self.objects.records(world)
+            block.write(records, world.stamp_ns)
             written, objects_version = world, self.objects.version
+            self._tell_world(records, world.stamp_ns)
 
     # ---- safety -------------------------------------------------------------------------------
 
@@ -391,7 +413,9 @@ class System:
                 if self.world_block is not None:  # before any arm process reads it
                     world = self.tracking.world.value
                     assert world is not None
-                    self.world_block.write(self.objects.records(world), world.stamp_ns)
+                    records = self.objects.records(world)
+                    self.world_block.write(records, world.stamp_ns)
+                    self._tell_world(records, world.stamp_ns)
                     self.health.register("world", max_silence_s=0.5)
                     self._spawn(group, "world", "world", self._publish_world)
                 # each arm process connects its own driver; their world is live meanwhile

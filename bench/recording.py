@@ -11,7 +11,9 @@ moving between targets, and in one run:
 3. **a 10-minute file**: written offline at the daemon's topic rates from the recorded messages
    (each topic's recorded messages repeated), then the time to open it and read its summary and
    index (a seeking reader), and to read one topic through;
-4. **replay**: the recorded tracker frames decoded as fast as the replay driver can (× real time).
+4. **replay**: the recorded tracker frames decoded as fast as the replay driver can (× real time);
+5. **armm-replay**: the planner re-run offline over the last recording's cycles (both arms), its
+   speed × real time and how many of its commands differ from the recorded ones (none should).
 
     python -m bench.recording [--seconds 20] [--rounds 2] [--control-rate 500|125] [--realtime]
 """
@@ -113,6 +115,18 @@ def replay_speed(recorded: list[Path]) -> dict:
             "times_real_time": round(span / decode_s, 1) if decode_s else None}
 
 
+def planner_rerun(recorded: list[Path]) -> dict:
+    from armm_server.services.rerun import Rerun, recorded_config
+
+    config = recorded_config(recorded)
+    report = Rerun(recorded, config, config).run()
+    return {"recorded_s": report["recording_s"], "rerun_s": report["seconds"],
+            "times_real_time": report["speed_x_real_time"], "differing": report["differing"],
+            "arms": {name: {k: arm[k] for k in ("cycles", "planned", "compared", "differing", "warm_up_differing",
+                                                "max_difference_rad_s", "skipped")}
+                     for name, arm in report["arms"].items()}}
+
+
 async def run(args: argparse.Namespace) -> dict:
     import subprocess
     import sys
@@ -182,6 +196,7 @@ async def run(args: argparse.Namespace) -> dict:
                       "messages_by_topic": stopped["messages_by_topic"]},
         "ten_minute_file": ten_minute_file(files, tmp / "ten-minutes.mcap"),
         "replay": replay_speed(files),
+        "planner_rerun": planner_rerun(files),
     }
     return figures
 

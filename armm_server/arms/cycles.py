@@ -30,12 +30,17 @@ if TYPE_CHECKING:
 
 STATES = tuple(ArmState)
 
-# int64 columns, then float64 columns, of one cycle
-INT_FIELDS = ("arrival_ns", "cycle", "state", "tracking", "qp_ok", "rows", "active_rows", "world_stamp_ns")
+# int64 columns, then float64 columns, of one cycle. The first rows are what the cycle did; the
+# last (from "planned" and "qd_prev_rad_s" on) what its planner call was given beyond the robot's
+# state, so that armm-replay (services/rerun.py) can give a planner the same inputs offline.
+INT_FIELDS = ("arrival_ns", "cycle", "state", "tracking", "qp_ok", "rows", "active_rows", "world_stamp_ns",
+              "planned", "honours_rows", "other_stamp_ns", "other_honours_rows")
 FLOAT_FIELDS = (("device_time_s", 1), ("q_rad", 6), ("qd_rad_s", 6), ("qd_cmd_rad_s", 6), ("v_a_m_s", 3),
                 ("v_r_m_s", 3), ("v_e_m_s", 3), ("omega_rad_s", 3), ("position_error_m", 1),
                 ("angle_error_rad", 1), ("min_distance_m", 1), ("qp_time_s", 1), ("step_s", 1), ("period_s", 1),
-                ("hand_distance_m", 1))
+                ("hand_distance_m", 1),
+                ("qd_prev_rad_s", 6), ("qd_plan_rad_s", 6), ("step_dt_s", 1), ("hold_s", 1), ("slowing_s", 1),
+                ("latency_s", 1), ("target_position_m", 3), ("target_rotation", 9), ("target_max_speed_m_s", 1))
 N_INT = len(INT_FIELDS)
 N_FLOAT = sum(n for _, n in FLOAT_FIELDS)
 _HEADER = 16  # uint64 written count, uint64 enabled
@@ -50,6 +55,7 @@ def _float_slices() -> dict[str, slice]:
 
 
 FLOAT_SLICES = _float_slices()
+_AT = {name: (sl.start if sl.stop - sl.start == 1 else sl) for name, sl in FLOAT_SLICES.items()}
 
 
 @dataclass
@@ -114,24 +120,36 @@ class CycleRing:
         """One cycle of ``arm`` (after its command went out), if a recording asks for it."""
         if not self._header[1]:
             return
-        f = np.empty(N_FLOAT)
-        f[0] = sample.device_time_s
-        f[1:7] = sample.q
-        f[7:13] = sample.qd
-        f[13:19] = arm.qd_command
+        f = np.full(N_FLOAT, np.nan)
+        f[_AT["device_time_s"]] = sample.device_time_s
+        f[_AT["q_rad"]] = sample.q
+        f[_AT["qd_rad_s"]] = sample.qd
+        f[_AT["qd_cmd_rad_s"]] = arm.qd_command
         step = arm.last_result
-        tracking = arm.state in TRACKING_STATES
-        if step is not None and tracking:
-            f[19:22], f[22:25], f[25:28], f[28:31] = step.v_a, step.v_r, step.v_e, step.omega
-            f[31], f[32], f[33], f[34] = step.position_error, step.angle_error, step.min_distance, step.qp_time_s
+        planned = arm.planned
+        qp_ok, rows, active = 1, 0, 0
+        if step is not None and planned:  # the result of this cycle's call
+            f[_AT["v_a_m_s"]], f[_AT["v_r_m_s"]], f[_AT["v_e_m_s"]] = step.v_a, step.v_r, step.v_e
+            f[_AT["omega_rad_s"]], f[_AT["qd_plan_rad_s"]] = step.omega, step.qd
+            f[_AT["position_error_m"]], f[_AT["angle_error_rad"]] = step.position_error, step.angle_error
+            f[_AT["min_distance_m"]], f[_AT["qp_time_s"]] = step.min_distance, step.qp_time_s
             qp_ok, rows, active = int(step.qp_ok), step.rows, step.active_rows
-        else:
-            f[19:35] = np.nan
-            qp_ok, rows, active = 1, 0, 0
+            f[_AT["qd_prev_rad_s"]] = arm.qd_prev
+            f[_AT["step_dt_s"]], f[_AT["latency_s"]] = arm.step_dt, arm.plan_latency_s
+            cycle = arm.cycle
+            f[_AT["hold_s"]], f[_AT["slowing_s"]] = cycle.hold, cycle.slowing
+            target = arm.target
+            if target is not None:
+                f[_AT["target_position_m"]], f[_AT["target_rotation"]] = target.p_g, target.R_g.ravel()
+                if target.max_speed is not None:
+                    f[_AT["target_max_speed_m_s"]] = target.max_speed
         stats = arm.stats
-        f[35], f[36], f[37] = stats.last_step_ns * 1e-9, stats.last_period_ns * 1e-9, arm.hand_distance
-        self.append((sample.arrival_ns, stats.cycles, STATES.index(arm.state), int(tracking), qp_ok, rows, active,
-                     arm.world_stamp_ns), f)
+        f[_AT["step_s"]], f[_AT["period_s"]] = stats.last_step_ns * 1e-9, stats.last_period_ns * 1e-9
+        f[_AT["hand_distance_m"]] = arm.hand_distance
+        other_stamp, other_rows = arm.other_seen
+        self.append((sample.arrival_ns, stats.cycles, STATES.index(arm.state), int(arm.state in TRACKING_STATES),
+                     qp_ok, rows, active, arm.world_stamp_ns, planned, int(arm.honours_rows), other_stamp,
+                     int(other_rows)), f)
 
     # ---- the reader (the daemon's recorder) -----------------------------------------------------
 

@@ -193,9 +193,11 @@ class ArmProcess:
     def _obstacles(self, arm: Arm) -> tuple[ObstacleSet, dict[str, bool], int]:
         objects, lost, stamp_ns = self.world.read()
         sets = [objects]
+        arm.other_seen = (0, False)
         for reader, parts in self.others:
             if reader.read():
                 sets.append(parts.current(reader.honours_rows))
+                arm.other_seen = (reader.stamp_ns, reader.honours_rows)
         return ObstacleSet.join(*sets), lost, stamp_ns
 
     def _after_step(self, sample: Any) -> None:

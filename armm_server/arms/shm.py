@@ -283,6 +283,24 @@ _PART = 15  # rotation (9), position (3), velocity of the centre (3)
 _ARM_HEADER = 4  # int64: placed (0/1), honours_rows (0/1), stamp_ns, parts
 
 
+def geometry_values(model: ArmCollisionModel, out: np.ndarray) -> np.ndarray:
+    """``out`` (parts × 15): each part's rotation, position and velocity as the last
+    :meth:`ArmCollisionModel.place` left them — what the other arm's step takes them as."""
+    placements = model.placements  # as the last place() left them: one copy for all parts
+    out[:, 0:9] = placements[:, :3, :3].reshape(-1, 9)
+    out[:, 9:12] = placements[:, :3, 3]
+    out[:, 12:15] = model.velocities
+    return out
+
+
+def place_from_values(model: ArmCollisionModel, values: np.ndarray) -> None:
+    """A replica of an arm's model takes the parts' poses and velocities of :func:`geometry_values`."""
+    for i, part in enumerate(model.parts):
+        part.pose = pin.SE3(values[i, 0:9].reshape(3, 3), values[i, 9:12])
+    model.centers = values[:, 9:12].copy()  # a new array: the other-arm obstacle cache keys on it
+    model.velocities = values[:, 12:15].copy()
+
+
 class ArmGeometryWriter:
     """An arm process publishes its parts each cycle, after placing them from the robot's state
     (what :meth:`ArmCollisionModel.place` left in ``placements`` and ``velocities``).
@@ -309,11 +327,7 @@ class ArmGeometryWriter:
 
     def write(self, model: ArmCollisionModel, honours_rows: bool, stamp_ns: int) -> int:
         g = self.block.begin_write()
-        values = self._values
-        placements = model.placements  # as the last place() left them: one copy for all parts
-        values[:, 0:9] = placements[:, :3, :3].reshape(-1, 9)
-        values[:, 9:12] = placements[:, :3, 3]
-        values[:, 12:15] = model.velocities
+        geometry_values(model, self._values)
         self._ints[0] = 1
         self._ints[1] = int(honours_rows)
         self._ints[2] = stamp_ns
@@ -363,12 +377,7 @@ class ArmGeometryReader:
         self._generation = g1
         self.placed, self.honours_rows, self.stamp_ns = bool(placed), bool(honours), stamp_ns
         if self.placed:
-            model = self.model
-            c = self._copy
-            for i, part in enumerate(model.parts):
-                part.pose = pin.SE3(c[i, 0:9].reshape(3, 3), c[i, 9:12])
-            model.centers = c[:, 9:12].copy()  # a new array: the other-arm obstacle cache keys on it
-            model.velocities = c[:, 12:15].copy()
+            place_from_values(self.model, self._copy)
         return self.placed
 
     def close(self) -> None:

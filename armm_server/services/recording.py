@@ -191,6 +191,12 @@ class Recorder:
             poses["catheter/tip"] = tip
         self._put(session, "tracker", topics.tf_topic(), stamp, (session.wall_ns(stamp), poses))
 
+    def on_world(self, records: list, stamp_ns: int) -> None:
+        """The objects as the arms' steps see them now (System.add_world_listener)."""
+        session = self.session
+        if session is not None and "arms" in session.groups:
+            self._put(session, "arms", topics.PLANNER_WORLD, time.monotonic_ns(), (stamp_ns, list(records)))
+
     def _on_telemetry_frame(self, frame: dict) -> None:
         session = self.session
         if session is not None and "scene" in session.groups:

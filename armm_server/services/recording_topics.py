@@ -91,6 +91,25 @@ def cycles_topic(arm: str) -> Topic:
                       cycle_payload)
 
 
+def planner_world_payload(payload: tuple[int, list]) -> dict:
+    """The objects as each arm's step saw them (arms/shm.py's records): what an offline re-run of
+    the planner rebuilds its obstacles from (services/rerun.py), exactly (JSON keeps every float)."""
+    stamp_ns, records = payload
+    return {"stamp_ns": stamp_ns, "objects": [
+        {"name": r.name, "is_sphere": r.is_sphere, "is_hand": r.is_hand, "lost": r.lost,
+         "center_m": np.asarray(r.center, dtype=float).tolist(),
+         "rotation": np.asarray(r.rotation, dtype=float).reshape(9).tolist(),
+         "half_extents_m": np.asarray(r.half_extents, dtype=float).tolist(),
+         "velocity_m_s": np.asarray(r.velocity, dtype=float).tolist()} for r in records]}
+
+
+PLANNER_WORLD = json_topic("/planner/world", "armm.PlannerWorld",
+                           {"type": "object", "title": "armm.PlannerWorld",
+                            "description": "The objects as every arm's step sees them, at each change ({G}, m); "
+                                           "a sphere's half_extents_m is (radius, 0, 0)"},
+                           planner_world_payload)
+
+
 # ---- the catheter, events, commands -------------------------------------------------------------------
 
 CATHETER = json_topic("/catheter", "armm.Catheter", {"type": "object", "title": "armm.Catheter",

@@ -1,0 +1,373 @@
+"""The planner re-run offline over a recording: where its commands differ from the recorded ones.
+
+``armm-replay FILE`` is the regression check for a change to the planner. A recording with the
+``arms`` topics keeps, for every control cycle of each arm, what its planner call was given
+beyond the robot's state (arms/cycles.py: the target, the previous command, the cycle's times,
+the latency the damper rows judge moving obstacles by, the other arm's parts it saw and whether
+that arm kept its rows) and what it answered; ``/planner/world`` keeps the objects as the arms'
+steps saw them, at each change. This module builds each arm's planner from a configuration (the
+recorded one, or the one under test), gives it those inputs cycle by cycle, in each arm's order,
+and compares its joint velocities with the recorded ones.
+
+The inputs are rebuilt, not approximated: the objects from their records as an arm process's
+reader turns them into inputs; the other arm's parts placed from its own recorded states, in its
+order, as its loop placed them (so their velocities are the same finite differences), and taken
+at the robot state the recorded cycle saw. A cycle is compared only once everything it saw has
+been read (each arm's cycles reach the file in batches, later than the world around them).
+With the recorded configuration and the same code, the commands agree to rounding; what can
+differ at the start of a recording is what the planner carries from one cycle to the next and
+the recording did not see begin (the side it turns around an obstacle, the parts' velocities of
+the first cycle), which the report counts as ``warm-up``.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections import deque
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.reader import make_reader
+
+from planner.avoidance import AvoidancePlanner, AvoidanceResult, ObstacleSet
+from planner.limits import Cycle
+from planner.step import Target
+
+from ..arm import PLANNED_RETREAT, PLANNED_STEP, build_collision_model, build_kinematics, planner_terms
+from ..arms.others import OtherArmParts
+from ..arms.shm import ObstacleRecord, geometry_values, input_from_record, place_from_values
+from ..config import ArmmConfig
+
+WORLD_TOPIC = "/planner/world"
+WARM_UP_CYCLES = 50  # the first cycles of an arm, whose differences are reported apart (module docstring)
+_KEPT_SNAPSHOTS = 4096  # per arm: its parts at its last 8 s of cycles (500 Hz), for the other arm's re-run
+_KEPT_WORLDS = 1024
+
+
+class RecordingUnreadable(Exception):
+    """A file that is not a recording the re-run can use (no configuration, no cycles)."""
+
+
+def cycles_topic(arm: str) -> str:
+    return f"/arms/{arm}/cycles"
+
+
+def recorded_config(files: Iterable[Path]) -> ArmmConfig:
+    """The configuration the recording was made with (its ``config.json`` attachment)."""
+    for path in files:
+        with open(path, "rb") as stream:
+            for attachment in make_reader(stream).iter_attachments():
+                if attachment.name == "config.json":
+                    return ArmmConfig.model_validate_json(attachment.data)
+    raise RecordingUnreadable("no config.json attachment: not a recording of this daemon")
+
+
+def with_overrides(config: ArmmConfig, overrides: Mapping[str, Any]) -> ArmmConfig:
+    """``config`` with dotted keys set (``planner.attraction_speed_mm_s`` → 125), validated again."""
+    data = json.loads(config.model_dump_json())
+    for key, value in overrides.items():
+        node = data
+        *path, last = key.split(".")
+        for part in path:
+            if not isinstance(node, dict) or part not in node:
+                raise KeyError(key)
+            node = node[part]
+        if not isinstance(node, dict) or last not in node:
+            raise KeyError(key)
+        node[last] = value
+    return ArmmConfig.model_validate(data)
+
+
+def _messages(files: list[Path], topics: list[str]) -> Iterator[tuple[str, int, dict]]:
+    for path in files:
+        with open(path, "rb") as stream:
+            reader = make_reader(stream)
+            for _schema, channel, message in reader.iter_messages(topics=topics, log_time_order=True):
+                yield channel.topic, message.log_time, json.loads(message.data)
+
+
+def world_obstacles(payload: dict) -> tuple[int, ObstacleSet]:
+    """A ``/planner/world`` message as the step's obstacles (the arm process's construction)."""
+    inputs = []
+    for o in payload["objects"]:
+        record = ObstacleRecord(o["name"], o["is_sphere"], o["is_hand"], o["lost"], np.array(o["center_m"]),
+                                np.array(o["rotation"]).reshape(3, 3), np.array(o["half_extents_m"]),
+                                np.array(o["velocity_m_s"]))
+        inputs.append(input_from_record(record.name, record.values()))
+    return payload["stamp_ns"], ObstacleSet(inputs)
+
+
+def _vector(values: Any) -> np.ndarray | None:
+    if values is None or any(v is None for v in values):
+        return None
+    return np.array(values, dtype=float)
+
+
+@dataclass
+class Stretch:
+    """Consecutive compared cycles of one arm whose commands differ."""
+
+    first_cycle: int
+    from_s: float
+    to_s: float
+    cycles: int = 0
+    max_difference_rad_s: float = 0.0
+    states: set[str] = field(default_factory=set)
+    first: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        return {"first_cycle": self.first_cycle, "from_s": round(self.from_s, 4), "to_s": round(self.to_s, 4),
+                "cycles": self.cycles, "max_difference_rad_s": self.max_difference_rad_s,
+                "states": sorted(self.states), "first": self.first}
+
+
+@dataclass
+class ArmReport:
+    cycles: int = 0
+    planned: int = 0
+    compared: int = 0
+    differing: int = 0
+    warm_up_differing: int = 0
+    qp_mismatches: int = 0
+    skipped: dict[str, int] = field(default_factory=dict)
+    max_difference_rad_s: float = 0.0
+    max_at_cycle: int | None = None
+    stretches: list[Stretch] = field(default_factory=list)
+    stretches_left_out: int = 0
+
+    def skip(self, why: str) -> None:
+        self.skipped[why] = self.skipped.get(why, 0) + 1
+
+    def as_dict(self) -> dict:
+        return {"cycles": self.cycles, "planned": self.planned, "compared": self.compared,
+                "differing": self.differing, "warm_up_differing": self.warm_up_differing,
+                "qp_mismatches": self.qp_mismatches, "skipped": dict(self.skipped),
+                "max_difference_rad_s": self.max_difference_rad_s, "max_at_cycle": self.max_at_cycle,
+                "stretches": [s.as_dict() for s in self.stretches], "stretches_left_out": self.stretches_left_out}
+
+
+class _ArmRerun:
+    """One arm: its planner under test, and its parts as the other arm saw them."""
+
+    def __init__(self, name: str, config: ArmmConfig, recorded: ArmmConfig) -> None:
+        arm_config, planner_config = config.arms[name], config.planner
+        self.name = name
+        self.kin = build_kinematics(arm_config)
+        limits, gains, avoid = planner_terms(arm_config, planner_config)
+        self.collision = build_collision_model(arm_config, self.kin)
+        self.collision.set_backend(planner_config.distance_backend)
+        self.planner = AvoidancePlanner(self.kin, self.collision, limits, gains, avoid)
+        # what the other arm avoided: this arm as it was (the recorded configuration), placed from
+        # every recorded state in order, as its loop placed it
+        self._placing_kin = build_kinematics(recorded.arms[name])
+        self._placing = build_collision_model(recorded.arms[name], self._placing_kin)
+        self.snapshots: dict[int, np.ndarray] = {}
+        self._snapshot_order: deque[int] = deque()
+        self.placed_up_to = 0  # arrival_ns of the last state placed
+        # the other arms as this one saw them
+        self.others: dict[str, OtherArmParts] = {}
+        self.pending: deque[tuple[int, dict]] = deque()
+        self.last_arrival = 0
+        self.report = ArmReport()
+        self._stretch: Stretch | None = None
+        self._last_differing_cycle: int | None = None
+
+    def place(self, cycle: dict) -> None:
+        arrival = cycle["arrival_ns"]
+        if arrival <= self.placed_up_to:
+            return
+        self._placing_kin.update(np.array(cycle["q_rad"]))
+        self._placing.place(self._placing_kin, arrival)
+        self.snapshots[arrival] = geometry_values(self._placing, np.empty((len(self._placing.parts), 15)))
+        self._snapshot_order.append(arrival)
+        if len(self._snapshot_order) > _KEPT_SNAPSHOTS:
+            self.snapshots.pop(self._snapshot_order.popleft(), None)
+        self.placed_up_to = arrival
+
+    def other_parts(self, other: _ArmRerun, recorded: ArmmConfig, stamp_ns: int, honours_rows: bool
+                    ) -> ObstacleSet | None:
+        values = other.snapshots.get(stamp_ns)
+        if values is None:
+            return None
+        parts = self.others.get(other.name)
+        if parts is None:
+            replica = build_collision_model(recorded.arms[other.name], build_kinematics(recorded.arms[other.name]))
+            parts = self.others[other.name] = OtherArmParts(other.name, replica)
+        place_from_values(parts.model, values)
+        return parts.current(honours_rows)
+
+    # ---- comparing ---------------------------------------------------------------------------------
+
+    def compare(self, cycle: dict, t_s: float, result: AvoidanceResult, tolerance: float, max_stretches: int) -> None:
+        r = self.report
+        r.compared += 1
+        recorded_qd = _vector(cycle["qd_plan_rad_s"])
+        recorded_ok = bool(cycle["qp_ok"])
+        if recorded_ok != result.qp_ok:
+            r.qp_mismatches += 1
+        if recorded_qd is None or not np.all(np.isfinite(result.qd)):
+            difference = 0.0 if recorded_qd is None and not np.all(np.isfinite(result.qd)) else float("inf")
+        else:
+            difference = float(np.max(np.abs(result.qd - recorded_qd)))
+        if difference > r.max_difference_rad_s:
+            r.max_difference_rad_s, r.max_at_cycle = difference, cycle["cycle"]
+        if difference <= tolerance and recorded_ok == result.qp_ok:
+            return
+        if r.compared <= WARM_UP_CYCLES:
+            r.warm_up_differing += 1
+            return
+        r.differing += 1
+        number = cycle["cycle"]
+        stretch = self._stretch
+        if stretch is None or self._last_differing_cycle is None or number > self._last_differing_cycle + 1:
+            stretch = self._stretch = Stretch(number, t_s, t_s, first={
+                "cycle": number, "t_s": round(t_s, 4), "state": cycle["state"],
+                "recorded_qd_rad_s": None if recorded_qd is None else recorded_qd.tolist(),
+                "replayed_qd_rad_s": result.qd.tolist(), "recorded_qp_ok": recorded_ok,
+                "replayed_qp_ok": bool(result.qp_ok), "recorded_position_error_m": cycle["position_error_m"],
+                "replayed_position_error_m": result.position_error})
+            if len(r.stretches) < max_stretches:
+                r.stretches.append(stretch)
+            else:
+                r.stretches_left_out += 1
+        stretch.to_s = t_s
+        stretch.cycles += 1
+        stretch.max_difference_rad_s = max(stretch.max_difference_rad_s, difference)
+        stretch.states.add(cycle["state"])
+        self._last_differing_cycle = number
+
+
+@dataclass
+class Rerun:
+    """The re-run of a recording's files (of one recording, in order) by ``config``'s planner."""
+
+    files: list[Path]
+    config: ArmmConfig
+    recorded: ArmmConfig
+    tolerance_rad_s: float = 1e-6
+    arms: list[str] | None = None
+    max_stretches: int = 20
+
+    def run(self) -> dict:
+        started = time.perf_counter()
+        names = [a for a in self.recorded.arms if self.arms is None or a in self.arms]
+        unknown = sorted(set(self.arms or []) - set(self.recorded.arms))
+        if unknown:
+            raise RecordingUnreadable(f"the recording has no arm {', '.join(unknown)} "
+                                      f"(it has {', '.join(self.recorded.arms)})")
+        arms = {name: _ArmRerun(name, self.config, self.recorded) for name in self.recorded.arms}
+        topic_arm = {cycles_topic(name): name for name in arms}
+        worlds: deque[tuple[int, int, ObstacleSet]] = deque(maxlen=_KEPT_WORLDS)  # (log ns, stamp, obstacles)
+        latest_world = [0]
+        first_ns: int | None = None
+        last_ns = 0
+        cycles_seen = 0
+
+        def ready(arm: _ArmRerun, cycle: dict) -> bool:
+            stamp = cycle["world_stamp_ns"]
+            if stamp and stamp > latest_world[0]:
+                return False
+            other = cycle["other_stamp_ns"]
+            return not other or all(a.placed_up_to >= other for n, a in arms.items() if n != arm.name)
+
+        def replan(arm: _ArmRerun, log_ns: int, cycle: dict) -> None:
+            report = arm.report
+            arrival = cycle["arrival_ns"]
+            if arrival <= arm.last_arrival:
+                report.skip("out of order")
+                return
+            arm.last_arrival = arrival
+            arm.kin.update(np.array(cycle["q_rad"]))
+            planned = cycle["planned"]
+            if planned not in (PLANNED_STEP, PLANNED_RETREAT):
+                arm.collision.place(arm.kin, arrival)  # as the loop placed it, for the velocities
+                return
+            report.planned += 1
+            objects = _world_at(worlds, cycle["world_stamp_ns"], log_ns + int((cycle["step_s"] or 0.0) * 1e9))
+            sets = []
+            if cycle["world_stamp_ns"]:
+                if objects is None:
+                    report.skip("world not recorded")
+                    arm.collision.place(arm.kin, arrival)
+                    return
+                sets.append(objects)
+            other_stamp = cycle["other_stamp_ns"]
+            if other_stamp:
+                parts = None
+                for name, other in arms.items():
+                    if name != arm.name:
+                        parts = arm.other_parts(other, self.recorded, other_stamp, bool(cycle["other_honours_rows"]))
+                        if parts is not None:
+                            break
+                if parts is None:
+                    report.skip("other arm's state not recorded")
+                    arm.collision.place(arm.kin, arrival)
+                    return
+                sets.append(parts)
+            obstacles = ObstacleSet.join(*sets)
+            planner = arm.planner
+            planner.latency_s = cycle["latency_s"]
+            pairs = planner.pairs(obstacles, arrival)
+            qd_prev = np.array(cycle["qd_prev_rad_s"])
+            step = Cycle(cycle["hold_s"], cycle["slowing_s"], np.array(cycle["qd_rad_s"]))
+            if planned == PLANNED_STEP:
+                speed = cycle["target_max_speed_m_s"]
+                target = Target(np.array(cycle["target_position_m"]), np.array(cycle["target_rotation"]).reshape(3, 3),
+                                speed)
+                result = planner.step(target, obstacles, qd_prev, cycle["step_dt_s"], pairs, step)
+            else:
+                hands = {o.name for o in obstacles if o.is_hand}
+                result = planner.retreat(hands, obstacles, qd_prev, cycle["step_dt_s"], pairs, step)
+            assert first_ns is not None
+            arm.compare(cycle, (log_ns - first_ns) / 1e9, result, self.tolerance_rad_s, self.max_stretches)
+
+        def drain(final: bool = False) -> None:
+            for arm in arms.values():
+                while arm.pending and (final or ready(arm, arm.pending[0][1])):
+                    log_ns, cycle = arm.pending.popleft()
+                    replan(arm, log_ns, cycle)
+
+        topics = [WORLD_TOPIC, *topic_arm]
+        for topic, log_ns, payload in _messages(self.files, topics):
+            first_ns = log_ns if first_ns is None else min(first_ns, log_ns)
+            last_ns = max(last_ns, log_ns)
+            if topic == WORLD_TOPIC:
+                stamp, obstacles = world_obstacles(payload)
+                worlds.append((log_ns, stamp, obstacles))
+                latest_world[0] = max(latest_world[0], stamp)
+            else:
+                arm = arms[topic_arm[topic]]
+                arm.report.cycles += 1
+                cycles_seen += 1
+                arm.place(payload)
+                arm.pending.append((log_ns, payload))
+            drain()
+        drain(final=True)
+        if not cycles_seen:
+            raise RecordingUnreadable("no arm cycles in the recording (record the 'arms' topics)")
+        seconds = time.perf_counter() - started
+        recording_s = 0.0 if first_ns is None else (last_ns - first_ns) / 1e9
+        reports = {name: arms[name].report for name in names}
+        return {"files": [str(p) for p in self.files], "tolerance_rad_s": self.tolerance_rad_s,
+                "recording_s": round(recording_s, 3), "seconds": round(seconds, 3),
+                "speed_x_real_time": round(recording_s / seconds, 2) if seconds > 0 else None,
+                "differing": sum(r.differing + r.qp_mismatches for r in reports.values()),
+                "arms": {name: r.as_dict() for name, r in reports.items()}}
+
+
+def _world_at(worlds: deque[tuple[int, int, ObstacleSet]], stamp: int, read_by_ns: int) -> ObstacleSet | None:
+    """The objects written with ``stamp`` that the step read: the last such write logged before
+    the step ended (a change of the objects rewrites a frame's world), else the first."""
+    found = None
+    for log_ns, s, obstacles in reversed(worlds):
+        if s == stamp:
+            if log_ns <= read_by_ns:
+                return obstacles
+            found = obstacles
+        elif s < stamp and found is not None:
+            break
+    return found
