@@ -351,6 +351,25 @@ class RecordingConfig(_Section):
     scene_hz: float = Field(10.0, gt=0, le=120, allow_inf_nan=False,
                             description="the /scene topic's rate (at most the telemetry's)")
     writer_nice: int = Field(10, ge=0, le=19, description="the writer thread's niceness")
+    writer_idle: bool = Field(True, description="the writer thread at SCHED_IDLE: only CPU time nothing else wants")
+
+
+class FoxgloveConfig(_Section):
+    """The recording's topics served live over the Foxglove WebSocket protocol (Foxglove or
+    Lichtblick: *Open connection* → ``ws://host:port``; armm_server/services/foxglove_live.py).
+    The protocol has no authentication: keep it on loopback, or behind a tunnel that has."""
+
+    enabled: bool = False
+    host: str = Field("127.0.0.1", description="the address to listen on (0.0.0.0: every interface)")
+    port: int = Field(8765, ge=0, le=65535, description="Foxglove's default port; 0: any free port")
+    topics: list[Literal["tracker", "arms", "scene", "catheter", "events", "commands"]] = Field(
+        ["tracker", "arms", "scene", "catheter", "events"], min_length=1,
+        description="the recording's topic groups served (the API's commands: only if asked)")
+    queue_limit: int = Field(50_000, ge=100, description="messages waiting to be encoded; beyond, dropped")
+    client_backlog: int = Field(1024, ge=16, le=1 << 20,
+                                description="messages buffered per client; a slower client loses the oldest")
+    encoder_nice: int = Field(10, ge=0, le=19, description="the encoding thread's niceness")
+    encoder_idle: bool = Field(True, description="the encoding thread at SCHED_IDLE")
 
 
 class TelemetryConfig(_Section):
@@ -547,6 +566,7 @@ class ArmmConfig(BaseSettings):
     telemetry: TelemetryConfig = TelemetryConfig()
     openigtlink: OpenIGTLinkConfig = OpenIGTLinkConfig()
     recording: RecordingConfig = RecordingConfig()
+    foxglove: FoxgloveConfig = FoxgloveConfig()
     health: HealthConfig = HealthConfig()
     hand: HandConfig = HandConfig()
     simulation: SimulationConfig = SimulationConfig()

@@ -5,8 +5,8 @@ The System (system.py) builds the drivers and runs the tasks; it knows no servic
 (services/) are each given the handles and holders they use, never the System. This module
 builds both, hands each service its part of the System, and hooks the services on to it: the
 catheter ends its deflection on an estop, both it and the registration end what they started at
-shutdown (before the arms stop), telemetry and the OpenIGTLink server run as the System's
-supervised tasks. The
+shutdown (before the arms stop), telemetry, the OpenIGTLink and the Foxglove live servers run as the
+System's supervised tasks. The
 app's lifespan (app.py) runs a :class:`Daemon`; the API reaches the services through
 ``app.state`` (api/deps.py), not through the System.
 """
@@ -23,9 +23,11 @@ from .access.service import Access
 from .arm import TRACKING_STATES, ArmState
 from .config import ArmmConfig
 from .services.catheter import CatheterService
+from .services.foxglove_live import FoxgloveLive
 from .services.igtlink import OpenIGTLinkServer
 from .services.metrics import Metrics
 from .services.recording import Recorder, file_contents
+from .services.recording_topics import group_topics
 from .services.registration import WorkspaceRegistration
 from .services.telemetry import Telemetry
 from .system import System
@@ -61,10 +63,16 @@ class Daemon:
         self.metrics = Metrics(arms=system.arms, devices=system.devices, tracking=system.tracking,
                                events=system.events, lag=system.lag, estop_latched=lambda: system.estop_latched,
                                telemetry=self.telemetry, catheter=self.catheter)
+        self.foxglove: FoxgloveLive | None = None
+        if config.foxglove.enabled:
+            self.foxglove = FoxgloveLive(config.foxglove, [t for group in config.foxglove.topics
+                                                           for t in group_topics(group, list(system.arms))],
+                                         system.events)
+            system.add_task("foxglove", None, self.foxglove.run)
         self.recorder = Recorder(config.recording, rings=system.cycle_rings, arms=system.arms, tracking=system.tracking,
                                  telemetry=self.telemetry, catheter=self.catheter, events=system.events,
                                  file_contents=file_contents(config.model_dump_json(), self.registration.as_dict,
-                                                             system.camera_rig))
+                                                             system.camera_rig), live=self.foxglove)
         self.access.audit.subscribe(self.recorder.on_command)
         system.add_world_listener(self.recorder.on_world)
         system.add_task("recording", None, self.recorder.run)

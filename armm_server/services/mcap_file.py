@@ -7,7 +7,10 @@ machine's — loses at most that chunk: everything before it is complete on disk
 MCAP reader that does not need the summary). A file that reaches ``max_file_bytes`` is finished
 (summary, indexes) and the next one opened, with the same metadata and attachments, so each file
 opens on its own in Foxglove. A message the queue has no room for is dropped and counted. The thread runs at
-``recording.writer_nice`` (10): the encoding and compressing yield to everything that steers.
+Linux's SCHED_IDLE (``recording.writer_idle``): it takes only CPU time no other thread wants, and
+whatever wakes — an arm's loop, the event loop — takes its core at once; at niceness 10 alone it
+still shared a core with the loops it woke beside (bench/recording.py compares both). Closing a
+recording lifts it back to ``recording.writer_nice`` so that what is queued is written promptly.
 """
 
 from __future__ import annotations
@@ -26,6 +29,23 @@ from typing import Any
 from mcap.writer import CompressionType, Writer
 
 Encoder = Callable[[Any], bytes]
+
+
+def run_in_background(native_id: int, nice: int, idle: bool) -> str:
+    """Lower one thread: SCHED_IDLE when ``idle`` (else, or where refused, the niceness ``nice``).
+    Returns the policy it got ("idle", "nice <n>", or "normal")."""
+    if idle:
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(native_id, os.SCHED_IDLE, os.sched_param(0))
+            return "idle"
+    else:
+        with contextlib.suppress(OSError, AttributeError):
+            os.sched_setscheduler(native_id, os.SCHED_OTHER, os.sched_param(0))
+    if nice:
+        with contextlib.suppress(OSError):
+            os.setpriority(os.PRIO_PROCESS, native_id, nice)
+            return f"nice {nice}"
+    return "normal"
 
 
 @dataclass(frozen=True)
@@ -70,7 +90,7 @@ class WriterStats:
 class RecordingWriter:
     def __init__(self, directory: Path, name: str, *, max_file_bytes: int, chunk_s: float, chunk_bytes: int,
                  compression: str, queue_limit: int, metadata: dict[str, dict[str, str]],
-                 attachments: dict[str, tuple[str, bytes]], nice: int = 0) -> None:
+                 attachments: dict[str, tuple[str, bytes]], nice: int = 0, idle: bool = False) -> None:
         self.directory = directory
         self.name = name
         self.max_file_bytes = max_file_bytes
@@ -81,6 +101,8 @@ class RecordingWriter:
         self.metadata = metadata
         self.attachments = attachments
         self.nice = nice
+        self.idle = idle
+        self.policy = "normal"
         self.queue: queue.Queue[tuple[Topic, int, Any] | None] = queue.Queue(queue_limit)
         self.stats = WriterStats()
         self.files: list[FileInfo] = []
@@ -103,6 +125,8 @@ class RecordingWriter:
 
     def close(self, timeout_s: float = 30.0) -> None:
         """Write what is queued, finish the file, stop the thread."""
+        if self.idle and self._thread.native_id is not None:  # what is queued written now, not when the host idles
+            self.policy = run_in_background(self._thread.native_id, self.nice, idle=False)
         self.queue.put(None)
         self._thread.join(timeout_s)
 
@@ -142,9 +166,8 @@ class RecordingWriter:
         return channel
 
     def _run(self) -> None:
-        if self.nice:  # this thread only (a niceness is a thread's on Linux): below the control loops
-            with contextlib.suppress(OSError):
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), self.nice)
+        # this thread only (a policy and a niceness are a thread's on Linux): below the control loops
+        self.policy = run_in_background(threading.get_native_id(), self.nice, self.idle)
         next_flush = time.monotonic() + self.chunk_s
         try:
             while True:

@@ -39,6 +39,7 @@ if TYPE_CHECKING:
     from ..events import Event, EventLog
     from ..tracking import TrackingTask
     from .catheter import CatheterService
+    from .foxglove_live import FoxgloveLive
     from .telemetry import Telemetry
 
 COMPONENT = "recording"
@@ -57,24 +58,25 @@ class _Session:
     groups: frozenset[str]
     writer: RecordingWriter
     started_wall: float
-    offset_ns: int  # wall − monotonic, at the start
     started_mono: float = field(default_factory=time.monotonic)
     reported_drops: int = 0
-    next_scene_ns: int = 0
-
-    def wall_ns(self, monotonic_ns: int) -> int:
-        return monotonic_ns + self.offset_ns
 
 
 class Recorder:
     """Given the rings of the arms' cycles, the arm handles (their TCPs for /tf), the tracking
     task, the telemetry service, the catheter service, the event log, and what goes into every
-    file (metadata and attachments, asked at each start)."""
+    file (metadata and attachments, asked at each start); and the Foxglove live server, if there is
+    one, which takes every topic one of its clients subscribes to, recording or not."""
 
     def __init__(self, config: RecordingConfig, *, rings: Mapping[str, CycleRing], arms: Mapping[str, ArmHandle],
                  tracking: TrackingTask, telemetry: Telemetry, catheter: CatheterService, events: EventLog,
-                 file_contents: Callable[[], tuple[dict[str, dict[str, str]], dict[str, tuple[str, bytes]]]]) -> None:
+                 file_contents: Callable[[], tuple[dict[str, dict[str, str]], dict[str, tuple[str, bytes]]]],
+                 live: FoxgloveLive | None = None) -> None:
         self.config = config
+        self.live = live
+        self._offset_ns = time.time_ns() - time.monotonic_ns()  # wall − monotonic (again at each start)
+        self._next_scene_ns = 0
+        self._reported_live_drops = 0
         self.rings = rings
         self.arms = arms
         self.tracking = tracking
@@ -110,14 +112,12 @@ class Recorder:
             writer = RecordingWriter(self.directory, name, max_file_bytes=int(cfg.max_file_mb * 1e6),
                                      chunk_s=cfg.chunk_s, chunk_bytes=cfg.chunk_bytes, compression=cfg.compression,
                                      queue_limit=cfg.queue_limit, metadata=metadata, attachments=attachments,
-                                     nice=cfg.writer_nice)
+                                     nice=cfg.writer_nice, idle=cfg.writer_idle)
         except OSError as error:
             raise RecordingRefused(503, None, f"cannot write a recording in {self.directory}: {error}") from None
-        self.session = _Session(name, chosen, writer, time.time(), time.time_ns() - time.monotonic_ns())
-        if "arms" in chosen:
-            for ring in self.rings.values():
-                ring.drain()  # what was in the ring before belongs to no recording
-                ring.set_enabled(True)
+        self._offset_ns = time.time_ns() - time.monotonic_ns()
+        self.session = _Session(name, chosen, writer, time.time())
+        self._enable_rings()
         self.events.emit(COMPONENT, "recording", f"recording {name!r} started ({', '.join(sorted(chosen))})",
                          recording=name)
         return self.describe_session(self.session)
@@ -128,10 +128,9 @@ class Recorder:
             if self._files(name):
                 raise RecordingRefused(409, None, f"recording {name!r} is not running")
             raise RecordingRefused(404, None, f"no recording named {name!r}")
-        self._drain(session)
-        for ring in self.rings.values():
-            ring.set_enabled(False)
+        self._drain()
         self.session = None
+        self._enable_rings()
         await asyncio.to_thread(session.writer.close)
         out = self.describe_session(session, running=False)
         self.events.emit(COMPONENT, "recording", f"recording {name!r} stopped: {out['messages']} messages, "
@@ -171,17 +170,35 @@ class Recorder:
 
     # ---- what comes in --------------------------------------------------------------------------
 
-    def _put(self, session: _Session, group: str, topic: Topic, monotonic_ns: int, payload: Any) -> None:
-        if group in session.groups:
-            session.writer.put(topic, session.wall_ns(monotonic_ns), payload)
+    def wall_ns(self, monotonic_ns: int) -> int:
+        return monotonic_ns + self._offset_ns
+
+    def _wants(self, group: str, topic: Topic) -> bool:
+        """Someone takes this topic now: the recording (its groups), or a live client."""
+        session = self.session
+        if session is not None and group in session.groups:
+            return True
+        live = self.live
+        return live is not None and live.wants(topic.name)
+
+    def _put(self, group: str, topic: Topic, monotonic_ns: int, payload: Any) -> None:
+        wall = self.wall_ns(monotonic_ns)
+        session = self.session
+        if session is not None and group in session.groups:
+            session.writer.put(topic, wall, payload)
+        live = self.live
+        if live is not None and live.wants(topic.name):
+            live.put(topic, wall, payload)
 
     def _on_tracker_frame(self, frame: Any, world: Any) -> None:
-        session = self.session
-        if session is None or "tracker" not in session.groups:
-            return
         stamp = frame.arrival_ns
-        self._put(session, "tracker", topics.TRACKER, stamp, frame)
-        self._put(session, "tracker", topics.WORLD, stamp, world)
+        if self._wants("tracker", topics.TRACKER):
+            self._put("tracker", topics.TRACKER, stamp, frame)
+        if self._wants("tracker", topics.WORLD):
+            self._put("tracker", topics.WORLD, stamp, world)
+        tf = topics.tf_topic()
+        if not self._wants("tracker", tf):
+            return
         poses = {name: make_transform(b.position, b.rotation) for name, b in world.bodies.items() if b.valid}
         for name, arm in self.arms.items():
             if arm.sample is not None:
@@ -189,33 +206,30 @@ class Recorder:
         tip = self.catheter.tip_pose()
         if tip is not None:
             poses["catheter/tip"] = tip
-        self._put(session, "tracker", topics.tf_topic(), stamp, (session.wall_ns(stamp), poses))
+        self._put("tracker", tf, stamp, (self.wall_ns(stamp), poses))
 
     def on_world(self, records: list, stamp_ns: int) -> None:
         """The objects as the arms' steps see them now (System.add_world_listener)."""
-        session = self.session
-        if session is not None and "arms" in session.groups:
-            self._put(session, "arms", topics.PLANNER_WORLD, time.monotonic_ns(), (stamp_ns, list(records)))
+        if self._wants("arms", topics.PLANNER_WORLD):
+            self._put("arms", topics.PLANNER_WORLD, time.monotonic_ns(), (stamp_ns, list(records)))
 
     def _on_telemetry_frame(self, frame: dict) -> None:
-        session = self.session
-        if session is not None and "scene" in session.groups:
+        scene = topics.scene_topic()
+        if self._wants("scene", scene):
             stamp = frame["stamp_ns"]
-            if stamp < session.next_scene_ns:
+            if stamp < self._next_scene_ns:
                 return
-            session.next_scene_ns = stamp + int(1e9 / self.config.scene_hz)
-            self._put(session, "scene", topics.scene_topic(), stamp, (session.wall_ns(stamp), frame))
+            self._next_scene_ns = stamp + int(1e9 / self.config.scene_hz)
+            self._put("scene", scene, stamp, (self.wall_ns(stamp), frame))
 
     def _on_event(self, event: Event) -> None:
-        session = self.session
-        if session is not None:
-            self._put(session, "events", topics.EVENTS, event.stamp_ns, event.as_dict())
+        if self._wants("events", topics.EVENTS):
+            self._put("events", topics.EVENTS, event.stamp_ns, event.as_dict())
 
     def on_command(self, row: dict) -> None:
         """An API request as the audit log recorded it."""
-        session = self.session
-        if session is not None:
-            self._put(session, "commands", topics.COMMANDS, time.monotonic_ns(), dict(row))
+        if self._wants("commands", topics.COMMANDS):
+            self._put("commands", topics.COMMANDS, time.monotonic_ns(), dict(row))
 
     # ---- the task that drains the rings and samples the catheter -----------------------------------
 
@@ -223,13 +237,18 @@ class Recorder:
         period = 1.0 / self.config.catheter_hz
         while True:
             await asyncio.sleep(period)
+            self._enable_rings()
+            self._drain()
+            if self._wants("catheter", topics.CATHETER):
+                self._put("catheter", topics.CATHETER, time.monotonic_ns(), self.catheter.status())
+            live = self.live
+            if live is not None and live.dropped > self._reported_live_drops:
+                self.events.emit(COMPONENT, "dropped", f"Foxglove live: {live.dropped - self._reported_live_drops} "
+                                 "messages dropped (its encoder fell behind)", logging.WARNING)
+                self._reported_live_drops = live.dropped
             session = self.session
             if session is None:
                 continue
-            self._drain(session)
-            if "catheter" in session.groups:
-                status = self.catheter.status()
-                self._put(session, "catheter", topics.CATHETER, time.monotonic_ns(), status)
             dropped = session.writer.stats.dropped
             if dropped > session.reported_drops:
                 self.events.emit(COMPONENT, "dropped", f"recording {session.name!r}: "
@@ -241,20 +260,30 @@ class Recorder:
                                  f"{session.writer.stats.error}", logging.ERROR)
                 await self.stop(session.name)
 
-    def _drain(self, session: _Session) -> None:
-        if "arms" not in session.groups:
-            return
+    def _enable_rings(self) -> None:
+        """Each arm's loop appends its cycles only while someone takes them."""
         for name, ring in self.rings.items():
+            wanted = self._wants("arms", topics.cycles_topic(name))
+            if wanted and not ring.enabled:
+                ring.drain()  # what was in the ring before belongs to nobody
+                ring.set_enabled(True)
+            elif not wanted and ring.enabled:
+                ring.set_enabled(False)
+
+    def _drain(self) -> None:
+        for name, ring in self.rings.items():
+            if not ring.enabled:
+                continue
             cycles = ring.drain()
             if cycles.lost:
-                self.events.emit(COMPONENT, "dropped", f"recording {session.name!r}: {cycles.lost} cycles of {name} "
-                                 "lost (the ring was overrun)", logging.WARNING)
+                self.events.emit(COMPONENT, "dropped", f"{cycles.lost} cycles of {name} lost (the recorder's ring "
+                                 "was overrun)", logging.WARNING)
             if not len(cycles):
                 continue
             topic = topics.cycles_topic(name)
             stamps = cycles.column("arrival_ns")
             for stamp, ints, floats in zip(stamps.tolist(), cycles.ints.tolist(), cycles.floats.tolist(), strict=True):
-                session.writer.put(topic, session.wall_ns(stamp), (ints, floats))
+                self._put("arms", topic, stamp, (ints, floats))
 
 
 def summarise(name: str, files: list[Path]) -> dict:

@@ -270,3 +270,12 @@ def _box_edges(vertices: np.ndarray, dims: np.ndarray) -> list[np.ndarray]:
             if np.any(np.abs(d - sides) <= 1e-3 * sides + 1e-6):
                 out += [vertices[i], vertices[j]]
     return out
+
+
+def group_topics(group: str, arms: list[str]) -> list[Topic]:
+    """The topics of one of :data:`GROUPS` (what a recording or the live server is asked for)."""
+    if group == "tracker":
+        return [TRACKER, WORLD, tf_topic()]
+    if group == "arms":
+        return [*(cycles_topic(arm) for arm in arms), PLANNER_WORLD]
+    return {"scene": [scene_topic()], "catheter": [CATHETER], "events": [EVENTS], "commands": [COMMANDS]}[group]

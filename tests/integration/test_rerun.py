@@ -44,8 +44,9 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
             async def reached() -> bool:
                 return str(system.arms["ur10"].state) == "reached"
 
+            began = asyncio.get_running_loop().time()
             await wait_for(reached, timeout=30)
-            await asyncio.sleep(0.5)
+            await asyncio.sleep(max(0.5, 3.0 - (asyncio.get_running_loop().time() - began)))  # ≥ 1500 cycles an arm
             stopped = await client.delete("/api/v1/recordings/round")
             assert stopped.status_code == 200 and stopped.json()["dropped"] == 0
             return Path(stopped.json()["files"][0]["path"])
@@ -61,7 +62,7 @@ def test_the_recorded_planner_gives_the_recorded_commands_back(recording: Path, 
     ur10, ur5 = report["arms"]["ur10"], report["arms"]["ur5"]
     # most cycles compared: those whose world or other arm predate the recording are the only skips
     assert ur10["compared"] > 1000 and ur10["compared"] >= 0.95 * ur10["planned"], ur10
-    assert ur5["compared"] > 500, ur5
+    assert ur5["compared"] > 1000, ur5
     for arm in (ur10, ur5):
         assert arm["differing"] == 0 and arm["qp_mismatches"] == 0, arm
         assert arm["max_difference_rad_s"] <= 1e-6

@@ -89,3 +89,19 @@ def test_a_crash_loses_at_most_the_open_chunk(tmp_path: Path) -> None:
             pass
     assert got == list(range(len(got)))
     assert len(got) >= safe > 0, (len(got), safe)
+
+
+def test_the_writer_runs_at_sched_idle_and_is_lifted_to_its_niceness_to_finish(tmp_path: Path) -> None:
+    w = writer(tmp_path, idle=True, nice=10)
+    for _ in range(50):
+        if w.policy != "normal":
+            break
+        time.sleep(0.02)
+    tid = w._thread.native_id
+    assert w.policy == "idle" and os.sched_getscheduler(tid) == os.SCHED_IDLE
+    for k in range(100):
+        w.put(TOPIC, k, {"k": k})
+    w.close()
+    assert w.policy == "nice 10" and w.stats.messages == 100  # lifted before the last messages: all written
+    with open(w.files[0].path, "rb") as stream:
+        assert make_reader(stream).get_summary().statistics.message_count == 100
