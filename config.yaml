@@ -59,6 +59,11 @@ cid:
   driver: {kind: dynamixel, port: /tmp/armm-cid, baudrate: 57600, servo_id: 1, gear_radius_mm: 10.0}
   max_speed_mm_s: 10.0
 
+ultrasound:
+  enabled: true               # the UR5's probe: B-mode frames and the catheter tip found in them
+  arm: ur5
+  driver: {kind: openigtlink, host: 127.0.0.8, port: 18944, device: Image}   # PLUS's IMAGE stream
+
 telemetry:
   rate_hz: 30.0
 
@@ -77,3 +82,4 @@ simulation:
   tracker: {model: cameras}   # a NatNet tracker at tracking.driver.server: the 8-camera rig, reconstructed as Motive would
   amplifier: {resistance_ohm: 3.4, inductance_h: 0.15}   # a CiA 402 coil drive on coil.driver's CAN bus
   cid: true                   # an MX-64(2.0) on a pty, linked at cid.driver.port
+  ultrasound: {rate_hz: 10}   # a scanner at ultrasound.driver: the gel phantom (sim body PHANTOM) seen from the UR5

@@ -23,7 +23,7 @@ from starlette.routing import compile_path
 
 from .access.guard import LOOPBACK_HOSTS, Guard
 from .access.roles import Role
-from .api import access, arms, catheter, metrics, objects, recordings, registration, sim, system, world, ws
+from .api import access, arms, catheter, metrics, objects, recordings, registration, sim, system, ultrasound, world, ws
 from .api.auth import refusal_before_the_route, require
 from .api.deps import no_unknown_query
 from .api.errors import (
@@ -95,6 +95,7 @@ def create_app(config: ArmmConfig, served_host: str | None = None) -> FastAPI:
         app.state.telemetry = daemon.telemetry
         app.state.metrics = daemon.metrics
         app.state.recorder = daemon.recorder
+        app.state.ultrasound = daemon.ultrasound
         app.state.access = daemon.access
         async with daemon.running():
             yield
@@ -110,7 +111,8 @@ def create_app(config: ArmmConfig, served_host: str | None = None) -> FastAPI:
 
     install_refusal_handlers(app)
     install_openapi(app)
-    for module in (access, arms, catheter, metrics, objects, recordings, registration, system, world, sim, ws):
+    for module in (access, arms, catheter, metrics, objects, recordings, registration, system, world, sim, ultrasound,
+                   ws):
         app.include_router(module.router)
     install_api_fallback(app)
     app.mount("/", StaticFiles(directory=web_root(), html=True), name="web")

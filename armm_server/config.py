@@ -28,6 +28,7 @@ from drivers.config import (
     DynamixelCIDDriverConfig,
     MockDriverConfig,
     NatNetTrackerDriverConfig,
+    OpenIGTLinkImageDriverConfig,
     ReplayTrackerDriverConfig,
     SimAmplifierDriverConfig,
     SimArmDriverConfig,
@@ -52,6 +53,7 @@ AmplifierDriverConfig = Annotated[MockDriverConfig | SimAmplifierDriverConfig | 
                                   Field(discriminator="kind")]
 CIDDriverConfig = Annotated[MockDriverConfig | SimCIDDriverConfig | DynamixelCIDDriverConfig,
                             Field(discriminator="kind")]
+UltrasoundDriverConfig = Annotated[MockDriverConfig | OpenIGTLinkImageDriverConfig, Field(discriminator="kind")]
 
 # SPEC §7: ±1.05 rad/s on joints 1–3, ±1.57 rad/s on joints 4–6.
 SPEC_JOINT_VELOCITY_LIMITS = (1.05, 1.05, 1.05, 1.57, 1.57, 1.57)
@@ -372,6 +374,53 @@ class FoxgloveConfig(_Section):
     encoder_idle: bool = Field(True, description="the encoding thread at SCHED_IDLE")
 
 
+def _default_image_to_probe() -> list[list[float]]:
+    """The simulated scanner's image (256 × 320 px over 38 × 50 mm), centred on the array, row 0 at
+    the probe's face, its rows along the probe's z (the beam), its columns along the probe's x."""
+    sx, sz = 38.0 / 256, 50.0 / 320
+    return [[sx, 0.0, 0.0, -19.0 + 0.5 * sx], [0.0, 0.0, 1.0, 0.0], [0.0, sz, 0.0, 0.5 * sz], [0.0, 0.0, 0.0, 1.0]]
+
+
+class UltrasoundDetectionConfig(_Section):
+    """Finding the catheter's tip in the frames (planner/ultrasound.py): a template of its echo
+    (its cross-section blurred by the scanner's point-spread function, its shadow under it),
+    matched around where the tip is predicted, or in the whole frame without a prediction."""
+
+    tip_radius_mm: Positive = Field(1.0, description="the tip's radius (the magnet's): the bright blob's size")
+    axial_fwhm_mm: Positive = Field(0.35, description="the scanner's PSF, full width at half maximum, along the beam")
+    lateral_fwhm_mm: Positive = Field(0.8, description="the same across the beam")
+    search_mm: Positive = Field(6.0, le=100, description="how far from the predicted tip to look")
+    min_score: Finite = Field(0.6, ge=-1, le=1, description="the template's correlation below which: not found")
+    min_brightness: Finite = Field(230.0, ge=0, le=255, description="the echo's grey level below which: not found")
+
+
+class UltrasoundConfig(_Section):
+    """The ultrasound scanner on ``arm``'s probe: its frames (``driver``: OpenIGTLink IMAGE from PLUS,
+    or the simulated scanner), the calibration ``image_to_probe`` (4×4, mm per pixel: pixel (u, v,
+    0, 1) to the probe's frame, the arm's TCP; PLUS's ImageToProbe), the tip detection, and the
+    rate the frames go to the console (armm_server/services/ultrasound.py)."""
+
+    enabled: bool = False
+    arm: str = Field("ur5", description="the arm that holds the probe: its TCP is the probe's frame")
+    driver: UltrasoundDriverConfig = Field(default_factory=lambda: OpenIGTLinkImageDriverConfig(
+        kind="openigtlink", host="127.0.0.8"))
+    image_to_probe: list[list[Finite]] = Field(default_factory=_default_image_to_probe,
+                                               description="ImageToProbe: 4×4, mm per pixel")
+    detection: UltrasoundDetectionConfig = UltrasoundDetectionConfig()
+    stream_rate_hz: float = Field(5.0, gt=0, le=60, allow_inf_nan=False,
+                                  description="frames a second to each /ws/ultrasound client")
+
+    @field_validator("image_to_probe")
+    @classmethod
+    def _four_by_four(cls, value: list[list[float]]) -> list[list[float]]:
+        m = np.array(value, dtype=float)
+        if m.shape != (4, 4) or not np.allclose(m[3], [0, 0, 0, 1]):
+            raise ValueError("a 4×4 homogeneous matrix, last row 0 0 0 1")
+        if abs(np.linalg.det(m[:3, :3])) < 1e-9:
+            raise ValueError("singular: pixels would not map to distinct points")
+        return value
+
+
 class TelemetryConfig(_Section):
     rate_hz: float = Field(30.0, gt=0, le=120, allow_inf_nan=False)
     event_history: int = Field(500, ge=10, le=100_000)
@@ -428,6 +477,21 @@ class SimulatedAmplifierConfig(_Section):
                          "(two failed exchanges of up to 2 × 0.1 s)")
 
 
+class SimulatedUltrasoundConfig(_Section):
+    """The simulated scanner (simulators/ultrasound.py, ultrasound_server.py): B-mode frames of a gel
+    phantom with a silicone tube — a body of the simulated room, ``phantom_body``, its frame at the
+    block's bottom centre — seen from the probe on ``ultrasound.arm``, the catheter's tip where the
+    CID has fed it along the tube."""
+
+    rate_hz: float = Field(20.0, gt=0, le=60, allow_inf_nan=False, description="the scanner's frame rate")
+    phantom_body: str = Field("PHANTOM", description="the simulated body that is the phantom")
+    phantom_size_mm: Vec3 = (120.0, 80.0, 60.0)
+    tube_center_mm: tuple[Finite, Finite] = Field((0.0, 40.0), description="the tube's axis (y, z) in the phantom")
+    tube_inner_radius_mm: Positive = 2.5
+    entry_mm: NonNegative = Field(20.0, description="inserted length at which the tip reaches the tube's mouth")
+    frequency_mhz: Positive = 7.5
+
+
 class SimulationConfig(_Section):
     """Simulated hardware the daemon starts with itself, behind its real drivers (the default run).
 
@@ -469,6 +533,8 @@ class SimulationConfig(_Section):
     amplifier: SimulatedAmplifierConfig | None = Field(
         None, description="simulate the coil drive on coil.driver's CAN bus (driver kind cia402, canopen)")
     cid: bool = Field(False, description="simulate the CID's servo on a pty linked at cid.driver.port (dynamixel)")
+    ultrasound: SimulatedUltrasoundConfig | None = Field(
+        None, description="serve the simulated scanner at ultrasound.driver's address (driver kind openigtlink)")
     tracker_to_global: list[list[Finite]] | None = Field(
         None, description="the simulated room's true T_O^G (default: tracking.tracker_to_global, a perfect "
                           "registration); set it apart to rehearse a registration")
@@ -567,6 +633,7 @@ class ArmmConfig(BaseSettings):
     openigtlink: OpenIGTLinkConfig = OpenIGTLinkConfig()
     recording: RecordingConfig = RecordingConfig()
     foxglove: FoxgloveConfig = FoxgloveConfig()
+    ultrasound: UltrasoundConfig = UltrasoundConfig()
     health: HealthConfig = HealthConfig()
     hand: HandConfig = HandConfig()
     simulation: SimulationConfig = SimulationConfig()
@@ -600,6 +667,13 @@ class ArmmConfig(BaseSettings):
                 raise ValueError("simulation.amplifier needs coil.driver kind 'cia402' over canopen")
         if self.simulation.cid and not isinstance(self.cid.driver, DynamixelCIDDriverConfig):
             raise ValueError(f"simulation.cid needs cid.driver kind 'dynamixel', not {self.cid.driver.kind!r}")
+        if self.simulation.ultrasound is not None:
+            driver = self.ultrasound.driver
+            if not isinstance(driver, OpenIGTLinkImageDriverConfig) or not driver.host.startswith("127."):
+                raise ValueError("simulation.ultrasound needs ultrasound.driver kind 'openigtlink' on a loopback "
+                                 "address (127.x.y.z)")
+        if self.ultrasound.enabled and self.ultrasound.arm not in self.arms:
+            raise ValueError(f"ultrasound.arm names {self.ultrasound.arm!r}, which is not an arm")
         hosts = [self.arms[n].driver.host for n in self.simulation.ur_arms]  # type: ignore[union-attr]
         if len(set(hosts)) != len(hosts):
             raise ValueError("simulation.ur_arms: each simulated controller needs an address of its own")

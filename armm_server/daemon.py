@@ -18,6 +18,8 @@ from collections.abc import AsyncIterator
 
 import numpy as np
 
+from drivers.registry import driver_class
+
 from .access.lease import OPERATOR_ABSENT
 from .access.service import Access
 from .arm import TRACKING_STATES, ArmState
@@ -30,6 +32,7 @@ from .services.recording import Recorder, file_contents
 from .services.recording_topics import group_topics
 from .services.registration import WorkspaceRegistration
 from .services.telemetry import Telemetry
+from .services.ultrasound import UltrasoundService
 from .system import System
 
 
@@ -77,6 +80,12 @@ class Daemon:
         system.add_world_listener(self.recorder.on_world)
         system.add_task("recording", None, self.recorder.run)
         system.on_shutdown(self.recorder.close)  # the open file finished before the devices close
+        self.ultrasound: UltrasoundService | None = None
+        if config.ultrasound.enabled:
+            us = config.ultrasound
+            scanner = driver_class("ultrasound", us.driver.kind)(us.driver, system.context)
+            self.ultrasound = UltrasoundService(us, scanner, system.arms, self.catheter.tip_pose, system.events)
+            system.add_task("ultrasound", None, self.ultrasound.run)
         self.igtlink: OpenIGTLinkServer | None = None
         if config.openigtlink.enabled:
             self.igtlink = OpenIGTLinkServer(config.openigtlink, world=system.tracking.world, arms=system.arms,

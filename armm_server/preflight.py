@@ -70,6 +70,9 @@ def addresses(config: ArmmConfig, host: str, port: int) -> list[tuple[str, str, 
         for what, p in (("RTDE", driver.rtde_port), ("secondary interface", driver.secondary_port),  # type: ignore[union-attr]
                         ("dashboard server", driver.dashboard_port)):  # type: ignore[union-attr]
             out.append((f"the simulated {name}'s {what}", driver.host, p, False))  # type: ignore[union-attr]
+    if config.simulation.ultrasound is not None:
+        driver = config.ultrasound.driver
+        out.append(("the simulated ultrasound scanner", driver.host, driver.port, False))  # type: ignore[union-attr]
     if config.foxglove.enabled and config.foxglove.port:
         out.append(("Foxglove live", config.foxglove.host, config.foxglove.port, False))
     if config.simulation.tracker is not None:

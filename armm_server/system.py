@@ -50,7 +50,7 @@ from .arms.others import OtherArmParts
 from .arms.process import ArmProcessSpec
 from .arms.realtime import RealtimeStatus, apply_to_daemon, restore
 from .arms.shm import ArmGeometryReader, ArmGeometryWriter, ObstacleRecord, WorldWriter
-from .config import ArmmConfig
+from .config import ArmmConfig, SimulatedUltrasoundConfig
 from .events import EventLog
 from .health import Health
 from .lag import LagProbe
@@ -101,6 +101,9 @@ class System:
             if config.simulation.cid:
                 d = config.cid.driver
                 self.context.sim.serve_cid(d.port, d.servo_id)  # type: ignore[attr-defined, union-attr]
+            scanner = config.simulation.ultrasound
+            if scanner is not None:
+                self._serve_ultrasound(scanner)
         self.arms: dict[str, ArmHandle] = {}
         self.local_arms: dict[str, Arm] = {}  # the arms whose loop runs on this event loop
         apart = [name for name, c in config.arms.items()
@@ -200,12 +203,27 @@ class System:
             except Exception:
                 log.exception("a world listener failed")
 
+    def _serve_ultrasound(self, scanner: SimulatedUltrasoundConfig) -> None:
+        config = self.config
+        us = config.ultrasound
+        d = us.driver
+        cid = config.cid.driver
+        self.context.sim.serve_ultrasound(  # type: ignore[attr-defined]
+            d.host, d.port, scanner.rate_hz, us.arm,  # type: ignore[union-attr]
+            {"frequency_mhz": scanner.frequency_mhz, "axial_fwhm_mm": us.detection.axial_fwhm_mm,
+             "lateral_fwhm_mm": us.detection.lateral_fwhm_mm},
+            {"size_mm": tuple(scanner.phantom_size_mm), "tube_center_mm": tuple(scanner.tube_center_mm),
+             "tube_inner_radius_mm": scanner.tube_inner_radius_mm},
+            {"phantom_body": scanner.phantom_body, "entry_mm": scanner.entry_mm,
+             "gear_radius_mm": getattr(cid, "gear_radius_mm", 10.0), "tip_radius_mm": us.detection.tip_radius_mm},
+            us.image_to_probe, d.device)  # type: ignore[union-attr]
+
     def _uses_simulation(self) -> bool:
         kinds = [a.driver.kind for a in self.config.arms.values()]
         kinds += [self.config.tracking.driver.kind, self.config.coil.driver.kind, self.config.cid.driver.kind]
         simulation = self.config.simulation
         return ("sim" in kinds or bool(simulation.ur_arms) or simulation.tracker is not None
-                or simulation.amplifier is not None or simulation.cid)
+                or simulation.amplifier is not None or simulation.cid or simulation.ultrasound is not None)
 
     def _arm_spec(self, name: str) -> ArmSpec:
         return arm_spec(self.config, name)

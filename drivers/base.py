@@ -245,6 +245,30 @@ class InsertionDeviceDriver(ABC):
         """Clear a latched fault (the servo's reboot), keeping the length reference; holds still after."""
 
 
+@dataclass(frozen=True, slots=True)
+class UltrasoundFrame:
+    image: np.ndarray  # rows × columns, uint8: the B-mode frame as the scanner shows it
+    device_time_s: float  # the scanner's stamp (its clock)
+    arrival_ns: int  # time.monotonic_ns() when the whole frame had arrived
+    frame_number: int  # counted by the driver from its connection
+
+
+class UltrasoundDriver(ABC):
+    """An ultrasound scanner streaming B-mode frames (OpenIGTLink IMAGE, as PLUS serves them)."""
+
+    link: LinkHealth
+
+    @abstractmethod
+    async def connect(self) -> None: ...
+
+    @abstractmethod
+    async def close(self) -> None: ...
+
+    @abstractmethod
+    async def next_frame(self) -> UltrasoundFrame:
+        """Wait for the next frame (a reader that fell behind gets the newest)."""
+
+
 @dataclass
 class DriverContext:
     """Shared resources handed to every driver factory.

@@ -138,3 +138,15 @@ class SimCIDDriverConfig(_Strict):
 
     kind: Literal["sim"]
     max_speed_mm_s: PositiveFloat = 20.0
+
+
+class OpenIGTLinkImageDriverConfig(_Strict):
+    """A scanner's B-mode frames as OpenIGTLink IMAGE messages, from PLUS (or the simulated scanner)."""
+
+    kind: Literal["openigtlink"]
+    host: str = Field(..., description="the IMAGE server's address (PLUS; the simulated scanner: 127.0.0.8)")
+    port: int = Field(18944, ge=1, le=65535, description="PLUS's default OpenIGTLink port")
+    device: str = Field("Image", min_length=1, max_length=20, description="the IMAGE messages' device name")
+    lost_after_s: PositiveFloat = Field(1.0, description="no frame for this long: the link is lost")
+    max_frame_bytes: int = Field(16 << 20, ge=1 << 10, description="a message larger than this drops the link")
+    reconnect_s: PositiveFloat = Field(0.5, description="first wait before a reconnection (doubles up to 5 s)")

@@ -25,8 +25,10 @@ from drivers.base import (
     LinkState,
     TrackerDriver,
     TrackerFrame,
+    UltrasoundDriver,
+    UltrasoundFrame,
 )
-from drivers.latest import Latest
+from drivers.latest import Latest, LatestReader
 
 
 @dataclass(frozen=True)
@@ -98,6 +100,32 @@ class MockTracker(TrackerDriver):
 
     def frame_waiting(self) -> bool:
         return self._frames.version > self._read_version
+
+
+class MockUltrasound(UltrasoundDriver):
+    """Frames the test pushes (``push_frame``), read as the scanner's."""
+
+    def __init__(self, config: object = None, context: DriverContext | None = None) -> None:
+        self.link = LinkHealth()
+        self._frames: Latest[UltrasoundFrame] = Latest()
+        self._reader = LatestReader(self._frames, self.link)
+        self._frame_number = 0
+
+    async def connect(self) -> None:
+        self.link.set(LinkState.CONNECTED)
+
+    async def close(self) -> None:
+        self.link.set(LinkState.DISCONNECTED)
+
+    def push_frame(self, image: np.ndarray, device_time_s: float | None = None) -> None:
+        self._frame_number += 1
+        self.link.received += 1
+        stamp = time.monotonic() if device_time_s is None else device_time_s
+        self._frames.publish(UltrasoundFrame(np.asarray(image, dtype=np.uint8), stamp, time.monotonic_ns(),
+                                             self._frame_number))
+
+    async def next_frame(self) -> UltrasoundFrame:
+        return await self._reader.next()
 
 
 class MockAmplifier(CoilAmplifierDriver):

@@ -19,6 +19,8 @@ DRIVERS: dict[str, dict[str, str]] = {
                   "cia402": "drivers.cia402.driver:Cia402AmplifierDriver"},
     "cid": {"mock": "drivers.mock:MockInsertionDevice", "sim": "simulators.embedded:SimInsertionDevice",
             "dynamixel": "drivers.dynamixel.driver:DynamixelCIDDriver"},
+    "ultrasound": {"mock": "drivers.mock:MockUltrasound",
+                   "openigtlink": "drivers.openigtlink.image:OpenIGTLinkImageDriver"},
 }
 
 #: the simulation on the daemon's event loop (``simulation.process: in_daemon``; ``kind: sim`` drivers need it)

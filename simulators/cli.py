@@ -126,6 +126,20 @@ def _serve_all(args: argparse.Namespace) -> int:
     if cid.get("kind") == "dynamixel":
         sim.serve_cid(cid["port"], cid.get("servo_id", 1))
         served["cid"] = cid["port"]
+    ultrasound = config.get("ultrasound") or {}
+    scanner = (config.get("simulation") or {}).get("ultrasound")
+    us_driver = ultrasound.get("driver") or {}
+    if ultrasound.get("enabled") and scanner is not None and us_driver.get("kind") == "openigtlink":
+        phantom = {k: tuple(scanner[k]) if isinstance(scanner[k], list) else scanner[k]
+                   for k in ("phantom_size_mm", "tube_center_mm", "tube_inner_radius_mm") if k in scanner}
+        sim.serve_ultrasound(us_driver["host"], us_driver.get("port", 18944), scanner.get("rate_hz", 20.0),
+                             ultrasound.get("arm", "ur5"), {"frequency_mhz": scanner.get("frequency_mhz", 7.5)},
+                             {{"phantom_size_mm": "size_mm"}.get(k, k): v for k, v in phantom.items()},
+                             {"phantom_body": scanner.get("phantom_body", "PHANTOM"),
+                              "entry_mm": scanner.get("entry_mm", 20.0),
+                              "gear_radius_mm": cid.get("gear_radius_mm", 10.0)},
+                             ultrasound.get("image_to_probe"), us_driver.get("device", "Image"))
+        served["ultrasound"] = f"{us_driver['host']}:{us_driver.get('port', 18944)}"
 
     async def serve() -> None:
         runner = asyncio.create_task(sim.run())

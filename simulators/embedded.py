@@ -73,6 +73,7 @@ log = logging.getLogger("armm.sim")
 
 if TYPE_CHECKING:
     from simulators.camera_rig import CameraRigTracker
+    from simulators.ultrasound_server import UltrasoundScannerSimulator
 
 
 @dataclass
@@ -117,6 +118,7 @@ class EmbeddedSimulation:
         self.camera_rig: CameraRigTracker | None = None
         self.amplifier: CoilDriveSimulator | None = None
         self.cid: MX64Simulator | None = None
+        self.ultrasound: UltrasoundScannerSimulator | None = None
         self._t0 = time.monotonic()
         self.running = False
         self.ready = asyncio.Event()  # set once every server listens
@@ -209,6 +211,39 @@ class EmbeddedSimulation:
         self.cid = MX64Simulator(servo_id, link)
         return self.cid
 
+    def serve_ultrasound(self, host: str, port: int, rate_hz: float, arm: str, imaging: dict | None = None,
+                         phantom: dict | None = None, catheter: dict | None = None,
+                         image_to_probe: list | None = None, device: str = "Image") -> UltrasoundScannerSimulator:
+        """The probe on ``arm`` as a scanner serving B-mode frames over OpenIGTLink IMAGE at
+        ``host:port`` (simulators/ultrasound_server.py), the phantom a body of the room
+        (``catheter.phantom_body``), the catheter's tip fed by the simulated CID."""
+        from simulators.catheter import VesselCatheter
+        from simulators.ultrasound import BModeSimulator, Phantom, ProbeImaging
+        from simulators.ultrasound_server import UltrasoundScannerSimulator
+
+        sim = BModeSimulator(ProbeImaging(**(imaging or {})), Phantom(**(phantom or {})),
+                             None if image_to_probe is None else np.array(image_to_probe, dtype=float))
+        vessel = VesselCatheter(**(catheter or {}))
+
+        def ticks() -> float:
+            return 0.0 if self.cid is None else float(self.cid.position)
+
+        self.ultrasound = UltrasoundScannerSimulator(self.world, arm, sim, vessel, ticks, host, port, rate_hz,
+                                                     self.now, device)
+        return self.ultrasound
+
+    def ultrasound_truth(self) -> dict | None:
+        """What the simulated scanner shows, truly, now (for /api/v1/sim/ultrasound), or None without one."""
+        us = self.ultrasound
+        if us is None:
+            return None
+        probe, phantom, tip = us.scene()
+        return {"tip_mm": None if tip is None else (tip.position * 1e3).round(4).tolist(),
+                "tip_direction": None if tip is None else np.round(tip.direction, 6).tolist(),
+                "probe_pose_mm": _pose_mm(probe), "phantom_pose_mm": _pose_mm(phantom),
+                "frames": us.stats.frames, "frames_skipped": us.stats.skipped,
+                "compute_ms": round(us.stats.compute_s * 1e3, 2)}
+
     async def wait_ready(self) -> None:
         await self.ready.wait()
 
@@ -282,6 +317,8 @@ class EmbeddedSimulation:
                 self.amplifier.start()
             if self.cid is not None:
                 self.cid.start()
+            if self.ultrasound is not None:
+                await self.ultrasound.start()
             self.ready.set()
             async with asyncio.TaskGroup() as group:
                 for name, handle in self.arms.items():
@@ -295,6 +332,8 @@ class EmbeddedSimulation:
                     group.create_task(self._run_tracker(self.tracker), name="sim:tracker")
                 if self.natnet is not None:
                     group.create_task(self.natnet.tick_forever(), name="sim:natnet")
+                if self.ultrasound is not None:
+                    group.create_task(self.ultrasound.tick_forever(), name="sim:ultrasound")
                 await asyncio.Future()  # until cancelled, also with nothing to tick (a drive, a pty: threads)
         finally:
             self.running = False
@@ -307,6 +346,8 @@ class EmbeddedSimulation:
                 self.amplifier.stop()
             if self.cid is not None:
                 self.cid.stop()
+            if self.ultrasound is not None:
+                await self.ultrasound.stop()
 
     @staticmethod
     async def _watch(child: URProcess) -> None:
@@ -388,6 +429,12 @@ class EmbeddedSimulation:
             handle.frames.publish(TrackerFrame(frame_number, t, time.monotonic_ns(), handle.tracker.measure(t)))
 
         await self._paced(1.0 / handle.rate_hz, handle.stats, tick)
+
+
+def _pose_mm(pose: np.ndarray) -> list[list[float]]:
+    T = np.array(pose, dtype=float)
+    T[:3, 3] *= 1e3
+    return T.round(6).tolist()
 
 
 def _simulation(context: DriverContext) -> EmbeddedSimulation:

@@ -19,7 +19,8 @@ set. The simulation starts once per daemon, so its ~2 s of imports is paid once.
 What crosses the pipe (a socketpair, pickled messages of ``multiprocessing.connection``):
 
 - daemon → child: the plan first (the ``serve_*`` calls recorded here, replayed there), then
-  calls (``add_body``, ``remove_body``, ``bodies``, ``reserved_body_names``, ``loop_stats``) and
+  calls (``add_body``, ``remove_body``, ``bodies``, ``reserved_body_names``, ``loop_stats``,
+  ``ultrasound_truth``) and
   ``stop``;
 - child → daemon: ``ready`` (every server listens) or ``failed`` (why not), each call's reply (a
   value, or the exception it raised, re-raised here: a ``KeyError`` for an unknown body, as in
@@ -69,7 +70,7 @@ from drivers.threads import normal_priority, renice_threads
 log = logging.getLogger("armm.sim.process")
 
 #: What the daemon may ask of the child's simulation (the rest of it stays there).
-CALLS = frozenset({"add_body", "remove_body", "bodies", "reserved_body_names", "loop_stats"})
+CALLS = frozenset({"add_body", "remove_body", "bodies", "reserved_body_names", "loop_stats", "ultrasound_truth"})
 HEARTBEAT_S = 0.1
 PARENT_GONE_EXIT = 3
 _ROOT = Path(__file__).resolve().parent.parent  # where the ``simulators`` package is importable from
@@ -160,6 +161,12 @@ class RemoteSimulation:
     def serve_cid(self, link: str, servo_id: int = 1) -> None:
         """The CID's servo on a pty linked at ``link``."""
         self._record("serve_cid", link, servo_id)
+
+    def serve_ultrasound(self, host: str, port: int, rate_hz: float, arm: str, imaging: dict | None = None,
+                         phantom: dict | None = None, catheter: dict | None = None,
+                         image_to_probe: list | None = None, device: str = "Image") -> None:
+        """The probe's scanner over OpenIGTLink IMAGE (see EmbeddedSimulation.serve_ultrasound)."""
+        self._record("serve_ultrasound", host, port, rate_hz, arm, imaging, phantom, catheter, image_to_probe, device)
 
     def _record(self, method: str, *args: Any) -> None:
         if self._process is not None:

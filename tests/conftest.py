@@ -68,6 +68,10 @@ def _private_store(data: dict) -> dict:
     data.setdefault("access", {})["state_dir"] = tempfile.mkdtemp(dir=_STATE_ROOT)
     data.setdefault("openigtlink", {})["port"] = 0  # any free port: a daemon a user runs may hold 18944
     data.setdefault("recording", {})["directory"] = tempfile.mkdtemp(dir=_STATE_ROOT)
+    # no ultrasound scanner unless a suite asks for one (its frames cost the host ≈ a tenth of a
+    # core; a daemon a user runs may hold the simulated scanner's address)
+    data.setdefault("simulation", {})["ultrasound"] = None
+    data["ultrasound"] = {**data.get("ultrasound", {}), "enabled": False}
     return data
 
 

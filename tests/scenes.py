@@ -52,6 +52,7 @@ def scene_config(rate_hz: int, qp_solver: str | None = None, distance_backend: s
     for section in ("tracking", "coil", "cid"):
         data[section]["driver"] = mock
     data["simulation"] = {"ur_arms": [], "tracker": None, "amplifier": None, "cid": False}
+    data["ultrasound"]["enabled"] = False
     data["hand"]["stopping_time_s"] = 0.1
     data["hand"]["clear_time_s"] = 0.5
     data["planner"]["stall_time_s"] = 2.0

@@ -83,3 +83,13 @@ async def delete_body(name: str, system: System = Depends(get_system)) -> dict:
         raise Refusal(404, f"unknown simulated body {name!r}", field="name") from None
     system.events.emit("sim", "sim", f"simulated body {name} removed", body=name)
     return _body_dict(removed)
+
+
+@router.get("/ultrasound", dependencies=[VIEWER], responses=refusals(404, 503))
+async def ultrasound_truth(system: System = Depends(get_system)) -> dict:
+    """What the simulated scanner shows, truly, now: the catheter's tip ({G}, mm; null before it
+    reaches the tube), the probe's and the phantom's poses; what a detection is judged against."""
+    truth = await _ask(_simulation(system), "ultrasound_truth")
+    if truth is None:
+        raise Refusal(404, "no simulated scanner (simulation.ultrasound is not set)")
+    return truth
