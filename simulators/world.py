@@ -25,9 +25,11 @@ class Motion:
     period: float = 1.0  # s
     waypoints: tuple[tuple[float, float, float], ...] = ()  # m, in {G}
     speed: float = 0.0  # m/s along the path
+    start_after: float = 0.0  # s the body holds still after it is placed
 
     def displacement(self, t: float, origin: np.ndarray) -> np.ndarray:
         """Offset of the body from ``origin`` at time ``t`` (s since the body was placed)."""
+        t = max(0.0, t - self.start_after)
         if self.kind == "sine":
             axis = np.asarray(self.axis, dtype=float)
             axis = axis / np.linalg.norm(axis)

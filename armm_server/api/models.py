@@ -96,6 +96,8 @@ class MotionBody(Body):
     period_s: Annotated[float, Field(gt=0.05, le=3600, allow_inf_nan=False, strict=True)] = 4.0
     waypoints_mm: list[Vec3] | None = Field(None, max_length=100)
     speed_mm_s: Annotated[float, Field(ge=0, le=2000, allow_inf_nan=False, strict=True)] = 0.0
+    start_after_s: Annotated[float, Field(ge=0, le=3600, allow_inf_nan=False, strict=True)] = Field(
+        0.0, description="the body holds still this long after it is placed, then moves")
 
     @model_validator(mode="after")
     def _consistent(self) -> MotionBody:

@@ -42,7 +42,8 @@ def _body_dict(body: Any) -> dict:
         "box_mm": None if body.box is None else {"center_mm": (body.box[0] * 1e3).round(3).tolist(),
                                                  "size_mm": (body.box[1] * 1e3).round(3).tolist()},
         "motion": {"kind": m.kind, "axis": list(m.axis), "amplitude_mm": m.amplitude * 1e3, "period_s": m.period,
-                   "waypoints_mm": [list(np.asarray(w) * 1e3) for w in m.waypoints], "speed_mm_s": m.speed * 1e3},
+                   "waypoints_mm": [list(np.asarray(w) * 1e3) for w in m.waypoints], "speed_mm_s": m.speed * 1e3,
+                   "start_after_s": m.start_after},
     }
 
 
@@ -57,7 +58,8 @@ async def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> 
     m = body.motion
     motion = None if m is None else dict(
         kind=m.kind, axis=tuple(m.axis), amplitude=m.amplitude_mm * 1e-3, period=m.period_s,
-        waypoints=tuple(tuple(c * 1e-3 for c in w) for w in (m.waypoints_mm or [])), speed=m.speed_mm_s * 1e-3)
+        waypoints=tuple(tuple(c * 1e-3 for c in w) for w in (m.waypoints_mm or [])), speed=m.speed_mm_s * 1e-3,
+        start_after=m.start_after_s)
     markers = None if body.markers_mm is None else np.asarray(body.markers_mm) * 1e-3
     box = None if body.box_mm is None else (np.asarray(body.box_mm.center_mm) * 1e-3,
                                             np.asarray(body.box_mm.size_mm) * 1e-3)

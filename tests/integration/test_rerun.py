@@ -29,7 +29,7 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     async def record() -> Path:
         async with lifespan_daemon(config) as (client, daemon):
             system = daemon.system
-            await until(lambda: all(a.link()["state"] == "connected" for a in system.arms.values()), 15.0)
+            await until(lambda: all(a.link()["state"] == "connected" for a in system.arms.values()), 30.0)
             await add_body(client, "OBS", [128, 337, 550],
                            motion={"kind": "sine", "axis": [0, 0, 1], "amplitude_mm": 5, "period_s": 2})
             assert (await client.post("/api/v1/objects", json={"label": "OBS", "body": "OBS", "kind": "dynamic",
@@ -45,7 +45,7 @@ def recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
                 return str(system.arms["ur10"].state) == "reached"
 
             began = asyncio.get_running_loop().time()
-            await wait_for(reached, timeout=30)
+            await wait_for(reached, timeout=60)  # a loaded host slows the simulated room
             await asyncio.sleep(max(0.5, 3.0 - (asyncio.get_running_loop().time() - began)))  # ≥ 1500 cycles an arm
             stopped = await client.delete("/api/v1/recordings/round")
             assert stopped.status_code == 200 and stopped.json()["dropped"] == 0

@@ -85,7 +85,8 @@ def websockets() -> set[tuple[str, str]]:
 
 
 def test_every_websocket_is_documented_and_served(documented) -> None:
-    assert websockets() == {key for key in documented if key[0] == "WS"} == {("WS", "/ws/telemetry")}
+    assert websockets() == {key for key in documented if key[0] == "WS"} == {("WS", "/ws/telemetry"),
+                                                                             ("WS", "/ws/ultrasound")}
 
 
 def _resolve(schema: dict, openapi: dict) -> dict:
