@@ -13,9 +13,9 @@ from fastapi.responses import Response
 from starlette.requests import HTTPConnection
 
 from ..services.ultrasound import UltrasoundService
-from .auth import VIEWER, client_address, get_access
+from .auth import VIEWER
 from .errors import Refusal, refusals
-from .ws import PROTOCOL, _offered_token
+from .ws import admit
 
 router = APIRouter(tags=["ultrasound"])
 
@@ -59,24 +59,13 @@ async def ultrasound_tip(service: UltrasoundService = Depends(get_ultrasound)) -
 
 @router.websocket("/ws/ultrasound")
 async def ultrasound_socket(websocket: WebSocket) -> None:
-    """Viewers and up; a bad or missing token is closed with 1008, no scanner with 1011."""
-    token, by_protocol = _offered_token(websocket)
-    access = get_access(websocket)
-    identity = await access.authenticate(token, client_address(websocket))
-    await websocket.accept(subprotocol=PROTOCOL if by_protocol else None)
-    if identity is None:
-        access.audit.note(kind="auth", address=client_address(websocket), method="WS", route="/ws/ultrasound",
-                          status=1008, detail="invalid or missing token")
-        await websocket.close(1008, "invalid or missing token")
-        return
+    """Viewers and up (see ws.admit); no scanner configured: closed with 1011."""
     service: UltrasoundService | None = getattr(websocket.app.state, "ultrasound", None)
-    if service is None:
-        await websocket.close(1011, "no ultrasound scanner configured")
+    admitted = await admit(websocket, "/ws/ultrasound",
+                           None if service is not None else "no ultrasound scanner configured")
+    if admitted is None or service is None:
         return
-    refused = access.sockets.open(identity.name)
-    if refused is not None:
-        await websocket.close(1013, refused)
-        return
+    access, identity = admitted
     period = 1.0 / service.config.stream_rate_hz
     try:
         version = 0

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+from typing import Any
 
 from fastapi import APIRouter, Depends, WebSocket, WebSocketDisconnect
 
@@ -33,24 +34,38 @@ def _offered_token(websocket: WebSocket) -> tuple[str | None, bool]:
     return websocket.query_params.get("token"), False
 
 
-@router.websocket("/ws/telemetry")
-async def telemetry_socket(websocket: WebSocket, system: System = Depends(get_system),
-                           telemetry: Telemetry = Depends(get_telemetry_service)) -> None:
-    """Telemetry for every valid token (viewer and up); a bad or missing token is closed with 1008
-    after the handshake (so a browser sees the code), a socket beyond the caps with 1013."""
+async def admit(websocket: WebSocket, route: str, unavailable: str | None = None) -> tuple[Any, Any] | None:
+    """Accept a socket for every valid token (viewer and up): ``(access, identity)``, the socket
+    counted against the caps (``access.sockets.close(identity.name)`` when it ends); else None, the
+    socket closed after the handshake (so a browser sees the code): 1008 a bad or missing token
+    (audited), 1011 ``unavailable`` (what the route serves is not there), 1013 beyond the caps."""
     token, by_protocol = _offered_token(websocket)
     access = get_access(websocket)
     identity = await access.authenticate(token, client_address(websocket))
     await websocket.accept(subprotocol=PROTOCOL if by_protocol else None)
     if identity is None:
-        access.audit.note(kind="auth", address=client_address(websocket), method="WS", route="/ws/telemetry",
+        access.audit.note(kind="auth", address=client_address(websocket), method="WS", route=route,
                           status=1008, detail="invalid or missing token")
         await websocket.close(1008, "invalid or missing token")
-        return
+        return None
+    if unavailable is not None:
+        await websocket.close(1011, unavailable)
+        return None
     refused = access.sockets.open(identity.name)
     if refused is not None:
         await websocket.close(1013, refused)
+        return None
+    return access, identity
+
+
+@router.websocket("/ws/telemetry")
+async def telemetry_socket(websocket: WebSocket, system: System = Depends(get_system),
+                           telemetry: Telemetry = Depends(get_telemetry_service)) -> None:
+    """Telemetry for every valid token (viewer and up): see :func:`admit` for the refusals."""
+    admitted = await admit(websocket, "/ws/telemetry")
+    if admitted is None:
         return
+    access, identity = admitted
     telemetry.clients += 1
     try:
         seq = system.events.last_seq

@@ -5,9 +5,12 @@ the catheter fed by the CID appears in the image and is found where the simulati
 from __future__ import annotations
 
 import asyncio
+import json
 
 import cv2
 import numpy as np
+import pytest
+import websockets
 from scipy.spatial.transform import Rotation
 
 from armm_server.config import ArmmConfig, UltrasoundConfig
@@ -17,7 +20,7 @@ from simulators.catheter import VesselCatheter
 from simulators.ultrasound import BModeSimulator, Phantom
 from simulators.ultrasound_server import UltrasoundScannerSimulator
 from simulators.world import SimArm, SimWorld
-from tests.conftest import config_with, free_port, lifespan_daemon, until
+from tests.conftest import client_for, config_with, free_port, lifespan_daemon, served_daemon, token_for, until
 
 
 def scanner_config() -> ArmmConfig:
@@ -46,7 +49,7 @@ def crossing_mm(truth: dict) -> np.ndarray:
 
 async def test_the_catheter_fed_into_the_phantom_is_found_in_the_image_where_it_truly_is() -> None:
     config = scanner_config()
-    async with lifespan_daemon(config) as (client, daemon):
+    async with served_daemon(config) as (address, daemon), client_for(address, config) as client:
         system = daemon.system
         await until(lambda: all(a.link()["state"] == "connected" for a in system.arms.values()), 15.0)
         tcp = (await client.get("/api/v1/arms/ur5")).json()["tcp"]
@@ -66,9 +69,20 @@ async def test_the_catheter_fed_into_the_phantom_is_found_in_the_image_where_it_
         status = (await client.get("/api/v1/ultrasound")).json()
         assert status["link"]["state"] == "connected" and status["image"] == {"rows": 320, "columns": 256}
         assert not (await client.get("/api/v1/ultrasound/tip")).json()["found"]  # nothing in the tube yet
-        png = await client.get("/api/v1/ultrasound/image")
-        assert png.status_code == 200 and png.headers["content-type"] == "image/png"
-        image = cv2.imdecode(np.frombuffer(png.content, np.uint8), cv2.IMREAD_GRAYSCALE)
+        async def frame() -> np.ndarray:
+            png = await client.get("/api/v1/ultrasound/image")
+            assert png.status_code == 200 and png.headers["content-type"] == "image/png"
+            return cv2.imdecode(np.frombuffer(png.content, np.uint8), cv2.IMREAD_GRAYSCALE)
+
+        async def the_gel_shows() -> bool:
+            return float((await frame()).mean()) > 40.0
+
+        try:
+            await until(the_gel_shows, 10.0)
+        except AssertionError:
+            truth = (await client.get("/api/v1/sim/ultrasound")).json()
+            raise AssertionError(f"the phantom never showed: probe at {tcp}, truth {truth}") from None
+        image = await frame()
         assert image.shape == (320, 256)
         row = round(20.0 / (50.0 / 320))  # the tube 20 mm under the probe: its lumen dark, the gel grey
         assert image[row - 3:row + 4, 125:131].mean() < 0.5 * image[row - 3:row + 4, 30:60].mean()
@@ -91,6 +105,15 @@ async def test_the_catheter_fed_into_the_phantom_is_found_in_the_image_where_it_
         assert annotated.headers["x-tip-found"] == "1"
         assert cv2.imdecode(np.frombuffer(annotated.content, np.uint8), cv2.IMREAD_COLOR).shape == (320, 256, 3)
         assert any(e.source == "ultrasound" and "found" in e.message for e in system.events.recent(200))
+        # the frames on their WebSocket: the detection, then the PNG
+        async with websockets.connect(f"ws://{address}/ws/ultrasound?token={token_for(config)}") as ws:
+            header = json.loads(await asyncio.wait_for(ws.recv(), 5))
+            frame = await asyncio.wait_for(ws.recv(), 5)
+        assert header["tip"]["found"] and isinstance(frame, bytes) and frame.startswith(b"\x89PNG")
+        async with websockets.connect(f"ws://{address}/ws/ultrasound?token=nonsense") as ws:
+            with pytest.raises(websockets.ConnectionClosed) as closed:
+                await asyncio.wait_for(ws.recv(), 5)
+        assert closed.value.rcvd.code == 1008
         # pulled back out of the plane: no longer found, and said so
         assert (await client.post("/api/v1/catheter/insert",
                                   json={"length_mm": -15.0, "speed_mm_s": 10.0})).status_code == 202
@@ -151,8 +174,6 @@ async def test_the_driver_reads_the_simulated_scanner_and_reconnects_when_it_com
 
 
 def test_the_configuration_refuses_a_bad_calibration() -> None:
-    import pytest
-
     with pytest.raises(ValueError, match="4×4"):
         UltrasoundConfig(image_to_probe=[[1, 0, 0], [0, 1, 0], [0, 0, 1]])
     with pytest.raises(ValueError, match="singular"):
