@@ -57,3 +57,32 @@ async def test_the_quick_run_completes_and_its_report_holds_every_figure(tmp_pat
     assert all(0.0 <= r < 0.5 for r in timed), episodes
     text = (out / "report.md").read_text()
     assert "Beside the paper" in text and "INCOMPLETE" not in text and "target-1.png" in text
+
+
+async def test_an_estop_mid_run_ends_it_with_the_partial_report_marked_incomplete(tmp_path: Path) -> None:
+    config = scanner_config()
+    async with served_daemon(config) as (address, daemon):
+        url = f"http://{address}"
+        token = token_for(config, Role.engineer)
+        async with httpx.AsyncClient(base_url=url, headers={"Authorization": f"Bearer {token}"}) as c:
+            assert (await c.delete("/api/v1/control")).status_code == 200
+            out = tmp_path / "estopped"
+            run = asyncio.create_task(asyncio.to_thread(
+                main, ["2", "--url", url, "--token", token, "--quick", "--out", str(out)]))
+
+            async def moving() -> bool:  # the needle on its way to the first mark
+                return str(daemon.system.arms["ur10"].state) == "moving"
+
+            for _ in range(300):
+                if await moving():
+                    break
+                await asyncio.sleep(0.05)
+            assert (await c.post("/api/v1/estop")).status_code == 200
+            code = await asyncio.wait_for(run, 60)
+            catheter = (await c.get("/api/v1/catheter")).json()
+    assert code == 1
+    report = json.loads((out / "results.json").read_text())
+    assert not report["complete"] and "estop" in report["stopped_because"]
+    assert "INCOMPLETE" in (out / "report.md").read_text()
+    assert all(str(a.state) == "estop" for a in daemon.system.arms.values())
+    assert abs(catheter["coil_current_a"]) < 0.05
