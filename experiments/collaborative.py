@@ -29,7 +29,8 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+
+from planner.se3 import matrix_to_rotvec, rotvec_to_matrix, transform_from_rotvec
 
 from .client import ApiRefused, Daemon
 
@@ -82,14 +83,11 @@ class TargetResult:
 
 
 def pose_matrix(position_mm: list[float], rotvec_rad: list[float]) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = Rotation.from_rotvec(rotvec_rad).as_matrix()
-    T[:3, 3] = position_mm
-    return T
+    return transform_from_rotvec(np.asarray(position_mm, dtype=float), np.asarray(rotvec_rad, dtype=float))
 
 
 def rotvec(R: np.ndarray) -> list[float]:
-    return Rotation.from_matrix(R).as_rotvec().tolist()
+    return matrix_to_rotvec(R).tolist()
 
 
 class CollaborativeExperiment:
@@ -117,7 +115,7 @@ class CollaborativeExperiment:
             self.home[arm] = self.d.arm(arm)["tcp"]
         if self.simulated:
             tcp = self.home["ur5"]
-            R_tcp = Rotation.from_rotvec(tcp["rotvec_rad"]).as_matrix()
+            R_tcp = rotvec_to_matrix(tcp["rotvec_rad"])
             x_axis, z_axis = R_tcp[:, 1], -R_tcp[:, 2]  # the vessel along the probe's y, the block under the beam
             R = np.column_stack([x_axis, np.cross(z_axis, x_axis), z_axis])
             origin = np.array(tcp["position_mm"]) - self.p.size_mm[2] * z_axis
@@ -191,8 +189,8 @@ class CollaborativeExperiment:
         reached = self.d.arm("ur5")["tcp"]
         result.probe_reached_mm = reached["position_mm"]
         result.probe_error_mm = round(float(np.linalg.norm(np.array(reached["position_mm"]) - probe_at)), 3)
-        R_reached = Rotation.from_rotvec(reached["rotvec_rad"]).as_matrix()
-        result.probe_angle_error_deg = round(math.degrees(Rotation.from_matrix(R_reached @ R_probe.T).magnitude()), 3)
+        R_reached = rotvec_to_matrix(reached["rotvec_rad"])
+        result.probe_angle_error_deg = round(math.degrees(float(np.linalg.norm(rotvec(R_reached @ R_probe.T)))), 3)
         # 5. the catheter fed to the target, until its tip shows in the image: its front at the plane
         along = x_mm + 0.5 * self.p.size_mm[0]
         result.expected_insertion_mm = round(self.p.entry_mm + along, 3)
