@@ -673,6 +673,7 @@ class Arm:
             "reason": self.reason,
             "q_rad": q.round(6).tolist(),
             "qd_rad_s": qd.round(6).tolist(),
+            "sample_ns": None if self.sample is None else int(self.sample.arrival_ns),
             "tcp": {"position_mm": (pose[:3, 3] * 1e3).round(3).tolist(),
                     "rotvec_rad": matrix_to_rotvec(pose[:3, :3]).round(6).tolist()},
             "target": None if self.target_request is None else self.target_request.as_dict(),
@@ -693,6 +694,11 @@ class Arm:
         out["parts"] = parts_mm(self.collision)
         out["base_mm"] = list(self.config.base.position_mm)
         closest = min(self.pairs, key=lambda p: p.distance) if self.pairs else None
+        clearances: dict[str, float] = {}  # per obstacle within the pairs' range: its nearest part
+        for p in self.pairs:
+            if p.distance < clearances.get(p.other, float("inf")):
+                clearances[p.other] = p.distance
+        out["clearances_mm"] = {k: round(v * 1e3, 2) for k, v in clearances.items()}
         out["closest_pair"] = None if closest is None else {
             "part": closest.part, "other": closest.other, "distance_mm": round(closest.distance * 1e3, 2),
             "p_r_mm": (closest.p_r * 1e3).round(2).tolist(), "p_n_mm": (closest.p_n * 1e3).round(2).tolist()}

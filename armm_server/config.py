@@ -300,6 +300,8 @@ class CatheterConfig(_Section):
     anchor_position_mm: Vec3 = Field((-300.0, -100.0, 150.0), description="the bending segment's base (body, {G})")
     base_direction: Vec3 = Field((0.0, 1.0, 0.0), description="the catheter's direction at that base")
     bending_normal: Vec3 = Field((1.0, 0.0, 0.0), description="normal of the plane it bends in (+angle: normal × base)")
+    anchor_follows_insertion: bool = Field(
+        False, description="the base advances along base_direction by the inserted length (anchor: at 0 mm)")
     standoff_mm: Positive = Field(30.0, description="default distance from the tip to the coil face")
     min_standoff_mm: Positive = Field(20.0, description="never closer (the map starts at 10 mm)")
     max_standoff_mm: Positive = Field(200.0, le=200.0, description="never further (SPEC §9: x_μ ≤ 200 mm)")
@@ -492,6 +494,22 @@ class SimulatedUltrasoundConfig(_Section):
     frequency_mhz: Positive = 7.5
 
 
+class SimulatedMockupConfig(_Section):
+    """The catheter in experiment 1's arterial mockup (simulators/mockup.py): a body of the simulated
+    room, ``body``, whose main vessel starts at ``entry_mm`` (body frame) along ``direction``, the
+    catheter bending in the plane of normal ``normal``; its tip bent by the coil's true field at the
+    drive's true current, fed by the simulated CID. The catheter's stiffness and magnet are
+    ``catheter``'s (the daemon plans with the same catheter; the field differs: the noise-free coil)."""
+
+    enabled: bool = True
+    body: str = Field("MOCKUP", description="the simulated body that is the mockup")
+    entry_mm: Vec3 = Field((-80.0, -200.0, -60.0), description="the main vessel's mouth in the body's frame")
+    direction: Vec3 = Field((0.0, 1.0, 0.0), description="the main vessel's direction in the body's frame")
+    normal: Vec3 = Field((0.0, 0.0, 1.0), description="the bending plane's normal in the body's frame")
+    entry_length_mm: NonNegative = Field(20.0, description="inserted length at which the tip reaches the mouth")
+    coil_arm: str = Field("ur10", description="the arm carrying the coil")
+
+
 class SimulationConfig(_Section):
     """Simulated hardware the daemon starts with itself, behind its real drivers (the default run).
 
@@ -535,6 +553,8 @@ class SimulationConfig(_Section):
     cid: bool = Field(False, description="simulate the CID's servo on a pty linked at cid.driver.port (dynamixel)")
     ultrasound: SimulatedUltrasoundConfig | None = Field(
         None, description="serve the simulated scanner at ultrasound.driver's address (driver kind openigtlink)")
+    mockup: SimulatedMockupConfig = Field(
+        SimulatedMockupConfig(), description="the catheter in experiment 1's arterial mockup (with the coil simulated)")
     tracker_to_global: list[list[Finite]] | None = Field(
         None, description="the simulated room's true T_O^G (default: tracking.tracker_to_global, a perfect "
                           "registration); set it apart to rehearse a registration")

@@ -37,6 +37,7 @@ class RegisteredObject:
     fixed: PlacedObstacle | None  # static objects: placed once, at registration
     fixed_input: ObstacleInput | None = None  # ... and turned into planner input once
     box: coal.Box | None = None  # dynamic boxes: one geometry, placed anew every frame
+    carried_by: str | None = None  # the arm that holds it: not an obstacle to that arm
 
     def placed(self, world: WorldModel) -> tuple[PlacedObstacle, bool, np.ndarray]:
         """(geometry now, lost?, velocity) — a lost body keeps its last known place."""
@@ -56,10 +57,13 @@ class ObjectRegistry:
         self.objects: dict[str, RegisteredObject] = {}
         # keyed by the WorldModel object itself (held, so its id cannot be reused by a newer frame)
         self._cache: tuple[WorldModel, ObstacleSet, dict[str, bool]] | None = None
+        self._without: dict[str, tuple[ObstacleSet, ObstacleSet, dict[str, bool]]] = {}  # per carrying arm
         self.version = 0  # counts changes of the set of objects (the shared world republishes on them)
 
     def register(self, label: str, body: str, dims_m: np.ndarray, dynamic: bool, world: WorldModel,
-                 safety_radius_m: float | None = None) -> RegisteredObject:
+                 safety_radius_m: float | None = None, carried_by: str | None = None) -> RegisteredObject:
+        """``carried_by``: the arm holding the body (a mockup on the UR5's flange): every other arm
+        avoids it, that arm does not (its own payload would stand in its way from the start)."""
         if label in self.objects:
             raise ObjectError(409, f"object {label!r} is already registered; DELETE it first")
         state = world.bodies.get(body)
@@ -72,7 +76,7 @@ class ObjectRegistry:
         obstacle = Obstacle.register(label, body, state.position, state.rotation, dims_m, dynamic or is_hand,
                                      is_hand, radius, self.margin)
         fixed = None if obstacle.dynamic else obstacle.place(state.position, state.rotation)
-        registered = RegisteredObject(obstacle, fixed)
+        registered = RegisteredObject(obstacle, fixed, carried_by=carried_by)
         if fixed is not None:
             registered.fixed_input = box_input(label, fixed.center, fixed.rotation, fixed.half_extents)
         elif not is_hand:
@@ -109,8 +113,20 @@ class ObjectRegistry:
         self.version += 1
         return removed
 
-    def inputs(self, world: WorldModel) -> tuple[ObstacleSet, dict[str, bool]]:
-        """Planner inputs for every object at this world frame, and which of them are lost."""
+    def inputs(self, world: WorldModel, arm: str | None = None) -> tuple[ObstacleSet, dict[str, bool]]:
+        """Planner inputs for every object at this world frame, and which of them are lost; for
+        ``arm``, without what it carries."""
+        obstacles, lost = self._all_inputs(world)
+        carried = {label for label, o in self.objects.items() if o.carried_by is not None and o.carried_by == arm}
+        if not carried:
+            return obstacles, lost
+        cached = self._without.get(arm)  # type: ignore[arg-type]
+        if cached is None or cached[0] is not obstacles:
+            kept = ObstacleSet([o for o in obstacles.inputs if o.name not in carried])
+            cached = self._without[arm] = (obstacles, kept, {k: v for k, v in lost.items() if k not in carried})  # type: ignore[index]
+        return cached[1], cached[2]
+
+    def _all_inputs(self, world: WorldModel) -> tuple[ObstacleSet, dict[str, bool]]:
         if self._cache is not None and self._cache[0] is world:
             return self._cache[1], self._cache[2]
         inputs: list[ObstacleInput] = []
@@ -147,10 +163,10 @@ class ObjectRegistry:
                 continue
             if placed.is_hand:
                 out.append(ObstacleRecord(label, True, True, is_lost, placed.sphere_center, np.eye(3),
-                                          np.array([placed.sphere_radius, 0.0, 0.0]), velocity))
+                                          np.array([placed.sphere_radius, 0.0, 0.0]), velocity, obj.carried_by))
             else:
                 out.append(ObstacleRecord(label, False, False, is_lost, placed.center, placed.rotation,
-                                          placed.half_extents, velocity))
+                                          placed.half_extents, velocity, obj.carried_by))
         return out
 
     def describe(self, label: str, world: WorldModel) -> dict:
@@ -162,7 +178,7 @@ class ObjectRegistry:
         o = obj.obstacle
         out = {"label": label, "body": o.body, "kind": "dynamic" if o.dynamic else "static", "is_hand": o.is_hand,
                "dims_mm": (2e3 * o.half_extents).round(3).tolist(), "lost": lost,
-               "velocity_mm_s": (velocity * 1e3).round(2).tolist()}
+               "velocity_mm_s": (velocity * 1e3).round(2).tolist(), "carried_by": obj.carried_by}
         if placed is not None:
             out["obb_vertices_mm"] = (placed.vertices() * 1e3).round(3).tolist()
             out["sphere"] = {"center_mm": (placed.sphere_center * 1e3).round(3).tolist(),

@@ -50,7 +50,7 @@ from .arms.others import OtherArmParts
 from .arms.process import ArmProcessSpec
 from .arms.realtime import RealtimeStatus, apply_to_daemon, restore
 from .arms.shm import ArmGeometryReader, ArmGeometryWriter, ObstacleRecord, WorldWriter
-from .config import ArmmConfig, SimulatedUltrasoundConfig
+from .config import ArmmConfig, SimulatedMockupConfig, SimulatedUltrasoundConfig
 from .events import EventLog
 from .health import Health
 from .lag import LagProbe
@@ -104,6 +104,9 @@ class System:
             scanner = config.simulation.ultrasound
             if scanner is not None:
                 self._serve_ultrasound(scanner)
+            mockup = config.simulation.mockup
+            if amplifier is not None and config.simulation.cid and mockup.enabled:
+                self._simulate_mockup(mockup)
         self.arms: dict[str, ArmHandle] = {}
         self.local_arms: dict[str, Arm] = {}  # the arms whose loop runs on this event loop
         apart = [name for name, c in config.arms.items()
@@ -203,6 +206,18 @@ class System:
             except Exception:
                 log.exception("a world listener failed")
 
+    def _simulate_mockup(self, mockup: SimulatedMockupConfig) -> None:
+        from .config import resolve_data_file
+
+        c = self.config.catheter
+        geometry = {"body": mockup.body, "entry_mm": tuple(mockup.entry_mm), "direction": tuple(mockup.direction),
+                    "normal": tuple(mockup.normal), "entry_length_mm": mockup.entry_length_mm,
+                    "gear_radius_mm": getattr(self.config.cid.driver, "gear_radius_mm", 10.0)}
+        catheter = {"bending_stiffness": c.bending_stiffness_nm2, "free_length": c.free_length_mm * 1e-3,
+                    "magnet_moment": c.magnet_moment_am2, "magnet_length": c.magnet_length_mm * 1e-3}
+        self.context.sim.simulate_mockup(geometry, catheter, mockup.coil_arm,  # type: ignore[attr-defined]
+                                         str(resolve_data_file(c.field_map.file)))
+
     def _serve_ultrasound(self, scanner: SimulatedUltrasoundConfig) -> None:
         config = self.config
         us = config.ultrasound
@@ -267,7 +282,7 @@ class System:
         placements): those of an arm on this loop directly, those of an arm process from its block."""
         world = self.tracking.world.value
         assert world is not None
-        objects, lost = self.objects.inputs(world)
+        objects, lost = self.objects.inputs(world, arm.name)
         others = []
         arm.other_seen = (0, False)
         for name, other in self.local_arms.items():

@@ -33,6 +33,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import multiprocessing
 import os
 import select
@@ -155,22 +156,43 @@ def joint_margin(q: np.ndarray, lower: np.ndarray, upper: np.ndarray) -> float:
     return float(np.min(np.minimum(q - lower, upper - q) / (upper - lower)))
 
 
+SAFE_MARGIN_RAD = 0.5  # a roll whose IK keeps every joint this far from its limits is safe
+
+
+def choose_roll(candidates: list[tuple[float, np.ndarray, np.ndarray]], R_now: np.ndarray, lower: np.ndarray,
+                upper: np.ndarray) -> tuple[float, np.ndarray, np.ndarray] | None:
+    """Of the reachable rolls ``(roll, rotation, q)``, in the order tried: among those that keep
+    every joint :data:`SAFE_MARGIN_RAD` from its limits, the one the coil turns least to
+    reach from its present orientation ``R_now`` (no needless wrist spin beside the patient, and a
+    shorter way for the planner: a turn of tens of degrees with the move can stall it); if none
+    is that safe, the one furthest from the limits. Ties go to the roll listed first."""
+    if not candidates:
+        return None
+    margins = [joint_margin(q, lower, upper) for _, _, q in candidates]
+    safe = [c for c in candidates if float(np.min(np.minimum(c[2] - lower, upper - c[2]))) >= SAFE_MARGIN_RAD]
+    if not safe:
+        return candidates[int(np.argmax(margins))]
+
+    def turn(c: tuple[float, np.ndarray, np.ndarray]) -> float:
+        cosine = (float(np.trace(c[1] @ R_now.T)) - 1.0) / 2.0
+        return math.acos(max(-1.0, min(1.0, cosine)))
+
+    return min(safe, key=turn)
+
+
 def roll_search(kin: ArmKinematics, q_current: np.ndarray, pose: np.ndarray, rolls: Iterable[float]
                 ) -> tuple[float, np.ndarray, np.ndarray] | None:
-    """The roll (rad) about the axis of ``pose`` (4×4; its z axis) whose IK solution stays furthest
-    from the joint limits: (roll, rotation, q), or None when no roll is reachable. Ties go to the
-    roll listed first."""
-    best, best_margin = None, -np.inf
+    """The roll (rad) about the axis of ``pose`` (4×4; its z axis) that :func:`choose_roll` picks
+    among the reachable ones, the arm at ``q_current``: (roll, rotation, q), or None when no roll
+    is reachable."""
     axis = pose[:3, 2]
+    candidates = []
     for roll in rolls:
         R = rotvec_to_matrix(roll * axis) @ pose[:3, :3]
         q = inverse_kinematics(kin, pose[:3, 3], R, q_current)
-        if q is None:
-            continue
-        margin = joint_margin(q, kin.q_lower, kin.q_upper)
-        if margin > best_margin:
-            best, best_margin = (float(roll), R, q), margin
-    return best
+        if q is not None:
+            candidates.append((float(roll), R, q))
+    return choose_roll(candidates, kin.forward(q_current)[:3, :3], kin.q_lower, kin.q_upper)
 
 
 _BUILT: dict[Hashable, Any] = {}  # in the worker process: spec → what it builds

@@ -22,18 +22,17 @@ from bench.common import save
 from bench.load import ROOT, prepare
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    parser.add_argument("--control-rate", type=int, default=500, choices=(125, 500))
-    args = parser.parse_args()
+def run_experiment(number: int, control_rate: int, extra: list[str] | None = None) -> tuple[int, float, Path]:
+    """``armm-experiment NUMBER`` against a fresh ``armm-server`` on config.yaml's simulated
+    hardware: its exit status, how long it ran, its report folder."""
     from bench.control_loop import free_port
 
     tmp = Path(tempfile.mkdtemp(prefix="armm-experiment-"))
-    config, tokens = prepare(tmp, args.control_rate)
+    config, tokens = prepare(tmp, control_rate)
     port = free_port()
     daemon = subprocess.Popen([sys.executable, "-m", "armm_server.cli", "--config", str(config), "--port", str(port),
                                "--log-level", "warning"], cwd=ROOT, stdout=subprocess.DEVNULL)
-    out = tmp / "experiment-2"
+    out = tmp / f"experiment-{number}"
     try:
         deadline = time.monotonic() + 90
         while True:
@@ -46,12 +45,21 @@ def main() -> None:
                 raise RuntimeError("the daemon was not ready in 90 s")
             time.sleep(0.2)
         started = time.monotonic()
-        code = subprocess.run([sys.executable, "-m", "experiments.cli", "2", "--url", f"http://127.0.0.1:{port}",
-                               "--token", tokens["engineer"], "--out", str(out)], cwd=ROOT, check=False).returncode
+        code = subprocess.run([sys.executable, "-m", "experiments.cli", str(number), "--url",
+                               f"http://127.0.0.1:{port}", "--token", tokens["engineer"], "--out", str(out),
+                               *(extra or [])], cwd=ROOT, check=False).returncode
         seconds = time.monotonic() - started
     finally:
         daemon.terminate()
         daemon.wait(30)
+    return code, seconds, out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--control-rate", type=int, default=500, choices=(125, 500))
+    args = parser.parse_args()
+    code, seconds, out = run_experiment(2, args.control_rate)
     results = json.loads((out / "results.json").read_text())
     figures = {"exit_status": code, "seconds": round(seconds, 1), "report": str(out / "report.md"),
                "complete": results["complete"], "stopped_because": results["stopped_because"],

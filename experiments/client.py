@@ -88,6 +88,17 @@ class Daemon:
                                    f"(it is {view['state']}: {view.get('reason')})")
             time.sleep(0.05)
 
+    def wait_tracked(self, name: str, timeout_s: float = 10.0) -> None:
+        """Until the tracker sees body ``name`` (RuntimeError after ``timeout_s``)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            bodies = {b["name"]: b for b in self.get("/api/v1/world")["bodies"]}
+            if name in bodies and bodies[name]["valid"]:
+                return
+            if time.monotonic() > deadline:
+                raise RuntimeError(f"tracked body {name} not seen within {timeout_s:g} s")
+            time.sleep(0.05)
+
     def events_since(self, seq: int) -> tuple[list[dict], int]:
         """The events after ``seq``, and the sequence number to ask from next."""
         answer = self.get("/api/v1/events", params={"since": seq})

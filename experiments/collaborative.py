@@ -278,7 +278,7 @@ class CollaborativeExperiment:
             self.d.post("/api/v1/sim/bodies", {"name": HAND, "position_mm": start.tolist(), "motion": {
                 "kind": "path", "waypoints_mm": [over.tolist()], "speed_mm_s": HAND_SPEED_MM_S,
                 "start_after_s": HAND_WAITS_S}})  # still while it is registered as the hand, then in
-            self._wait_tracked(HAND)
+            self.d.wait_tracked(HAND)
             self.d.post("/api/v1/objects", {"label": HAND, "body": HAND, "kind": "dynamic", "dims_mm": [100, 100, 100]})
         came = placed + HAND_WAITS_S if self.simulated else time.time()  # when it starts to come in
         entered: dict[str, dict] = {}
@@ -325,16 +325,6 @@ class CollaborativeExperiment:
             result.standby_episodes.append(episode)
             self.episodes.append({"target": result.index + 1, **episode})
         move()
-
-    def _wait_tracked(self, name: str, timeout_s: float = 10.0) -> None:
-        deadline = time.monotonic() + timeout_s
-        while True:
-            bodies = {b["name"]: b for b in self.d.get("/api/v1/world")["bodies"]}
-            if name in bodies and bodies[name]["valid"]:
-                return
-            if time.monotonic() > deadline:
-                raise RuntimeError(f"tracked body {name} not seen within {timeout_s:g} s")
-            time.sleep(0.05)
 
     # ---- the report's figures ----------------------------------------------------------------------
 

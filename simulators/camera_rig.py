@@ -164,7 +164,7 @@ class CameraRigTracker:
         """(name, position, rotation, template) in {G} of every tracked body at time t."""
         out = []
         for body in self.world.bodies.values():
-            out.append((body.name, body.position_at(t), body.rotation, self.template(body.name, body.markers)))
+            out.append((body.name, *self.world.pose_of(body, t), self.template(body.name, body.markers)))
         for arm in self.world.arms.values():
             if arm.tool_body:
                 pose = arm.kinematics.forward(arm.controller.q)
@@ -173,7 +173,7 @@ class CameraRigTracker:
 
     def _occluders(self, t: float) -> _Occluders:
         occ = _Occluders()
-        boxes = [(b.position_at(t), b.rotation, b.box) for b in self.world.bodies.values() if b.box is not None]
+        boxes = [(*self.world.pose_of(b, t), b.box) for b in self.world.bodies.values() if b.box is not None]
         if boxes:
             occ.box_center = np.stack([p + R @ box[0] for p, R, box in boxes])
             occ.box_rotation = np.stack([R for _, R, _ in boxes])

@@ -46,5 +46,5 @@ class VesselCatheter:
         along = min(along, sx - 0.5 * self.tip_length_mm)
         y, z = phantom.tube_center_mm
         centre = np.array([-0.5 * sx + along, y, z]) * 1e-3
-        R = body.rotation
-        return Tip(body.position_at(t) + R @ centre, R[:, 0].copy(), self.tip_length_mm, self.tip_radius_mm)
+        position, R = world.pose_of(body, t)
+        return Tip(position + R @ centre, R[:, 0].copy(), self.tip_length_mm, self.tip_radius_mm)

@@ -73,6 +73,7 @@ log = logging.getLogger("armm.sim")
 
 if TYPE_CHECKING:
     from simulators.camera_rig import CameraRigTracker
+    from simulators.mockup import MockupCatheter
     from simulators.ultrasound_server import UltrasoundScannerSimulator
 
 
@@ -119,6 +120,7 @@ class EmbeddedSimulation:
         self.amplifier: CoilDriveSimulator | None = None
         self.cid: MX64Simulator | None = None
         self.ultrasound: UltrasoundScannerSimulator | None = None
+        self.mockup: MockupCatheter | None = None
         self._t0 = time.monotonic()
         self.running = False
         self.ready = asyncio.Event()  # set once every server listens
@@ -232,6 +234,30 @@ class EmbeddedSimulation:
                                                      self.now, device)
         return self.ultrasound
 
+    def simulate_mockup(self, geometry: dict, catheter: dict, coil_arm: str, field_map: str) -> None:
+        """The catheter in experiment 1's arterial mockup (simulators/mockup.py): its tip bent by the
+        coil on ``coil_arm`` at the drive's current, fed by the CID. ``catheter``: the fields of
+        :class:`planner.magnetics.DeflectionModel` (SI)."""
+        from planner.magnetics import DeflectionModel
+        from simulators.mockup import MockupCatheter, MockupGeometry, true_field
+
+        def coil_pose() -> np.ndarray | None:
+            arm = self.world.arms.get(coil_arm)
+            return None if arm is None else arm.kinematics.forward(np.array(arm.controller.q))
+
+        def current() -> float:
+            return 0.0 if self.amplifier is None else float(self.amplifier.current_a)
+
+        def ticks() -> float:
+            return 0.0 if self.cid is None else float(self.cid.position)
+
+        self.mockup = MockupCatheter(self.world, MockupGeometry(**geometry), DeflectionModel(**catheter),
+                                     true_field(field_map), coil_pose, current, ticks, self.now)
+
+    def catheter_truth(self) -> dict | None:
+        """Where the catheter's tip truly is in the mockup (for /api/v1/sim/catheter), or None."""
+        return None if self.mockup is None else self.mockup.truth()
+
     def ultrasound_truth(self) -> dict | None:
         """What the simulated scanner shows, truly, now (for /api/v1/sim/ultrasound), or None without one."""
         us = self.ultrasound
@@ -257,16 +283,19 @@ class EmbeddedSimulation:
 
     def add_body(self, name: str, position_m: np.ndarray, rotvec: np.ndarray,
                  markers_m: np.ndarray | None = None, motion: dict | None = None,
-                 box_m: tuple[np.ndarray, np.ndarray] | None = None) -> SimBody:
+                 box_m: tuple[np.ndarray, np.ndarray] | None = None, carried_by: str | None = None) -> SimBody:
         """Place a body; ``motion`` holds the fields of :class:`simulators.world.Motion` (SI units);
-        ``box_m`` (centre, size) in the body frame is the solid the cameras cannot see through."""
+        ``box_m`` (centre, size) in the body frame is the solid the cameras cannot see through;
+        ``carried_by`` an arm whose TCP holds it (position and rotation then in the TCP's frame)."""
         if name in self.world.bodies or name in self.world.reserved_names():
             raise KeyError(name)
+        if carried_by is not None and carried_by not in self.world.arms:
+            raise ValueError(f"no simulated arm {carried_by!r} to carry {name}")
         body = SimBody(name, np.asarray(position_m, dtype=float), rotvec_to_matrix(rotvec),
                        np.zeros((0, 3)) if markers_m is None else np.asarray(markers_m, dtype=float),
                        Motion(**motion) if motion else Motion(), t0=self.now(),
                        box=None if box_m is None else (np.asarray(box_m[0], dtype=float),
-                                                       np.asarray(box_m[1], dtype=float)))
+                                                       np.asarray(box_m[1], dtype=float)), carried_by=carried_by)
         self.world.add_body(body)
         return body
 
@@ -334,6 +363,8 @@ class EmbeddedSimulation:
                     group.create_task(self.natnet.tick_forever(), name="sim:natnet")
                 if self.ultrasound is not None:
                     group.create_task(self.ultrasound.tick_forever(), name="sim:ultrasound")
+                if self.mockup is not None:
+                    group.create_task(self.mockup.tick_forever(), name="sim:mockup")
                 await asyncio.Future()  # until cancelled, also with nothing to tick (a drive, a pty: threads)
         finally:
             self.running = False

@@ -70,7 +70,8 @@ from drivers.threads import normal_priority, renice_threads
 log = logging.getLogger("armm.sim.process")
 
 #: What the daemon may ask of the child's simulation (the rest of it stays there).
-CALLS = frozenset({"add_body", "remove_body", "bodies", "reserved_body_names", "loop_stats", "ultrasound_truth"})
+CALLS = frozenset({"add_body", "remove_body", "bodies", "reserved_body_names", "loop_stats", "ultrasound_truth",
+                   "catheter_truth"})
 HEARTBEAT_S = 0.1
 PARENT_GONE_EXIT = 3
 _ROOT = Path(__file__).resolve().parent.parent  # where the ``simulators`` package is importable from
@@ -167,6 +168,10 @@ class RemoteSimulation:
                          image_to_probe: list | None = None, device: str = "Image") -> None:
         """The probe's scanner over OpenIGTLink IMAGE (see EmbeddedSimulation.serve_ultrasound)."""
         self._record("serve_ultrasound", host, port, rate_hz, arm, imaging, phantom, catheter, image_to_probe, device)
+
+    def simulate_mockup(self, geometry: dict, catheter: dict, coil_arm: str, field_map: str) -> None:
+        """The catheter in the arterial mockup (see EmbeddedSimulation.simulate_mockup)."""
+        self._record("simulate_mockup", geometry, catheter, coil_arm, field_map)
 
     def _record(self, method: str, *args: Any) -> None:
         if self._process is not None:
@@ -426,9 +431,9 @@ class RemoteSimulation:
         raise value
 
     def add_body(self, name: str, position_m: Any, rotvec: Any, markers_m: Any = None, motion: dict | None = None,
-                 box_m: tuple | None = None) -> Any:
+                 box_m: tuple | None = None, carried_by: str | None = None) -> Any:
         """Place a body in the child's room (KeyError: the name is taken); the body, pickled back."""
-        return self._call("add_body", name, position_m, rotvec, markers_m, motion, box_m)
+        return self._call("add_body", name, position_m, rotvec, markers_m, motion, box_m, carried_by)
 
     def remove_body(self, name: str) -> Any:
         """Take a body out of the child's room (KeyError: no such body)."""

@@ -98,7 +98,7 @@ class UltrasoundScannerSimulator:
         if body:
             t = self.clock()
             phantom_pose = np.eye(4)
-            phantom_pose[:3, :3], phantom_pose[:3, 3] = body.rotation, body.position_at(t)
+            phantom_pose[:3, 3], phantom_pose[:3, :3] = self.world.pose_of(body, t)
             if self.catheter is not None and self.insertion_ticks is not None:
                 tip = self.catheter.tip(self.world, self.simulator.phantom, self.insertion_ticks(), t)
         return probe, phantom_pose, tip

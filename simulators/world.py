@@ -2,7 +2,8 @@
 
 Positions in {G}, SI units. A body's pose at time t is its registered pose plus its motion:
 ``static``; ``sine`` (displacement ``amplitude · sin(2πt/period) · axis``, e.g. the 5 mm
-breathing of SPEC §13); ``path`` (back and forth along waypoints at a constant speed).
+breathing of SPEC §13); ``path`` (back and forth along waypoints at a constant speed). A body
+carried by an arm (a mockup on the UR5's flange) rides on that arm's TCP.
 Not modelled: body rotation over time, contacts, anything the arms do to the bodies.
 """
 
@@ -68,6 +69,7 @@ class SimBody:
     motion: Motion = field(default_factory=Motion)
     t0: float = 0.0
     box: tuple[np.ndarray, np.ndarray] | None = None  # (centre, size) in the body frame, m: hides markers
+    carried_by: str | None = None  # an arm: position and rotation are then in its TCP's frame
 
     def position_at(self, t: float) -> np.ndarray:
         return self.position + self.motion.displacement(t - self.t0, self.position)
@@ -97,9 +99,20 @@ class SimWorld:
     def remove_body(self, name: str) -> SimBody:
         return self.bodies.pop(name)
 
+    def pose_of(self, body: SimBody, t: float) -> tuple[np.ndarray, np.ndarray]:
+        """(position, rotation) in {G} of ``body`` at time t: where its motion has it, or, carried by
+        an arm, where that arm's TCP holds it now (its motion then added in {G}, as a breathing
+        patient on a held mockup)."""
+        arm = None if body.carried_by is None else self.arms.get(body.carried_by)
+        if arm is None:
+            return body.position_at(t), body.rotation
+        tcp = arm.kinematics.forward(arm.controller.q)
+        held = tcp[:3, :3] @ body.position + tcp[:3, 3]
+        return held + body.motion.displacement(t - body.t0, held), tcp[:3, :3] @ body.rotation
+
     def ground_truth(self, t: float) -> list[tuple[str, np.ndarray, np.ndarray]]:
         """(name, position, rotation) in {G} of every tracked body at time t, arm tools included."""
-        truth = [(b.name, b.position_at(t), b.rotation) for b in self.bodies.values()]
+        truth = [(b.name, *self.pose_of(b, t)) for b in self.bodies.values()]
         for arm in self.arms.values():
             if arm.tool_body:
                 pose = arm.kinematics.forward(arm.controller.q)

@@ -10,7 +10,7 @@ from ..system import System
 from .auth import ENGINEER, IN_CONTROL, OPERATOR, VIEWER
 from .deps import get_catheter_service, get_system
 from .errors import Refusal, refusal_from, refusals
-from .models import DeflectBody, InsertBody
+from .models import DeflectBody, InsertBody, RouteBody
 
 router = APIRouter(prefix="/api/v1/catheter", tags=["catheter"], responses=refusals(401, 403))
 
@@ -44,6 +44,32 @@ async def preview_deflection(body: DeflectBody, catheter: CatheterService = Depe
     except CatheterRefused as refused:
         raise refusal_from(refused) from None
     return {**plan.as_dict(), "predicted_angle_deg": round(float(np.degrees(plan.angle_at(plan.current))), 4)}
+
+
+@router.get("/route", dependencies=[VIEWER])
+async def get_route(catheter: CatheterService = Depends(get_catheter_service)) -> dict:
+    """Where the bending segment is: its base, the catheter's direction there, the bending plane."""
+    return catheter.route_dict()
+
+
+@router.put("/route", dependencies=[IN_CONTROL], responses=refusals(404, 409, 422))
+async def put_route(body: RouteBody, catheter: CatheterService = Depends(get_catheter_service)) -> dict:
+    """Say where the catheter runs now (the vessel it is in). 404 an unknown body, 422 a direction
+    that is zero or a normal not perpendicular to it, 409 while a deflection holds the coil."""
+    try:
+        route = catheter.set_route(body.anchor_body, np.asarray(body.anchor_position_mm),
+                                   np.asarray(body.base_direction), np.asarray(body.bending_normal),
+                                   body.follows_insertion)
+    except CatheterRefused as refused:
+        raise refusal_from(refused) from None
+    return {**route.as_dict(), "segment_length_mm": catheter.route_dict()["segment_length_mm"]}
+
+
+@router.post("/release", dependencies=[IN_CONTROL], responses=refusals(409))
+async def release(catheter: CatheterService = Depends(get_catheter_service)) -> dict:
+    """End the deflection in force: the coil current ramps to 0 and the UR10 is free for targets."""
+    released = await catheter.release("released on request")
+    return {"released": released, "state": catheter.state}
 
 
 @router.post("/insert", status_code=202, dependencies=[IN_CONTROL], responses=refusals(409, 422))

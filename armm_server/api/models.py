@@ -128,6 +128,8 @@ class SimBodyBody(Body):
     markers_mm: list[Vec3] | None = Field(None, min_length=3, max_length=32)
     motion: MotionBody | None = None
     box_mm: BoxBody | None = None
+    carried_by: Annotated[str, Field(min_length=1, max_length=64)] | None = Field(
+        None, description="an arm whose TCP holds the body: position_mm and rotvec_rad are then in the TCP's frame")
 
     @field_validator("markers_mm")
     @classmethod
@@ -168,6 +170,18 @@ class DeflectBody(Body):
     angle_deg: Finite
     direction: Vec3 | None = None
     standoff_mm: Annotated[float, Field(gt=0, allow_inf_nan=False, strict=True)] | None = None
+
+
+class RouteBody(Body):
+    """Where the catheter's bending segment is (API: PUT /api/v1/catheter/route)."""
+
+    anchor_body: Annotated[str, Field(min_length=1, max_length=64)] | None = Field(
+        None, description="the tracked body the segment's base rides on (none: fixed in {G})")
+    anchor_position_mm: Vec3 = Field(description="the segment's base in that body's frame (or {G}); with "
+                                                 "follows_insertion, where it is at 0 mm inserted")
+    base_direction: Vec3 = Field(description="the catheter's direction at the base, in the same frame")
+    bending_normal: Vec3 = Field(description="the normal of the plane it bends in (+angle: normal × base)")
+    follows_insertion: bool = Field(False, description="the base advances along base_direction with the insertion")
 
 
 class InsertBody(Body):

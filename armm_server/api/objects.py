@@ -27,6 +27,8 @@ class ObjectBody(Body):
     dims_mm: Annotated[tuple[Length, Length, Length], BeforeValidator(exactly(3))]
     kind: Literal["static", "dynamic"]
     safety_radius_mm: Annotated[float, Field(ge=1, le=3000, allow_inf_nan=False, strict=True)] | None = None
+    carried_by: Annotated[str, Field(min_length=1, max_length=64)] | None = Field(
+        None, description="the arm holding the body (a mockup on its flange): every other arm avoids it, that one not")
 
 
 def _world(system: System):
@@ -39,14 +41,23 @@ def _world(system: System):
 @router.post("/objects", status_code=201, dependencies=[OPERATOR], responses=refusals(404, 409, 422))
 async def post_object(body: ObjectBody, system: System = Depends(get_system)) -> dict:
     """Register tracked body ``body`` as obstacle ``label`` (Algorithm 1: OBB + safety sphere).
-    404 an unknown body, 409 a label taken or a body not seen now; nothing is registered then."""
+    404 an unknown body, 409 a label taken or a body not seen now, 422 ``carried_by`` no arm or a
+    static object (a carried one moves with its arm); nothing is registered then."""
     radius = None if body.safety_radius_mm is None else body.safety_radius_mm * 1e-3
+    if body.carried_by is not None:
+        if body.carried_by not in system.config.arms:
+            raise Refusal(422, f"carried_by: no arm {body.carried_by!r} (arms: {', '.join(system.config.arms)})",
+                          field="carried_by")
+        if body.kind != "dynamic":
+            raise Refusal(422, "carried_by: an object an arm holds moves with it: register it as dynamic",
+                          field="carried_by")
     try:
         system.objects.register(body.label, body.body, np.asarray(body.dims_mm) * 1e-3, body.kind == "dynamic",
-                                _world(system), radius)
+                                _world(system), radius, body.carried_by)
     except ObjectError as error:
         raise refusal_from(error) from None
-    system.events.emit("objects", "objects", f"object {body.label} registered ({body.kind}, body {body.body})",
+    held = "" if body.carried_by is None else f", carried by {body.carried_by}"
+    system.events.emit("objects", "objects", f"object {body.label} registered ({body.kind}, body {body.body}{held})",
                        label=body.label)
     return system.objects.describe(body.label, _world(system))
 

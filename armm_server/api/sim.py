@@ -37,6 +37,7 @@ def _body_dict(body: Any) -> dict:
     m = body.motion
     return {
         "name": body.name,
+        "carried_by": body.carried_by,
         "position_mm": (body.position * 1e3).round(3).tolist(),
         "markers_mm": (body.markers * 1e3).round(3).tolist(),
         "box_mm": None if body.box is None else {"center_mm": (body.box[0] * 1e3).round(3).tolist(),
@@ -49,8 +50,12 @@ def _body_dict(body: Any) -> dict:
 
 @router.post("/bodies", status_code=201, dependencies=[ENGINEER], responses=refusals(404, 409, 422, 503))
 async def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> dict:
-    """Put a tracked rigid body into the simulated room (mm, rad); 409 a name taken."""
+    """Put a tracked rigid body into the simulated room (mm, rad); 409 a name taken, 422 a
+    ``carried_by`` that is no arm of the room."""
     sim = _simulation(system)
+    if body.carried_by is not None and body.carried_by not in system.config.simulation.ur_arms \
+            and body.carried_by not in system.config.arms:
+        raise Refusal(422, f"carried_by: no simulated arm {body.carried_by!r}", field="carried_by")
     if body.name in await _ask(sim, "reserved_body_names"):
         raise Refusal(409, f"body {body.name!r} is an arm's tool body", field="name")
     if any(b.name == body.name for b in await _ask(sim, "bodies")):
@@ -63,8 +68,11 @@ async def post_body(body: SimBodyBody, system: System = Depends(get_system)) -> 
     markers = None if body.markers_mm is None else np.asarray(body.markers_mm) * 1e-3
     box = None if body.box_mm is None else (np.asarray(body.box_mm.center_mm) * 1e-3,
                                             np.asarray(body.box_mm.size_mm) * 1e-3)
-    created = await _ask(sim, "add_body", body.name, np.asarray(body.position_mm) * 1e-3, np.asarray(body.rotvec_rad),
-                   markers, motion, box)
+    try:
+        created = await _ask(sim, "add_body", body.name, np.asarray(body.position_mm) * 1e-3,
+                             np.asarray(body.rotvec_rad), markers, motion, box, body.carried_by)
+    except ValueError as exc:
+        raise Refusal(422, str(exc), field="carried_by") from None
     system.events.emit("sim", "sim", f"simulated body {body.name} added", body=body.name)
     return _body_dict(created)
 
@@ -85,6 +93,18 @@ async def delete_body(name: str, system: System = Depends(get_system)) -> dict:
         raise Refusal(404, f"unknown simulated body {name!r}", field="name") from None
     system.events.emit("sim", "sim", f"simulated body {name} removed", body=name)
     return _body_dict(removed)
+
+
+@router.get("/catheter", dependencies=[VIEWER], responses=refusals(404, 503))
+async def catheter_truth(system: System = Depends(get_system)) -> dict:
+    """Where the catheter's tip truly is in the arterial mockup, now ({G}, mm): its angle bent by
+    the coil's true field at the drive's true current; the mockup's geometry; null fields before
+    the mockup is in the room. What experiment 1 judges the tip angle against."""
+    truth = await _ask(_simulation(system), "catheter_truth")
+    if truth is None:
+        raise Refusal(404, "no simulated catheter in a mockup (simulation.mockup, with the coil and the CID "
+                           "simulated)")
+    return truth
 
 
 @router.get("/ultrasound", dependencies=[VIEWER], responses=refusals(404, 503))

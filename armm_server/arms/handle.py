@@ -40,7 +40,7 @@ from .process import ArmProcessSpec
 log = logging.getLogger("armm.arms")
 
 # Keys of Arm.telemetry() that Arm.as_dict() does not have.
-_TELEMETRY_ONLY = ("links_mm", "parts", "base_mm", "closest_pair", "hand", "planner", "loop")
+_TELEMETRY_ONLY = ("links_mm", "parts", "base_mm", "closest_pair", "clearances_mm", "hand", "planner", "loop")
 
 
 class ArmLeft(Exception):

@@ -169,7 +169,7 @@ class ArmProcess:
         tracker_rate = getattr(config.tracking.driver, "rate_hz", 120.0)
         self.arm = Arm(spec.name, arm_config, config.planner, driver, ForwardedEvents(self.outbox),  # type: ignore[arg-type]
                        LocalHealth(), config.hand, tracker_rate)  # type: ignore[arg-type]
-        self.world = WorldReader(spec.world_block)
+        self.world = WorldReader(spec.world_block, arm=spec.name)
         self.geometry = ArmGeometryWriter(len(self.arm.collision.parts), spec.own_block, create=False)
         self.cycles = None if spec.cycle_ring is None else CycleRing(spec.cycle_ring, create=False)
         self.others: list[tuple[ArmGeometryReader, OtherArmParts]] = []

@@ -107,6 +107,7 @@ class ObstacleRecord:
     rotation: np.ndarray
     half_extents: np.ndarray  # for a sphere: (radius, 0, 0)
     velocity: np.ndarray
+    carried_by: str | None = None  # the arm holding it: not an obstacle to that arm
 
     def values(self) -> np.ndarray:
         out = np.zeros(_RECORD)
@@ -135,10 +136,14 @@ def input_from_record(name: str, values: np.ndarray, box: coal.Box | None = None
                          float(np.linalg.norm(half)))
 
 
-def inputs_from_records(records: Iterable[ObstacleRecord]) -> tuple[ObstacleSet, dict[str, bool]]:
-    """Records → the step's ObstacleSet and the lost flags (in-process use; no shared memory)."""
+def inputs_from_records(records: Iterable[ObstacleRecord], arm: str | None = None
+                        ) -> tuple[ObstacleSet, dict[str, bool]]:
+    """Records → the step's ObstacleSet and the lost flags (in-process use; no shared memory);
+    for ``arm``, without what that arm carries."""
     inputs, lost = [], {}
     for r in records:
+        if arm is not None and r.carried_by == arm:
+            continue
         inputs.append(input_from_record(r.name, r.values()))
         lost[r.name] = r.lost
     return ObstacleSet(inputs), lost
@@ -156,7 +161,7 @@ class WorldWriter:
         self._ints = np.ndarray((4,), dtype=np.int64, buffer=self.block.buf, offset=0)
         self._records = np.ndarray((layout.capacity, _RECORD), dtype=np.float64, buffer=self.block.buf,
                                    offset=self._records_at)
-        self._names: tuple[str, ...] | None = None
+        self._names: tuple[tuple[str, str | None], ...] | None = None
         self._names_version = int(self._ints[1]) + 1  # an attached writer moves on from what is there
         self.writes = 0
 
@@ -167,10 +172,11 @@ class WorldWriter:
     def write(self, records: list[ObstacleRecord], stamp_ns: int) -> int:
         if len(records) > self.layout.capacity:
             raise ValueError(f"{len(records)} obstacles: the shared world holds {self.layout.capacity}")
-        names = tuple(r.name for r in records)
+        names = tuple((r.name, r.carried_by) for r in records)
         encoded = None
         if names != self._names:
-            encoded = json.dumps(names).encode()
+            encoded = json.dumps({"names": [n for n, _ in names],
+                                  "carried_by": {n: c for n, c in names if c is not None}}).encode()
             if len(encoded) > self.layout.names_bytes:
                 raise ValueError(f"obstacle names take {len(encoded)} bytes: the shared world holds "
                                  f"{self.layout.names_bytes}")
@@ -194,10 +200,13 @@ class WorldWriter:
 
 class WorldReader:
     """An arm process's end of the world block: the ObstacleSet of the latest frame, rebuilt only
-    when the generation moved; an unchanged record (a static box) keeps its input."""
+    when the generation moved; an unchanged record (a static box) keeps its input. What ``arm``
+    carries (an object registered ``carried_by`` it) is left out of its set."""
 
-    def __init__(self, name: str, layout: WorldLayout = WorldLayout()) -> None:
+    def __init__(self, name: str, layout: WorldLayout = WorldLayout(), arm: str | None = None) -> None:
         self.layout = layout
+        self.arm = arm
+        self._carried: set[str] = set()
         names_at = 32
         records_at = names_at + layout.names_bytes
         self.block = SeqlockBlock(name, records_at + 8 * _RECORD * layout.capacity, create=False)
@@ -245,10 +254,17 @@ class WorldReader:
                 continue
             break
         if names_raw is not None:
-            self._names = json.loads(names_raw) if names_raw else []
+            decoded = json.loads(names_raw) if names_raw else []
+            if isinstance(decoded, dict):
+                self._names = decoded["names"]
+                self._carried = {n for n, c in decoded["carried_by"].items() if c == self.arm}
+            else:
+                self._names, self._carried = decoded, set()
             self._names_version = names_version
         inputs, lost, kept = [], {}, {}
         for i, name in enumerate(self._names[:count]):
+            if name in self._carried:
+                continue
             values = self._copy[i]
             key = values.tobytes()
             cached = self._by_name.get(name)

@@ -36,13 +36,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from planner.magnetics import CurrentPlan, DeflectionModel, OutsideFieldMap, coil_pose, plan_current
-from planner.se3 import rotvec_to_matrix
+from planner.se3 import matrix_to_rotvec, rotvec_to_matrix
 
 from ..arm import ArmState
 from ..arms.handle import ArmHandle, ArmLeft
 from ..config import CatheterConfig, CIDConfig, CoilConfig
 from ..tasks import JobStarter, cancel_and_wait
-from ..worker import WorkerError, field_map_spec, joint_margin, kinematics_spec
+from ..worker import WorkerError, choose_roll, field_map_spec, kinematics_spec
 
 if TYPE_CHECKING:
     from drivers.base import CoilAmplifierDriver, InsertionDeviceDriver
@@ -74,6 +74,30 @@ class _Ask:
     G1: np.ndarray
     betas: list[float]
     limit: float  # A
+
+
+@dataclass(frozen=True)
+class CatheterRoute:
+    """Where the bending segment is: its base (on a tracked body, or fixed in {G}), the catheter's
+    direction there and the normal of the plane it bends in; with ``follows_insertion`` the base
+    advances along that direction by the inserted length (``anchor`` is then the base at 0 mm)."""
+
+    anchor_body: str | None
+    anchor: np.ndarray  # m, in the body's frame (or {G})
+    base_direction: np.ndarray  # unit
+    bending_normal: np.ndarray  # unit, ⊥ base_direction
+    follows_insertion: bool = False
+
+    @classmethod
+    def from_config(cls, cfg: CatheterConfig) -> CatheterRoute:
+        e1, n = np.asarray(cfg.base_direction, dtype=float), np.asarray(cfg.bending_normal, dtype=float)
+        return cls(cfg.anchor_body, np.asarray(cfg.anchor_position_mm) * 1e-3, e1 / np.linalg.norm(e1),
+                   n / np.linalg.norm(n), cfg.anchor_follows_insertion)
+
+    def as_dict(self) -> dict:
+        return {"anchor_body": self.anchor_body, "anchor_position_mm": (self.anchor * 1e3).round(3).tolist(),
+                "base_direction": self.base_direction.round(6).tolist(),
+                "bending_normal": self.bending_normal.round(6).tolist(), "follows_insertion": self.follows_insertion}
 
 
 class CatheterRefused(Exception):
@@ -125,7 +149,8 @@ class DeflectionPlan:
                 "field_direction": (math.cos(self.field_direction) * self.e1
                                     + math.sin(self.field_direction) * self.e2).round(6).tolist(),
                 "coil": {"position_mm": (self.coil[:3, 3] * 1e3).round(3).tolist(),
-                         "axis": self.coil[:3, 2].round(6).tolist(), "roll_deg": round(math.degrees(self.roll), 1)}}
+                         "axis": self.coil[:3, 2].round(6).tolist(), "roll_deg": round(math.degrees(self.roll), 1),
+                         "rotvec_rad": matrix_to_rotvec(self.coil[:3, :3]).round(6).tolist()}}
 
 
 def tip_frame(anchor: np.ndarray, e1: np.ndarray, e2: np.ndarray, theta: float, plane_point: np.ndarray
@@ -166,6 +191,7 @@ class CatheterService:
         self.fit = self.field_spec.build()
         self.model = DeflectionModel(config.bending_stiffness_nm2, config.free_length_mm * 1e-3,
                                      config.magnet_moment_am2, config.magnet_length_mm * 1e-3)
+        self.route = CatheterRoute.from_config(config)
         self.state = "idle"  # idle | positioning | energising | holding | fault
         self.reason: str | None = None
         self.plan: DeflectionPlan | None = None
@@ -184,24 +210,65 @@ class CatheterService:
 
     def bodies_used(self) -> list[tuple[str, str]]:
         """The tracked body the segment's base rides on, if any (TrackingTask.add_users)."""
-        return [] if self.config.anchor_body is None else [(self.config.anchor_body, "catheter base")]
+        return [] if self.route.anchor_body is None else [(self.route.anchor_body, "catheter base")]
 
     def frame(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """The segment's base point and its bending plane (e1 along the catheter, e2 the +angle side), {G}."""
-        cfg = self.config
-        anchor = np.asarray(cfg.anchor_position_mm) * 1e-3
-        e1 = np.asarray(cfg.base_direction, dtype=float)
-        n = np.asarray(cfg.bending_normal, dtype=float)
-        if cfg.anchor_body is not None:
+        route = self.route
+        e1, n = route.base_direction, route.bending_normal
+        anchor = route.anchor
+        if route.follows_insertion:
+            anchor = anchor + self.cid.status().length_m * e1
+        if route.anchor_body is not None:
             world = self.world.value
-            body = None if world is None else world.bodies.get(cfg.anchor_body)
+            body = None if world is None else world.bodies.get(route.anchor_body)
             if body is None or not body.valid:
-                raise CatheterRefused(409, "anchor_body", f"the catheter's body {cfg.anchor_body!r} is not tracked now")
+                raise CatheterRefused(409, "anchor_body",
+                                      f"the catheter's body {route.anchor_body!r} is not tracked now")
             anchor = body.rotation @ anchor + body.position
             e1, n = body.rotation @ e1, body.rotation @ n
-        e1 = e1 / np.linalg.norm(e1)
-        n = n / np.linalg.norm(n)
         return anchor, e1, np.cross(n, e1)
+
+    def set_route(self, anchor_body: str | None, anchor_mm: np.ndarray, base_direction: np.ndarray,
+                  bending_normal: np.ndarray, follows_insertion: bool) -> CatheterRoute:
+        """Say where the catheter runs now (the vessel it is in): refused while a deflection holds
+        the coil (its plan was made in the old frame) and for a frame that is no frame."""
+        if self.live:
+            raise CatheterRefused(409, "state", "a deflection holds the coil: release it first")
+        e1, n = np.asarray(base_direction, dtype=float), np.asarray(bending_normal, dtype=float)
+        for name, v in (("base_direction", e1), ("bending_normal", n)):
+            if np.linalg.norm(v) < 1e-9:
+                raise CatheterRefused(422, name, f"{name} must be a non-zero vector")
+        e1, n = e1 / np.linalg.norm(e1), n / np.linalg.norm(n)
+        if abs(float(e1 @ n)) > 1e-3:
+            raise CatheterRefused(422, "bending_normal", f"bending_normal must be perpendicular to base_direction "
+                                                          f"(cosine {float(e1 @ n):.4f}, limit 0.001)")
+        if anchor_body is not None:
+            world = self.world.value
+            if world is None or anchor_body not in world.bodies:
+                raise CatheterRefused(404, "anchor_body", f"no tracked body {anchor_body!r}")
+        self.route = CatheterRoute(anchor_body, np.asarray(anchor_mm, dtype=float) * 1e-3, e1, n, follows_insertion)
+        self.events.emit(COMPONENT, "catheter", f"catheter route set: base on {anchor_body or '{G}'}"
+                                                f"{', following the insertion' if follows_insertion else ''}",
+                         **self.route.as_dict())
+        return self.route
+
+    def route_dict(self) -> dict:
+        """The route, and the length from the segment's base to the tip's far end (straight)."""
+        return {**self.route.as_dict(),
+                "segment_length_mm": round((self.model.free_length + self.model.magnet_length) * 1e3, 3)}
+
+    async def release(self, reason: str = "released") -> bool:
+        """End the deflection in force: the current ramps to 0 and the UR10 is free again. False
+        when there was none."""
+        task = self._task
+        was_live = task is not None and not task.done()
+        self.cancel(reason)
+        await cancel_and_wait([task])
+        self.amplifier.ramp_to_zero()
+        if self.plan is not None and self.state != "fault":
+            self.state, self.reason = "idle", reason
+        return was_live
 
     def _on_axis(self, standoff: float) -> tuple[np.ndarray, np.ndarray]:
         return self.fit.field_and_gradient(np.array([0.0, 0.0, standoff]))
@@ -345,9 +412,9 @@ class CatheterService:
         return arm
 
     async def _choose_roll(self, arm, plan: DeflectionPlan) -> DeflectionPlan:
-        """The roll about the coil axis whose IK solution stays furthest from the joint limits: the
-        whole search in one call of the planning worker, or here (one IK per roll, yielding between
-        seeds) without one."""
+        """The roll about the coil axis (worker.choose_roll: of those that keep the joints safely off
+        their limits, the one the coil turns least to reach): the whole search in one call of the
+        planning worker, or here (one IK per roll, yielding between seeds) without one."""
         worker = self.worker
         if worker is None:
             best = await self._roll_search_here(arm, plan)
@@ -369,17 +436,15 @@ class CatheterService:
 
     @staticmethod
     async def _roll_search_here(arm, plan: DeflectionPlan) -> tuple[float, np.ndarray] | None:
-        best, best_margin = None, -np.inf
-        lower, upper = arm.kin.q_lower, arm.kin.q_upper
+        q_current = arm.sample.q if arm.sample is not None else arm.kin.q
+        candidates = []
         for roll in ROLLS_RAD:
             R = rotvec_to_matrix(roll * plan.coil[:3, 2]) @ plan.coil[:3, :3]
             q = await arm.solve_reachability(plan.coil[:3, 3], R)
-            if q is None:
-                continue
-            margin = joint_margin(q, lower, upper)
-            if margin > best_margin:
-                best, best_margin = (roll, R), margin
-        return best
+            if q is not None:
+                candidates.append((roll, R, q))
+        best = choose_roll(candidates, arm.kin.forward(q_current)[:3, :3], arm.kin.q_lower, arm.kin.q_upper)
+        return None if best is None else best[:2]
 
     async def _carry_out(self, arm, plan: DeflectionPlan) -> None:
         amplifier = self.amplifier
@@ -556,6 +621,7 @@ class CatheterService:
                 "insertion_error_pct": None if error is None else round(error, 3),
                 "cid_moving": cid.moving,
                 "state": state, "reason": self.reason, "fault": amp.fault or cid.fault,
+                "route": self.route_dict(),
                 "plan": None if plan is None else plan.as_dict()}
 
     def tip_pose(self) -> np.ndarray | None:

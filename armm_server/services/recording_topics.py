@@ -100,7 +100,8 @@ def planner_world_payload(payload: tuple[int, list]) -> dict:
          "center_m": np.asarray(r.center, dtype=float).tolist(),
          "rotation": np.asarray(r.rotation, dtype=float).reshape(9).tolist(),
          "half_extents_m": np.asarray(r.half_extents, dtype=float).tolist(),
-         "velocity_m_s": np.asarray(r.velocity, dtype=float).tolist()} for r in records]}
+         "velocity_m_s": np.asarray(r.velocity, dtype=float).tolist(), "carried_by": r.carried_by}
+        for r in records]}
 
 
 PLANNER_WORLD = json_topic("/planner/world", "armm.PlannerWorld",

@@ -90,10 +90,13 @@ def _messages(files: list[Path], topics: list[str]) -> Iterator[tuple[str, int, 
                 yield channel.topic, message.log_time, json.loads(message.data)
 
 
-def world_obstacles(payload: dict) -> tuple[int, ObstacleSet]:
-    """A ``/planner/world`` message as the step's obstacles (the arm process's construction)."""
+def world_obstacles(payload: dict, arm: str | None = None) -> tuple[int, ObstacleSet]:
+    """A ``/planner/world`` message as the step's obstacles (the arm process's construction); for
+    ``arm``, without what it carries."""
     inputs = []
     for o in payload["objects"]:
+        if arm is not None and o.get("carried_by") == arm:
+            continue
         record = ObstacleRecord(o["name"], o["is_sphere"], o["is_hand"], o["lost"], np.array(o["center_m"]),
                                 np.array(o["rotation"]).reshape(3, 3), np.array(o["half_extents_m"]),
                                 np.array(o["velocity_m_s"]))
@@ -261,7 +264,8 @@ class Rerun:
                                       f"(it has {', '.join(self.recorded.arms)})")
         arms = {name: _ArmRerun(name, self.config, self.recorded) for name in self.recorded.arms}
         topic_arm = {cycles_topic(name): name for name in arms}
-        worlds: deque[tuple[int, int, ObstacleSet]] = deque(maxlen=_KEPT_WORLDS)  # (log ns, stamp, obstacles)
+        # (log ns, stamp, each arm's obstacles)
+        worlds: deque[tuple[int, int, dict[str, ObstacleSet]]] = deque(maxlen=_KEPT_WORLDS)
         latest_world = [0]
         first_ns: int | None = None
         last_ns = 0
@@ -287,7 +291,8 @@ class Rerun:
                 arm.collision.place(arm.kin, arrival)  # as the loop placed it, for the velocities
                 return
             report.planned += 1
-            objects = _world_at(worlds, cycle["world_stamp_ns"], log_ns + int((cycle["step_s"] or 0.0) * 1e9))
+            read_by = log_ns + int((cycle["step_s"] or 0.0) * 1e9)
+            objects = _world_at(worlds, cycle["world_stamp_ns"], read_by, arm.name)
             sets = []
             if cycle["world_stamp_ns"]:
                 if objects is None:
@@ -337,7 +342,10 @@ class Rerun:
             last_ns = max(last_ns, log_ns)
             if topic == WORLD_TOPIC:
                 stamp, obstacles = world_obstacles(payload)
-                worlds.append((log_ns, stamp, obstacles))
+                if any(o.get("carried_by") for o in payload["objects"]):  # each arm without what it carries
+                    worlds.append((log_ns, stamp, {n: world_obstacles(payload, n)[1] for n in arms}))
+                else:
+                    worlds.append((log_ns, stamp, dict.fromkeys(arms, obstacles)))
                 latest_world[0] = max(latest_world[0], stamp)
             else:
                 arm = arms[topic_arm[topic]]
@@ -359,15 +367,16 @@ class Rerun:
                 "arms": {name: r.as_dict() for name, r in reports.items()}}
 
 
-def _world_at(worlds: deque[tuple[int, int, ObstacleSet]], stamp: int, read_by_ns: int) -> ObstacleSet | None:
+def _world_at(worlds: deque[tuple[int, int, dict[str, ObstacleSet]]], stamp: int, read_by_ns: int, arm: str
+              ) -> ObstacleSet | None:
     """The objects written with ``stamp`` that the step read: the last such write logged before
     the step ended (a change of the objects rewrites a frame's world), else the first."""
     found = None
-    for log_ns, s, obstacles in reversed(worlds):
+    for log_ns, s, per_arm in reversed(worlds):
         if s == stamp:
             if log_ns <= read_by_ns:
-                return obstacles
-            found = obstacles
+                return per_arm[arm]
+            found = per_arm[arm]
         elif s < stamp and found is not None:
             break
     return found

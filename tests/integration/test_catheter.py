@@ -154,3 +154,68 @@ async def test_while_the_coil_is_live_the_ur10_takes_no_other_target_nor_a_regis
         assert (await client.get("/api/v1/catheter")).json()["state"] == "holding"
         assert (await client.post("/api/v1/arms/ur5/target", json={"position_mm": [320, -260, 330],
                                                                    "rotvec_rad": [3.14159, 0, 0]})).status_code == 202
+
+
+async def test_the_route_says_where_the_catheter_runs_and_its_base_follows_the_insertion() -> None:
+    """PUT /api/v1/catheter/route: the segment's base on a tracked body, advancing with the
+    insertion; a route that is no frame is a 422 naming its field, an unknown body a 404, and
+    neither changes the route."""
+    async with lifespan_client(config_with()) as (client, system):
+        await arms_ready(system)
+        before = (await client.get("/api/v1/catheter/route")).json()
+        assert before["anchor_body"] is None and before["segment_length_mm"] == pytest.approx(60.0)
+        good = {"anchor_position_mm": [-300.0, -180.0, 150.0], "base_direction": [0.0, 2.0, 0.0],
+                "bending_normal": [1.0, 0.0, 0.0], "follows_insertion": True}
+        for change, status, field in [({"base_direction": [0.0, 0.0, 0.0]}, 422, "base_direction"),
+                                      ({"bending_normal": [0.0, 1.0, 0.1]}, 422, "bending_normal"),
+                                      ({"anchor_position_mm": [0.0, float("nan"), 0.0]}, 422, "anchor_position_mm"),
+                                      ({"anchor_body": "NOBODY"}, 404, "anchor_body")]:
+            response = await client.put("/api/v1/catheter/route", content=json.dumps({**good, **change},
+                                                                                       allow_nan=True),
+                                        headers={"content-type": "application/json"})
+            assert response.status_code == status, response.text
+            assert field in json.dumps(response.json())
+            assert (await client.get("/api/v1/catheter/route")).json() == before
+        set_to = (await client.put("/api/v1/catheter/route", json=good)).json()
+        assert set_to["base_direction"] == [0.0, 1.0, 0.0] and set_to["follows_insertion"] is True
+        length = (await client.get("/api/v1/catheter")).json()["insertion_length_mm"]
+        preview = (await client.post("/api/v1/catheter/deflect/preview", json={"angle_deg": 20.0})).json()
+        assert preview["base_mm"] == pytest.approx([-300.0, -180.0 + length, 150.0], abs=0.01)
+        assert (await client.post("/api/v1/catheter/insert", json={"length_mm": 30.0, "speed_mm_s": 10.0})
+                ).status_code == 202
+        await until(client, lambda s: not s["cid_moving"] and abs(s["insertion_length_mm"] - length - 30.0) < 0.2)
+        moved = (await client.post("/api/v1/catheter/deflect/preview", json={"angle_deg": 20.0})).json()
+        assert moved["base_mm"][1] - preview["base_mm"][1] == pytest.approx(30.0, abs=0.3)
+
+
+async def test_release_ramps_the_coil_to_zero_and_frees_the_ur10() -> None:
+    async with lifespan_client(config_with()) as (client, system):
+        await arms_ready(system)
+        assert (await client.post("/api/v1/catheter/release")).json()["released"] is False  # nothing to end
+        assert (await client.post("/api/v1/catheter/deflect", json={"angle_deg": 25.0})).status_code == 202
+        await until(client, lambda s: s["state"] in ("holding", "fault"))
+        refused = await client.put("/api/v1/catheter/route", json={
+            "anchor_position_mm": [0.0, 0.0, 0.0], "base_direction": [0.0, 1.0, 0.0], "bending_normal": [1.0, 0, 0]})
+        assert refused.status_code == 409  # not while the coil is held in the old route's plan
+        released = (await client.post("/api/v1/catheter/release")).json()
+        assert released == {"released": True, "state": "idle"}
+        state = await until(client, lambda s: abs(s["coil_current_a"]) < 0.01, 10.0)
+        assert state["target_current_a"] == 0.0
+        ur10 = (await client.get("/api/v1/arms/ur10")).json()
+        assert ur10["owner"] is None
+        target = {"position_mm": ur10["tcp"]["position_mm"], "rotvec_rad": ur10["tcp"]["rotvec_rad"]}
+        assert (await client.post("/api/v1/arms/ur10/target", json=target)).status_code == 202
+
+
+async def test_an_object_carried_by_an_arm_is_refused_for_no_arm_and_as_static() -> None:
+    async with lifespan_client(config_with()) as (client, system):
+        await arms_ready(system)
+        body = {"label": "CARRIED", "body": "UR5", "kind": "dynamic", "dims_mm": [50, 50, 50]}
+        for change, words in [({"carried_by": "ur7"}, "no arm 'ur7'"), ({"carried_by": "ur5", "kind": "static"},
+                                                                         "dynamic")]:
+            response = await client.post("/api/v1/objects", json={**body, **change})
+            assert response.status_code == 422 and response.json()["field"] == "carried_by", response.text
+            assert words in response.json()["detail"]
+        assert (await client.get("/api/v1/objects")).json() == []
+        made = await client.post("/api/v1/objects", json={**body, "carried_by": "ur5"})
+        assert made.status_code == 201 and made.json()["carried_by"] == "ur5"

@@ -210,3 +210,45 @@ def test_arm_geometry_round_trip_and_no_torn_read() -> None:
             process.kill()
         reader.close()
         owner.close()
+
+
+def test_an_object_an_arm_carries_is_left_out_of_that_arm_s_world_only() -> None:
+    """A mockup on the UR5's flange: the UR10 avoids it, the UR5 (its carrier) does not — through
+    the shared block, the in-process registry and a recording's re-run alike."""
+    import time as _time
+
+    from armm_server.objects import ObjectRegistry
+    from armm_server.services.recording_topics import planner_world_payload
+    from armm_server.services.rerun import world_obstacles
+    from armm_server.tracking import BodyState, WorldModel
+
+    def body(name: str, at: list[float]) -> BodyState:
+        return BodyState(name, np.array(at), np.eye(3), True, False, np.zeros(3), _time.monotonic_ns(), 0.0)
+
+    world = WorldModel(_time.monotonic_ns(), 1, 0.0, {"MOCKUP": body("MOCKUP", [0.26, 0.1, 0.37]),
+                                                      "BOX": body("BOX", [-0.3, 0.2, 0.2])})
+    registry = ObjectRegistry("HAND")
+    registry.register("MOCKUP", "MOCKUP", np.array([0.02, 0.2, 0.12]), True, world, carried_by="ur5")
+    registry.register("BOX", "BOX", np.array([0.1, 0.1, 0.1]), False, world)
+    assert [o.name for o in registry.inputs(world, "ur10")[0]] == ["MOCKUP", "BOX"]
+    ur5, lost = registry.inputs(world, "ur5")
+    assert [o.name for o in ur5] == ["BOX"] and lost == {"BOX": False}
+    assert registry.inputs(world, "ur5")[0] is ur5  # kept for the frame, not rebuilt each cycle
+    records = registry.records(world)
+    assert [r.carried_by for r in records] == ["ur5", None]
+    writer = WorldWriter()
+    readers = {arm: WorldReader(writer.name, arm=arm) for arm in ("ur10", "ur5")}
+    try:
+        writer.write(records, 5)
+        assert [o.name for o in readers["ur10"].read()[0]] == ["MOCKUP", "BOX"]
+        assert [o.name for o in readers["ur5"].read()[0]] == ["BOX"]
+        assert readers["ur5"].read()[1] == {"BOX": False}
+        writer.write(records[1:], 6)  # the mockup deregistered: nothing left out any more
+        assert [o.name for o in readers["ur5"].read()[0]] == ["BOX"]
+    finally:
+        for reader in readers.values():
+            reader.close()
+        writer.close()
+    payload = planner_world_payload((5, records))
+    assert [o.name for o in world_obstacles(payload, "ur5")[1]] == ["BOX"]
+    assert [o.name for o in world_obstacles(payload, "ur10")[1]] == ["MOCKUP", "BOX"]

@@ -168,6 +168,7 @@ async def test_the_coil_roll_search_in_the_worker_is_the_catheters(worker: Worke
 
         def __init__(self) -> None:
             self.kin = kin
+            kin.update(q_current)  # where the arm is: what the coil's turn is measured from
 
         async def solve_reachability(self, p_g: np.ndarray, R_g: np.ndarray) -> np.ndarray | None:
             return inverse_kinematics(kin, p_g, R_g, q_current)
