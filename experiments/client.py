@@ -88,6 +88,41 @@ class Daemon:
                                    f"(it is {view['state']}: {view.get('reason')})")
             time.sleep(0.05)
 
+    def insertion(self) -> tuple[float, float]:
+        """The CID's inserted length and the length commanded (mm)."""
+        status = self.get("/api/v1/catheter")
+        return float(status["insertion_length_mm"]), float(status["commanded_length_mm"])
+
+    def start_feed(self, length_mm: float, speed_mm_s: float) -> None:
+        """Command the CID to ``length_mm`` inserted (from the length commanded), not waiting."""
+        _, commanded = self.insertion()
+        if abs(length_mm - commanded) >= 0.05:
+            self.post("/api/v1/catheter/insert", {"length_mm": round(length_mm - commanded, 3),
+                                                  "speed_mm_s": speed_mm_s})
+
+    def feed_to(self, length_mm: float, speed_mm_s: float, should_stop: Callable[[], None] | None = None,
+                retries: int = 1) -> None:
+        """Feed (or retract) the catheter to ``length_mm`` and wait until it is there. A CID that
+        stopped short (its servo lost for a moment: it then holds where it is) is sent the rest
+        again ``retries`` times, as an operator would, before it is an error."""
+        for _attempt in range(retries + 1):
+            status = self.get("/api/v1/catheter")
+            now, commanded = float(status["insertion_length_mm"]), float(status["commanded_length_mm"])
+            if abs(now - length_mm) <= 0.2:
+                return
+            # what the daemon feeds from: the length commanded, or where a CID that stopped short is
+            base = now if not status["cid_moving"] and abs(now - commanded) > 0.5 else commanded
+            if abs(length_mm - base) >= 0.05:
+                self.post("/api/v1/catheter/insert", {"length_mm": round(length_mm - base, 3),
+                                                      "speed_mm_s": speed_mm_s})
+            deadline = time.monotonic() + abs(length_mm - now) / speed_mm_s + 5.0
+            while abs(self.insertion()[0] - length_mm) > 0.2 and time.monotonic() < deadline:
+                if should_stop is not None:
+                    should_stop()
+                time.sleep(0.05)
+        if abs(self.insertion()[0] - length_mm) > 0.2:
+            raise TimeoutError(f"the CID did not reach {length_mm:.1f} mm")
+
     def wait_tracked(self, name: str, timeout_s: float = 10.0) -> None:
         """Until the tracker sees body ``name`` (RuntimeError after ``timeout_s``)."""
         deadline = time.monotonic() + timeout_s

@@ -220,17 +220,7 @@ class CollaborativeExperiment:
         return float(self.d.get("/api/v1/catheter")["insertion_length_mm"])
 
     def _feed_to(self, length_mm: float) -> None:
-        now = self._insertion()
-        if abs(length_mm - now) < 0.05:
-            return
-        self.d.post("/api/v1/catheter/insert", {"length_mm": round(length_mm - now, 3),
-                                                "speed_mm_s": self.p.insert_speed_mm_s})
-        deadline = time.monotonic() + abs(length_mm - now) / self.p.insert_speed_mm_s + 5.0
-        while abs(self._insertion() - length_mm) > 0.2:
-            self.should_stop()
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"the CID did not reach {length_mm:.1f} mm")
-            time.sleep(0.05)
+        self.d.feed_to(length_mm, self.p.insert_speed_mm_s, self.should_stop)
 
     def _feed_until_seen(self, result: TargetResult, marked: np.ndarray) -> None:
         assert result.expected_insertion_mm is not None

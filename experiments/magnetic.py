@@ -101,6 +101,7 @@ class BranchResult:
     field_mt: float | None = None  # planned, at the predicted tip
     field_at_tip_mt: float | None = None  # truth (simulated), mean over the hold
     coil_planned_mm: list[float] | None = None
+    tip_planned_mm: list[float] | None = None  # where the plan has the bent tip
     coil_reached_mm: list[float] | None = None
     coil_error_mm: float | None = None
     coil_angle_error_deg: float | None = None
@@ -313,6 +314,7 @@ class MagneticExperiment:
         plan = self.d.post("/api/v1/catheter/deflect", ask)
         result.standoff_mm, result.current_a, result.field_mt = plan["standoff_mm"], plan["current_a"], plan["field_mt"]
         result.coil_planned_mm = plan["coil"]["position_mm"]
+        result.tip_planned_mm = plan["tip_mm"]
         self._wait_catheter("holding", 90.0)
         view = self.d.arm("ur10")["tcp"]
         result.coil_reached_mm = view["position_mm"]
@@ -393,25 +395,11 @@ class MagneticExperiment:
                 raise TimeoutError(f"the catheter not {state} within {timeout_s:g} s (it is {status['state']})")
             time.sleep(0.1)
 
-    def _insertion(self) -> tuple[float, float]:
-        status = self.d.get("/api/v1/catheter")
-        return float(status["insertion_length_mm"]), float(status["commanded_length_mm"])
-
     def _start_feed(self, length_mm: float) -> None:
-        _, commanded = self._insertion()
-        if abs(length_mm - commanded) >= 0.05:
-            self.d.post("/api/v1/catheter/insert", {"length_mm": round(length_mm - commanded, 3),
-                                                    "speed_mm_s": self.p.insert_speed_mm_s})
+        self.d.start_feed(length_mm, self.p.insert_speed_mm_s)
 
     def _feed_to(self, length_mm: float) -> None:
-        self._start_feed(length_mm)
-        now, _ = self._insertion()
-        deadline = time.monotonic() + abs(length_mm - now) / self.p.insert_speed_mm_s + 5.0
-        while abs(self._insertion()[0] - length_mm) > 0.2:
-            self.should_stop()
-            if time.monotonic() > deadline:
-                raise TimeoutError(f"the CID did not reach {length_mm:.1f} mm")
-            time.sleep(0.05)
+        self.d.feed_to(length_mm, self.p.insert_speed_mm_s, self.should_stop)
 
     # ---- the report's figures ----------------------------------------------------------------------
 

@@ -34,9 +34,11 @@ def _hemisphere(ax, sphere: dict | None) -> None:
 
 
 def trajectories_3d(path: Path, paths: dict[int, np.ndarray], coils: dict[int, np.ndarray],
-                    box_vertices: list | None, sphere: dict | None) -> Path:
+                    box_vertices: list | None, sphere: dict | None, tips: dict[int, np.ndarray] | None = None
+                    ) -> Path:
     """One panel per trajectory: the coil's path (its TCP by the encoders) from home through the
-    branches' poses, the poses themselves, the mockup's box and its safety hemisphere."""
+    branches' poses, the poses themselves and the bent tips they face, the mockup's box and its
+    safety hemisphere; axes to scale."""
     panels = sorted(paths)
     fig = plt.figure(figsize=(5.2 * max(1, len(panels)), 5.0))
     for i, traj in enumerate(panels):
@@ -47,8 +49,14 @@ def trajectories_3d(path: Path, paths: dict[int, np.ndarray], coils: dict[int, n
         c = coils.get(traj)
         if c is not None and len(c):
             ax.scatter(c[:, 0], c[:, 1], c[:, 2], color="tab:orange", s=18, label="coil poses (planned)")
+        t = None if tips is None else tips.get(traj)
+        if t is not None and len(t) == len(c):
+            ax.scatter(t[:, 0], t[:, 1], t[:, 2], color="tab:red", s=8, label="tip (planned)")
+            for a, b in zip(c, t, strict=True):
+                ax.plot(*zip(a, b, strict=True), color="tab:red", lw=0.6)
         _box(ax, box_vertices)
         _hemisphere(ax, sphere)
+        ax.set_box_aspect(np.ptp(np.array(ax.get_w_lims()).reshape(3, 2), axis=1))
         ax.set_title(f"trajectory {traj}")
         ax.set_xlabel("x (mm)")
         ax.set_ylabel("y (mm)")

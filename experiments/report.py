@@ -150,7 +150,7 @@ def _magnetic_plots(out: Path, results: list, rows: list, box_vertices, sphere, 
     import numpy as np
 
     files = []
-    paths, coils = {}, {}
+    paths, coils, tips = {}, {}, {}
     moving = [row for row in rows if len(row.label) > 2 and row.label[0] in ("home", "branch")]
     for traj in sorted({row.label[1] for row in moving}):
         trial = min(row.label[2] for row in moving if row.label[1] == traj)
@@ -158,10 +158,12 @@ def _magnetic_plots(out: Path, results: list, rows: list, box_vertices, sphere, 
                 and row.label[1] == traj and row.label[2] == trial and "ur10" in row.arms
                 and row.arms["ur10"]["tcp_mm"] is not None]
         paths[traj] = np.array([row.arms["ur10"]["tcp_mm"] for row in mine]).reshape(-1, 3)
-        coils[traj] = np.array([r.coil_planned_mm for r in results if r.trajectory == traj and r.trial == trial
-                                and r.coil_planned_mm]).reshape(-1, 3)
+        done = [r for r in results if r.trajectory == traj and r.trial == trial and r.coil_planned_mm]
+        coils[traj] = np.array([r.coil_planned_mm for r in done]).reshape(-1, 3)
+        tips[traj] = np.array([r.tip_planned_mm for r in done]).reshape(-1, 3)
     if paths:
-        files.append(plots.trajectories_3d(out / "figure8-trajectories.png", paths, coils, box_vertices, sphere).name)
+        files.append(plots.trajectories_3d(out / "figure8-trajectories.png", paths, coils, box_vertices, sphere,
+                                             tips).name)
         traj = 2 if 2 in paths else min(paths)
         trial = min(row.label[2] for row in moving if row.label[1] == traj)
         mine = [row for row in rows if len(row.label) > 2 and row.label[1] == traj and row.label[2] == trial

@@ -1,4 +1,4 @@
-"""200 seeded randomised closed-loop scenes on the simulated hardware (tests/scenes.py): static
+"""120 seeded randomised closed-loop scenes on the simulated hardware (tests/scenes.py): static
 boxes between TCP and target, boxes crossing at up to 0.3 m/s, 5 mm breathing, the other arm
 crossing, the hand intruding. Zero collisions; clearance to static obstacles ≥ r1 − 2 mm; every
 hand intrusion ends in emergency standby before its sphere is breached. The same, on fewer
@@ -36,14 +36,16 @@ def check_safety(results: list[SceneResult]) -> dict[str, list[SceneResult]]:
     return by_kind
 
 
-def test_two_hundred_random_scenes() -> None:
-    by_kind = check_safety(run_batch(200, first_seed=1000))
+def test_a_hundred_and_twenty_random_scenes() -> None:
+    by_kind = check_safety(run_batch(120, first_seed=1000))
     # Reach rate is a measured figure (SPEC §6: a potential field has local minima). With the detour
-    # weighted by the straight way's clearance the 1000-scene bench reaches 0.985–1.0 of every kind
-    # (0.90–0.935 before): a drop below 0.95 here (40 scenes a kind) is a regression, not noise.
+    # weighted by the straight way's clearance the 1000-scene bench (bench/scenes.py, where the
+    # rate is judged) reaches 0.985–1.0 of every kind (0.90–0.935 before); here, 24 scenes a kind
+    # (the suite's time: 200 took 67 s), three misses in a kind (below 0.9) are a regression, not
+    # noise (at 0.985, three of 24 happen once in ≈ 200 runs).
     for kind in ("static", "moving", "breathing", "crossing"):
         rate = np.mean([r.reached for r in by_kind[kind]])
-        assert rate >= 0.95, f"{kind}: reach rate {rate:.2f}"
+        assert rate >= 0.9, f"{kind}: reach rate {rate:.2f}"
 
 
 def test_scenes_with_the_fcl_distance_backend() -> None:
