@@ -58,6 +58,7 @@ class ObjectRegistry:
         # keyed by the WorldModel object itself (held, so its id cannot be reused by a newer frame)
         self._cache: tuple[WorldModel, ObstacleSet, dict[str, bool]] | None = None
         self._without: dict[str, tuple[ObstacleSet, ObstacleSet, dict[str, bool]]] = {}  # per carrying arm
+        self._carried: dict[str, frozenset[str]] = {}  # arm → the labels it carries (kept on each change)
         self.version = 0  # counts changes of the set of objects (the shared world republishes on them)
 
     def register(self, label: str, body: str, dims_m: np.ndarray, dynamic: bool, world: WorldModel,
@@ -82,8 +83,7 @@ class ObjectRegistry:
         elif not is_hand:
             registered.box = coal.Box(*(2.0 * obstacle.half_extents).tolist())
         self.objects[label] = registered
-        self._cache = None
-        self.version += 1
+        self._changed()
         return registered
 
     def replace_static(self, world: WorldModel) -> list[str]:
@@ -109,15 +109,24 @@ class ObjectRegistry:
             removed = self.objects.pop(label)
         except KeyError:
             raise ObjectError(404, f"unknown object {label!r}") from None
+        self._changed()
+        return removed
+
+    def _changed(self) -> None:
+        """The set of objects changed: the per-frame inputs are rebuilt, the carried ones re-listed."""
         self._cache = None
         self.version += 1
-        return removed
+        carried: dict[str, set[str]] = {}
+        for label, o in self.objects.items():
+            if o.carried_by is not None:
+                carried.setdefault(o.carried_by, set()).add(label)
+        self._carried = {arm: frozenset(labels) for arm, labels in carried.items()}
 
     def inputs(self, world: WorldModel, arm: str | None = None) -> tuple[ObstacleSet, dict[str, bool]]:
         """Planner inputs for every object at this world frame, and which of them are lost; for
         ``arm``, without what it carries."""
         obstacles, lost = self._all_inputs(world)
-        carried = {label for label, o in self.objects.items() if o.carried_by is not None and o.carried_by == arm}
+        carried = self._carried.get(arm) if arm is not None else None
         if not carried:
             return obstacles, lost
         cached = self._without.get(arm)  # type: ignore[arg-type]

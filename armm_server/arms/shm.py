@@ -136,14 +136,10 @@ def input_from_record(name: str, values: np.ndarray, box: coal.Box | None = None
                          float(np.linalg.norm(half)))
 
 
-def inputs_from_records(records: Iterable[ObstacleRecord], arm: str | None = None
-                        ) -> tuple[ObstacleSet, dict[str, bool]]:
-    """Records → the step's ObstacleSet and the lost flags (in-process use; no shared memory);
-    for ``arm``, without what that arm carries."""
+def inputs_from_records(records: Iterable[ObstacleRecord]) -> tuple[ObstacleSet, dict[str, bool]]:
+    """Records → the step's ObstacleSet and the lost flags (in-process use; no shared memory)."""
     inputs, lost = [], {}
     for r in records:
-        if arm is not None and r.carried_by == arm:
-            continue
         inputs.append(input_from_record(r.name, r.values()))
         lost[r.name] = r.lost
     return ObstacleSet(inputs), lost
@@ -254,12 +250,9 @@ class WorldReader:
                 continue
             break
         if names_raw is not None:
-            decoded = json.loads(names_raw) if names_raw else []
-            if isinstance(decoded, dict):
-                self._names = decoded["names"]
-                self._carried = {n for n, c in decoded["carried_by"].items() if c == self.arm}
-            else:
-                self._names, self._carried = decoded, set()
+            decoded = json.loads(names_raw) if names_raw else {"names": [], "carried_by": {}}
+            self._names = decoded["names"]
+            self._carried = {n for n, c in decoded["carried_by"].items() if c == self.arm}
             self._names_version = names_version
         inputs, lost, kept = [], {}, {}
         for i, name in enumerate(self._names[:count]):
