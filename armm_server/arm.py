@@ -1,9 +1,13 @@
 """One arm: its state machine, its target, and its control task paced by the robot's state stream.
 
-One received state → one planner step → one command (DESIGN.md): no sleeping loop races the
-robot. The API's commands are methods called on the event loop's thread, validated before they
-change anything; they take effect at once (a stop is sent to the driver immediately, not at the
-next cycle) and every transition is an event with a reason (SPEC §8).
+One received state → one step → one command (DESIGN.md): no sleeping loop races the robot. The
+step itself is a pure function of the cycle's inputs (planner/cycle.py: the compiled step, or the
+Python reference); this module builds its input from the robot's state, the obstacles the room
+hands it and the state machine's phase, and acts on its output: the command, the transitions it
+calls for (the hand within the separation distance, a lost obstacle near the arm, the target
+reached, no progress), the statistics. The API's commands are methods called on the event loop's
+thread, validated before they change anything; they take effect at once (a stop is sent to the
+driver immediately, not at the next cycle) and every transition is an event with a reason.
 
 States (API.md): idle, moving, reached, standby, emergency_standby, stalled, estop, fault.
 """
@@ -12,20 +16,34 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from enum import StrEnum
 
 import numpy as np
 
 from drivers.base import ArmDriver, ArmSample, ArmSpec
-from planner.arm_geometry import coil_tool, probe_tool, ur_capsules
-from planner.avoidance import AvoidanceGains, AvoidancePlanner, AvoidanceResult, ObstacleSet
-from planner.distance import ArmCollisionModel, Proximity
+from planner.arm_geometry import ToolShape, coil_tool, probe_tool, ur_capsules
+from planner.avoidance import AvoidanceGains
+from planner.cycle import (
+    HOLD,
+    KEY,
+    NO_ROWS,
+    PLACE,
+    RETREAT,
+    TRACK,
+    ArmDescription,
+    CycleInput,
+    CycleOutput,
+    Step,
+    make_cycle,
+)
+from planner.distance import ArmCollisionModel
 from planner.ik import seeds_for, solve_from_seed
 from planner.kinematics import ArmKinematics
-from planner.limits import Cycle, JointLimits
+from planner.limits import JointLimits
 from planner.se3 import matrix_to_rotvec, transform_from_rotvec
 from planner.step import FreeSpaceGains, ProgressMonitor, Target
 
@@ -35,15 +53,39 @@ from .health import Health
 from .histogram import LATENCY_BOUNDS_S, PERIOD_BOUNDS_S, STEP_BOUNDS_S, Histogram
 from .safety import SeparationDistance, protective_separation
 
-# What a cycle asked of the planner (Arm.planned; a recording keeps it: services/rerun.py re-runs it)
-NOT_PLANNED, PLANNED_STEP, PLANNED_RETREAT = 0, 1, 2
-
 # How far inside the robot's joint limits the planner stops a joint (rad)
 JOINT_LIMIT_MARGIN_RAD = 0.01
 
-# What an arm's step needs of the world: obstacle inputs, which of them are lost, the stamp
-# (monotonic ns) of the tracker frame they come from.
-ObstacleSource = Callable[["Arm"], tuple[ObstacleSet, dict[str, bool], int]]
+
+@dataclass(slots=True)
+class Surroundings:
+    """What an arm's step needs of the rest of the room, handed to it each cycle by whoever runs
+    the loop: the world's obstacles as the step's rows (without what this arm carries) and their
+    names, the other arm's parts as rows, the tracker frame they come from (its arrival,
+    monotonic ns) and the robot state of the other arm its parts were placed from."""
+
+    obstacles: np.ndarray = field(default_factory=lambda: NO_ROWS)
+    names: tuple[str, ...] = ()
+    others: np.ndarray = field(default_factory=lambda: NO_ROWS)
+    other_names: tuple[str, ...] = ()
+    other: str | None = None  # the other arm's name
+    world_stamp_ns: int = 0
+    other_stamp_ns: int = 0
+    other_honours_rows: bool = False
+
+    def name_of(self, row: int) -> str:
+        """The name of a row of the step's input (the world's, then the other arm's parts)."""
+        n = len(self.names)
+        return self.names[row] if row < n else self.other_names[row - n]
+
+    @property
+    def keys(self) -> tuple[str, ...]:
+        """The turn memory's keys: each world obstacle, then the other arm as one body."""
+        return self.names if self.other is None or not len(self.others) else (*self.names, self.other)
+
+
+ObstacleSource = Callable[["Arm"], Surroundings]
+NOTHING_AROUND = Surroundings()
 
 
 class ArmState(StrEnum):
@@ -87,6 +129,7 @@ class TargetRequest:
     def as_dict(self) -> dict:
         return {"position_mm": list(self.position_mm), "rotvec_rad": list(self.rotvec_rad),
                 "max_speed_mm_s": self.max_speed_mm_s}
+
 
 
 class LoopStats:
@@ -153,6 +196,8 @@ class LoopStats:
                                "frame_to_command_s": self.latency_histogram.as_dict()}}
 
 
+
+
 def pose_transform(position_mm: tuple[float, ...], rotvec_rad: tuple[float, ...]) -> np.ndarray:
     return transform_from_rotvec(np.asarray(position_mm, dtype=float) * 1e-3, np.asarray(rotvec_rad, dtype=float))
 
@@ -164,15 +209,17 @@ def build_kinematics(config: ArmConfig) -> ArmKinematics:
                          np.array(config.joint_upper_limits_rad))
 
 
-def parts_mm(collision: ArmCollisionModel) -> list[dict]:
-    """The arm's parts as the planner places them (for the console's 3D view): each capsule's axis
-    ends and radius, the tool's kind, size and pose (rotation, centre), in mm."""
+def parts_mm(collision: ArmCollisionModel, placements: np.ndarray) -> list[dict]:
+    """The arm's parts where a step placed them (``placements``: parts × 12, each rotation
+    row-major then centre), for the console's 3D view: each capsule's axis ends and radius, the
+    tool's kind, size and pose (rotation, centre), in mm."""
     out = []
-    for part in collision.parts:
+    for part, placed in zip(collision.parts, placements, strict=True):
+        R, c = placed[:9].reshape(3, 3), placed[9:12]
         if part.radius > 0.0:
-            a, b = part.segment()
-            out.append({"name": part.name, "kind": "capsule", "a_mm": (a * 1e3).round(1).tolist(),
-                        "b_mm": (b * 1e3).round(1).tolist(), "radius_mm": round(part.radius * 1e3, 1)})
+            axis = R[:, 2] * part.half_length
+            out.append({"name": part.name, "kind": "capsule", "a_mm": ((c - axis) * 1e3).round(1).tolist(),
+                        "b_mm": ((c + axis) * 1e3).round(1).tolist(), "radius_mm": round(part.radius * 1e3, 1)})
             continue
         geometry = part.geometry
         if hasattr(geometry, "halfSide"):
@@ -180,21 +227,25 @@ def parts_mm(collision: ArmCollisionModel) -> list[dict]:
         else:
             kind, size = "cylinder", np.array([geometry.radius * 1e3, geometry.halfLength * 2e3])
         out.append({"name": part.name, "kind": kind, "size_mm": size.round(1).tolist(),
-                    "center_mm": (part.pose.translation * 1e3).round(1).tolist(),
-                    "rotation": part.pose.rotation.round(5).tolist()})
+                    "center_mm": (c * 1e3).round(1).tolist(), "rotation": R.round(5).tolist()})
     return out
 
 
-def build_collision_model(config: ArmConfig, kin: ArmKinematics) -> ArmCollisionModel:
-    """The arm's convex parts: link capsules and its tool (also built, as a replica, by the other
-    arm's process, which places it from shared memory)."""
-    tool_shape = None
+def tool_shape(config: ArmConfig) -> ToolShape | None:
+    """The arm's tool as the planner's parts take it: the coil's cylinder, the probe's box, or none."""
     if config.tool.kind == "coil":
-        tool_shape = coil_tool(config.tool.radius_mm * 1e-3, max(config.tool.offset_mm[2], 1.0) * 1e-3)
-    elif config.tool.kind == "us_probe":
-        tool_shape = probe_tool(np.array(config.tool.size_mm) * 1e-3)
+        return coil_tool(config.tool.radius_mm * 1e-3, max(config.tool.offset_mm[2], 1.0) * 1e-3)
+    if config.tool.kind == "us_probe":
+        return probe_tool(np.array(config.tool.size_mm) * 1e-3)
+    return None
+
+
+def build_collision_model(config: ArmConfig, kin: ArmKinematics | None = None) -> ArmCollisionModel:
+    """The arm's convex parts: link capsules and its tool (also built, as a replica, by the other
+    arm, which takes their placements from what this arm publishes)."""
+    kin = kin or build_kinematics(config)
     flange = kin.model.frames[kin.model.getFrameId("flange")].placement.homogeneous
-    return ArmCollisionModel(ur_capsules(config.model), tool_shape, flange)
+    return ArmCollisionModel(ur_capsules(config.model), tool_shape(config), flange)
 
 
 def arm_spec(config: ArmmConfig, name: str) -> ArmSpec:
@@ -211,8 +262,7 @@ def arm_spec(config: ArmmConfig, name: str) -> ArmSpec:
 
 
 def planner_terms(config: ArmConfig, planner: PlannerConfig) -> tuple[JointLimits, FreeSpaceGains, AvoidanceGains]:
-    """An arm's joint limits and planner gains from its configuration (SI units), as its loop and
-    an offline re-run of its recorded cycles (armm_server/services/rerun.py) both build them."""
+    """An arm's joint limits and planner gains from its configuration (SI units)."""
     lower = np.array(config.joint_lower_limits_rad)
     upper = np.array(config.joint_upper_limits_rad)
     # The planner stops a joint JOINT_LIMIT_MARGIN_RAD inside the robot's limits: a joint
@@ -240,6 +290,21 @@ def planner_terms(config: ArmConfig, planner: PlannerConfig) -> tuple[JointLimit
     return limits, gains, avoid
 
 
+def arm_description(config: ArmConfig, planner: PlannerConfig) -> ArmDescription:
+    """Everything an arm's step takes that never changes, from its configuration (the loop and an
+    offline re-run of its recorded cycles, armm_server/services/rerun.py, both build it so)."""
+    limits, gains, avoid = planner_terms(config, planner)
+    return ArmDescription(config.model, pose_transform(config.base.position_mm, config.base.rotvec_rad),
+                          pose_transform(config.tool.offset_mm, config.tool.rotvec_rad),
+                          np.array(config.joint_lower_limits_rad), np.array(config.joint_upper_limits_rad),
+                          tuple(ur_capsules(config.model)), tool_shape(config), limits, gains, avoid)
+
+
+def arm_cycle(config: ArmConfig, planner: PlannerConfig) -> Step:
+    """The arm's step as the configuration chooses it (``planner.backend``)."""
+    return make_cycle(arm_description(config, planner), planner.backend, planner.distance_backend)
+
+
 class Arm:
     def __init__(self, name: str, config: ArmConfig, planner: PlannerConfig, driver: ArmDriver,
                  events: EventLog, health: Health, hand: HandConfig | None = None,
@@ -252,26 +317,16 @@ class Arm:
         self.component = f"arm:{name}"
         self.dt = 1.0 / config.control_rate_hz
         self.step_dt = self.dt  # the period this step's acceleration bound covers (see _held_for)
-        self.cycle = Cycle(self.dt, self.dt)  # what this step's command is in for (see _held_for)
-        self.kin = build_kinematics(config)
+        self.hold_s, self.slowing_s = self.dt, self.dt  # what this step's command is in for (see _held_for)
+        self._kin = build_kinematics(config)  # for IK and the views; the step has its own
         self.limits, self.gains, self.avoid = planner_terms(config, planner)
-        self.collision = build_collision_model(config, self.kin)
-        self.collision.set_backend(planner.distance_backend)
-        self.planner = AvoidancePlanner(self.kin, self.collision, self.limits, self.gains, self.avoid)
-        self.obstacle_source: ObstacleSource = lambda arm: (ObstacleSet([]), {}, time.monotonic_ns())
-        self.pairs: list[Proximity] = []
+        self.collision = build_collision_model(config, self._kin)  # the parts' shapes (their placements: self.out)
+        self.stepper = arm_cycle(config, planner)
+        self.obstacle_source: ObstacleSource = lambda arm: NOTHING_AROUND
+        self.surroundings = NOTHING_AROUND
         # this cycle's command came from the planner and keeps its damper rows (see ObstacleInput.reciprocal)
         self.honours_rows = False
-        # This cycle's planner call (NOT_PLANNED, PLANNED_STEP, PLANNED_RETREAT), the command it
-        # started from, and the other arm's parts it saw (the arrival of the robot state they were
-        # placed from, whether that arm kept its rows): what a recording needs to give an offline
-        # re-run of the planner the same inputs. Set by the obstacle source for other_seen.
-        self.planned = NOT_PLANNED
-        self.qd_prev = np.zeros(6)
-        self.plan_latency_s = 0.0  # the planner's latency_s for this cycle (a latency recorded after may change it)
-        self.other_seen: tuple[int, bool] = (0, False)
         self._silenced = False  # this task found the state stream silent and has not seen it back
-        self.last_result: AvoidanceResult | None = None
         self.qp_failures = 0
         self._qp_failing = False
         self.hand = hand or HandConfig()
@@ -279,6 +334,7 @@ class Arm:
         self._latencies = np.zeros(1024)
         self._latency_count = 0
         self._world_stamp_ns = 0  # arrival of the frame the last command was computed from
+        self.latency_s = 0.0  # the damper rows' latency (frame → command), refreshed from the measured one
         self.separation: SeparationDistance = protective_separation(
             self.hand, self.tracker_period + 0.01 + self.dt, self.gains.v_tcp_max)
         self.hand_distance = float("inf")
@@ -302,8 +358,30 @@ class Arm:
         self.stats = LoopStats(self.dt)
         self.min_clearance_m = float("inf")  # the nearest any pair came, since the statistics were reset
         self.silence_s = max(0.1, 20 * self.dt)
-        self.kin.update(np.array(config.initial_q_rad))
+        # The turn memory (the one thing a step hands the next) by key, and the keys it is indexed by.
+        self._turn_keys: tuple[str, ...] = ()
+        self.turns = np.zeros(0, dtype=np.int8)
+        q0 = np.array(config.initial_q_rad)
+        # This cycle's step: what it was given and what it answered (a recording keeps both).
+        self.input = CycleInput(PLACE, q0, np.zeros(6), 0, self.dt, self.dt, self.dt, np.zeros(6), 0.0)
+        self.out: CycleOutput = self.stepper.step(self.input)
+        self.last_result: CycleOutput | None = None  # the last cycle that planned a command (TRACK, RETREAT)
+        self.part_velocities = np.zeros((len(self.collision.parts), 3))  # of the part centres, m/s
+        self._part_centres = self.out.parts[:, 9:12]
+        self._parts_stamp_ns = 0
         health.register(self.component, max_silence_s=max(0.5, 50 * self.dt))
+
+    @property
+    def kin(self) -> ArmKinematics:
+        """The arm's kinematics at its latest measured joints (for IK and poses; not the step's)."""
+        q = self.sample.q if self.sample is not None else self.input.q
+        if not np.array_equal(self._kin.q, q):
+            self._kin.update(q)
+        return self._kin
+
+    @property
+    def pairs_count(self) -> int:
+        return self.out.pair_count
 
     # ---- state machine ------------------------------------------------------------------------
 
@@ -458,44 +536,49 @@ class Arm:
             self._halt()
             self._transition(ArmState.STANDBY, "link lost", logging.WARNING)
 
+
     def on_sample(self, sample: ArmSample) -> None:
         """Step the controller for one robot state and send the command (synchronous, no I/O wait)."""
         started = time.perf_counter_ns()
         period = sample.arrival_ns - self.sample.arrival_ns if self.sample is not None else 0
-        self.step_dt, self.cycle = self._held_for(sample)
+        self._held_for(sample)
         if self._silenced:  # the stream this task found silent is back
             self._silenced = False
             self.events.emit(self.component, "link", f"{self.name}: robot state stream back")
         self.sample = sample
-        self.planned = NOT_PLANNED
-        self.kin.update(sample.q)
         if sample.protective_stop and self.state not in (ArmState.FAULT, ArmState.ESTOP):
             self.fault("protective stop reported by the robot")
         if not sample.controllable and self.state in TRACKING_STATES:
             self._halt()
             self._transition(ArmState.STANDBY, "robot not executing commands", logging.WARNING)
-        if self.state in (ArmState.ESTOP, ArmState.FAULT):
-            self.collision.place(self.kin, sample.arrival_ns)  # still an obstacle to the other arm
+        around = self.obstacle_source(self)
+        self.surroundings = around
+        phase = self._phase()
+        inp = self._cycle_input(phase, sample, around)
+        out = self.stepper.step(inp)
+        if phase != PLACE:
+            if out.min_distance < self.min_clearance_m:
+                self.min_clearance_m = out.min_distance
+            self._watch_hand(out.hand_distance)
+            self._watch_tracking(out, around)
+            again = self._phase()
+            if again != phase:  # this cycle's observation changed what it must do: step once more
+                inp.phase, inp.qd_prev = again, self.qd_command
+                out = self.stepper.step(inp)
+                phase = again
+        self.input, self.out = inp, out
+        self.turns = out.turns
+        self._placed(out, sample.arrival_ns)
+        if phase == TRACK:
+            self._track(sample, out)
+        elif phase == RETREAT:
+            self.last_result = out
+            self._command(out)
+        else:
             self.qd_command = sample.qd.copy()
             self._halt()
-        else:
-            obstacles, lost, world_stamp_ns = self.obstacle_source(self)
-            self.pairs = self.planner.pairs(obstacles, sample.arrival_ns)
-            for p in self.pairs:
-                if p.distance < self.min_clearance_m:
-                    self.min_clearance_m = p.distance
-            self._watch_hand(obstacles)
-            self._watch_tracking(lost, obstacles)
-            if self.state == ArmState.EMERGENCY_STANDBY:
-                hands = {o.name for o in obstacles if o.is_hand}
-                self._planning(PLANNED_RETREAT)
-                self._command(self.planner.retreat(hands, obstacles, self.qd_command, self.step_dt,
-                                                                self.pairs, self.cycle))
-            elif self.state in TRACKING_STATES and self.target is not None:
-                self._track(sample, obstacles)
-            else:
-                self.qd_command = sample.qd.copy()
-                self._halt()
+        if phase != PLACE:
+            world_stamp_ns = around.world_stamp_ns
             if world_stamp_ns != self._world_stamp_ns:  # the first command computed from this frame
                 self._world_stamp_ns = world_stamp_ns
                 if world_stamp_ns > 0:
@@ -506,13 +589,52 @@ class Arm:
         if self.on_stepped is not None:
             self.on_stepped(sample)
 
+    def _phase(self) -> int:
+        """What the state machine asks of this cycle's step."""
+        state = self.state
+        if state in (ArmState.ESTOP, ArmState.FAULT):
+            return PLACE  # still an obstacle to the other arm
+        if state == ArmState.EMERGENCY_STANDBY:
+            return RETREAT
+        if state in TRACKING_STATES and self.target is not None:
+            return TRACK
+        return HOLD
+
+    def _cycle_input(self, phase: int, sample: ArmSample, around: Surroundings) -> CycleInput:
+        keys = around.keys
+        if keys != self._turn_keys:  # another set of obstacles: carry each side remembered by its name
+            remembered = dict(zip(self._turn_keys, self.turns.tolist(), strict=True))
+            self.turns = np.array([remembered.get(k, 0) for k in keys], dtype=np.int8)
+            self._turn_keys = keys
+        others = around.others
+        if len(others) and others[0, KEY] != len(around.names):
+            others[:, KEY] = len(around.names)  # the other arm: one body to go around, the last key
+        target = self.target
+        if phase == TRACK and target is not None:
+            speed = math.nan if target.max_speed is None else target.max_speed
+            return CycleInput(phase, sample.q, sample.qd, sample.arrival_ns, self.step_dt, self.hold_s,
+                              self.slowing_s, self.qd_command, self.latency_s, target.p_g, target.R_g, speed,
+                              around.obstacles, others, self.turns)
+        return CycleInput(phase, sample.q, sample.qd, sample.arrival_ns, self.step_dt, self.hold_s, self.slowing_s,
+                          self.qd_command, self.latency_s, obstacles=around.obstacles, others=others,
+                          turns=self.turns)
+
+    def _placed(self, out: CycleOutput, stamp_ns: int) -> None:
+        """The parts' velocities from their last two placements (what the other arm feeds forward)."""
+        centres = out.parts[:, 9:12]
+        if self._parts_stamp_ns and stamp_ns > self._parts_stamp_ns:
+            self.part_velocities = (centres - self._part_centres) * (1e9 / (stamp_ns - self._parts_stamp_ns))
+        self._part_centres = centres
+        self._parts_stamp_ns = stamp_ns
+
     JOINT_LIMIT_MARGIN_RAD = JOINT_LIMIT_MARGIN_RAD
     MAX_HELD_PERIODS = 4
     MAX_HOLD_S = 0.1  # the UR control program's watchdog (10 Hz) stops a robot left on one command
 
-    def _held_for(self, sample: ArmSample) -> tuple[float, Cycle]:
+    def _held_for(self, sample: ArmSample) -> None:
         """This step's times, in whole controller periods by the robot's own clock: what its
-        acceleration bound covers, and the :class:`~planner.limits.Cycle` of its position bounds.
+        acceleration bound covers (``step_dt``), and those of its position bounds (``hold_s``,
+        ``slowing_s``: see :mod:`planner.limits`).
 
         States the link or the reader dropped mean the robot ran on the last command for longer
         than a period. The acceleration bound covers 1 … MAX_HELD_PERIODS of that (a stall of the
@@ -524,12 +646,14 @@ class Arm:
         recent intervals."""
         previous = self.sample
         cap = max(self.MAX_HOLD_S, self.dt)
+        self.hold_s = cap
         if previous is None:
-            return self.dt, Cycle(cap, self.dt, sample.qd)
+            self.step_dt, self.slowing_s = self.dt, self.dt
+            return
         periods = max(1, round((sample.device_time_s - previous.device_time_s) / self.dt))
         self.stats.robot_missed_periods += periods - 1
         held = self.dt * periods
-        return min(held, self.dt * self.MAX_HELD_PERIODS), Cycle(cap, min(held, cap), sample.qd)
+        self.step_dt, self.slowing_s = min(held, self.dt * self.MAX_HELD_PERIODS), min(held, cap)
 
     def _record_latency(self, latency_ns: int) -> None:
         self._latencies[self._latency_count % self._latencies.size] = latency_ns * 1e-9
@@ -542,7 +666,7 @@ class Arm:
             self.separation = protective_separation(self.hand, reaction, self.gains.v_tcp_max)
             # the damper rows judge a moving obstacle by the oldest frame a command may still use:
             # a frame's latency, then a frame interval until the next one, then one robot period
-            self.planner.latency_s = reaction
+            self.latency_s = reaction
 
     @property
     def world_stamp_ns(self) -> int:
@@ -563,12 +687,8 @@ class Arm:
     def _hand_is_clear(self) -> bool:
         return self.hand_distance > self.separation.total_m + self.hand.hysteresis_mm * 1e-3
 
-    def _watch_hand(self, obstacles: ObstacleSet) -> None:
-        """SPEC §8: the hand's sphere within S_p of any part → emergency standby; clear → resume."""
-        distance = float("inf")
-        for o in obstacles:
-            if o.is_hand:
-                distance = min(distance, self.collision.min_distance(o.geometry))
+    def _watch_hand(self, distance: float) -> None:
+        """The hand's sphere within S_p of any part → emergency standby; clear → resume."""
         self.hand_distance = distance
         if self.state == ArmState.EMERGENCY_STANDBY:
             if not self._hand_is_clear():
@@ -596,29 +716,24 @@ class Arm:
             self._halt()
             self._transition(ArmState.IDLE, reason)
 
-    def _watch_tracking(self, lost: dict[str, bool], obstacles: ObstacleSet) -> None:
+    def _watch_tracking(self, out: CycleOutput, around: Surroundings) -> None:
         """A lost dynamic obstacle within r_c of a moving arm stops it (standby, tracking_lost).
 
         "Within" is judged on a lower bound of the distance (each link's axis to the obstacle's
         bounding sphere), so it errs on the side of stopping."""
-        if self.state not in TRACKING_STATES or not any(lost.values()):
+        if self.state not in TRACKING_STATES or out.lost_obstacle < 0:
             return
-        for o in obstacles:
-            if not lost.get(o.name):
-                continue
-            gap = float(self.collision.lower_bounds(o.centroid[None, :], np.array([o.bound_radius])).min())
-            if gap <= self.avoid.r_c:
-                self._halt()
-                self.qd_command = self.sample.qd.copy() if self.sample is not None else np.zeros(6)
-                self._transition(ArmState.STANDBY, "tracking_lost", logging.WARNING)
-                self.events.emit(self.component, "tracking", f"{self.name}: {o.name} lost within "
-                                 f"{max(gap, 0.0) * 1e3:.0f} mm of the arm", logging.WARNING, obstacle=o.name)
-                return
+        self._halt()
+        self.qd_command = self.sample.qd.copy() if self.sample is not None else np.zeros(6)
+        self._transition(ArmState.STANDBY, "tracking_lost", logging.WARNING)
+        name = around.name_of(out.lost_obstacle)
+        self.events.emit(self.component, "tracking", f"{self.name}: {name} lost within "
+                         f"{max(out.lost_gap, 0.0) * 1e3:.0f} mm of the arm", logging.WARNING, obstacle=name)
 
-    def _command(self, result: AvoidanceResult) -> bool:
-        """Send a planner result; a failed or non-finite one sends zero velocity and an event."""
-        self.last_result = result
-        if not result.qp_ok or not np.all(np.isfinite(result.qd)):
+    def _command(self, result: CycleOutput) -> bool:
+        """Send a step's command; a failed or non-finite one sends zero velocity and an event."""
+        qd = result.qd
+        if not result.qp_ok or not all(map(math.isfinite, qd.tolist())):
             self.qp_failures += 1
             if not self._qp_failing:
                 self._qp_failing = True
@@ -631,25 +746,17 @@ class Arm:
         if self._qp_failing:
             self._qp_failing = False
             self.events.emit(self.component, "planner", f"{self.name}: QP solving again ({result.qp_status})")
-        self.qd_command = result.qd
+        self.qd_command = qd
         self.honours_rows = True
-        self.driver.command_velocity(result.qd, self.max_acceleration)
+        self.driver.command_velocity(qd, self.max_acceleration)
         return True
 
-    def _planning(self, kind: int) -> None:
-        """What this cycle's planner call is given beyond the state (a recording keeps it)."""
-        self.planned, self.qd_prev, self.plan_latency_s = kind, self.qd_command, self.planner.latency_s
-
-    def _track(self, sample: ArmSample, obstacles: ObstacleSet) -> None:
-        assert self.target is not None
-        self._planning(PLANNED_STEP)
-        result = self.planner.step(self.target, obstacles, self.qd_command, self.step_dt, self.pairs,
-                                   self.cycle)
+    def _track(self, sample: ArmSample, result: CycleOutput) -> None:
+        self.last_result = result
         if self.state == ArmState.MOVING:
             if result.reached:
                 self._transition(ArmState.REACHED, "within tolerance of the target")
             elif self.progress.update(time.monotonic(), result.position_error, result.angle_error):
-                self.last_result = result
                 self._halt()
                 self.qd_command = sample.qd.copy()
                 self._transition(ArmState.STALLED, f"no progress for {self.progress.stall_time:g} s",
@@ -661,9 +768,18 @@ class Arm:
 
     # ---- views --------------------------------------------------------------------------------
 
+    def pair_names(self, out: CycleOutput | None = None) -> list[tuple[str, str, float]]:
+        """(part, obstacle, distance) of every pair of a step (the last one by default)."""
+        out = out or self.out
+        around = self.surroundings
+        parts = self.collision.parts
+        return [(parts[p].name, around.name_of(o), d) for p, o, d in
+                zip(out.pair_part.tolist(), out.pair_obstacle.tolist(), out.pair_values[:, 0].tolist(), strict=True)]
+
     def as_dict(self) -> dict:
-        pose = self.kin.tcp_pose()
-        q = self.kin.q
+        out = self.out
+        pose = out.tcp
+        q = self.sample.q if self.sample is not None else self.input.q
         qd = self.sample.qd if self.sample is not None else np.zeros(6)
         return {
             "name": self.name,
@@ -671,15 +787,15 @@ class Arm:
             "tool": self.config.tool.kind,
             "state": str(self.state),
             "reason": self.reason,
-            "q_rad": q.round(6).tolist(),
-            "qd_rad_s": qd.round(6).tolist(),
+            "q_rad": np.round(q, 6).tolist(),
+            "qd_rad_s": np.round(qd, 6).tolist(),
             "sample_ns": None if self.sample is None else int(self.sample.arrival_ns),
             "tcp": {"position_mm": (pose[:3, 3] * 1e3).round(3).tolist(),
                     "rotvec_rad": matrix_to_rotvec(pose[:3, :3]).round(6).tolist()},
             "target": None if self.target_request is None else self.target_request.as_dict(),
             "target_seq": self.target_seq,
             "owner": None if self.owner is None else {"holder": self.owner, "purpose": self.owner_purpose},
-            "min_distance_mm": None if not self.pairs else round(min(p.distance for p in self.pairs) * 1e3, 2),
+            "min_distance_mm": None if not out.pair_count else round(out.min_distance * 1e3, 2),
             "control_rate_hz": self.config.control_rate_hz,
             "link": self.driver.link.as_dict(),
             "stream_silent": self._silenced,
@@ -689,19 +805,24 @@ class Arm:
 
     def telemetry(self) -> dict:
         out = self.as_dict()
+        last = self.out
         step = self.last_result
-        out["links_mm"] = (self.kin.chain_points() * 1e3).round(2).tolist()
-        out["parts"] = parts_mm(self.collision)
+        out["links_mm"] = (last.joints * 1e3).round(2).tolist()
+        out["parts"] = parts_mm(self.collision, last.parts)
         out["base_mm"] = list(self.config.base.position_mm)
-        closest = min(self.pairs, key=lambda p: p.distance) if self.pairs else None
         clearances: dict[str, float] = {}  # per obstacle within the pairs' range: its nearest part
-        for p in self.pairs:
-            if p.distance < clearances.get(p.other, float("inf")):
-                clearances[p.other] = p.distance
+        for _, other, d in self.pair_names(last):
+            if d < clearances.get(other, float("inf")):
+                clearances[other] = d
         out["clearances_mm"] = {k: round(v * 1e3, 2) for k, v in clearances.items()}
-        out["closest_pair"] = None if closest is None else {
-            "part": closest.part, "other": closest.other, "distance_mm": round(closest.distance * 1e3, 2),
-            "p_r_mm": (closest.p_r * 1e3).round(2).tolist(), "p_n_mm": (closest.p_n * 1e3).round(2).tolist()}
+        closest = None
+        if last.closest >= 0:
+            values = last.pair_values[last.closest]
+            closest = {"part": self.collision.parts[int(last.pair_part[last.closest])].name,
+                       "other": self.surroundings.name_of(int(last.pair_obstacle[last.closest])),
+                       "distance_mm": round(float(values[0]) * 1e3, 2),
+                       "p_r_mm": (values[1:4] * 1e3).round(2).tolist(), "p_n_mm": (values[4:7] * 1e3).round(2).tolist()}
+        out["closest_pair"] = closest
         hand_mm = None if not np.isfinite(self.hand_distance) else round(self.hand_distance * 1e3, 1)
         clearance = self.min_clearance_m
         out["min_clearance_mm"] = None if not np.isfinite(clearance) else round(clearance * 1e3, 2)
@@ -714,12 +835,14 @@ class Arm:
             "qd_cmd_rad_s": step.qd.round(5).tolist(),
             "position_error_mm": round(step.position_error * 1e3, 3),
             "angle_error_deg": round(float(np.rad2deg(step.angle_error)), 4),
-            "turn": step.turns,
+            "turn": self.turn_sides(),
             "rows": step.rows,
             "active_rows": step.active_rows,
             "qp_status": step.qp_status,
             "qp_ok": step.qp_ok,
-            "qp_solve_us": round(step.qp_time_s * 1e6, 1),
+            "qp_iterations": step.qp_iterations,
+            "step_us": round(self.stats.last_step_ns / 1e3, 1),
+            "backend": self.stepper.backend,
             "qp_failures": self.qp_failures,
         }
         out["loop"] = {"cycles": self.stats.cycles, "skipped_samples": self.driver.link.skipped,
@@ -728,3 +851,8 @@ class Arm:
                        "max_step_us": round(self.stats.max_step_ns / 1e3, 1),
                        "last_period_ms": round(self.stats.last_period_ns / 1e6, 3)}
         return out
+
+    def turn_sides(self) -> dict[str, str]:
+        """The side the TCP passes each obstacle it is going around, by name."""
+        return {k: ("left" if side > 0 else "right")
+                for k, side in zip(self._turn_keys, self.turns.tolist(), strict=True) if side}

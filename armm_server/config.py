@@ -140,11 +140,17 @@ class PlannerConfig(_Section):
     distance_backend: Literal["coal", "fcl"] = Field(
         "coal", description="signed distances: coal (GJK/EPA, the default) or fcl (python-fcl; depths of contacts "
                             "computed, see planner/distance.py)")
+    backend: Literal["compiled", "python"] = Field(
+        "python", description="the arm's step: compiled (C++, coal and DAQP: the default) or python (the reference "
+                              "implementation, with either distance backend and either QP solver)")
 
     @model_validator(mode="after")
     def _margins(self) -> PlannerConfig:
         if not self.inner_margin_mm < self.outer_margin_mm <= self.damper_range_mm:
             raise ValueError("need inner_margin_mm < outer_margin_mm ≤ damper_range_mm")
+        if self.backend == "compiled" and (self.qp_solver != "daqp" or self.distance_backend != "coal"):
+            raise ValueError(f"backend compiled runs coal and DAQP: qp_solver {self.qp_solver!r} and distance_backend "
+                             f"{self.distance_backend!r} need backend: python")
         return self
 
 

@@ -5,23 +5,20 @@ origin of {G}) and a safety sphere. Static objects are fixed where their body wa
 dynamic ones follow their body every tracker frame. The label ``HAND`` (configurable) is the
 clinician's hand: a sphere about its centre, whose proximity triggers emergency standby.
 
-For the planner, :meth:`ObjectRegistry.inputs` turns the latest WorldModel into step inputs once
-per tracker frame (cached by frame), shared by both arms' control tasks.
+For the planner, :meth:`ObjectRegistry.rows` turns the latest WorldModel into the step's obstacle
+rows once per tracker frame (cached by frame), shared by the arms' control tasks on the daemon's
+loop; :meth:`ObjectRegistry.records` into the records of the arm processes' shared world.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import coal
 import numpy as np
-import pinocchio as pin
 
-from planner.avoidance import ObstacleInput, ObstacleSet, box_input, sphere_input
-from planner.distance import Shape
 from planner.obstacles import Obstacle, PlacedObstacle
 
-from .arms.shm import ObstacleRecord
+from .arms.shm import ObstacleRecord, rows_from_records
 from .tracking import WorldModel
 
 
@@ -35,8 +32,6 @@ class ObjectError(Exception):
 class RegisteredObject:
     obstacle: Obstacle
     fixed: PlacedObstacle | None  # static objects: placed once, at registration
-    fixed_input: ObstacleInput | None = None  # ... and turned into planner input once
-    box: coal.Box | None = None  # dynamic boxes: one geometry, placed anew every frame
     carried_by: str | None = None  # the arm that holds it: not an obstacle to that arm
 
     def placed(self, world: WorldModel) -> tuple[PlacedObstacle, bool, np.ndarray]:
@@ -55,10 +50,8 @@ class ObjectRegistry:
         self.margin = margin_m
         self.hand_radius = hand_radius_m
         self.objects: dict[str, RegisteredObject] = {}
-        # keyed by the WorldModel object itself (held, so its id cannot be reused by a newer frame)
-        self._cache: tuple[WorldModel, ObstacleSet, dict[str, bool]] | None = None
-        self._without: dict[str, tuple[ObstacleSet, ObstacleSet, dict[str, bool]]] = {}  # per carrying arm
-        self._carried: dict[str, frozenset[str]] = {}  # arm → the labels it carries (kept on each change)
+        # per arm: (the WorldModel held, so its id cannot be reused by a newer frame; the rows; names)
+        self._rows: dict[str | None, tuple[WorldModel, np.ndarray, tuple[str, ...]]] = {}
         self.version = 0  # counts changes of the set of objects (the shared world republishes on them)
 
     def register(self, label: str, body: str, dims_m: np.ndarray, dynamic: bool, world: WorldModel,
@@ -78,10 +71,6 @@ class ObjectRegistry:
                                      is_hand, radius, self.margin)
         fixed = None if obstacle.dynamic else obstacle.place(state.position, state.rotation)
         registered = RegisteredObject(obstacle, fixed, carried_by=carried_by)
-        if fixed is not None:
-            registered.fixed_input = box_input(label, fixed.center, fixed.rotation, fixed.half_extents)
-        elif not is_hand:
-            registered.box = coal.Box(*(2.0 * obstacle.half_extents).tolist())
         self.objects[label] = registered
         self._changed()
         return registered
@@ -99,8 +88,7 @@ class ObjectRegistry:
                 stale.append(label)
                 continue
             obj.fixed = obj.obstacle.place(state.position, state.rotation)
-            obj.fixed_input = box_input(label, obj.fixed.center, obj.fixed.rotation, obj.fixed.half_extents)
-        self._cache = None
+        self._rows.clear()
         self.version += 1
         return stale
 
@@ -113,53 +101,19 @@ class ObjectRegistry:
         return removed
 
     def _changed(self) -> None:
-        """The set of objects changed: the per-frame inputs are rebuilt, the carried ones re-listed."""
-        self._cache = None
+        """The set of objects changed: the per-frame rows are rebuilt."""
+        self._rows.clear()
         self.version += 1
-        carried: dict[str, set[str]] = {}
-        for label, o in self.objects.items():
-            if o.carried_by is not None:
-                carried.setdefault(o.carried_by, set()).add(label)
-        self._carried = {arm: frozenset(labels) for arm, labels in carried.items()}
 
-    def inputs(self, world: WorldModel, arm: str | None = None) -> tuple[ObstacleSet, dict[str, bool]]:
-        """Planner inputs for every object at this world frame, and which of them are lost; for
-        ``arm``, without what it carries."""
-        obstacles, lost = self._all_inputs(world)
-        carried = self._carried.get(arm) if arm is not None else None
-        if not carried:
-            return obstacles, lost
-        cached = self._without.get(arm)  # type: ignore[arg-type]
-        if cached is None or cached[0] is not obstacles:
-            kept = ObstacleSet([o for o in obstacles.inputs if o.name not in carried])
-            cached = self._without[arm] = (obstacles, kept, {k: v for k, v in lost.items() if k not in carried})  # type: ignore[index]
-        return cached[1], cached[2]
-
-    def _all_inputs(self, world: WorldModel) -> tuple[ObstacleSet, dict[str, bool]]:
-        if self._cache is not None and self._cache[0] is world:
-            return self._cache[1], self._cache[2]
-        inputs: list[ObstacleInput] = []
-        lost: dict[str, bool] = {}
-        for label, obj in self.objects.items():
-            if obj.fixed_input is not None:
-                inputs.append(obj.fixed_input)
-                lost[label] = False
-                continue
-            try:
-                placed, is_lost, velocity = obj.placed(world)
-            except KeyError:
-                continue
-            lost[label] = is_lost
-            if placed.is_hand:
-                inputs.append(sphere_input(label, placed.sphere_center, placed.sphere_radius, velocity, is_hand=True))
-            else:
-                assert obj.box is not None
-                shape = Shape(obj.box, pin.SE3(placed.rotation, placed.center))
-                inputs.append(ObstacleInput(label, shape, placed.center, placed.z_max, velocity,
-                                            float(np.linalg.norm(placed.half_extents))))
-        obstacles = ObstacleSet(inputs)
-        self._cache = (world, obstacles, lost)
-        return obstacles, lost
+    def rows(self, world: WorldModel, arm: str | None = None) -> tuple[np.ndarray, tuple[str, ...]]:
+        """The step's obstacle rows for every object at this world frame, and their names; for
+        ``arm``, without what it carries. Built once per frame and arm."""
+        cached = self._rows.get(arm)
+        if cached is not None and cached[0] is world:
+            return cached[1], cached[2]
+        rows, names = rows_from_records(self.records(world), arm)
+        self._rows[arm] = (world, rows, names)
+        return rows, names
 
     def records(self, world: WorldModel) -> list[ObstacleRecord]:
         """Every object at this world frame in numbers, for the arm processes' shared world

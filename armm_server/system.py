@@ -41,9 +41,8 @@ from drivers.base import (
 )
 from drivers.natnet.rig import read_rig
 from drivers.registry import SIMULATION, SIMULATION_PROCESS, driver_class, load
-from planner.avoidance import ObstacleSet
 
-from .arm import Arm, arm_spec, build_collision_model, build_kinematics
+from .arm import Arm, Surroundings, arm_spec, build_collision_model
 from .arms.cycles import CycleRing
 from .arms.handle import ArmHandle, LocalArmHandle, ProcessArmHandle, process_context
 from .arms.others import OtherArmParts
@@ -117,7 +116,7 @@ class System:
         if apart:  # the blocks belong to the daemon: they outlive a restarted arm process
             self.world_block = WorldWriter()
             for name, arm_config in config.arms.items():
-                parts = len(build_collision_model(arm_config, build_kinematics(arm_config)).parts)
+                parts = len(build_collision_model(arm_config).parts)
                 self.geometry_blocks[name] = ArmGeometryWriter(parts)
         # every arm's cycles for a recording (arms/cycles.py): the daemon's, like the blocks above
         self.cycle_rings: dict[str, CycleRing] = {name: CycleRing() for name in config.arms}
@@ -145,9 +144,8 @@ class System:
             self.arms[name] = LocalArmHandle(arm)
         self._local_parts = {name: OtherArmParts(name, arm.collision) for name, arm in self.local_arms.items()}
         for name in apart:
-            replica = build_collision_model(config.arms[name], build_kinematics(config.arms[name]))
-            self._replicas[name] = (ArmGeometryReader(self.geometry_blocks[name].name, replica),
-                                    OtherArmParts(name, replica))
+            parts = OtherArmParts(name, build_collision_model(config.arms[name]))
+            self._replicas[name] = (ArmGeometryReader(self.geometry_blocks[name].name, len(parts.names)), parts)
         for name, arm in self.local_arms.items():
             arm.on_stepped = self._after_step(arm, self.geometry_blocks.get(name), self.cycle_rings[name])
         self.tracker: TrackerDriver = driver_class("tracker", config.tracking.driver.kind)(
@@ -186,7 +184,7 @@ class System:
         it (when there are any), its cycle for a recording (when one asks)."""
         def after(sample: ArmSample) -> None:
             if block is not None:
-                block.write(arm.collision, arm.honours_rows, sample.arrival_ns)
+                block.write(arm.out.parts, arm.part_velocities, arm.honours_rows, sample.arrival_ns)
             ring.append_cycle(arm, sample)
         return after
 
@@ -276,24 +274,21 @@ class System:
 
     # ---- what each arm must avoid ------------------------------------------------------------
 
-    def _obstacles_for(self, arm: Arm) -> tuple[ObstacleSet, dict[str, bool], int]:
-        """The registered objects at the latest tracker frame, plus the other arms' parts as
-        moving obstacles (their latest placed geometry, and their velocity from the last two
+    def _obstacles_for(self, arm: Arm) -> Surroundings:
+        """The registered objects at the latest tracker frame, plus the other arm's parts as
+        moving obstacles (their latest placement, and their velocity from the last two
         placements): those of an arm on this loop directly, those of an arm process from its block."""
         world = self.tracking.world.value
         assert world is not None
-        objects, lost = self.objects.inputs(world, arm.name)
-        others = []
-        arm.other_seen = (0, False)
+        rows, names = self.objects.rows(world, arm.name)
+        around = Surroundings(rows, names, world_stamp_ns=world.stamp_ns)
         for name, other in self.local_arms.items():
             if other is not arm and other.sample is not None:
-                others.append(self._local_parts[name].current(other.honours_rows))
-                arm.other_seen = (other.sample.arrival_ns, other.honours_rows)
+                self._local_parts[name].seen_by(around, other.out.parts, other.part_velocities, other.honours_rows,
+                                                other.sample.arrival_ns)
         for reader, parts in self._replicas.values():
-            if reader.read():
-                others.append(parts.current(reader.honours_rows))
-                arm.other_seen = (reader.stamp_ns, reader.honours_rows)
-        return ObstacleSet.join(objects, *others), lost, world.stamp_ns
+            parts.read_by(around, reader)
+        return around
 
     async def _publish_world(self) -> None:
         """The arm processes' world: written once per tracker frame, and when the objects change."""

@@ -177,6 +177,10 @@ class AvoidancePlanner:
         # Age of the obstacle data when the command takes effect (tracker frame → command), s. The
         # damper rows judge each moving obstacle where it will be by then, not where it was seen.
         self.latency_s = 0.0
+        # the last call's problem (damper rows, their bounds, the joint box) and QP iterations
+        self.last_problem: tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] = (
+            np.zeros((0, 6)), np.zeros(0), np.zeros(6), np.zeros(6))
+        self.last_qp_iterations = 0
 
     def pairs(self, obstacles: Sequence[ObstacleInput], stamp_ns: int | None = None) -> list[Proximity]:
         """The pairs that matter: end-effector parts out to r_c (the repulsion of eq. 5c acts on
@@ -271,11 +275,9 @@ class AvoidancePlanner:
         """Emergency standby (SPEC §8): no target, only the normal repulsion ``K_n n̂ exp(−d/r_c)``
         from the obstacles in ``away_from`` (the hand), still honouring every damper row."""
         a = self.avoid
-        closest_per = closest_by_obstacle(pairs)
         v_r = np.zeros(3)
-        for name in away_from:
-            p = closest_per.get(name)
-            if p is not None:
+        for name, p in closest_by_obstacle(pairs).items():  # in the order the pairs have them
+            if name in away_from:
                 v_r = v_r + a.K_n * p.normal * float(np.exp(-max(p.distance, 0.0) / a.r_c))
         v_e = clip_norm(v_r, self.gains.v_tcp_max)
         # No damper rows for the hand itself: the retreat twist already moves away from it, and a
@@ -303,11 +305,14 @@ class AvoidancePlanner:
             unconstrained, _, _ = damped_least_squares(J, twist, self.gains.sigma_0, self.gains.lambda_max)
         rows_within = a.rows_within
         close = [p for p in pairs if p.distance < rows_within]
+        self.last_qp_iterations = 0
         if not close:
+            self.last_problem = (np.zeros((0, 6)), np.zeros(0), np.array(lower), np.array(upper))
             return bounded(unconstrained, qd_prev, lower, upper, self.limits), 0, 0, True, "free space", 0.0
         if len(close) > a.max_rows:
             close = sorted(close, key=lambda p: p.distance)[: a.max_rows]
         rows, bounds = self._damper_rows(close, obstacles)
+        self.last_problem = (rows, bounds, np.array(lower), np.array(upper))
         # Fast path: when the exact task solution already satisfies every row and the box, it is
         # the QP's optimum (the task term is zero there; only ε would move it), so no QP is solved.
         if undamped:
@@ -327,8 +332,11 @@ class AvoidancePlanner:
             if not retry.ok:
                 relaxed_lower = relaxed_upper = None
             else:
-                result = QPResult(retry.qd, True, "solved, acceleration limit relaxed", retry.iterations,
-                                  retry.solve_time_s + result.solve_time_s, retry.violation, retry.active_rows)
+                result = QPResult(retry.qd, True, "solved, acceleration limit relaxed",
+                                  retry.iterations + result.iterations, retry.solve_time_s + result.solve_time_s,
+                                  retry.violation, retry.active_rows)
+                self.last_problem = (rows, bounds, relaxed_lower, relaxed_upper)
+        self.last_qp_iterations = result.iterations
         # The box is the robot's own limits: a solver's tolerance (≈ 1e-3 rad/s) must not carry a
         # joint that the box holds at zero into its limit, so the box is enforced exactly.
         qd = np.minimum(np.maximum(result.qd, lower if relaxed_lower is None else relaxed_lower),

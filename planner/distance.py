@@ -574,7 +574,7 @@ def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, Shape | Par
     if not len(candidates):
         return []
     candidate_gaps = gaps.ravel()[candidates]
-    order = candidate_gaps.argsort()
+    order = candidate_gaps.argsort(kind="stable")  # ties in candidate order (the compiled step's too)
     end_effector = model._end_effector_flags
     distance, last = backend.distance, backend.last
     group = list(range(len(obstacles))) if groups is None else groups

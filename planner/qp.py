@@ -39,6 +39,7 @@ import scipy.sparse as sp
 from scipy.linalg.blas import dgemm, dgemv
 
 N = 6
+QP_EPSILON = 1e-4  # ε of the objective: keeps the QP strictly convex at a singular J
 SOLVED = 1  # OSQP_SOLVED
 VIOLATION_TOLERANCE = 1e-6
 ACTIVE_TOLERANCE = 1e-7
@@ -91,7 +92,7 @@ class _TaskQP:
 
 
 class CollisionQP(_TaskQP):
-    def __init__(self, max_rows: int = 16, epsilon: float = 1e-4, weights: np.ndarray | None = None) -> None:
+    def __init__(self, max_rows: int = 16, epsilon: float = QP_EPSILON, weights: np.ndarray | None = None) -> None:
         super().__init__(max_rows, epsilon, weights)
         # P: dense upper triangle, column by column (CSC order)
         self._triu = np.triu_indices(N)
@@ -172,7 +173,7 @@ _DAQP_STATUS = {1: "solved", 2: "solved (soft)", -1: "infeasible", -2: "cycling"
 class ActiveSetQP(_TaskQP):
     """The same QP solved exactly by DAQP (dense, dual active set), cold-started each cycle."""
 
-    def __init__(self, max_rows: int = 16, epsilon: float = 1e-4, weights: np.ndarray | None = None) -> None:
+    def __init__(self, max_rows: int = 16, epsilon: float = QP_EPSILON, weights: np.ndarray | None = None) -> None:
         super().__init__(max_rows, epsilon, weights)
         self._no_lower = np.full(max_rows, -1e30)  # DAQP's "no lower bound" for the rows
         self._sense = np.zeros(N + max_rows, dtype=np.int32)

@@ -43,7 +43,8 @@ class SceneResult:
     qp_failures: int
 
 
-def scene_config(rate_hz: int, qp_solver: str | None = None, distance_backend: str | None = None) -> ArmmConfig:
+def scene_config(rate_hz: int, qp_solver: str | None = None, distance_backend: str | None = None,
+                 backend: str | None = None) -> ArmmConfig:
     data = load_config(ROOT / "config.yaml").model_dump()
     mock = {"kind": "mock"}
     for arm in data["arms"].values():
@@ -60,18 +61,19 @@ def scene_config(rate_hz: int, qp_solver: str | None = None, distance_backend: s
         data["planner"]["qp_solver"] = qp_solver
     if distance_backend is not None:
         data["planner"]["distance_backend"] = distance_backend
+    if backend is not None:
+        data["planner"]["backend"] = backend
+    elif data["planner"]["qp_solver"] != "daqp" or data["planner"]["distance_backend"] != "coal":
+        data["planner"]["backend"] = "python"  # the compiled step runs coal and DAQP only
     return ArmmConfig.model_validate(data)
 
 
 class Scene:
     def __init__(self, seed: int, kind: str, rate_hz: int = 125, qp_solver: str | None = None,
-                 distance_backend: str | None = None) -> None:
+                 distance_backend: str | None = None, backend: str | None = None) -> None:
         self.seed, self.kind = seed, kind
         self.rng = np.random.default_rng(seed)
-        self.system = System(scene_config(rate_hz, qp_solver, distance_backend))
-        if distance_backend is not None:  # whether or not the arm passes the setting on itself
-            for arm in self.system.local_arms.values():
-                arm.collision.set_backend(distance_backend)
+        self.system = System(scene_config(rate_hz, qp_solver, distance_backend, backend))
         self.dt = 1.0 / rate_hz
         self.models = {name: URControllerModel(arm.config.model, np.array(arm.config.initial_q_rad), rate_hz,
                                                watchdog_s=10.0)
@@ -181,10 +183,10 @@ class Scene:
                     model.speedj(command.qd, command.acceleration)
                 if len(arm.driver.commands) > 64:  # type: ignore[attr-defined]
                     del arm.driver.commands[:-8]  # type: ignore[attr-defined]
-                for p in arm.pairs:
-                    min_distance = min(min_distance, p.distance)
-                    if p.other in self.static_labels:
-                        min_static = min(min_static, p.distance)
+                for _, other, d in arm.pair_names():
+                    min_distance = min(min_distance, d)
+                    if other in self.static_labels:
+                        min_static = min(min_static, d)
                 hand_standby |= arm.state == ArmState.EMERGENCY_STANDBY
                 if arm.hand_distance <= 0.0:
                     hand_breached = True
@@ -201,7 +203,7 @@ class Scene:
                            sum(a.qp_failures for a in arms.values()))
 
 
-def run_batch(count: int, first_seed: int = 0, rate_hz: int = 125, distance_backend: str | None = None
-              ) -> list[SceneResult]:
-    return [Scene(first_seed + i, KINDS[i % len(KINDS)], rate_hz, distance_backend=distance_backend).run()
-            for i in range(count)]
+def run_batch(count: int, first_seed: int = 0, rate_hz: int = 125, distance_backend: str | None = None,
+              backend: str | None = None) -> list[SceneResult]:
+    return [Scene(first_seed + i, KINDS[i % len(KINDS)], rate_hz, distance_backend=distance_backend,
+                  backend=backend).run() for i in range(count)]

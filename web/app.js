@@ -100,7 +100,7 @@ function renderArms(arms) {
     const pair = arm.closest_pair;
     const hand = arm.hand && arm.hand.distance_mm !== null ? `, hand ${arm.hand.distance_mm.toFixed(0)} mm (trigger ${arm.hand.trigger_mm.toFixed(0)})` : "";
     card.querySelector(".clearance").textContent = pair ? `${pair.distance_mm.toFixed(1)} mm (${pair.part} ↔ ${pair.other})${hand}` : `clear${hand}`;
-    card.querySelector(".qp").textContent = p ? `${p.qp_status}, ${p.rows} rows (${p.active_rows} active), ${p.qp_solve_us} µs` : "-";
+    card.querySelector(".qp").textContent = p ? `${p.qp_status}, ${p.rows} rows (${p.active_rows} active), step ${p.step_us} µs (${p.backend})` : "-";
     const link = arm.link;
     const linkText = card.querySelector(".link");
     linkText.textContent = link ? `${link.state}, ${link.received_per_s} states/s in, ${link.sent_per_s} commands/s out`

@@ -21,6 +21,8 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from planner.cycle import RETREAT, TRACK
+
 from ..arm import TRACKING_STATES, ArmState
 
 if TYPE_CHECKING:
@@ -30,20 +32,44 @@ if TYPE_CHECKING:
 
 STATES = tuple(ArmState)
 
-# int64 columns, then float64 columns, of one cycle. The first rows are what the cycle did; the
-# last (from "planned" and "qd_prev_rad_s" on) what its planner call was given beyond the robot's
-# state, so that armm-replay (services/rerun.py) can give a planner the same inputs offline.
-INT_FIELDS = ("arrival_ns", "cycle", "state", "tracking", "qp_ok", "rows", "active_rows", "world_stamp_ns",
-              "planned", "honours_rows", "other_stamp_ns", "other_honours_rows")
-FLOAT_FIELDS = (("device_time_s", 1), ("q_rad", 6), ("qd_rad_s", 6), ("qd_cmd_rad_s", 6), ("v_a_m_s", 3),
-                ("v_r_m_s", 3), ("v_e_m_s", 3), ("omega_rad_s", 3), ("position_error_m", 1),
-                ("angle_error_rad", 1), ("min_distance_m", 1), ("qp_time_s", 1), ("step_s", 1), ("period_s", 1),
-                ("hand_distance_m", 1),
-                ("qd_prev_rad_s", 6), ("qd_plan_rad_s", 6), ("step_dt_s", 1), ("hold_s", 1), ("slowing_s", 1),
-                ("latency_s", 1), ("target_position_m", 3), ("target_rotation", 9), ("target_max_speed_m_s", 1))
+# int64 columns, then float64 columns, of one cycle: the step's input (planner/cycle.py's
+# CycleInput: the robot's state, the cycle's times, the previous command, the latency, the target,
+# the turn memory, and where its obstacles came from: the tracker frame whose objects /planner/world
+# keeps, the other arm's robot state its parts were placed from), its output (the command and the
+# terms behind it), and what the loop did with it — so that armm-replay (services/rerun.py) can call
+# the same step over the same inputs offline.
+INT_FIELDS = ("arrival_ns", "cycle", "state", "tracking", "phase", "qp_ok", "rows", "active_rows", "qp_iterations",
+              "reached", "world_stamp_ns", "honours_rows", "other_stamp_ns", "other_honours_rows", "turn_keys",
+              "turns_0", "turns_1", "turns_2")
+FLOAT_FIELDS = (("device_time_s", 1), ("q_rad", 6), ("qd_rad_s", 6), ("qd_cmd_rad_s", 6),
+                # the step's input beyond the robot's state
+                ("qd_prev_rad_s", 6), ("step_dt_s", 1), ("hold_s", 1), ("slowing_s", 1), ("latency_s", 1),
+                ("target_position_m", 3), ("target_rotation", 9), ("target_max_speed_m_s", 1),
+                # its output
+                ("qd_plan_rad_s", 6), ("v_a_m_s", 3), ("v_r_m_s", 3), ("v_e_m_s", 3), ("omega_rad_s", 3),
+                ("position_error_m", 1), ("angle_error_rad", 1), ("min_distance_m", 1), ("hand_distance_m", 1),
+                ("step_s", 1), ("period_s", 1))
 N_INT = len(INT_FIELDS)
 N_FLOAT = sum(n for _, n in FLOAT_FIELDS)
 _HEADER = 16  # uint64 written count, uint64 enabled
+TURN_WORDS = 3  # the turn memory, 2 bits a key (0 none, 1 left, 2 right), 32 keys a word
+
+
+def pack_turns(turns: np.ndarray) -> tuple[int, ...]:
+    """The turn memory (planner/cycle.py: +1 left, −1 right, 0) as TURN_WORDS int64 words."""
+    words = [0] * TURN_WORDS
+    for k, side in enumerate(turns.tolist()[:32 * TURN_WORDS]):
+        if side:
+            words[k // 32] |= (1 if side > 0 else 2) << (2 * (k % 32))
+    return tuple(w - (1 << 64) if w >= 1 << 63 else w for w in words)
+
+
+def unpack_turns(words: list[int], keys: int) -> np.ndarray:
+    out = np.zeros(keys, dtype=np.int8)
+    for k in range(min(keys, 32 * TURN_WORDS)):
+        code = (words[k // 32] >> (2 * (k % 32))) & 3
+        out[k] = 1 if code == 1 else (-1 if code == 2 else 0)
+    return out
 
 
 def _float_slices() -> dict[str, slice]:
@@ -121,35 +147,33 @@ class CycleRing:
         if not self._header[1]:
             return
         f = np.full(N_FLOAT, np.nan)
+        inp, out = arm.input, arm.out
         f[_AT["device_time_s"]] = sample.device_time_s
         f[_AT["q_rad"]] = sample.q
         f[_AT["qd_rad_s"]] = sample.qd
         f[_AT["qd_cmd_rad_s"]] = arm.qd_command
-        step = arm.last_result
-        planned = arm.planned
-        qp_ok, rows, active = 1, 0, 0
-        if step is not None and planned:  # the result of this cycle's call
-            f[_AT["v_a_m_s"]], f[_AT["v_r_m_s"]], f[_AT["v_e_m_s"]] = step.v_a, step.v_r, step.v_e
-            f[_AT["omega_rad_s"]], f[_AT["qd_plan_rad_s"]] = step.omega, step.qd
-            f[_AT["position_error_m"]], f[_AT["angle_error_rad"]] = step.position_error, step.angle_error
-            f[_AT["min_distance_m"]], f[_AT["qp_time_s"]] = step.min_distance, step.qp_time_s
-            qp_ok, rows, active = int(step.qp_ok), step.rows, step.active_rows
-            f[_AT["qd_prev_rad_s"]] = arm.qd_prev
-            f[_AT["step_dt_s"]], f[_AT["latency_s"]] = arm.step_dt, arm.plan_latency_s
-            cycle = arm.cycle
-            f[_AT["hold_s"]], f[_AT["slowing_s"]] = cycle.hold, cycle.slowing
-            target = arm.target
-            if target is not None:
-                f[_AT["target_position_m"]], f[_AT["target_rotation"]] = target.p_g, target.R_g.ravel()
-                if target.max_speed is not None:
-                    f[_AT["target_max_speed_m_s"]] = target.max_speed
+        f[_AT["qd_prev_rad_s"]] = inp.qd_prev
+        f[_AT["step_dt_s"]], f[_AT["hold_s"]], f[_AT["slowing_s"]] = inp.dt, inp.hold, inp.slowing
+        f[_AT["latency_s"]] = inp.latency_s
+        planned = inp.phase in (TRACK, RETREAT)
+        if inp.phase == TRACK:
+            f[_AT["target_position_m"]], f[_AT["target_rotation"]] = inp.p_g, inp.R_g.ravel()
+            f[_AT["target_max_speed_m_s"]] = inp.max_speed
+        if planned:  # the step's answer, where it computed one
+            f[_AT["qd_plan_rad_s"]] = out.qd
+            f[_AT["v_a_m_s"]], f[_AT["v_r_m_s"]], f[_AT["v_e_m_s"]] = out.v_a, out.v_r, out.v_e
+            f[_AT["omega_rad_s"]] = out.omega
+            f[_AT["position_error_m"]], f[_AT["angle_error_rad"]] = out.position_error, out.angle_error
+        f[_AT["min_distance_m"]] = out.min_distance
+        f[_AT["hand_distance_m"]] = out.hand_distance
         stats = arm.stats
         f[_AT["step_s"]], f[_AT["period_s"]] = stats.last_step_ns * 1e-9, stats.last_period_ns * 1e-9
-        f[_AT["hand_distance_m"]] = arm.hand_distance
-        other_stamp, other_rows = arm.other_seen
+        around = arm.surroundings
         self.append((sample.arrival_ns, stats.cycles, STATES.index(arm.state), int(arm.state in TRACKING_STATES),
-                     qp_ok, rows, active, arm.world_stamp_ns, planned, int(arm.honours_rows), other_stamp,
-                     int(other_rows)), f)
+                     inp.phase, int(out.qp_ok), out.rows, out.active_rows, out.qp_iterations, int(out.reached),
+                     around.world_stamp_ns, int(arm.honours_rows),
+                     around.other_stamp_ns if len(inp.others) else 0, int(around.other_honours_rows),
+                     len(inp.turns), *pack_turns(inp.turns)), f)
 
     # ---- the reader (the daemon's recorder) -----------------------------------------------------
 

@@ -1,39 +1,59 @@
-"""The other arm's parts as obstacles of this arm's step — one construction for both shapes of the
-daemon: in process (the other arm's own collision model) and across processes (its replica, placed
-from the shared-memory block the other arm's process writes).
+"""The other arm's parts as obstacle rows of this arm's step — one construction for both shapes of
+the daemon: in process (from the other arm's own last step) and across processes (from the
+shared-memory block the other arm's process writes).
 
-The inputs are built once and refreshed in place when that arm has placed its parts from a newer
-robot state (its ``centers`` array is replaced, never written, by every placement); their geometry
-is the part itself, so its pose is always the latest placement.
+The rows are built once from the other arm's part shapes (a capsule per link housing, its tool)
+and refreshed in place from each new placement: rotation, centre, velocity, top, and whether that
+arm keeps its damper rows against this one (then the two share the approach allowance).
 """
 
 from __future__ import annotations
 
-from planner.avoidance import ObstacleInput, ObstacleSet
+import numpy as np
+
+from planner.cycle import BOUND, BOX, CAPSULE, CENTER, CYLINDER, KIND, RECIPROCAL, ROTATION, ROW, SIZE, VELOCITY, Z_MAX
 from planner.distance import ArmCollisionModel
+
+from ..arm import Surroundings
+from .shm import ArmGeometryReader
 
 
 class OtherArmParts:
     def __init__(self, name: str, model: ArmCollisionModel) -> None:
         self.name = name
-        self.model = model
-        inputs = [ObstacleInput(f"{name}:{part.name}", part, model.centers[i], 0.0, model.velocities[i],
-                                part.bound_radius, group=name) for i, part in enumerate(model.parts)]
-        self.obstacles = ObstacleSet(inputs, model.centers, model.bound_radii)
-        self._centers = None
+        self.names = tuple(f"{name}:{part.name}" for part in model.parts)
+        rows = np.zeros((len(model.parts), ROW))
+        for i, part in enumerate(model.parts):
+            geometry = part.geometry
+            if part.radius > 0.0:
+                rows[i, KIND], rows[i, SIZE] = CAPSULE, (part.radius, part.half_length, 0.0)
+            elif hasattr(geometry, "halfSide"):
+                rows[i, KIND], rows[i, SIZE] = BOX, np.asarray(geometry.halfSide, dtype=float)
+            else:
+                rows[i, KIND], rows[i, SIZE] = CYLINDER, (float(geometry.radius), float(geometry.halfLength), 0.0)
+            rows[i, BOUND] = part.bound_radius
+        self.rows = rows
+        self._bounds = rows[:, BOUND].copy()
 
-    def current(self, honours_rows: bool) -> ObstacleSet:
-        model = self.model
-        parts = self.obstacles
-        if self._centers is not model.centers:
-            centers, velocities = model.centers, model.velocities
-            tops = (centers[:, 2] + model.bound_radii).tolist()
-            for i, o in enumerate(parts.inputs):
-                o.centroid = centers[i]
-                o.velocity = velocities[i]
-                o.z_max = tops[i]
-            parts.centers = centers
-            self._centers = centers
-        for o in parts.inputs:
-            o.reciprocal = honours_rows
-        return parts
+    def seen_by(self, around: Surroundings, placements: np.ndarray, velocities: np.ndarray, honours_rows: bool,
+                stamp_ns: int) -> None:
+        """This arm's parts in another arm's surroundings, placed from its robot state of ``stamp_ns``."""
+        around.others = self.update(placements, velocities, honours_rows)
+        around.other_names, around.other = self.names, self.name
+        around.other_stamp_ns, around.other_honours_rows = stamp_ns, honours_rows
+
+    def read_by(self, around: Surroundings, reader: ArmGeometryReader) -> None:
+        """... as its process last published them (nothing if it never placed them)."""
+        if reader.read():
+            values = reader.values
+            self.seen_by(around, values[:, 0:12], values[:, 12:15], reader.honours_rows, reader.stamp_ns)
+
+    def update(self, placements: np.ndarray, velocities: np.ndarray, honours_rows: bool) -> np.ndarray:
+        """The rows at a new placement (``placements``: parts × 12, rotation row-major and centre)."""
+        rows = self.rows
+        rows[:, ROTATION] = placements[:, 0:9]
+        rows[:, CENTER] = placements[:, 9:12]
+        rows[:, VELOCITY] = velocities
+        rows[:, Z_MAX] = placements[:, 11] + self._bounds
+        rows[:, RECIPROCAL] = 1.0 if honours_rows else 0.0
+        return rows

@@ -42,9 +42,8 @@ import numpy as np
 from drivers.base import DriverContext
 from drivers.registry import driver_class
 from drivers.threads import normal_priority
-from planner.avoidance import ObstacleSet
 
-from ..arm import Arm, CommandRefused, arm_spec, build_collision_model, build_kinematics
+from ..arm import Arm, CommandRefused, Surroundings, arm_spec, build_collision_model
 from ..config import ArmmConfig
 from .cycles import CycleRing
 from .latency import latency_summary_ms
@@ -174,8 +173,8 @@ class ArmProcess:
         self.cycles = None if spec.cycle_ring is None else CycleRing(spec.cycle_ring, create=False)
         self.others: list[tuple[ArmGeometryReader, OtherArmParts]] = []
         for other, block in spec.others.items():
-            replica = build_collision_model(config.arms[other], build_kinematics(config.arms[other]))
-            self.others.append((ArmGeometryReader(block, replica), OtherArmParts(other, replica)))
+            parts = OtherArmParts(other, build_collision_model(config.arms[other]))
+            self.others.append((ArmGeometryReader(block, len(parts.names)), parts))
         self.arm.obstacle_source = self._obstacles
         self.arm.on_stepped = self._after_step
         self.arm.on_transition = self._send_status
@@ -190,18 +189,16 @@ class ArmProcess:
 
     # ---- the step's inputs and outputs ---------------------------------------------------------
 
-    def _obstacles(self, arm: Arm) -> tuple[ObstacleSet, dict[str, bool], int]:
-        objects, lost, stamp_ns = self.world.read()
-        sets = [objects]
-        arm.other_seen = (0, False)
-        for reader, parts in self.others:
-            if reader.read():
-                sets.append(parts.current(reader.honours_rows))
-                arm.other_seen = (reader.stamp_ns, reader.honours_rows)
-        return ObstacleSet.join(*sets), lost, stamp_ns
+    def _obstacles(self, arm: Arm) -> Surroundings:
+        rows, names, stamp_ns = self.world.read()
+        around = Surroundings(rows, names, world_stamp_ns=stamp_ns)
+        for reader, parts in self.others:  # (one other arm)
+            parts.read_by(around, reader)
+        return around
 
     def _after_step(self, sample: Any) -> None:
-        self.geometry.write(self.arm.collision, self.arm.honours_rows, sample.arrival_ns)
+        arm = self.arm
+        self.geometry.write(arm.out.parts, arm.part_velocities, arm.honours_rows, sample.arrival_ns)
         if self.cycles is not None:
             self.cycles.append_cycle(self.arm, sample)
         now = time.monotonic_ns()

@@ -26,12 +26,9 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from multiprocessing import shared_memory
 
-import coal
 import numpy as np
-import pinocchio as pin
 
-from planner.avoidance import ObstacleInput, ObstacleSet, box_input, sphere_input
-from planner.distance import ArmCollisionModel, Shape
+from planner.cycle import KEY, NO_ROWS, ROW, box_row, sphere_row
 
 _GENERATION = 8  # bytes: one uint64 at the start of every block
 
@@ -88,16 +85,10 @@ class WorldLayout:
     names_bytes: int = 8192
 
 
-# One obstacle record (float64): kind, is_hand, lost, centre (3), rotation (9, row-major),
-# half extents or (radius, 0, 0) (3), z_max, velocity (3), bound radius; one spare.
-_RECORD = 24
-_BOX, _SPHERE = 0.0, 1.0
-
-
 @dataclass(frozen=True, slots=True)
 class ObstacleRecord:
-    """One obstacle in numbers: what the world block carries and what its reader turns back into
-    the planner's :class:`ObstacleInput`. Built by the daemon's object registry."""
+    """One obstacle in numbers, as the daemon's object registry builds it: what the world block
+    carries (as the step's row, planner/cycle.py) and what a recording keeps."""
 
     name: str
     is_sphere: bool
@@ -110,39 +101,19 @@ class ObstacleRecord:
     carried_by: str | None = None  # the arm holding it: not an obstacle to that arm
 
     def values(self) -> np.ndarray:
-        out = np.zeros(_RECORD)
-        out[0] = _SPHERE if self.is_sphere else _BOX
-        out[1] = float(self.is_hand)
-        out[2] = float(self.lost)
-        out[3:6] = self.center
-        out[6:15] = np.asarray(self.rotation, dtype=float).ravel()
-        out[15:18] = self.half_extents
-        out[19:22] = self.velocity
-        return out
+        """The step's row of this obstacle (its key is set by whoever lists the rows)."""
+        if self.is_sphere:
+            return sphere_row(self.center, float(self.half_extents[0]), self.velocity, self.is_hand, lost=self.lost)
+        return box_row(self.center, self.rotation, self.half_extents, self.velocity, lost=self.lost)
 
 
-def input_from_record(name: str, values: np.ndarray, box: coal.Box | None = None) -> ObstacleInput:
-    """The planner's input for one record (the same construction as the daemon's own registry)."""
-    center = values[3:6].copy()
-    velocity = values[19:22].copy()
-    if values[0] == _SPHERE:
-        return sphere_input(name, center, float(values[15]), velocity, is_hand=bool(values[1]))
-    rotation = values[6:15].reshape(3, 3).copy()
-    half = values[15:18].copy()
-    if box is None:
-        return box_input(name, center, rotation, half, velocity)
-    z_max = float(center[2] + np.abs(rotation[2]) @ half)
-    return ObstacleInput(name, Shape(box, pin.SE3(rotation, center)), center, z_max, velocity,
-                         float(np.linalg.norm(half)))
-
-
-def inputs_from_records(records: Iterable[ObstacleRecord]) -> tuple[ObstacleSet, dict[str, bool]]:
-    """Records → the step's ObstacleSet and the lost flags (in-process use; no shared memory)."""
-    inputs, lost = [], {}
-    for r in records:
-        inputs.append(input_from_record(r.name, r.values()))
-        lost[r.name] = r.lost
-    return ObstacleSet(inputs), lost
+def rows_from_records(records: Iterable[ObstacleRecord], arm: str | None = None) -> tuple[np.ndarray, tuple[str, ...]]:
+    """Records → the step's obstacle rows (keyed one by one) and their names; for ``arm``, without
+    what it carries."""
+    kept = [r for r in records if arm is None or r.carried_by != arm]
+    rows = np.array([r.values() for r in kept]).reshape(-1, ROW)
+    rows[:, KEY] = np.arange(len(rows))
+    return rows, tuple(r.name for r in kept)
 
 
 class WorldWriter:
@@ -152,10 +123,10 @@ class WorldWriter:
         self.layout = layout
         self._names_at = 32  # after the ints: count, names version, stamp_ns, names length
         self._records_at = self._names_at + layout.names_bytes
-        size = self._records_at + 8 * _RECORD * layout.capacity
+        size = self._records_at + 8 * ROW * layout.capacity
         self.block = SeqlockBlock(name, size, create=create)
         self._ints = np.ndarray((4,), dtype=np.int64, buffer=self.block.buf, offset=0)
-        self._records = np.ndarray((layout.capacity, _RECORD), dtype=np.float64, buffer=self.block.buf,
+        self._records = np.ndarray((layout.capacity, ROW), dtype=np.float64, buffer=self.block.buf,
                                    offset=self._records_at)
         self._names: tuple[tuple[str, str | None], ...] | None = None
         self._names_version = int(self._ints[1]) + 1  # an attached writer moves on from what is there
@@ -195,38 +166,36 @@ class WorldWriter:
 
 
 class WorldReader:
-    """An arm process's end of the world block: the ObstacleSet of the latest frame, rebuilt only
-    when the generation moved; an unchanged record (a static box) keeps its input. What ``arm``
-    carries (an object registered ``carried_by`` it) is left out of its set."""
+    """An arm process's end of the world block: the step's rows of the latest frame (and their
+    names), copied out only when the generation moved. What ``arm`` carries (an object registered
+    ``carried_by`` it) is left out of its rows."""
 
     def __init__(self, name: str, layout: WorldLayout = WorldLayout(), arm: str | None = None) -> None:
         self.layout = layout
         self.arm = arm
-        self._carried: set[str] = set()
         names_at = 32
         records_at = names_at + layout.names_bytes
-        self.block = SeqlockBlock(name, records_at + 8 * _RECORD * layout.capacity, create=False)
+        self.block = SeqlockBlock(name, records_at + 8 * ROW * layout.capacity, create=False)
         self._names_at = names_at
         self._ints = np.ndarray((4,), dtype=np.int64, buffer=self.block.buf, offset=0)
-        self._records = np.ndarray((layout.capacity, _RECORD), dtype=np.float64, buffer=self.block.buf,
+        self._records = np.ndarray((layout.capacity, ROW), dtype=np.float64, buffer=self.block.buf,
                                    offset=records_at)
-        self._copy = np.zeros((layout.capacity, _RECORD))
+        self._copy = np.zeros((layout.capacity, ROW))
         self._generation = -1
         self._names_version = -1
-        self._names: list[str] = []
-        self._by_name: dict[str, tuple[bytes, ObstacleInput]] = {}
-        self._boxes: dict[str, tuple[bytes, coal.Box]] = {}
-        self.obstacles = ObstacleSet([])
-        self.lost: dict[str, bool] = {}
+        self._kept: np.ndarray = np.zeros(0, dtype=np.int64)  # the rows of the block this arm takes
+        self.rows = NO_ROWS
+        self.names: tuple[str, ...] = ()
         self.stamp_ns = 0
         self.torn_retries = 0  # copies thrown away because the writer was busy: how often they collide
         self.stale_reads = 0  # cycles that kept the previous snapshot: the writer stayed busy too long
 
-    def read(self) -> tuple[ObstacleSet, dict[str, bool], int]:
+    def read(self) -> tuple[np.ndarray, tuple[str, ...], int]:
+        """(rows, names, stamp of the tracker frame): the same arrays until the world changes."""
         g = self.block.generation
         if g != self._generation:
             self._refresh()
-        return self.obstacles, self.lost, self.stamp_ns
+        return self.rows, self.names, self.stamp_ns
 
     def _refresh(self) -> None:
         give_up = time.perf_counter_ns() + READ_BUDGET_NS
@@ -251,33 +220,17 @@ class WorldReader:
             break
         if names_raw is not None:
             decoded = json.loads(names_raw) if names_raw else {"names": [], "carried_by": {}}
-            self._names = decoded["names"]
-            self._carried = {n for n, c in decoded["carried_by"].items() if c == self.arm}
+            carried = {n for n, c in decoded["carried_by"].items() if c == self.arm}
+            kept = [i for i, n in enumerate(decoded["names"]) if n not in carried]
+            self._kept = np.array(kept, dtype=np.int64)
+            self.names = tuple(decoded["names"][i] for i in kept)
             self._names_version = names_version
-        inputs, lost, kept = [], {}, {}
-        for i, name in enumerate(self._names[:count]):
-            if name in self._carried:
-                continue
-            values = self._copy[i]
-            key = values.tobytes()
-            cached = self._by_name.get(name)
-            if cached is not None and cached[0] == key:
-                o = cached[1]
-            else:
-                box = None
-                if values[0] == _BOX:
-                    half_key = values[15:18].tobytes()
-                    known = self._boxes.get(name)
-                    if known is None or known[0] != half_key:
-                        known = self._boxes[name] = (half_key, coal.Box(*(2.0 * values[15:18]).tolist()))
-                    box = known[1]
-                o = input_from_record(name, values, box)
-            kept[name] = (key, o)
-            inputs.append(o)
-            lost[name] = bool(values[2])
-        self._by_name = kept
-        self.obstacles = ObstacleSet(inputs)
-        self.lost = lost
+        kept = self._kept[self._kept < count]
+        rows = self._copy[kept]  # a new array: the previous snapshot stays as it was
+        rows[:, KEY] = np.arange(len(rows))
+        self.rows = rows
+        if len(kept) != len(self.names):
+            self.names = self.names[:len(kept)]
         self.stamp_ns = stamp_ns
         self._generation = g1
 
@@ -288,31 +241,13 @@ class WorldReader:
 
 # ---- one arm's parts, for the other arm ---------------------------------------------------------
 
-_PART = 15  # rotation (9), position (3), velocity of the centre (3)
+_PART = 15  # rotation (9, row-major), position (3), velocity of the centre (3)
 _ARM_HEADER = 4  # int64: placed (0/1), honours_rows (0/1), stamp_ns, parts
 
 
-def geometry_values(model: ArmCollisionModel, out: np.ndarray) -> np.ndarray:
-    """``out`` (parts × 15): each part's rotation, position and velocity as the last
-    :meth:`ArmCollisionModel.place` left them — what the other arm's step takes them as."""
-    placements = model.placements  # as the last place() left them: one copy for all parts
-    out[:, 0:9] = placements[:, :3, :3].reshape(-1, 9)
-    out[:, 9:12] = placements[:, :3, 3]
-    out[:, 12:15] = model.velocities
-    return out
-
-
-def place_from_values(model: ArmCollisionModel, values: np.ndarray) -> None:
-    """A replica of an arm's model takes the parts' poses and velocities of :func:`geometry_values`."""
-    for i, part in enumerate(model.parts):
-        part.pose = pin.SE3(values[i, 0:9].reshape(3, 3), values[i, 9:12])
-    model.centers = values[:, 9:12].copy()  # a new array: the other-arm obstacle cache keys on it
-    model.velocities = values[:, 12:15].copy()
-
-
 class ArmGeometryWriter:
-    """An arm process publishes its parts each cycle, after placing them from the robot's state
-    (what :meth:`ArmCollisionModel.place` left in ``placements`` and ``velocities``).
+    """An arm process publishes its parts each cycle, where its step placed them (the step's
+    ``parts``: rotation and centre) and how fast their centres move.
     The daemon creates the block (``create=True``) so that it outlives a restarted arm process; the
     arm process attaches to it as its one writer."""
 
@@ -334,9 +269,10 @@ class ArmGeometryWriter:
     def name(self) -> str:
         return self.block.name
 
-    def write(self, model: ArmCollisionModel, honours_rows: bool, stamp_ns: int) -> int:
+    def write(self, placements: np.ndarray, velocities: np.ndarray, honours_rows: bool, stamp_ns: int) -> int:
         g = self.block.begin_write()
-        geometry_values(model, self._values)
+        self._values[:, 0:12] = placements
+        self._values[:, 12:15] = velocities
         self._ints[0] = 1
         self._ints[1] = int(honours_rows)
         self._ints[2] = stamp_ns
@@ -348,16 +284,14 @@ class ArmGeometryWriter:
 
 
 class ArmGeometryReader:
-    """The other arm's parts as seen by this arm's process: a replica of its collision model
-    (built from the same configuration) whose parts take the published poses."""
+    """The other arm's parts as seen by this arm's process: the values it last published
+    (``values``: parts × 15, rotation, centre, velocity), copied out when it published again."""
 
-    def __init__(self, name: str, model: ArmCollisionModel) -> None:
-        self.model = model
-        parts = len(model.parts)
+    def __init__(self, name: str, parts: int) -> None:
         self.block = SeqlockBlock(name, 8 * (_ARM_HEADER + _PART * parts), create=False)
         self._ints = np.ndarray((_ARM_HEADER,), dtype=np.int64, buffer=self.block.buf, offset=0)
         self._values = np.ndarray((parts, _PART), dtype=np.float64, buffer=self.block.buf, offset=8 * _ARM_HEADER)
-        self._copy = np.zeros((parts, _PART))
+        self.values = np.zeros((parts, _PART))
         self._generation = -1
         self.placed = False
         self.honours_rows = False
@@ -366,7 +300,7 @@ class ArmGeometryReader:
         self.stale_reads = 0
 
     def read(self) -> bool:
-        """Refresh the replica if the other arm published since; True when it has ever placed its parts."""
+        """Refresh ``values`` if the other arm published since; True when it has ever placed its parts."""
         if self.block.generation == self._generation:
             return self.placed
         give_up = time.perf_counter_ns() + READ_BUDGET_NS
@@ -379,14 +313,12 @@ class ArmGeometryReader:
                 self.torn_retries += 1
                 continue
             placed, honours, stamp_ns, _parts = (int(v) for v in self._ints)
-            np.copyto(self._copy, self._values)
+            np.copyto(self.values, self._values)
             if self.block.generation == g1:
                 break
             self.torn_retries += 1
         self._generation = g1
         self.placed, self.honours_rows, self.stamp_ns = bool(placed), bool(honours), stamp_ns
-        if self.placed:
-            place_from_values(self.model, self._copy)
         return self.placed
 
     def close(self) -> None:

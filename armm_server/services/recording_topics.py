@@ -76,6 +76,7 @@ def cycle_payload(row: tuple[list[int], list[float]]) -> dict:
     out["state"] = state_name(out["state"])
     out["tracking"] = bool(out["tracking"])
     out["qp_ok"] = bool(out["qp_ok"])
+    out["reached"] = bool(out["reached"])
     for name, sl in FLOAT_SLICES.items():
         values = floats[sl]
         values = [None if v != v else v for v in values]  # NaN (no planner step this cycle) → null

@@ -1,23 +1,23 @@
 """The planner re-run offline over a recording: where its commands differ from the recorded ones.
 
 ``armm-replay FILE`` is the regression check for a change to the planner. A recording with the
-``arms`` topics keeps, for every control cycle of each arm, what its planner call was given
-beyond the robot's state (arms/cycles.py: the target, the previous command, the cycle's times,
-the latency the damper rows judge moving obstacles by, the other arm's parts it saw and whether
-that arm kept its rows) and what it answered; ``/planner/world`` keeps the objects as the arms'
-steps saw them, at each change. This module builds each arm's planner from a configuration (the
-recorded one, or the one under test), gives it those inputs cycle by cycle, in each arm's order,
-and compares its joint velocities with the recorded ones.
+``arms`` topics keeps, for every control cycle of each arm, the input of its step (arms/cycles.py:
+the robot's state, the phase, the target, the previous command, the cycle's times, the latency
+the damper rows judge moving obstacles by, the turn memory, the other arm's parts it saw and
+whether that arm kept its rows) and what the step answered; ``/planner/world`` keeps the objects
+as the arms' steps saw them, at each change. This module builds each arm's step from a
+configuration (the recorded one, or the one under test: ``planner.backend`` chooses the compiled
+step or the Python reference), calls it on those inputs cycle by cycle, in each arm's order, and
+compares its joint velocities with the recorded ones.
 
 The inputs are rebuilt, not approximated: the objects from their records as an arm process's
-reader turns them into inputs; the other arm's parts placed from its own recorded states, in its
-order, as its loop placed them (so their velocities are the same finite differences), and taken
-at the robot state the recorded cycle saw. A cycle is compared only once everything it saw has
-been read (each arm's cycles reach the file in batches, later than the world around them).
-With the recorded configuration and the same code, the commands agree to rounding; what can
-differ at the start of a recording is what the planner carries from one cycle to the next and
-the recording did not see begin (the side it turns around an obstacle, the parts' velocities of
-the first cycle), which the report counts as ``warm-up``.
+reader turns them into rows; the other arm's parts placed from its own recorded states, in its
+order, by the recorded configuration's step (so their velocities are the same finite
+differences), and taken at the robot state the recorded cycle saw. A cycle is compared only once
+everything it saw has been read (each arm's cycles reach the file in batches, later than the world
+around them). With the recorded configuration and the same code, the commands agree to rounding;
+what can differ at the start of a recording is what the recording did not see begin (the parts'
+velocities of the first cycle), which the report counts as ``warm-up``.
 """
 
 from __future__ import annotations
@@ -33,13 +33,12 @@ from typing import Any
 import numpy as np
 from mcap.reader import make_reader
 
-from planner.avoidance import AvoidancePlanner, AvoidanceResult, ObstacleSet
-from planner.limits import Cycle
-from planner.step import Target
+from planner.cycle import KEY, PLACE, RETREAT, TRACK, CycleInput, CycleOutput
 
-from ..arm import PLANNED_RETREAT, PLANNED_STEP, build_collision_model, build_kinematics, planner_terms
+from ..arm import Surroundings, arm_cycle, build_collision_model
+from ..arms.cycles import unpack_turns
 from ..arms.others import OtherArmParts
-from ..arms.shm import ObstacleRecord, geometry_values, input_from_record, place_from_values
+from ..arms.shm import ObstacleRecord, rows_from_records
 from ..config import ArmmConfig
 
 WORLD_TOPIC = "/planner/world"
@@ -90,18 +89,14 @@ def _messages(files: list[Path], topics: list[str]) -> Iterator[tuple[str, int, 
                 yield channel.topic, message.log_time, json.loads(message.data)
 
 
-def world_obstacles(payload: dict, arm: str | None = None) -> tuple[int, ObstacleSet]:
-    """A ``/planner/world`` message as the step's obstacles (the arm process's construction); for
-    ``arm``, without what it carries."""
-    inputs = []
-    for o in payload["objects"]:
-        if arm is not None and o.get("carried_by") == arm:
-            continue
-        record = ObstacleRecord(o["name"], o["is_sphere"], o["is_hand"], o["lost"], np.array(o["center_m"]),
-                                np.array(o["rotation"]).reshape(3, 3), np.array(o["half_extents_m"]),
-                                np.array(o["velocity_m_s"]))
-        inputs.append(input_from_record(record.name, record.values()))
-    return payload["stamp_ns"], ObstacleSet(inputs)
+def world_rows(payload: dict, arm: str | None = None) -> tuple[int, np.ndarray, tuple[str, ...]]:
+    """A ``/planner/world`` message as the step's obstacle rows and their names (the arm process's
+    construction); for ``arm``, without what it carries."""
+    records = [ObstacleRecord(o["name"], o["is_sphere"], o["is_hand"], o["lost"], np.array(o["center_m"]),
+                              np.array(o["rotation"]).reshape(3, 3), np.array(o["half_extents_m"]),
+                              np.array(o["velocity_m_s"]), o.get("carried_by")) for o in payload["objects"]]
+    rows, names = rows_from_records(records, arm)
+    return payload["stamp_ns"], rows, names
 
 
 def _vector(values: Any) -> np.ndarray | None:
@@ -154,25 +149,19 @@ class ArmReport:
 
 
 class _ArmRerun:
-    """One arm: its planner under test, and its parts as the other arm saw them."""
+    """One arm: its step under test, and its parts as the other arm saw them."""
 
     def __init__(self, name: str, config: ArmmConfig, recorded: ArmmConfig) -> None:
-        arm_config, planner_config = config.arms[name], config.planner
         self.name = name
-        self.kin = build_kinematics(arm_config)
-        limits, gains, avoid = planner_terms(arm_config, planner_config)
-        self.collision = build_collision_model(arm_config, self.kin)
-        self.collision.set_backend(planner_config.distance_backend)
-        self.planner = AvoidancePlanner(self.kin, self.collision, limits, gains, avoid)
+        self.stepper = arm_cycle(config.arms[name], config.planner)
         # what the other arm avoided: this arm as it was (the recorded configuration), placed from
-        # every recorded state in order, as its loop placed it
-        self._placing_kin = build_kinematics(recorded.arms[name])
-        self._placing = build_collision_model(recorded.arms[name], self._placing_kin)
-        self.snapshots: dict[int, np.ndarray] = {}
+        # every recorded state in order by the step the loop ran
+        self._placing = arm_cycle(recorded.arms[name], recorded.planner)
+        self._placed: tuple[np.ndarray, int] | None = None  # the last placement's centres and stamp
+        self.snapshots: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # arrival → (placements, velocities)
         self._snapshot_order: deque[int] = deque()
         self.placed_up_to = 0  # arrival_ns of the last state placed
-        # the other arms as this one saw them
-        self.others: dict[str, OtherArmParts] = {}
+        self.parts_seen = OtherArmParts(name, build_collision_model(recorded.arms[name]))
         self.pending: deque[tuple[int, dict]] = deque()
         self.last_arrival = 0
         self.report = ArmReport()
@@ -180,32 +169,35 @@ class _ArmRerun:
         self._last_differing_cycle: int | None = None
 
     def place(self, cycle: dict) -> None:
+        """This arm's parts at a recorded state, with their velocities as its loop computed them."""
         arrival = cycle["arrival_ns"]
         if arrival <= self.placed_up_to:
             return
-        self._placing_kin.update(np.array(cycle["q_rad"]))
-        self._placing.place(self._placing_kin, arrival)
-        self.snapshots[arrival] = geometry_values(self._placing, np.empty((len(self._placing.parts), 15)))
+        q = np.array(cycle["q_rad"])
+        zeros = np.zeros(6)
+        parts = self._placing.step(CycleInput(PLACE, q, zeros, arrival, 0.002, 0.1, 0.002, zeros, 0.0)).parts
+        velocities = np.zeros((len(parts), 3))
+        if self._placed is not None and arrival > self._placed[1]:
+            velocities = (parts[:, 9:12] - self._placed[0]) * (1e9 / (arrival - self._placed[1]))
+        self._placed = (parts[:, 9:12].copy(), arrival)
+        self.snapshots[arrival] = (parts, velocities)
         self._snapshot_order.append(arrival)
         if len(self._snapshot_order) > _KEPT_SNAPSHOTS:
             self.snapshots.pop(self._snapshot_order.popleft(), None)
         self.placed_up_to = arrival
 
-    def other_parts(self, other: _ArmRerun, recorded: ArmmConfig, stamp_ns: int, honours_rows: bool
-                    ) -> ObstacleSet | None:
-        values = other.snapshots.get(stamp_ns)
-        if values is None:
+    def parts_at(self, stamp_ns: int, honours_rows: bool) -> np.ndarray | None:
+        """This arm's parts as the other arm's step took them: placed from the state of ``stamp_ns``."""
+        snapshot = self.snapshots.get(stamp_ns)
+        if snapshot is None:
             return None
-        parts = self.others.get(other.name)
-        if parts is None:
-            replica = build_collision_model(recorded.arms[other.name], build_kinematics(recorded.arms[other.name]))
-            parts = self.others[other.name] = OtherArmParts(other.name, replica)
-        place_from_values(parts.model, values)
-        return parts.current(honours_rows)
+        around = Surroundings()
+        self.parts_seen.seen_by(around, snapshot[0], snapshot[1], honours_rows, stamp_ns)
+        return around.others
 
     # ---- comparing ---------------------------------------------------------------------------------
 
-    def compare(self, cycle: dict, t_s: float, result: AvoidanceResult, tolerance: float, max_stretches: int) -> None:
+    def compare(self, cycle: dict, t_s: float, result: CycleOutput, tolerance: float, max_stretches: int) -> None:
         r = self.report
         r.compared += 1
         recorded_qd = _vector(cycle["qd_plan_rad_s"])
@@ -264,8 +256,8 @@ class Rerun:
                                       f"(it has {', '.join(self.recorded.arms)})")
         arms = {name: _ArmRerun(name, self.config, self.recorded) for name in self.recorded.arms}
         topic_arm = {cycles_topic(name): name for name in arms}
-        # (log ns, stamp, each arm's obstacles)
-        worlds: deque[tuple[int, int, dict[str, ObstacleSet]]] = deque(maxlen=_KEPT_WORLDS)
+        # (log ns, stamp, each arm's rows and names)
+        worlds: deque[tuple[int, int, dict[str, tuple[np.ndarray, tuple[str, ...]]]]] = deque(maxlen=_KEPT_WORLDS)
         latest_world = [0]
         first_ns: int | None = None
         last_ns = 0
@@ -285,48 +277,45 @@ class Rerun:
                 report.skip("out of order")
                 return
             arm.last_arrival = arrival
-            arm.kin.update(np.array(cycle["q_rad"]))
-            planned = cycle["planned"]
-            if planned not in (PLANNED_STEP, PLANNED_RETREAT):
-                arm.collision.place(arm.kin, arrival)  # as the loop placed it, for the velocities
+            phase = cycle["phase"]
+            if phase not in (TRACK, RETREAT):
                 return
             report.planned += 1
             read_by = log_ns + int((cycle["step_s"] or 0.0) * 1e9)
-            objects = _world_at(worlds, cycle["world_stamp_ns"], read_by, arm.name)
-            sets = []
+            rows = np.zeros((0, 25))
             if cycle["world_stamp_ns"]:
-                if objects is None:
+                seen = _world_at(worlds, cycle["world_stamp_ns"], read_by, arm.name)
+                if seen is None:
                     report.skip("world not recorded")
-                    arm.collision.place(arm.kin, arrival)
                     return
-                sets.append(objects)
+                rows = seen[0]
+            others = np.zeros((0, 25))
             other_stamp = cycle["other_stamp_ns"]
             if other_stamp:
-                parts = None
+                found = None
                 for name, other in arms.items():
                     if name != arm.name:
-                        parts = arm.other_parts(other, self.recorded, other_stamp, bool(cycle["other_honours_rows"]))
-                        if parts is not None:
+                        found = other.parts_at(other_stamp, bool(cycle["other_honours_rows"]))
+                        if found is not None:
                             break
-                if parts is None:
+                if found is None:
                     report.skip("other arm's state not recorded")
-                    arm.collision.place(arm.kin, arrival)
                     return
-                sets.append(parts)
-            obstacles = ObstacleSet.join(*sets)
-            planner = arm.planner
-            planner.latency_s = cycle["latency_s"]
-            pairs = planner.pairs(obstacles, arrival)
-            qd_prev = np.array(cycle["qd_prev_rad_s"])
-            step = Cycle(cycle["hold_s"], cycle["slowing_s"], np.array(cycle["qd_rad_s"]))
-            if planned == PLANNED_STEP:
-                speed = cycle["target_max_speed_m_s"]
-                target = Target(np.array(cycle["target_position_m"]), np.array(cycle["target_rotation"]).reshape(3, 3),
-                                speed)
-                result = planner.step(target, obstacles, qd_prev, cycle["step_dt_s"], pairs, step)
-            else:
-                hands = {o.name for o in obstacles if o.is_hand}
-                result = planner.retreat(hands, obstacles, qd_prev, cycle["step_dt_s"], pairs, step)
+                others = found
+                others[:, KEY] = len(rows)
+            turns = unpack_turns([cycle["turns_0"], cycle["turns_1"], cycle["turns_2"]], cycle["turn_keys"])
+            keys = len(rows) + (1 if len(others) else 0)
+            if len(turns) != keys:  # (a recording keeps 96 keys' sides)
+                turns = np.concatenate([turns, np.zeros(keys, dtype=np.int8)])[:keys]
+            speed = cycle["target_max_speed_m_s"]
+            inp = CycleInput(phase, np.array(cycle["q_rad"]), np.array(cycle["qd_rad_s"]), arrival,
+                             cycle["step_dt_s"], cycle["hold_s"], cycle["slowing_s"], np.array(cycle["qd_prev_rad_s"]),
+                             cycle["latency_s"], obstacles=rows, others=others, turns=turns)
+            if phase == TRACK:
+                inp.p_g = np.array(cycle["target_position_m"])
+                inp.R_g = np.array(cycle["target_rotation"]).reshape(3, 3)
+                inp.max_speed = float("nan") if speed is None else speed
+            result = arm.stepper.step(inp)
             assert first_ns is not None
             arm.compare(cycle, (log_ns - first_ns) / 1e9, result, self.tolerance_rad_s, self.max_stretches)
 
@@ -341,11 +330,8 @@ class Rerun:
             first_ns = log_ns if first_ns is None else min(first_ns, log_ns)
             last_ns = max(last_ns, log_ns)
             if topic == WORLD_TOPIC:
-                stamp, obstacles = world_obstacles(payload)
-                if any(o.get("carried_by") for o in payload["objects"]):  # each arm without what it carries
-                    worlds.append((log_ns, stamp, {n: world_obstacles(payload, n)[1] for n in arms}))
-                else:
-                    worlds.append((log_ns, stamp, dict.fromkeys(arms, obstacles)))
+                stamp = payload["stamp_ns"]
+                worlds.append((log_ns, stamp, {n: world_rows(payload, n)[1:] for n in arms}))
                 latest_world[0] = max(latest_world[0], stamp)
             else:
                 arm = arms[topic_arm[topic]]
@@ -367,8 +353,8 @@ class Rerun:
                 "arms": {name: r.as_dict() for name, r in reports.items()}}
 
 
-def _world_at(worlds: deque[tuple[int, int, dict[str, ObstacleSet]]], stamp: int, read_by_ns: int, arm: str
-              ) -> ObstacleSet | None:
+def _world_at(worlds: deque[tuple[int, int, dict[str, tuple[np.ndarray, tuple[str, ...]]]]], stamp: int,
+              read_by_ns: int, arm: str) -> tuple[np.ndarray, tuple[str, ...]] | None:
     """The objects written with ``stamp`` that the step read: the last such write logged before
     the step ended (a change of the objects rewrites a frame's world), else the first."""
     found = None

@@ -77,8 +77,8 @@ async def test_each_arm_runs_in_a_control_process_of_its_own() -> None:
         # the UR10's process publishes its parts each cycle in shared memory (what the UR5's reads)
         reader, _ = system._replicas["ur10"]
         assert reader.read() and time.monotonic_ns() - reader.stamp_ns < 1e9
-        np.testing.assert_allclose(reader.model.parts[-1].pose.translation * 1e3, TARGET_UR10["position_mm"],
-                                   atol=200.0)  # its tool, at the target
+        np.testing.assert_allclose(reader.values[-1, 9:12] * 1e3, TARGET_UR10["position_mm"],
+                                   atol=200.0)  # its tool's centre, at the target
     assert os.sched_getscheduler(0) == policy_before  # the daemon stopped: its scheduling is undone
 
 

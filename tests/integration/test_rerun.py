@@ -14,6 +14,7 @@ import pytest
 
 from armm_server.config import ArmmConfig
 from armm_server.rerun_cli import main, recording_files
+from planner.cycle import TRACK
 from tests.conftest import config_with, lifespan_daemon, until
 from tests.integration.test_api import DOWN
 from tests.integration.test_avoidance_e2e import add_body
@@ -75,7 +76,7 @@ def test_the_rerun_saw_what_the_loop_saw(recording: Path) -> None:
 
     with open(recording, "rb") as stream:
         cycles = [json.loads(m.data) for _, _, m in make_reader(stream).iter_messages(topics=["/arms/ur10/cycles"])]
-    planned = [c for c in cycles if c["planned"] == 1]
+    planned = [c for c in cycles if c["phase"] == TRACK]
     assert sum(1 for c in planned if c["rows"] > 0) > 100
     assert all(c["other_stamp_ns"] > 0 for c in planned[10:])  # the UR5's parts, in every step
     assert all(c["target_position_m"] is not None and len(c["target_rotation"]) == 9 for c in planned)

@@ -8,13 +8,12 @@ import time
 import numpy as np
 import pytest
 
-from armm_server.arm import Arm, ArmState, CommandRefused
+from armm_server.arm import Arm, ArmState, CommandRefused, Surroundings
 from armm_server.config import ArmmConfig, PlannerConfig
 from armm_server.events import EventLog
 from armm_server.health import Health
 from drivers.base import ArmSample, ArmSpec, LinkState
 from drivers.mock import MockArm
-from planner.avoidance import ObstacleSet
 from tests.conftest import config_with
 
 
@@ -228,13 +227,13 @@ def test_the_acceleration_bound_covers_the_time_the_last_command_was_held(config
     assert step(0.002).max() == pytest.approx(arm.dt, rel=1e-6) and arm.step_dt == pytest.approx(arm.dt)
     assert step(0.010).max() == pytest.approx(4 * arm.dt, rel=1e-6)
     assert arm.step_dt == pytest.approx(4 * arm.dt)
-    assert arm.cycle.slowing == pytest.approx(4 * arm.dt) and arm.cycle.hold == Arm.MAX_HOLD_S
+    assert arm.slowing_s == pytest.approx(4 * arm.dt) and arm.hold_s == Arm.MAX_HOLD_S
     assert arm.stats.robot_missed_periods == 3  # the robot's periods that sent no state
     step(5.0)
     assert arm.step_dt == pytest.approx(Arm.MAX_HELD_PERIODS * arm.dt)
-    assert arm.cycle.slowing == Arm.MAX_HOLD_S  # slowing is credited the hold, up to the watchdog
+    assert arm.slowing_s == Arm.MAX_HOLD_S  # slowing is credited the hold, up to the watchdog
     step(5.0)  # the same stamp again (a repeated state): one period
-    assert arm.step_dt == pytest.approx(arm.dt) and arm.cycle.slowing == pytest.approx(arm.dt)
+    assert arm.step_dt == pytest.approx(arm.dt) and arm.slowing_s == pytest.approx(arm.dt)
 
 
 def test_frame_to_command_counts_each_frame_once_from_its_arrival(config: ArmmConfig) -> None:
@@ -244,7 +243,7 @@ def test_frame_to_command_counts_each_frame_once_from_its_arrival(config: ArmmCo
     arm, driver = make_arm(config)
     q = np.array(arm.config.initial_q_rad)
     arrival = time.monotonic_ns() - 3_000_000  # a frame that arrived 3 ms ago
-    arm.obstacle_source = lambda _arm: (ObstacleSet([]), {}, arrival)
+    arm.obstacle_source = lambda _arm: Surroundings(world_stamp_ns=arrival)
     for _ in range(10):
         driver.push_sample(q)
         arm.on_sample(driver._samples.value)  # type: ignore[arg-type]
