@@ -7,17 +7,27 @@ WORKDIR /web
 COPY web/package.json web/package-lock.json web/.npmrc ./
 RUN npm ci
 
-FROM python:3.11-slim
-WORKDIR /app
-COPY pyproject.toml README.md ./
+# the wheel, with the compiled control cycle (a C++ compiler here only; CMake and the C++ libraries
+# it links against come from the package index, DAQP's sources through pip)
+FROM python:3.11-slim AS wheel
+RUN apt-get update && apt-get install -y --no-install-recommends g++ gcc && rm -rf /var/lib/apt/lists/*
+WORKDIR /src
+COPY pyproject.toml README.md CMakeLists.txt ./
+COPY cpp ./cpp
 COPY armm_server ./armm_server
 COPY drivers ./drivers
+COPY experiments ./experiments
 COPY planner ./planner
 COPY simulators ./simulators
 COPY web ./web
 COPY --from=console /web/node_modules ./web/node_modules
+RUN pip wheel --no-cache-dir --no-deps -w /wheels .
+
+FROM python:3.11-slim
+WORKDIR /app
+COPY --from=wheel /wheels /wheels
+RUN pip install --no-cache-dir /wheels/*.whl && rm -rf /wheels
 COPY config.yaml config.schema.json ./
-RUN pip install --no-cache-dir .
 # tokens, the first-start token (its dashboard URL is in `docker logs`) and the audit log
 VOLUME /root/.local/state/armm
 EXPOSE 8000

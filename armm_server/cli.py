@@ -20,7 +20,7 @@ from .access.roles import Role
 from .access.tokens import StateFileError, TokenStore, local_token
 from .config import ArmmConfig, ConfigError, json_schema, load_config
 from .logs import configure_logging
-from .preflight import check_state, taken
+from .preflight import check_state, compiled_step_missing, taken
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -112,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
             return _offline(args, state_dir)
         assert config is not None
         check_state(state_dir)
-        problem = taken(config, args.host, args.port)
+        problem = compiled_step_missing(config) or taken(config, args.host, args.port)
         if problem:
             print(f"armm-server: {problem}", file=sys.stderr)
             return 1

@@ -141,7 +141,7 @@ class PlannerConfig(_Section):
         "coal", description="signed distances: coal (GJK/EPA, the default) or fcl (python-fcl; depths of contacts "
                             "computed, see planner/distance.py)")
     backend: Literal["compiled", "python"] = Field(
-        "python", description="the arm's step: compiled (C++, coal and DAQP: the default) or python (the reference "
+        "compiled", description="the arm's step: compiled (C++, coal and DAQP: the default) or python (the reference "
                               "implementation, with either distance backend and either QP solver)")
 
     @model_validator(mode="after")

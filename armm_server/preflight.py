@@ -1,6 +1,7 @@
-"""What is checked before the daemon starts anything: its state files can be read, and the
-addresses it (and its simulators) will serve are free. Each problem is one sentence naming the
-file or the address and what holds it, rather than a traceback from deep in a start-up.
+"""What is checked before the daemon starts anything: the compiled step loads (when configured),
+its state files can be read, and the addresses it (and its simulators) will serve are free. Each
+problem is one sentence naming the file or the address and what holds it, rather than a
+traceback from deep in a start-up.
 
 Finding the holder of a port reads /proc (the inode of the listening socket, then which process
 has it open); on another system, or for another user's process, only the address is named.
@@ -16,6 +17,19 @@ from pathlib import Path
 from .access.audit import AuditLog
 from .access.tokens import TokenStore
 from .config import ArmmConfig
+
+
+def compiled_step_missing(config: ArmmConfig) -> str | None:
+    """Why the configured compiled step cannot load, in one line naming how to build it (None: it loads)."""
+    if config.planner.backend != "compiled":
+        return None
+    from planner.cycle import compiled_available
+
+    why = compiled_available()
+    if why is None:
+        return None
+    return (f"planner.backend is compiled but the compiled step (planner._cycle) does not load ({why}): build it "
+            "with ./scripts/run or pip install . (a C++ compiler is needed), or set planner.backend: python")
 
 
 def check_state(state_dir: Path) -> None:

@@ -1,13 +1,14 @@
-"""Two-arm planner step with obstacles (issue: obstacle-aware planning; SPEC §12).
+"""The arm's step, compiled against the Python reference, in one run (SPEC §12's planner step).
 
-The daemon's own per-cycle work — both arms' ``Arm.on_sample`` (kinematics, distances to every
-object and to the other arm, potential field, DLS or the collision QP, state machine) — timed on
-a seeded scene where both arms move near 6 boxes, so damper rows are active; beside it the
-planner's share alone (``AvoidancePlanner.pairs`` + ``step``, both arms). Each QP solver the
-daemon can be configured with, and each distance backend (coal, python-fcl), runs the same scene
-in the same process, so they can be compared as ratios. Then the step time as the number of
-obstacles grows (1, 10, 100), and, on the QP problems recorded from the scene, DAQP and OSQP
-against a naive baseline: the same QP solved from scratch by scipy.optimize (SLSQP) each step.
+A seeded scene of the daemon's own System with both arms moving near 6 boxes (damper rows
+active), the other arm's parts among each arm's obstacles, stepped at 500 Hz with the world at the
+tracker's 120 Hz: per backend (``planner.backend``: compiled, python), the time of both arms'
+whole control cycle (``Arm.on_sample``: the input built, the step, the state machine, the
+command) and of the step alone (both arms' ``step`` calls; one arm's), then the same as the
+number of obstacles grows (1, 10, 100), with the ratio python / compiled. Beside them, for the
+reference only, python-fcl against coal on the same scene, and on the QP problems recorded from
+the scene DAQP and OSQP against a naive baseline (the same QP solved from scratch by
+scipy.optimize's SLSQP each step).
 
     python -m bench.planner_step [--cycles 3000]
 """
@@ -26,9 +27,14 @@ from planner.qp import QP_SOLVERS
 from simulators.world import Motion
 from tests.scenes import Scene
 
+GOALS = {"two_arm_step_6_obstacles": "median ≤ 50 µs, p99 ≤ 100 µs (compiled)",
+         "one_arm_step_100_obstacles": "p99 ≤ 250 µs (compiled)"}
 
-def scene_with_boxes(count: int, seed: int = 7, qp_solver: str = "daqp", distance_backend: str = "coal") -> Scene:
-    scene = Scene(seed, "static", rate_hz=500, qp_solver=qp_solver, distance_backend=distance_backend)
+
+def scene_with_boxes(count: int, seed: int = 7, backend: str = "compiled", qp_solver: str = "daqp",
+                     distance_backend: str = "coal") -> Scene:
+    scene = Scene(seed, "static", rate_hz=500, qp_solver=qp_solver, distance_backend=distance_backend,
+                  backend=backend)
     rng = scene.rng
     p10 = scene.tcp("ur10")[:3, 3]
     p5 = scene.tcp("ur5")[:3, 3]
@@ -43,33 +49,40 @@ def scene_with_boxes(count: int, seed: int = 7, qp_solver: str = "daqp", distanc
     return scene
 
 
-class PlannerClock:
-    """Accumulates the time both arms spend in their planners' ``pairs`` and ``step``."""
+class StepClock:
+    """Times each arm's ``step`` calls (what the compiled extension replaces)."""
 
     def __init__(self, scene: Scene) -> None:
-        self.ns = 0
-        for arm in scene.system.local_arms.values():
-            planner = arm.planner
-            for name in ("pairs", "step"):
-                setattr(planner, name, self._timed(getattr(planner, name)))
+        self.ns = {name: 0 for name in scene.system.local_arms}
+        for name, arm in scene.system.local_arms.items():
+            arm.stepper = _Timed(arm.stepper, self.ns, name)
 
-    def _timed(self, method):
-        def timed(*args, **kwargs):
-            started = time.perf_counter_ns()
-            try:
-                return method(*args, **kwargs)
-            finally:
-                self.ns += time.perf_counter_ns() - started
-        return timed
+    def reset(self) -> None:
+        for name in self.ns:
+            self.ns[name] = 0
 
 
-def time_steps(scene: Scene, cycles: int, planner_times: list[int] | None = None) -> tuple[list[int], dict]:
+class _Timed:
+    def __init__(self, inner, ns: dict[str, int], name: str) -> None:
+        self.inner, self.ns, self.name, self.backend = inner, ns, name, inner.backend
+
+    def step(self, inp):
+        started = time.perf_counter_ns()
+        try:
+            return self.inner.step(inp)
+        finally:
+            self.ns[self.name] += time.perf_counter_ns() - started
+
+
+def time_steps(scene: Scene, cycles: int, clock: StepClock | None = None
+               ) -> tuple[list[int], dict[str, list[int]], dict]:
     arms = scene.system.local_arms
-    times, rows, qp_cycles = [], 0, 0
-    clock = PlannerClock(scene) if planner_times is not None else None
+    times: list[int] = []
+    steps: dict[str, list[int]] = {name: [] for name in arms}
+    rows, qp_cycles = 0, 0
     frame = -1
-    for step in range(cycles):
-        scene.t = step * scene.dt
+    for k in range(cycles):
+        scene.t = k * scene.dt
         if int(scene.t * 120.0) != frame:  # world frames at the tracker's 120 Hz
             frame = int(scene.t * 120.0)
             scene.publish_world()
@@ -79,13 +92,14 @@ def time_steps(scene: Scene, cycles: int, planner_times: list[int] | None = None
             arm.driver.push_sample(state.q, state.qd, state.time_s)  # type: ignore[attr-defined]
             samples[name] = arm.driver._samples.value  # type: ignore[attr-defined]
         if clock is not None:
-            clock.ns = 0
+            clock.reset()
         t0 = time.perf_counter_ns()
         for name, arm in arms.items():
             arm.on_sample(samples[name])
         times.append(time.perf_counter_ns() - t0)
-        if clock is not None and planner_times is not None:
-            planner_times.append(clock.ns)
+        if clock is not None:
+            for name in arms:
+                steps[name].append(clock.ns[name])
         for name, arm in arms.items():
             command = arm.driver.commands[-1]  # type: ignore[attr-defined]
             if command.stop:
@@ -96,15 +110,29 @@ def time_steps(scene: Scene, cycles: int, planner_times: list[int] | None = None
             if arm.last_result is not None and arm.last_result.rows:
                 rows += arm.last_result.rows
                 qp_cycles += 1
-    return times, {"qp_arm_cycles": qp_cycles, "mean_rows_when_qp": round(rows / max(qp_cycles, 1), 2)}
+    return times, steps, {"qp_arm_cycles": qp_cycles, "mean_rows_when_qp": round(rows / max(qp_cycles, 1), 2)}
+
+
+def backend_run(count: int, backend: str, cycles: int, warm: int, **scene: str) -> dict:
+    s = scene_with_boxes(count, backend=backend, **scene)
+    clock = StepClock(s)
+    times, steps, info = time_steps(s, cycles, clock)
+    both = np.sum([steps[name] for name in steps], axis=0)
+    return {"control_cycle_two_arms": percentiles_us(times[warm:]), "step_two_arms": percentiles_us(both[warm:]),
+            **{f"step_{name}": percentiles_us(v[warm:]) for name, v in steps.items()}, **info}
+
+
+def ratios(python: dict, compiled: dict) -> dict:
+    return {key: round(python[key]["median_us"] / compiled[key]["median_us"], 1)
+            for key in python if isinstance(python[key], dict) and key in compiled}
 
 
 def record_qp_problems(cycles: int) -> list[tuple]:
-    """The QP problems the scene's arms actually solved (those past the inactive-rows fast path)."""
-    scene = scene_with_boxes(6)
+    """The QP problems the reference's arms solved on the scene (those past the inactive-rows fast path)."""
+    scene = scene_with_boxes(6, backend="python")
     problems: list[tuple] = []
     for arm in scene.system.local_arms.values():
-        qp = arm.planner.qp
+        qp = arm.stepper.planner.qp  # type: ignore[attr-defined]
         solve = qp.solve
 
         def recording(J, twist, rows, bounds, lower, upper, solve=solve):
@@ -158,27 +186,27 @@ def main() -> None:
     parser.add_argument("--cycles", type=int, default=3000)
     args = parser.parse_args()
     logging.getLogger("armm").setLevel(logging.ERROR)  # the scenes' transitions are counted, not printed
-    figures: dict = {"goal": "two-arm step with 6 obstacles: median ≤ 250 µs, p99 ≤ 500 µs"}
-    for solver in QP_SOLVERS:  # the same scene with each solver, in this one run
-        planner_ns: list[int] = []
-        times, info = time_steps(scene_with_boxes(6, qp_solver=solver), args.cycles, planner_ns)
-        figures[f"two_arm_step_6_obstacles_{solver}"] = {
-            "control_cycle": percentiles_us(times[200:]), "planner_only": percentiles_us(planner_ns[200:]), **info}
-    daqp, osqp = figures["two_arm_step_6_obstacles_daqp"], figures["two_arm_step_6_obstacles_osqp"]
-    figures["median_ratio_osqp_over_daqp"] = round(osqp["control_cycle"]["median_us"]
-                                                   / daqp["control_cycle"]["median_us"], 2)
-    # the same scene (DAQP) with python-fcl answering the distances instead of coal
-    planner_ns = []
-    times, info = time_steps(scene_with_boxes(6, distance_backend="fcl"), args.cycles, planner_ns)
-    fcl_run = figures["two_arm_step_6_obstacles_daqp_fcl"] = {
-        "control_cycle": percentiles_us(times[200:]), "planner_only": percentiles_us(planner_ns[200:]), **info}
-    figures["median_ratio_fcl_over_coal"] = {part: round(fcl_run[part]["median_us"] / daqp[part]["median_us"], 2)
-                                             for part in ("control_cycle", "planner_only")}
-    scaling = {}
+    warm = 200
+    figures: dict = {"goals": GOALS}
+    runs = {backend: backend_run(6, backend, args.cycles, warm) for backend in ("compiled", "python")}
+    figures["two_arm_6_obstacles"] = {**runs, "ratio_python_over_compiled": ratios(runs["python"], runs["compiled"])}
+    scaling: dict = {}
     for count in (1, 10, 100):
-        t, info = time_steps(scene_with_boxes(count), max(600, args.cycles // 5))
-        scaling[str(count)] = {**percentiles_us(t[100:]), **info}
-    figures["two_arm_step_by_obstacle_count"] = scaling
+        cycles = max(600, args.cycles // 3)
+        by_backend = {backend: backend_run(count, backend, cycles, 100) for backend in ("compiled", "python")}
+        scaling[str(count)] = {**by_backend,
+                               "ratio_python_over_compiled": ratios(by_backend["python"], by_backend["compiled"])}
+    figures["by_obstacle_count"] = scaling
+    # the reference's own second opinions: python-fcl for the distances, OSQP for the QP
+    fcl = backend_run(6, "python", args.cycles // 2, warm, distance_backend="fcl")
+    osqp = backend_run(6, "python", args.cycles // 2, warm, qp_solver="osqp")
+    reference = runs["python"]
+    figures["reference_variants"] = {
+        "fcl": fcl, "osqp": osqp,
+        "median_ratio_fcl_over_coal": round(fcl["step_two_arms"]["median_us"]
+                                            / reference["step_two_arms"]["median_us"], 2),
+        "median_ratio_osqp_over_daqp": round(osqp["step_two_arms"]["median_us"]
+                                             / reference["step_two_arms"]["median_us"], 2)}
     figures["qp_solvers_vs_scipy"] = qp_solvers_versus_scipy(record_qp_problems(1500))
     save("planner_step", figures)
 

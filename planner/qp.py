@@ -163,7 +163,8 @@ def checked(qd: np.ndarray, optimal: bool, status: str, iterations: int, solve_t
         if lo - x > violation:
             violation = lo - x
     ok = optimal and violation <= VIOLATION_TOLERANCE
-    return QPResult(qd if ok else np.zeros(N), ok, status, iterations, solve_time_s, violation, active)
+    # (a failed solve has no active set: its iterate is whatever the solver stopped at)
+    return QPResult(qd if ok else np.zeros(N), ok, status, iterations, solve_time_s, violation, active if ok else 0)
 
 
 _DAQP_STATUS = {1: "solved", 2: "solved (soft)", -1: "infeasible", -2: "cycling", -3: "unbounded",

@@ -1,4 +1,5 @@
-# Sourced by scripts/run and scripts/test: find Python ≥ 3.11, create .venv, install the package;
+# Sourced by scripts/run and scripts/test: find Python ≥ 3.11, create .venv, install the package (and
+# build its compiled step);
 # install the console's browser libraries; install Debian packages where they are missing.
 
 # apt_install PACKAGE… — as root, or through sudo.
@@ -24,11 +25,32 @@ ensure_venv() {
   [ -n "$python" ] || { echo "Python 3.11 or newer is needed" >&2; exit 1; }
   [ -x .venv/bin/python ] || "$python" -m venv .venv
   local stamp=".venv/.installed${extras}"
-  if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ]; then
+  if [ ! -f "$stamp" ] || [ pyproject.toml -nt "$stamp" ] ||
+     [ -n "$(find CMakeLists.txt cpp -newer "$stamp" 2>/dev/null | head -n 1)" ]; then
     .venv/bin/python -m pip install --quiet --upgrade pip
-    .venv/bin/python -m pip install --quiet -e ".${extras}"
+    ensure_build_tools
+    # Built in the venv, not in an isolated environment: build/ keeps the compiled step's objects,
+    # so a reinstall after a change recompiles only what changed.
+    .venv/bin/python -m pip install --quiet --no-build-isolation --config-settings=build-dir='build/{wheel_tag}' \
+      -e ".${extras}"
     touch "$stamp"
   fi
+}
+
+# What building the compiled step (planner._cycle, CMakeLists.txt) needs: a C/C++ compiler
+# (Debian's when there is none), CMake 3.18 or newer (PyPI's when the system's is older or
+# missing), and pyproject.toml's build requirements in the venv.
+ensure_build_tools() {
+  if ! command -v g++ >/dev/null 2>&1 || ! command -v gcc >/dev/null 2>&1; then apt_install g++ gcc; fi
+  local version
+  version=$(cmake --version 2>/dev/null | head -n 1 | grep -oE '[0-9]+\.[0-9]+' | head -n 1)
+  if [ -z "$version" ] || [ "$(printf '%s\n3.18\n' "$version" | sort -V | head -n 1)" != 3.18 ]; then
+    .venv/bin/python -m pip install --quiet "cmake>=3.18"
+  fi
+  local requires
+  mapfile -t requires < <(.venv/bin/python -c 'import tomllib
+for r in tomllib.load(open("pyproject.toml", "rb"))["build-system"]["requires"]: print(r)')
+  .venv/bin/python -m pip install --quiet "${requires[@]}"
 }
 
 # The console's browser libraries, exactly as web/package-lock.json pins them, into

@@ -1,8 +1,9 @@
 """120 seeded randomised closed-loop scenes on the simulated hardware (tests/scenes.py): static
 boxes between TCP and target, boxes crossing at up to 0.3 m/s, 5 mm breathing, the other arm
 crossing, the hand intruding. Zero collisions; clearance to static obstacles ≥ r1 − 2 mm; every
-hand intrusion ends in emergency standby before its sphere is breached. The same, on fewer
-scenes, with the fcl distance backend."""
+hand intrusion ends in emergency standby before its sphere is breached (the compiled step, the
+daemon's default). The same, on fewer scenes, with the Python reference step and with the fcl
+distance backend."""
 
 from __future__ import annotations
 
@@ -52,5 +53,13 @@ def test_scenes_with_the_fcl_distance_backend() -> None:
     """The same closed loop with python-fcl answering the distances (25 of the scenes above, 5 a
     kind: the fcl backend is the second opinion, not the one the daemon runs by default)."""
     by_kind = check_safety(run_batch(25, first_seed=1000, distance_backend="fcl"))
+    for kind in ("static", "moving", "breathing", "crossing"):
+        assert all(r.reached for r in by_kind[kind]), [(r.seed, r.final_error_m) for r in by_kind[kind]]
+
+
+def test_scenes_with_the_python_reference_step() -> None:
+    """The same closed loop through the Python reference of the step (planner.backend: python),
+    on 25 of the scenes above."""
+    by_kind = check_safety(run_batch(25, first_seed=1000, backend="python"))
     for kind in ("static", "moving", "breathing", "crossing"):
         assert all(r.reached for r in by_kind[kind]), [(r.seed, r.final_error_m) for r in by_kind[kind]]

@@ -2,7 +2,8 @@
 it, started as the Dockerfile's CMD starts it (``armm-server --host … --port … --config …``), then
 /health and a move through the API. The package's own files (the dashboard, the camera rig, the
 entry points, the simulators the daemon spawns) must all be in the wheel: nothing may be found
-in the source tree by accident.
+in the source tree by accident, the compiled step included (it must load from the wheel, beside
+the pin and coal libraries it links against).
 
 The venv reaches the third-party dependencies through a path file naming this venv's
 site-packages (the machine may be offline); the project itself comes from the wheel alone.
@@ -27,8 +28,10 @@ from tests.conftest import CONFIG, ROOT, free_port
 
 def test_the_wheel_installed_outside_the_tree_serves_and_moves_an_arm(tmp_path) -> None:
     built = tmp_path / "wheel"
+    # (in the venv's build directory: the compiled step's objects from the install are reused)
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", str(ROOT),
-                    "-w", str(built)], check=True, cwd=tmp_path, capture_output=True, timeout=300)
+                    f"--config-settings=build-dir={ROOT / 'build' / '{wheel_tag}'}", "-w", str(built)], check=True,
+                   cwd=tmp_path, capture_output=True, timeout=600)
     (wheel,) = built.glob("armm-*.whl")
     env_dir = tmp_path / "venv"
     venv.create(env_dir, with_pip=True)  # ensurepip: offline
@@ -40,8 +43,10 @@ def test_the_wheel_installed_outside_the_tree_serves_and_moves_an_arm(tmp_path) 
     # its .pth files too (the robotics wheels put their modules in a prefix of their own); the
     # project itself is found first, in this venv (checked next)
     (site / "zz_dependencies.pth").write_text(f"import site; site.addsitedir({sysconfig.get_paths()['purelib']!r})\n")
-    probe = "import json, armm_server, web, simulators; print(json.dumps([m.__file__ for m in (armm_server, web, " \
-            "simulators)]))"
+    # (planner.cycle loads pinocchio and coal first: here their libraries are reached through the path
+    # file, not through the extension's RUNPATH, which names the wheels' prefix beside it)
+    probe = "import json, armm_server, web, simulators, planner.cycle, planner._cycle; " \
+            "print(json.dumps([m.__file__ for m in (armm_server, web, simulators, planner._cycle)]))"
     where = subprocess.run([str(python), "-c", probe], check=True, capture_output=True, text=True,
                            cwd=tmp_path).stdout
     assert all(path.startswith(str(env_dir)) for path in json.loads(where)), where
