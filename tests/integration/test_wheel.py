@@ -26,6 +26,20 @@ import yaml
 from tests.conftest import CONFIG, ROOT, free_port
 
 
+def dependency_path_lines() -> list[str]:
+    """A .pth file's lines that reach this venv's packages as its own .pth files do, without the
+    editable install of the project (its finder maps the project's packages onto the source tree)."""
+    deps = Path(sysconfig.get_paths()["purelib"])
+    lines = [str(deps)]
+    for pth in sorted(deps.glob("*.pth")):
+        if pth.name.startswith(("_editable_skbc_armm", "__editable__.armm")):
+            continue
+        for line in pth.read_text().splitlines():
+            if line.strip() and not line.startswith("#"):
+                lines.append(line if line.startswith(("import ", "import\t")) else str(deps / line))
+    return lines
+
+
 def test_the_wheel_installed_outside_the_tree_serves_and_moves_an_arm(tmp_path) -> None:
     built = tmp_path / "wheel"
     # (in the venv's build directory: the compiled step's objects from the install are reused)
@@ -40,9 +54,10 @@ def test_the_wheel_installed_outside_the_tree_serves_and_moves_an_arm(tmp_path) 
                                check=True, capture_output=True, text=True).stdout.strip())
     subprocess.run([str(python), "-m", "pip", "install", "--no-deps", "--no-index", "-q", str(wheel)],
                    check=True, capture_output=True, timeout=300)
-    # its .pth files too (the robotics wheels put their modules in a prefix of their own); the
-    # project itself is found first, in this venv (checked next)
-    (site / "zz_dependencies.pth").write_text(f"import site; site.addsitedir({sysconfig.get_paths()['purelib']!r})\n")
+    # its .pth files too (the robotics wheels put their modules in a prefix of their own), but the
+    # editable install of this tree, whose finder would serve the project from here; the project
+    # itself is found in this venv (checked next)
+    (site / "zz_dependencies.pth").write_text("\n".join(dependency_path_lines()) + "\n")
     # (planner.cycle loads pinocchio and coal first: here their libraries are reached through the path
     # file, not through the extension's RUNPATH, which names the wheels' prefix beside it)
     probe = "import json, armm_server, web, simulators, planner.cycle, planner._cycle; " \
