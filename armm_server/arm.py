@@ -55,6 +55,9 @@ from .safety import SeparationDistance, protective_separation
 
 # How far inside the robot's joint limits the planner stops a joint (rad)
 JOINT_LIMIT_MARGIN_RAD = 0.01
+# the target of a step that has none (every field of an input is given: the defaults' factories cost)
+_NO_GOAL, _NO_TURN = np.zeros(3), np.eye(3)
+_STILL = np.zeros(6)
 
 
 @dataclass(slots=True)
@@ -77,11 +80,6 @@ class Surroundings:
         """The name of a row of the step's input (the world's, then the other arm's parts)."""
         n = len(self.names)
         return self.names[row] if row < n else self.other_names[row - n]
-
-    @property
-    def keys(self) -> tuple[str, ...]:
-        """The turn memory's keys: each world obstacle, then the other arm as one body."""
-        return self.names if self.other is None or not len(self.others) else (*self.names, self.other)
 
 
 ObstacleSource = Callable[["Arm"], Surroundings]
@@ -209,26 +207,53 @@ def build_kinematics(config: ArmConfig) -> ArmKinematics:
                          np.array(config.joint_upper_limits_rad))
 
 
-def parts_mm(collision: ArmCollisionModel, placements: np.ndarray) -> list[dict]:
-    """The arm's parts where a step placed them (``placements``: parts × 12, each rotation
-    row-major then centre), for the console's 3D view: each capsule's axis ends and radius, the
-    tool's kind, size and pose (rotation, centre), in mm."""
-    out = []
-    for part, placed in zip(collision.parts, placements, strict=True):
-        R, c = placed[:9].reshape(3, 3), placed[9:12]
-        if part.radius > 0.0:
-            axis = R[:, 2] * part.half_length
-            out.append({"name": part.name, "kind": "capsule", "a_mm": ((c - axis) * 1e3).round(1).tolist(),
-                        "b_mm": ((c + axis) * 1e3).round(1).tolist(), "radius_mm": round(part.radius * 1e3, 1)})
-            continue
-        geometry = part.geometry
-        if hasattr(geometry, "halfSide"):
-            kind, size = "box", 2e3 * np.asarray(geometry.halfSide)
-        else:
-            kind, size = "cylinder", np.array([geometry.radius * 1e3, geometry.halfLength * 2e3])
-        out.append({"name": part.name, "kind": kind, "size_mm": size.round(1).tolist(),
-                    "center_mm": (c * 1e3).round(1).tolist(), "rotation": R.round(5).tolist()})
-    return out
+def rounded(values: np.ndarray | list[float], digits: int, scale: float = 1.0) -> list[float]:
+    """``values`` × ``scale`` rounded, as a list (the views' numbers: float arithmetic on a few
+    values costs a fraction of a numpy call)."""
+    seq = values.tolist() if isinstance(values, np.ndarray) else values
+    return [round(v * scale, digits) for v in seq]
+
+
+class PartsView:
+    """The arm's parts as the console draws them, from a step's placements (parts × 12, each
+    rotation row-major then centre), in mm: each capsule's axis ends and radius, the tool's kind,
+    size and pose. What never changes is worked out once; a view rounds all parts' numbers in a
+    few array operations (it is built at the telemetry rate)."""
+
+    def __init__(self, collision: ArmCollisionModel) -> None:
+        self.static: list[dict] = []
+        self.capsules: list[int] = []
+        self.tools: list[int] = []
+        half = []
+        for i, part in enumerate(collision.parts):
+            if part.radius > 0.0:
+                self.capsules.append(i)
+                half.append(part.half_length)
+                self.static.append({"name": part.name, "kind": "capsule", "radius_mm": round(part.radius * 1e3, 1)})
+                continue
+            self.tools.append(i)
+            geometry = part.geometry
+            if hasattr(geometry, "halfSide"):
+                kind, size = "box", 2e3 * np.asarray(geometry.halfSide)
+            else:
+                kind, size = "cylinder", np.array([geometry.radius * 1e3, geometry.halfLength * 2e3])
+            self.static.append({"name": part.name, "kind": kind, "size_mm": size.round(1).tolist()})
+        self._half = np.array(half)[:, None]
+
+    def __call__(self, placements: np.ndarray) -> list[dict]:
+        out = [dict(s) for s in self.static]
+        capsules = placements[self.capsules]
+        centre = capsules[:, 9:12]
+        axis = capsules[:, [2, 5, 8]] * self._half  # each capsule's local z (its rotation's third column)
+        ends_mm = (np.concatenate([centre - axis, centre + axis], axis=1) * 1e3).round(1).tolist()
+        for i, ends in zip(self.capsules, ends_mm, strict=True):
+            out[i]["a_mm"], out[i]["b_mm"] = ends[:3], ends[3:]
+        tools = placements[self.tools]
+        centres_mm = (tools[:, 9:12] * 1e3).round(1).tolist()
+        rotations = tools[:, :9].round(5).reshape(-1, 3, 3).tolist()
+        for i, centre_mm, rotation in zip(self.tools, centres_mm, rotations, strict=True):
+            out[i]["center_mm"], out[i]["rotation"] = centre_mm, rotation
+        return out
 
 
 def tool_shape(config: ArmConfig) -> ToolShape | None:
@@ -321,6 +346,7 @@ class Arm:
         self._kin = build_kinematics(config)  # for IK and the views; the step has its own
         self.limits, self.gains, self.avoid = planner_terms(config, planner)
         self.collision = build_collision_model(config, self._kin)  # the parts' shapes (their placements: self.out)
+        self.parts_view = PartsView(self.collision)
         self.stepper = arm_cycle(config, planner)
         self.obstacle_source: ObstacleSource = lambda arm: NOTHING_AROUND
         self.surroundings = NOTHING_AROUND
@@ -360,15 +386,15 @@ class Arm:
         self.silence_s = max(0.1, 20 * self.dt)
         # The turn memory (the one thing a step hands the next) by key, and the keys it is indexed by.
         self._turn_keys: tuple[str, ...] = ()
+        self._turn_names: tuple[str, ...] | None = None  # the names the keys were last built from (by identity)
+        self._turn_other: str | None = None
         self.turns = np.zeros(0, dtype=np.int8)
         q0 = np.array(config.initial_q_rad)
         # This cycle's step: what it was given and what it answered (a recording keeps both).
         self.input = CycleInput(PLACE, q0, np.zeros(6), 0, self.dt, self.dt, self.dt, np.zeros(6), 0.0)
         self.out: CycleOutput = self.stepper.step(self.input)
         self.last_result: CycleOutput | None = None  # the last cycle that planned a command (TRACK, RETREAT)
-        self.part_velocities = np.zeros((len(self.collision.parts), 3))  # of the part centres, m/s
-        self._part_centres = self.out.parts[:, 9:12]
-        self._parts_stamp_ns = 0
+        self.part_velocities = self.out.part_velocities  # of the part centres, m/s
         health.register(self.component, max_silence_s=max(0.5, 50 * self.dt))
 
     @property
@@ -566,9 +592,9 @@ class Arm:
                 inp.phase, inp.qd_prev = again, self.qd_command
                 out = self.stepper.step(inp)
                 phase = again
-        self.input, self.out = inp, out
+        self.out = out
         self.turns = out.turns
-        self._placed(out, sample.arrival_ns)
+        self.part_velocities = out.part_velocities  # what the other arm feeds forward
         if phase == TRACK:
             self._track(sample, out)
         elif phase == RETREAT:
@@ -601,31 +627,32 @@ class Arm:
         return HOLD
 
     def _cycle_input(self, phase: int, sample: ArmSample, around: Surroundings) -> CycleInput:
-        keys = around.keys
-        if keys != self._turn_keys:  # another set of obstacles: carry each side remembered by its name
-            remembered = dict(zip(self._turn_keys, self.turns.tolist(), strict=True))
-            self.turns = np.array([remembered.get(k, 0) for k in keys], dtype=np.int8)
-            self._turn_keys = keys
+        names, other = around.names, around.other if len(around.others) else None
+        if names is not self._turn_names or other != self._turn_other:
+            keys = names if other is None else (*names, other)
+            if keys != self._turn_keys:  # another set of obstacles: carry each side remembered by its name
+                remembered = dict(zip(self._turn_keys, self.turns.tolist(), strict=True))
+                self.turns = np.array([remembered.get(k, 0) for k in keys], dtype=np.int8)
+                self._turn_keys = keys
+            self._turn_names, self._turn_other = names, other
         others = around.others
-        if len(others) and others[0, KEY] != len(around.names):
-            others[:, KEY] = len(around.names)  # the other arm: one body to go around, the last key
+        if len(others) and others[0, KEY] != len(names):
+            others[:, KEY] = len(names)  # the other arm: one body to go around, the last key
+        # one input, filled anew each cycle (its fields' defaults and a new object cost more than
+        # the assignments); the parts' placement before is the last step's
+        inp = self.input
+        inp.parts_before, inp.parts_before_ns = self.out.parts, inp.stamp_ns
+        inp.phase, inp.q, inp.qd, inp.stamp_ns = phase, sample.q, sample.qd, sample.arrival_ns
+        inp.dt, inp.hold, inp.slowing = self.step_dt, self.hold_s, self.slowing_s
+        inp.qd_prev, inp.latency_s = self.qd_command, self.latency_s
+        inp.obstacles, inp.others, inp.turns = around.obstacles, others, self.turns
         target = self.target
         if phase == TRACK and target is not None:
-            speed = math.nan if target.max_speed is None else target.max_speed
-            return CycleInput(phase, sample.q, sample.qd, sample.arrival_ns, self.step_dt, self.hold_s,
-                              self.slowing_s, self.qd_command, self.latency_s, target.p_g, target.R_g, speed,
-                              around.obstacles, others, self.turns)
-        return CycleInput(phase, sample.q, sample.qd, sample.arrival_ns, self.step_dt, self.hold_s, self.slowing_s,
-                          self.qd_command, self.latency_s, obstacles=around.obstacles, others=others,
-                          turns=self.turns)
-
-    def _placed(self, out: CycleOutput, stamp_ns: int) -> None:
-        """The parts' velocities from their last two placements (what the other arm feeds forward)."""
-        centres = out.parts[:, 9:12]
-        if self._parts_stamp_ns and stamp_ns > self._parts_stamp_ns:
-            self.part_velocities = (centres - self._part_centres) * (1e9 / (stamp_ns - self._parts_stamp_ns))
-        self._part_centres = centres
-        self._parts_stamp_ns = stamp_ns
+            inp.p_g, inp.R_g = target.p_g, target.R_g
+            inp.max_speed = math.nan if target.max_speed is None else target.max_speed
+        else:
+            inp.p_g, inp.R_g, inp.max_speed = _NO_GOAL, _NO_TURN, math.nan
+        return inp
 
     JOINT_LIMIT_MARGIN_RAD = JOINT_LIMIT_MARGIN_RAD
     MAX_HELD_PERIODS = 4
@@ -780,18 +807,18 @@ class Arm:
         out = self.out
         pose = out.tcp
         q = self.sample.q if self.sample is not None else self.input.q
-        qd = self.sample.qd if self.sample is not None else np.zeros(6)
+        qd = self.sample.qd if self.sample is not None else _STILL
         return {
             "name": self.name,
             "model": self.config.model,
             "tool": self.config.tool.kind,
             "state": str(self.state),
             "reason": self.reason,
-            "q_rad": np.round(q, 6).tolist(),
-            "qd_rad_s": np.round(qd, 6).tolist(),
+            "q_rad": rounded(q, 6),
+            "qd_rad_s": rounded(qd, 6),
             "sample_ns": None if self.sample is None else int(self.sample.arrival_ns),
-            "tcp": {"position_mm": (pose[:3, 3] * 1e3).round(3).tolist(),
-                    "rotvec_rad": matrix_to_rotvec(pose[:3, :3]).round(6).tolist()},
+            "tcp": {"position_mm": rounded(pose[:3, 3], 3, 1e3),
+                    "rotvec_rad": rounded(matrix_to_rotvec(pose[:3, :3]), 6)},
             "target": None if self.target_request is None else self.target_request.as_dict(),
             "target_seq": self.target_seq,
             "owner": None if self.owner is None else {"holder": self.owner, "purpose": self.owner_purpose},
@@ -807,34 +834,34 @@ class Arm:
         out = self.as_dict()
         last = self.out
         step = self.last_result
-        out["links_mm"] = (last.joints * 1e3).round(2).tolist()
-        out["parts"] = parts_mm(self.collision, last.parts)
+        out["links_mm"] = [rounded(point, 2, 1e3) for point in last.joints]
+        out["parts"] = self.parts_view(last.parts)
         out["base_mm"] = list(self.config.base.position_mm)
         clearances: dict[str, float] = {}  # per obstacle within the pairs' range: its nearest part
         for _, other, d in self.pair_names(last):
-            if d < clearances.get(other, float("inf")):
+            if d < clearances.get(other, math.inf):
                 clearances[other] = d
         out["clearances_mm"] = {k: round(v * 1e3, 2) for k, v in clearances.items()}
         closest = None
         if last.closest >= 0:
-            values = last.pair_values[last.closest]
+            values = last.pair_values[last.closest].tolist()
             closest = {"part": self.collision.parts[int(last.pair_part[last.closest])].name,
                        "other": self.surroundings.name_of(int(last.pair_obstacle[last.closest])),
-                       "distance_mm": round(float(values[0]) * 1e3, 2),
-                       "p_r_mm": (values[1:4] * 1e3).round(2).tolist(), "p_n_mm": (values[4:7] * 1e3).round(2).tolist()}
+                       "distance_mm": round(values[0] * 1e3, 2),
+                       "p_r_mm": rounded(values[1:4], 2, 1e3), "p_n_mm": rounded(values[4:7], 2, 1e3)}
         out["closest_pair"] = closest
-        hand_mm = None if not np.isfinite(self.hand_distance) else round(self.hand_distance * 1e3, 1)
+        hand_mm = None if not math.isfinite(self.hand_distance) else round(self.hand_distance * 1e3, 1)
         clearance = self.min_clearance_m
-        out["min_clearance_mm"] = None if not np.isfinite(clearance) else round(clearance * 1e3, 2)
+        out["min_clearance_mm"] = None if not math.isfinite(clearance) else round(clearance * 1e3, 2)
         out["hand"] = {"distance_mm": hand_mm, "trigger_mm": round(self.separation.total_m * 1e3, 1)}
         out["planner"] = None if step is None else {
-            "v_a_mm_s": (step.v_a * 1e3).round(3).tolist(),
-            "v_r_mm_s": (step.v_r * 1e3).round(3).tolist(),
-            "v_e_mm_s": (step.v_e * 1e3).round(3).tolist(),
-            "omega_rad_s": step.omega.round(5).tolist(),
-            "qd_cmd_rad_s": step.qd.round(5).tolist(),
+            "v_a_mm_s": rounded(step.v_a, 3, 1e3),
+            "v_r_mm_s": rounded(step.v_r, 3, 1e3),
+            "v_e_mm_s": rounded(step.v_e, 3, 1e3),
+            "omega_rad_s": rounded(step.omega, 5),
+            "qd_cmd_rad_s": rounded(step.qd, 5),
             "position_error_mm": round(step.position_error * 1e3, 3),
-            "angle_error_deg": round(float(np.rad2deg(step.angle_error)), 4),
+            "angle_error_deg": round(math.degrees(step.angle_error), 4),
             "turn": self.turn_sides(),
             "rows": step.rows,
             "active_rows": step.active_rows,

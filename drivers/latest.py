@@ -26,9 +26,11 @@ class Latest(Generic[T]):
     def value(self) -> T | None:
         return self._value
 
-    def publish(self, value: T) -> int:
+    def publish(self, value: T, superseded: int = 0) -> int:
+        """``value`` the newest; ``superseded``: how many older values came with it that no reader
+        will see (they count in the version, so a reader counts them as skipped)."""
         self._value = value
-        self._version += 1
+        self._version += 1 + superseded
         changed, self._changed = self._changed, asyncio.Event()
         changed.set()
         return self._version

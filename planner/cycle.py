@@ -24,7 +24,7 @@ step over them.
 
 Obstacles are rows of ``ROW`` float64 (one layout for the daemon's shared world, the other
 arm's parts and the step): kind (:data:`BOX`, :data:`SPHERE`, :data:`CAPSULE`,
-:data:`CYLINDER`), hand, lost, centre (3, {G}), rotation (9, row-major), size (3: a box's half
+:data:`CYLINDER`), hand, lost, rotation (9, row-major), centre (3, {G}), size (3: a box's half
 extents; a sphere's radius; a capsule's or cylinder's radius and half length), top height z_max
 (for the tangent of Algorithm 2b), velocity (3), the radius of a sphere about the centre that
 holds it (the broadphase), reciprocal (a part of the other arm whose planner keeps its rows
@@ -62,8 +62,8 @@ PHASES = ("place", "hold", "track", "retreat")
 
 BOX, SPHERE, CAPSULE, CYLINDER = 0.0, 1.0, 2.0, 3.0
 KIND, HAND, LOST = 0, 1, 2
-CENTER = slice(3, 6)
-ROTATION = slice(6, 15)
+ROTATION = slice(3, 12)  # (rotation then centre: the order of a part's placement, planner.cycle's parts)
+CENTER = slice(12, 15)
 SIZE = slice(15, 18)
 Z_MAX = 18
 VELOCITY = slice(19, 22)
@@ -75,6 +75,7 @@ ROW = 25
 LEFT, RIGHT = 1, -1  # a turn memory's values (0: none)
 
 NO_ROWS = np.zeros((0, ROW))
+NO_PARTS = np.zeros((0, 12))
 
 
 def obstacle_row(kind: float, center: np.ndarray, rotation: np.ndarray, size: tuple[float, float, float] | np.ndarray,
@@ -86,26 +87,28 @@ def obstacle_row(kind: float, center: np.ndarray, rotation: np.ndarray, size: tu
     out[HAND] = float(is_hand)
     out[LOST] = float(lost)
     out[CENTER] = center
-    R = np.asarray(rotation, dtype=float).reshape(3, 3)
-    out[ROTATION] = R.ravel()
+    out[ROTATION] = np.ravel(rotation)
     out[SIZE] = size
     if velocity is not None:
         out[VELOCITY] = velocity
     out[RECIPROCAL] = float(reciprocal)
     out[KEY] = key
-    out[Z_MAX], out[BOUND] = top_and_bound(kind, np.asarray(center, dtype=float), R, out[SIZE])
+    out[Z_MAX], out[BOUND] = top_and_bound(kind, out[CENTER], out[ROTATION].reshape(3, 3), out[SIZE])
     return out
 
 
 def top_and_bound(kind: float, center: np.ndarray, R: np.ndarray, size: np.ndarray) -> tuple[float, float]:
     """(z_max, bounding radius) of a shape: a box's top from its axes, a sphere's and a part's
     from its bounding sphere (what the potential field's tangent takes as "above it")."""
+    a, b, c = size.tolist()
+    z = float(center[2])
     if kind == BOX:
-        return float(center[2] + np.abs(R[2]) @ size), float(np.linalg.norm(size))
+        r0, r1, r2 = R[2].tolist()
+        return z + (abs(r0) * a + abs(r1) * b + abs(r2) * c), math.sqrt(a * a + b * b + c * c)
     if kind == SPHERE:
-        return float(center[2] + size[0]), float(size[0])
-    bound = float(size[0] + size[1]) if kind == CAPSULE else float(np.hypot(size[0], size[1]))
-    return float(center[2] + bound), bound
+        return z + a, a
+    bound = a + b if kind == CAPSULE else math.hypot(a, b)
+    return z + bound, bound
 
 
 def box_row(center: np.ndarray, rotation: np.ndarray, half_extents: np.ndarray, velocity: np.ndarray | None = None,
@@ -166,6 +169,10 @@ class CycleInput:
     obstacles: np.ndarray = field(default_factory=lambda: NO_ROWS)
     others: np.ndarray = field(default_factory=lambda: NO_ROWS)
     turns: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int8))
+    # where the last step placed the parts (its output's ``parts``), from the robot state of
+    # ``parts_before_ns``: the parts' velocities are the finite differences (none: zero)
+    parts_before: np.ndarray = field(default_factory=lambda: NO_PARTS)
+    parts_before_ns: int = 0
 
 
 QP_STATUSES = ("free space", "rows inactive", "solved", "solved, acceleration limit relaxed")
@@ -204,6 +211,7 @@ class CycleOutput:
     lost_gap: float  # ... and a lower bound of its distance
     turns: np.ndarray  # the turn memory after this cycle
     parts: np.ndarray  # (parts × 12): each part's rotation (row-major) and centre, {G}
+    part_velocities: np.ndarray  # (parts × 3): of their centres, from the placement before (m/s)
     tcp: np.ndarray  # 4×4
     joints: np.ndarray  # (8 × 3): joints 1–6, the flange, the TCP — a polyline of the arm
 
@@ -325,6 +333,9 @@ class PythonCycle:
                     break
         placements = collision.placements
         parts = np.concatenate([placements[:, :3, :3].reshape(-1, 9), placements[:, :3, 3]], axis=1)
+        velocities = np.zeros((len(parts), 3))
+        if len(inp.parts_before) and inp.parts_before_ns > 0 and inp.stamp_ns > inp.parts_before_ns:
+            velocities = (parts[:, 9:12] - inp.parts_before[:, 9:12]) * (1e9 / (inp.stamp_ns - inp.parts_before_ns))
         zero3 = np.zeros(3)
         if result is None:
             qd, v_a, v_r, v_e, omega = np.zeros(6), zero3, zero3, zero3, zero3
@@ -344,7 +355,7 @@ class PythonCycle:
                            float(position_error), float(angle_error), bool(reached), min_distance, closest, pair_part,
                            pair_obstacle, pair_values, int(rows_used), int(active), bool(ok), status, int(iterations),
                            A, b, lower, upper, float(hand_distance), lost_obstacle, lost_gap, turns, parts,
-                           kin.tcp_pose().copy(), joints)
+                           velocities, kin.tcp_pose().copy(), joints)
 
 
 def _key(k: int) -> str:

@@ -16,11 +16,15 @@ from armm_server.config import load_config
 from planner.cycle import (
     BOX,
     CAPSULE,
+    CENTER,
     CYLINDER,
+    HAND,
     HOLD,
     KEY,
+    KIND,
     PLACE,
     RETREAT,
+    SIZE,
     SPHERE,
     TRACK,
     ArmDescription,
@@ -114,10 +118,10 @@ def random_input(rng: np.random.Generator, d: ArmDescription, place: Placer, cas
     n = {"free": 0, "near": 3, "crowded": 12, "penetrating": 4, "hand": 3}.get(case, int(rng.integers(0, 6)))
     obstacles = random_rows(rng, n, parts, tcp, hands=case == "hand" or rng.random() < 0.2)
     if case == "penetrating" and len(obstacles):  # an obstacle right on a part
-        obstacles[0, 3:6] = parts[int(rng.integers(len(parts))), 9:12]
+        obstacles[0, CENTER] = parts[int(rng.integers(len(parts))), 9:12]
     if case == "hand" and len(obstacles):
-        obstacles[0, 1] = 1.0
-        obstacles[0, 0], obstacles[0, 15:18] = SPHERE, (0.1, 0.0, 0.0)
+        obstacles[0, HAND] = 1.0
+        obstacles[0, KIND], obstacles[0, SIZE] = SPHERE, (0.1, 0.0, 0.0)
     others = random_others(rng, parts, tcp, len(obstacles)) if rng.random() < 0.5 else np.zeros((0, 25))
     keys = len(obstacles) + (1 if len(others) else 0)
     turns = rng.choice(np.array([-1, 0, 0, 1], dtype=np.int8), size=keys)
@@ -129,6 +133,10 @@ def random_input(rng: np.random.Generator, d: ArmDescription, place: Placer, cas
     target = tcp[:3, 3] + rng.normal(scale=0.2, size=3)
     R_g = random_rotation(rng, 0.5) @ tcp[:3, :3]
     speed = math.nan if rng.random() < 0.7 else float(rng.uniform(0.01, 0.4))
-    return CycleInput(phase, q, qd_prev + rng.normal(scale=0.01, size=6), int(rng.integers(1, 2**62)), dt,
+    stamp = int(rng.integers(10**9, 2**62))
+    before, before_ns = np.zeros((0, 12)), 0  # the parts where the step before placed them (or nowhere yet)
+    if rng.random() < 0.8:
+        before, before_ns = parts + rng.normal(scale=1e-3, size=parts.shape), stamp - int(rng.integers(-10**6, 10**7))
+    return CycleInput(phase, q, qd_prev + rng.normal(scale=0.01, size=6), stamp, dt,
                       float(rng.uniform(dt, 0.1)), float(rng.uniform(dt, 0.1)), qd_prev, float(rng.uniform(0, 0.05)),
-                      target, R_g, speed, obstacles, others, turns)
+                      target, R_g, speed, obstacles, others, turns, before, before_ns)

@@ -17,6 +17,10 @@ from planner.distance import ArmCollisionModel
 from ..arm import Surroundings
 from .shm import ArmGeometryReader
 
+# the columns of a row that take a placement's 12 values (rotation row-major, then the centre)
+_PLACEMENT = slice(ROTATION.start, CENTER.stop)
+assert CENTER.start == ROTATION.stop
+
 
 class OtherArmParts:
     def __init__(self, name: str, model: ArmCollisionModel) -> None:
@@ -34,6 +38,7 @@ class OtherArmParts:
             rows[i, BOUND] = part.bound_radius
         self.rows = rows
         self._bounds = rows[:, BOUND].copy()
+        self._reciprocal = False
 
     def seen_by(self, around: Surroundings, placements: np.ndarray, velocities: np.ndarray, honours_rows: bool,
                 stamp_ns: int) -> None:
@@ -42,18 +47,22 @@ class OtherArmParts:
         around.other_names, around.other = self.names, self.name
         around.other_stamp_ns, around.other_honours_rows = stamp_ns, honours_rows
 
-    def read_by(self, around: Surroundings, reader: ArmGeometryReader) -> None:
-        """... as its process last published them (nothing if it never placed them)."""
-        if reader.read():
-            values = reader.values
-            self.seen_by(around, values[:, 0:12], values[:, 12:15], reader.honours_rows, reader.stamp_ns)
+    def read_by(self, around: Surroundings, reader: ArmGeometryReader) -> bool:
+        """... as its process last published them; False (``around`` unchanged) when it has not
+        placed them (yet, or since its process ended)."""
+        if not reader.read():
+            return False
+        values = reader.values
+        self.seen_by(around, values[:, 0:12], values[:, 12:15], reader.honours_rows, reader.stamp_ns)
+        return True
 
     def update(self, placements: np.ndarray, velocities: np.ndarray, honours_rows: bool) -> np.ndarray:
         """The rows at a new placement (``placements``: parts × 12, rotation row-major and centre)."""
         rows = self.rows
-        rows[:, ROTATION] = placements[:, 0:9]
-        rows[:, CENTER] = placements[:, 9:12]
+        rows[:, _PLACEMENT] = placements  # (a row's centre and rotation sit side by side, as in a placement)
         rows[:, VELOCITY] = velocities
-        rows[:, Z_MAX] = placements[:, 11] + self._bounds
-        rows[:, RECIPROCAL] = 1.0 if honours_rows else 0.0
+        np.add(placements[:, 11], self._bounds, out=rows[:, Z_MAX])
+        if honours_rows != self._reciprocal:
+            rows[:, RECIPROCAL] = 1.0 if honours_rows else 0.0
+            self._reciprocal = honours_rows
         return rows

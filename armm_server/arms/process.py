@@ -42,6 +42,7 @@ import numpy as np
 from drivers.base import DriverContext
 from drivers.registry import driver_class
 from drivers.threads import normal_priority
+from planner.cycle import NO_ROWS
 
 from ..arm import Arm, CommandRefused, Surroundings, arm_spec, build_collision_model
 from ..config import ArmmConfig
@@ -175,6 +176,7 @@ class ArmProcess:
         for other, block in spec.others.items():
             parts = OtherArmParts(other, build_collision_model(config.arms[other]))
             self.others.append((ArmGeometryReader(block, len(parts.names)), parts))
+        self._around = Surroundings()
         self.arm.obstacle_source = self._obstacles
         self.arm.on_stepped = self._after_step
         self.arm.on_transition = self._send_status
@@ -186,14 +188,18 @@ class ArmProcess:
         self.realtime = RealtimeStatus(requested=bool(spec.realtime.get("enabled")))
         self.crashed: str | None = None
         self._cycles = 0
+        self._started_ns = time.monotonic_ns()
 
     # ---- the step's inputs and outputs ---------------------------------------------------------
 
     def _obstacles(self, arm: Arm) -> Surroundings:
-        rows, names, stamp_ns = self.world.read()
-        around = Surroundings(rows, names, world_stamp_ns=stamp_ns)
+        """The arm's surroundings this cycle: one object, refreshed from the shared blocks."""
+        around = self._around
+        around.obstacles, around.names, around.world_stamp_ns = self.world.read()
         for reader, parts in self.others:  # (one other arm)
-            parts.read_by(around, reader)
+            if not parts.read_by(around, reader):
+                around.others, around.other_names, around.other = NO_ROWS, (), None
+                around.other_stamp_ns, around.other_honours_rows = 0, False
         return around
 
     def _after_step(self, sample: Any) -> None:
@@ -395,6 +401,8 @@ class ArmProcess:
     async def _cycles_forever(self) -> None:
         arm = self.arm
         driver = arm.driver
+        if hasattr(driver, "set_sample_handler"):
+            return await self._cycles_pushed(driver)
         while True:
             try:
                 async with asyncio.timeout(arm.silence_s):
@@ -407,6 +415,36 @@ class ArmProcess:
             arm.on_sample(sample)
 
 
+    async def _cycles_pushed(self, driver: Any) -> None:
+        """The loop of a driver that hands each state over from its socket's callback: the step
+        runs there, and this task only watches for silence (a stream silent for ``silence_s``)
+        and for a step that raised (re-raised here, so the loop fails as the awaiting one does)."""
+        arm = self.arm
+        failed: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+
+        def step(sample: Any) -> None:
+            if failed.done():
+                return
+            try:
+                arm.on_sample(sample)
+            except Exception as exc:  # the driver's callback must not raise: the loop fails below
+                failed.set_exception(exc)
+
+        driver.set_sample_handler(step)
+        try:
+            check_s = arm.silence_s / 4
+            while True:
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(asyncio.shield(failed), check_s)
+                last = driver.last_sample
+                since_ns = time.monotonic_ns() - (last.arrival_ns if last is not None else self._started_ns)
+                if since_ns > arm.silence_s * 1e9:
+                    arm._on_silence()
+                    self._send_status()
+        finally:
+            driver.set_sample_handler(None)
+
+
 def main(spec: ArmProcessSpec, conn: Connection) -> None:
     """The arm process's entry point (multiprocessing target)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
@@ -415,10 +453,17 @@ def main(spec: ArmProcessSpec, conn: Connection) -> None:
     configure_logging(spec.log_level)
     code = 1
     try:
-        code = asyncio.run(ArmProcess(spec, conn).run())
+        run = asyncio.run
+        with contextlib.suppress(ImportError):  # uvloop (uvicorn's): a turn of the loop costs a fraction of asyncio's
+            import uvloop
+
+            run = uvloop.run
+        code = run(ArmProcess(spec, conn).run())
     except BaseException:
         traceback.print_exc()
         with contextlib.suppress(Exception):
             conn.send(("failed", traceback.format_exc(limit=5)))
     sys.exit(code)
+
+
 

@@ -58,7 +58,7 @@ class SeqlockBlock:
 
     @property
     def generation(self) -> int:
-        return int(self.generation_view[0])
+        return self.generation_view.item()
 
     def begin_write(self) -> int:
         g = int(self.generation_view[0]) | 1  # odd: a write in progress
@@ -207,7 +207,7 @@ class WorldReader:
             if g1 & 1:
                 self.torn_retries += 1
                 continue
-            count, names_version, stamp_ns, names_length = (int(v) for v in self._ints)
+            count, names_version, stamp_ns, names_length = self._ints.tolist()
             count = min(max(count, 0), self.layout.capacity)
             np.copyto(self._copy[:count], self._records[:count])
             names_raw = None
@@ -312,7 +312,7 @@ class ArmGeometryReader:
             if g1 & 1:
                 self.torn_retries += 1
                 continue
-            placed, honours, stamp_ns, _parts = (int(v) for v in self._ints)
+            placed, honours, stamp_ns, _parts = self._ints.tolist()
             np.copyto(self.values, self._values)
             if self.block.generation == g1:
                 break

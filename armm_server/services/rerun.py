@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 from mcap.reader import make_reader
 
-from planner.cycle import KEY, PLACE, RETREAT, TRACK, CycleInput, CycleOutput
+from planner.cycle import KEY, NO_PARTS, PLACE, RETREAT, TRACK, CycleInput, CycleOutput
 
 from ..arm import Surroundings, arm_cycle, build_collision_model
 from ..arms.cycles import unpack_turns
@@ -157,7 +157,7 @@ class _ArmRerun:
         # what the other arm avoided: this arm as it was (the recorded configuration), placed from
         # every recorded state in order by the step the loop ran
         self._placing = arm_cycle(recorded.arms[name], recorded.planner)
-        self._placed: tuple[np.ndarray, int] | None = None  # the last placement's centres and stamp
+        self._placed: tuple[np.ndarray, int] | None = None  # the last placement and its stamp
         self.snapshots: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # arrival → (placements, velocities)
         self._snapshot_order: deque[int] = deque()
         self.placed_up_to = 0  # arrival_ns of the last state placed
@@ -173,14 +173,12 @@ class _ArmRerun:
         arrival = cycle["arrival_ns"]
         if arrival <= self.placed_up_to:
             return
-        q = np.array(cycle["q_rad"])
         zeros = np.zeros(6)
-        parts = self._placing.step(CycleInput(PLACE, q, zeros, arrival, 0.002, 0.1, 0.002, zeros, 0.0)).parts
-        velocities = np.zeros((len(parts), 3))
-        if self._placed is not None and arrival > self._placed[1]:
-            velocities = (parts[:, 9:12] - self._placed[0]) * (1e9 / (arrival - self._placed[1]))
-        self._placed = (parts[:, 9:12].copy(), arrival)
-        self.snapshots[arrival] = (parts, velocities)
+        before, before_ns = self._placed if self._placed is not None else (NO_PARTS, 0)
+        out = self._placing.step(CycleInput(PLACE, np.array(cycle["q_rad"]), zeros, arrival, 0.002, 0.1, 0.002,
+                                            zeros, 0.0, parts_before=before, parts_before_ns=before_ns))
+        self._placed = (out.parts, arrival)
+        self.snapshots[arrival] = (out.parts, out.part_velocities)
         self._snapshot_order.append(arrival)
         if len(self._snapshot_order) > _KEPT_SNAPSHOTS:
             self.snapshots.pop(self._snapshot_order.popleft(), None)

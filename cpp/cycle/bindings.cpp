@@ -1,7 +1,7 @@
 // planner._cycle: the compiled step, called as `Cycle(...).step(CycleInput) -> CycleOutput`.
 //
 // The input is read straight off planner.cycle.CycleInput (its attributes, numpy arrays), the
-// step runs without the GIL, and the output is an object with CycleOutput's attributes whose
+// step runs, and the output is an object with CycleOutput's attributes whose
 // arrays are read-only views of its own memory: one call, no copies but the rows' offsets.
 #include <nanobind/nanobind.h>
 #include <nanobind/ndarray.h>
@@ -38,17 +38,19 @@ Array<double> doubles(nb::handle value, const char* name, size_t size) {
   return array;
 }
 
-Array<double> rows_of(nb::handle value, const char* name) {
+Array<double> rows_of_width(nb::handle value, const char* name, size_t width) {
   Array<double> array;
   if (!nb::try_cast(value, array)) {
     nb::object converted = nb::module_::import_("numpy").attr("ascontiguousarray")(value, "dtype"_a = "float64");
     array = nb::cast<Array<double>>(converted);
   }
-  if (array.size() != 0 && (array.ndim() != 2 || array.shape(1) != row::WIDTH)) {
-    throw nb::value_error((std::string(name) + ": rows of " + std::to_string(row::WIDTH) + " values expected").c_str());
+  if (array.size() != 0 && (array.ndim() != 2 || array.shape(1) != width)) {
+    throw nb::value_error((std::string(name) + ": rows of " + std::to_string(width) + " values expected").c_str());
   }
   return array;
 }
+
+Array<double> rows_of(nb::handle value, const char* name) { return rows_of_width(value, name, row::WIDTH); }
 
 template <int N>
 Eigen::Matrix<double, N, 1> vec(const Array<double>& a) {
@@ -69,12 +71,14 @@ Vec6 vec6(nb::handle value, const char* name) { return vec<6>(doubles(value, nam
 
 // The attribute names of CycleInput, made once.
 struct Names {
-  nb::object phase, q, qd, dt, hold, slowing, qd_prev, latency_s, p_g, R_g, max_speed, obstacles, others, turns;
+  nb::object phase, q, qd, dt, hold, slowing, qd_prev, latency_s, p_g, R_g, max_speed, obstacles, others, turns,
+      stamp_ns, parts_before, parts_before_ns;
   Names()
       : phase(nb::str("phase")), q(nb::str("q")), qd(nb::str("qd")), dt(nb::str("dt")), hold(nb::str("hold")),
         slowing(nb::str("slowing")), qd_prev(nb::str("qd_prev")), latency_s(nb::str("latency_s")),
         p_g(nb::str("p_g")), R_g(nb::str("R_g")), max_speed(nb::str("max_speed")), obstacles(nb::str("obstacles")),
-        others(nb::str("others")), turns(nb::str("turns")) {}
+        others(nb::str("others")), turns(nb::str("turns")), stamp_ns(nb::str("stamp_ns")),
+        parts_before(nb::str("parts_before")), parts_before_ns(nb::str("parts_before_ns")) {}
 };
 
 class CompiledCycle {
@@ -116,12 +120,18 @@ class CompiledCycle {
     }
     in.turns = turns.data();
     in.n_turns = static_cast<int>(turns.size());
-    if (in.phase < PLACE || in.phase > RETREAT) throw nb::value_error("phase: one of 0 (place) … 3 (retreat)");
-    auto out = std::make_unique<Output>();
-    {
-      nb::gil_scoped_release released;
-      cycle_.step(in, *out);
+    in.stamp_ns = nb::cast<int64_t>(inp.attr(names->stamp_ns));
+    in.parts_before_ns = nb::cast<int64_t>(inp.attr(names->parts_before_ns));
+    const Array<double> before = rows_of_width(inp.attr(names->parts_before), "parts_before", 12);
+    if (before.size() != 0) {
+      if (before.shape(0) != cycle_.description().parts.size()) throw nb::value_error("parts_before: one row a part");
+      in.parts_before = before.data();
     }
+    if (in.phase < PLACE || in.phase > RETREAT) throw nb::value_error("phase: one of 0 (place) … 3 (retreat)");
+    // (The GIL is kept: the step takes tens of µs, and a loop that let it go could wait up to the
+    // interpreter's switch interval, 5 ms, to take it back from another thread.)
+    auto out = std::make_unique<Output>();
+    cycle_.step(in, *out);
     return out.release();
   }
 
@@ -258,6 +268,11 @@ NB_MODULE(_cycle, m) {
                    [](nb::handle self) {
                      const Output& o = nb::cast<Output&>(self);
                      return view(self, o.parts.data(), {o.parts.size() / 12, 12});
+                   })
+      .def_prop_ro("part_velocities",
+                   [](nb::handle self) {
+                     const Output& o = nb::cast<Output&>(self);
+                     return view(self, o.part_velocities.data(), {o.part_velocities.size() / 3, 3});
                    })
       .def_prop_ro("tcp",
                    [](nb::handle self) {

@@ -29,7 +29,7 @@ enum Phase { PLACE = 0, HOLD = 1, TRACK = 2, RETREAT = 3 };
 
 // The obstacle row (planner/cycle.py): ROW doubles, these offsets.
 namespace row {
-constexpr int KIND = 0, HAND = 1, LOST = 2, CENTER = 3, ROTATION = 6, SIZE = 15, Z_MAX = 18, VELOCITY = 19,
+constexpr int KIND = 0, HAND = 1, LOST = 2, ROTATION = 3, CENTER = 12, SIZE = 15, Z_MAX = 18, VELOCITY = 19,
               BOUND = 22, RECIPROCAL = 23, KEY = 24, WIDTH = 25;
 constexpr int BOX = 0, SPHERE = 1, CAPSULE = 2, CYLINDER = 3;
 }  // namespace row
@@ -79,6 +79,10 @@ struct Input {
   int n_others = 0;
   const int8_t* turns = nullptr;
   int n_turns = 0;
+  // the parts where the last step placed them (parts × 12, or none), and the robot states' stamps:
+  // the parts' velocities are their finite differences
+  const double* parts_before = nullptr;
+  int64_t stamp_ns = 0, parts_before_ns = 0;
 
   const double* row(int i) const {
     return i < n_obstacles ? obstacles + row::WIDTH * i : others + row::WIDTH * (i - n_obstacles);
@@ -108,6 +112,7 @@ struct Output {
   double lost_gap = 0;
   std::vector<int8_t> turns;
   std::vector<double> parts;  // parts × 12: rotation row-major, centre
+  std::vector<double> part_velocities;  // parts × 3: of their centres, m/s (zero without a placement before)
   Mat4 tcp = Mat4::Identity();
   Eigen::Matrix<double, 8, 3, Eigen::RowMajor> joints;
 };

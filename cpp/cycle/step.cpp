@@ -440,6 +440,9 @@ struct Cycle::Impl {
     }
     const int parts = geometry.parts();
     out.parts.resize(12 * parts);
+    out.part_velocities.assign(3 * parts, 0.0);
+    const bool moved = in.parts_before != nullptr && in.parts_before_ns > 0 && in.stamp_ns > in.parts_before_ns;
+    const double per_s = moved ? 1e9 / static_cast<double>(in.stamp_ns - in.parts_before_ns) : 0.0;
     for (int i = 0; i < parts; ++i) {
       const Mat3& R = geometry.rotation(i);
       const Vec3& c = geometry.center(i);
@@ -447,6 +450,7 @@ struct Cycle::Impl {
       for (int r = 0; r < 3; ++r) {
         for (int col = 0; col < 3; ++col) v[3 * r + col] = R(r, col);
         v[9 + r] = c[r];
+        if (moved) out.part_velocities[3 * i + r] = (c[r] - in.parts_before[12 * i + 9 + r]) * per_s;
       }
     }
     out.tcp.setIdentity();

@@ -13,6 +13,7 @@ import asyncio
 import contextlib
 import logging
 import socket
+from collections.abc import Callable
 
 from drivers.ur import rtde
 
@@ -129,9 +130,51 @@ class RTDEClient:
                     self._note(payload)
         return out
 
+    async def receive_flat(self) -> list[tuple]:
+        """:meth:`receive` with each package as its flat tuple of values (rtde.Recipe.unpack_flat)."""
+        output = self.output
+        assert output is not None, "handshake first"
+        out: list[tuple] = []
+        while not out:
+            for kind, payload in await self._read_packets():
+                if kind == rtde.DATA_PACKAGE and payload and payload[0] == output.recipe_id:
+                    out.append(output.unpack_flat(payload))
+                elif kind == rtde.TEXT_MESSAGE:
+                    self._note(payload)
+        return out
+
+    async def stream(self, on_states: Callable[[list[tuple]], None]) -> None:
+        """Hand each batch of output packages that arrives (their flat values, oldest first) to
+        ``on_states``, straight from the transport's callback: no task wakes up per package (at
+        500 Hz, two task switches a state were a good part of an arm process's CPU). Runs until
+        the link breaks (URConnectionError), a package does not parse (rtde.ProtocolError) or
+        ``on_states`` raises (that exception), or until cancelled; then the stream reader takes
+        the socket back (close() pauses the stream through it)."""
+        assert self.output is not None and self._reader is not None and self._writer is not None, "handshake first"
+        transport = self._writer.transport
+        done: asyncio.Future[None] = asyncio.get_running_loop().create_future()
+        original = transport.get_protocol()
+        stream = _StateStream(self, on_states, done, original)
+        # what the stream reader already holds goes first (no public way to take it: its buffer)
+        buffered = getattr(self._reader, "_buffer", None)
+        if buffered:
+            pending = bytes(buffered)
+            buffered.clear()
+            stream.data_received(pending)
+        transport.set_protocol(stream)
+        try:
+            await done
+        finally:
+            if not transport.is_closing():
+                transport.set_protocol(original)
+
     def send(self, recipe: rtde.Recipe, values: dict[str, object]) -> None:
         """Write one input data package (never waits; the transport buffers)."""
         self._send(recipe.pack(values))
+
+    def send_raw(self, package: bytes) -> None:
+        """Write one packed package (rtde.Recipe.pack_values)."""
+        self._send(package)
 
     def _send(self, data: bytes) -> None:
         if self._writer is None or self._writer.transport.is_closing():
@@ -153,6 +196,48 @@ class RTDEClient:
             message = rtde.parse_text_message(payload)
             self.messages.append(message)
             log.info("RTDE %s says [%s] %s", self.host, message[1], message[0])
+
+
+class _StateStream(asyncio.Protocol):
+    """The RTDE socket's protocol while :meth:`RTDEClient.stream` runs."""
+
+    def __init__(self, client: RTDEClient, on_states: Callable[[list[tuple]], None], done: asyncio.Future,
+                 original: asyncio.BaseProtocol) -> None:
+        self.client, self.on_states, self.done, self.original = client, on_states, done, original
+        assert client.output is not None
+        self.output = client.output
+
+    def data_received(self, data: bytes) -> None:
+        if self.done.done():
+            return
+        client, output = self.client, self.output
+        try:
+            states = []
+            for kind, payload in client._packets.feed(data):
+                if kind == rtde.DATA_PACKAGE and payload and payload[0] == output.recipe_id:
+                    states.append(output.unpack_flat(payload))
+                elif kind == rtde.TEXT_MESSAGE:
+                    client._note(payload)
+            if states:
+                self.on_states(states)
+        except Exception as exc:  # a package that does not parse, or what the receiver refused
+            if not self.done.done():
+                self.done.set_exception(exc)
+
+    def eof_received(self) -> bool:
+        return False  # the transport closes, then connection_lost
+
+    def connection_lost(self, exc: Exception | None) -> None:
+        if not self.done.done():
+            self.done.set_exception(URConnectionError(
+                f"RTDE {self.client.host}: connection {'lost: ' + str(exc) if exc else 'closed by the controller'}"))
+        self.original.connection_lost(exc)  # the stream writer's close waits on its protocol hearing of it
+
+    def pause_writing(self) -> None:
+        self.original.pause_writing()
+
+    def resume_writing(self) -> None:
+        self.original.resume_writing()
 
 
 class DashboardClient:

@@ -23,6 +23,7 @@ import asyncio
 import contextlib
 import logging
 import time
+from collections.abc import Callable
 
 import numpy as np
 
@@ -36,8 +37,21 @@ from drivers.ur.script import INPUT_RECIPE, READY, SPEED_STOP, SPEEDJ, STOP_SCRI
 
 log = logging.getLogger("armm.drivers.ur")
 
+_ZEROS = (0.0,) * 8
+
 OUTPUT_RECIPE = ["timestamp", "actual_q", "actual_qd", "target_qd", "robot_mode", "safety_mode",
                  "safety_status_bits", "runtime_state", "speed_scaling", "output_int_register_0"]
+
+
+class _Offsets:
+    """Where the fields the driver reads sit in a state package's flat values."""
+
+    __slots__ = ("q", "qd", "register", "runtime", "safety_bits", "speed_scaling", "timestamp")
+
+    def __init__(self, offsets: dict[str, int]) -> None:
+        self.timestamp, self.q, self.qd = offsets["timestamp"], offsets["actual_q"], offsets["actual_qd"]
+        self.runtime, self.register = offsets["runtime_state"], offsets["output_int_register_0"]
+        self.safety_bits, self.speed_scaling = offsets["safety_status_bits"], offsets["speed_scaling"]
 
 
 def why_stopped(state: dict) -> str:
@@ -62,13 +76,18 @@ class URArmDriver(ArmDriver):
         self._task: asyncio.Task | None = None
         self._period = 1.0 / spec.control_rate_hz
         self._command: dict[str, object] = {name: 0.0 for name in INPUT_RECIPE}
-        self.state: dict[str, object] = {}  # the last state package, as decoded
+        self._flat: tuple | None = None  # the last state package, its values in recipe order
+        self._at = _Offsets(rtde.Recipe(1, tuple(OUTPUT_RECIPE), tuple(rtde.OUTPUT_FIELDS[n] for n in OUTPUT_RECIPE)
+                                        ).offsets())
         self.reconnects = 0
         self.idle_stops = 0  # speed stops the driver sent because the daemon had gone quiet
         self._last_command_s = 0.0
         self._ready = False  # the control program runs and takes commands
         self._closing = False
         self.dropped_commands = 0  # commands that found no link to go out on
+        self._handler: Callable[[ArmSample], None] | None = None
+        self.last_sample: ArmSample | None = None  # the newest handed to the handler
+        self._backoff = Backoff(config.reconnect_min_s, config.reconnect_max_s)
 
     # ---- ArmDriver -------------------------------------------------------------------------------
 
@@ -82,8 +101,8 @@ class URArmDriver(ArmDriver):
         self._closing = True
         if self._rtde is not None:
             with contextlib.suppress(Exception):
-                self._write(SPEED_STOP, [4.0])
-                self._write(STOP_SCRIPT, [])
+                self._write(SPEED_STOP, 4.0)
+                self._write(STOP_SCRIPT)
                 await asyncio.sleep(2 * self._period)
         if self._task is not None:
             self._task.cancel()
@@ -97,27 +116,28 @@ class URArmDriver(ArmDriver):
         return await self._reader.next()
 
     def sample_waiting(self) -> bool:
-        return self._reader.waiting()
+        # (with a handler, a state is handled as it is read: one that came during a step waits in
+        # the socket, and is counted skipped when the next read brings a newer one with it)
+        return self._handler is None and self._reader.waiting()
 
     def command_velocity(self, qd: np.ndarray, acceleration: float) -> None:
-        self._write(SPEEDJ, [*np.asarray(qd, dtype=float).tolist(), float(acceleration), self._period])
+        q0, q1, q2, q3, q4, q5 = qd.tolist() if isinstance(qd, np.ndarray) else qd
+        self._write(SPEEDJ, q0, q1, q2, q3, q4, q5, float(acceleration), self._period)
 
     def stop(self, acceleration: float) -> None:
-        self._write(SPEED_STOP, [float(acceleration)])
+        self._write(SPEED_STOP, float(acceleration))
 
     # ---- link ------------------------------------------------------------------------------------
 
-    def _write(self, command: int, doubles: list[float]) -> None:
+    def _write(self, command: int, *doubles: float) -> None:
+        """One command in the control program's input registers (the int, then up to 8 doubles):
+        one package packed by the recipe's own struct, every cycle of the control loop."""
         client, recipe = self._rtde, self._input
         if client is None or recipe is None or not self._ready:
             self.dropped_commands += 1
             return
-        values = self._command
-        values["input_int_register_0"] = command
-        for i in range(8):
-            values[f"input_double_register_{i}"] = doubles[i] if i < len(doubles) else 0.0
         try:
-            client.send(recipe, values)
+            client.send_raw(recipe.pack_values(command, *doubles, *_ZEROS[len(doubles):]))
             self.link.sent += 1
             self._last_command_s = time.monotonic()
         except URConnectionError:
@@ -140,6 +160,7 @@ class URArmDriver(ArmDriver):
             await client.connect()
             await client.handshake(OUTPUT_RECIPE, c.frequency_hz, [INPUT_RECIPE])
             self._input = next(iter(client.inputs.values()))
+            self._at = _Offsets(client.output.offsets())  # type: ignore[union-attr]
             self._rtde = client
             # no pending command in the registers before the program starts reading them
             self._command.update({name: 0.0 for name in INPUT_RECIPE})
@@ -149,7 +170,7 @@ class URArmDriver(ArmDriver):
             await send_program(c.host, c.secondary_port, program, c.timeout_s)
             await self._wait_ready(client)
             self._ready = True
-            self._write(SPEED_STOP, [4.0])  # the program's watchdog counts from this first command
+            self._write(SPEED_STOP, 4.0)  # the program's watchdog counts from this first command
         except BaseException:
             await client.close()
             self._rtde = None
@@ -159,21 +180,44 @@ class URArmDriver(ArmDriver):
     async def _wait_ready(self, client: RTDEClient) -> None:
         """The program is running and says ready (output_int_register_0 = 1), within 5 s."""
         deadline = time.monotonic() + 5.0
+        at = self._at
         while time.monotonic() < deadline:
-            for state in await asyncio.wait_for(client.receive(), self.config.timeout_s):
-                self._publish(state, controllable=False)  # commands are dropped until the program runs
-                if state["runtime_state"] == rtde.RUNTIME_PLAYING and state["output_int_register_0"] == READY:
+            for flat in await asyncio.wait_for(client.receive_flat(), self.config.timeout_s):
+                self._publish(flat, controllable=False)  # commands are dropped until the program runs
+                if flat[at.runtime] == rtde.RUNTIME_PLAYING and flat[at.register] == READY:
                     return
         raise URConnectionError(f"{self.spec.name}: control program not running within 5 s")
 
-    def _publish(self, state: dict[str, object], controllable: bool = True) -> None:
-        self.state = state
-        self.link.received += 1
-        safety_bits = int(state["safety_status_bits"])  # type: ignore[call-overload]
-        self._samples.publish(ArmSample(np.array(state["actual_q"]), np.array(state["actual_qd"]),
-                                        float(state["timestamp"]), time.monotonic_ns(),  # type: ignore[arg-type]
-                                        bool(safety_bits & rtde.SAFETY_BIT_PROTECTIVE_STOP),
-                                        float(state["speed_scaling"]), controllable))  # type: ignore[arg-type]
+    @property
+    def state(self) -> dict[str, object]:
+        """The last state package, as decoded (by field name)."""
+        if self._flat is None or self._rtde is None or self._rtde.output is None:
+            return {}
+        recipe = self._rtde.output
+        out, i = {}, 1
+        for name, kind in zip(recipe.names, recipe.types, strict=True):
+            n = 6 if kind.startswith("VECTOR6") else (3 if kind == "VECTOR3D" else 1)
+            out[name] = self._flat[i] if n == 1 else tuple(self._flat[i:i + n])
+            i += n
+        return out
+
+    def _publish(self, flat: tuple, controllable: bool = True, superseded: int = 0) -> None:
+        """A state package's sample to the control task; ``superseded``: the older packages of the
+        same read, which it will never see (counted as skipped)."""
+        at = self._at
+        self._flat = flat
+        self.link.received += 1 + superseded
+        q, qd = at.q, at.qd
+        protective = bool(flat[at.safety_bits] & rtde.SAFETY_BIT_PROTECTIVE_STOP)
+        sample = ArmSample(np.array(flat[q:q + 6]), np.array(flat[qd:qd + 6]), flat[at.timestamp],
+                           time.monotonic_ns(), protective, flat[at.speed_scaling], controllable)
+        handler = self._handler
+        if handler is None:
+            self._samples.publish(sample, superseded)
+            return
+        self.link.skipped += superseded
+        self.last_sample = sample
+        handler(sample)
 
     async def _keep(self) -> None:
         """Read states while the link holds; reconnect with capped backoff when it breaks. An
@@ -200,14 +244,8 @@ class URArmDriver(ArmDriver):
         client = self._rtde
         if client is not None:
             try:
-                while True:
-                    for state in await client.receive():
-                        running = state["runtime_state"] == rtde.RUNTIME_PLAYING
-                        self._publish(state, controllable=running)
-                        if not running:
-                            raise URConnectionError(f"control program stopped ({why_stopped(state)})")
-                    self._stop_if_idle()
-                    backoff.reset()
+                self._backoff = backoff
+                await client.stream(self._on_states)
             except (URConnectionError, rtde.ProtocolError, OSError) as exc:
                 if self._closing:
                     return False
@@ -223,6 +261,27 @@ class URArmDriver(ArmDriver):
             self.link.set(LinkState.RECONNECTING, str(exc))
         return True
 
+    def _on_states(self, states: list[tuple]) -> None:
+        """A read's state packages (from the socket's callback): the newest goes to the control
+        task, or to the sample handler right here; one that shows the program stopped ends the
+        stream (URConnectionError)."""
+        runtime = self._at.runtime
+        for k, flat in enumerate(states):
+            running = flat[runtime] == rtde.RUNTIME_PLAYING
+            if not running or k == len(states) - 1:
+                self._publish(flat, controllable=running, superseded=k)
+                if not running:
+                    raise URConnectionError(f"control program stopped ({why_stopped(self.state)})")
+                break
+        self._stop_if_idle()
+        self._backoff.reset()
+
+    def set_sample_handler(self, handler: Callable[[ArmSample], None] | None) -> None:
+        """Call ``handler(sample)`` with each newest state as it arrives, from the socket's own
+        callback, instead of waking a task for :meth:`next_sample` (an arm process's loop: one
+        state → one step → one command, with no task switch between them). It must not raise."""
+        self._handler = handler
+
     def _stop_if_idle(self) -> None:
         """No command from the daemon for half the watchdog period (before its control task runs,
         or when it has gone quiet while the event loop still turns): command a speed stop. That
@@ -230,7 +289,7 @@ class URArmDriver(ArmDriver):
         the controller's watchdog stops the program."""
         if self._ready and time.monotonic() - self._last_command_s > 0.5 / self.config.watchdog_hz:
             self.idle_stops += 1
-            self._write(SPEED_STOP, [4.0])
+            self._write(SPEED_STOP, 4.0)
 
     async def _drop_rtde(self) -> None:
         self._ready = False

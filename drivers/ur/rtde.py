@@ -51,6 +51,10 @@ class PacketReader:
         self._buffer = bytearray()
 
     def feed(self, data: bytes) -> list[tuple[int, bytes]]:
+        if not self._buffer and len(data) >= HEADER.size:
+            size, kind = HEADER.unpack_from(data)
+            if size == len(data) and size >= HEADER.size:  # one whole packet, as a stream mostly reads
+                return [(kind, data[HEADER.size:])]
         self._buffer += data
         out = []
         while len(self._buffer) >= HEADER.size:
@@ -156,8 +160,12 @@ class Recipe:
         bad = [f"{n} ({t})" for n, t in zip(self.names, self.types, strict=True) if t not in TYPE_FORMATS]
         if bad:
             raise ProtocolError(f"recipe {self.recipe_id} has fields the controller refused: {', '.join(bad)}")
-        object.__setattr__(self, "_struct",
-                           struct.Struct(">B" + "".join(TYPE_FORMATS[t] for t in self.types)))
+        formats = "".join(TYPE_FORMATS[t] for t in self.types)
+        object.__setattr__(self, "_struct", struct.Struct(">B" + formats))
+        # a whole DATA_PACKAGE (header, recipe id, the fields) in one struct, for the hot paths
+        packet_struct = struct.Struct(">HBB" + formats)
+        object.__setattr__(self, "_packet", packet_struct)
+        object.__setattr__(self, "_packet_head", (packet_struct.size, DATA_PACKAGE, self.recipe_id))
 
     @property
     def size(self) -> int:
@@ -176,6 +184,30 @@ class Recipe:
             else:
                 flat.append(value)
         return packet(DATA_PACKAGE, self._struct.pack(*flat))  # type: ignore[attr-defined]
+
+    def pack_values(self, *flat: object) -> bytes:
+        """A DATA_PACKAGE of the fields' values in recipe order, vectors flattened: :meth:`pack`
+        without the names (every control cycle writes one)."""
+        return self._packet.pack(*self._packet_head, *flat)  # type: ignore[attr-defined]
+
+    def unpack_flat(self, payload: bytes) -> tuple:
+        """The fields of a DATA_PACKAGE payload in recipe order, vectors flattened (recipe id
+        first): :meth:`unpack` without the dict (every controller state is one)."""
+        if len(payload) != self.size:
+            raise ProtocolError(f"data package of {len(payload)} bytes for recipe {self.recipe_id} "
+                                f"of {self.size}")
+        flat = self._struct.unpack(payload)  # type: ignore[attr-defined]
+        if flat[0] != self.recipe_id:
+            raise ProtocolError(f"data package for recipe {flat[0]}, expected {self.recipe_id}")
+        return flat
+
+    def offsets(self) -> dict[str, int]:
+        """Where each field starts in :meth:`unpack_flat`'s tuple."""
+        out, at = {}, 1
+        for name, kind in zip(self.names, self.types, strict=True):
+            out[name] = at
+            at += _VECTOR_LENGTH.get(kind, 1)
+        return out
 
     def unpack(self, payload: bytes) -> dict[str, object]:
         """The fields of a DATA_PACKAGE payload (recipe id first); vectors as tuples."""

@@ -33,7 +33,7 @@ def assert_same(reference, compiled, inp: CycleInput) -> None:
     assert compiled.qp_status == reference.qp_status, context
     assert compiled.qp_ok == reference.qp_ok and compiled.rows == reference.rows, context
     np.testing.assert_allclose(compiled.qd, reference.qd, rtol=0, atol=TOLERANCE, err_msg=context)
-    for name in ("v_a", "v_r", "v_e", "omega", "lower", "upper", "parts", "tcp", "joints"):
+    for name in ("v_a", "v_r", "v_e", "omega", "lower", "upper", "parts", "part_velocities", "tcp", "joints"):
         np.testing.assert_allclose(getattr(compiled, name), getattr(reference, name), rtol=0, atol=TOLERANCE,
                                    err_msg=f"{name}: {context}")
     for name in ("position_error", "angle_error", "min_distance", "hand_distance", "lost_gap"):

@@ -52,6 +52,21 @@ def test_data_package_bytes_and_round_trip() -> None:
     assert decoded == {**values, "actual_q": tuple(values["actual_q"])}
 
 
+def test_the_flat_package_is_the_named_one() -> None:
+    """The control loop's fast paths (pack_values, unpack_flat, offsets) against pack and unpack."""
+    recipe = rtde.Recipe(4, ("timestamp", "actual_q", "robot_mode", "safety_status_bits"),
+                         ("DOUBLE", "VECTOR6D", "INT32", "UINT32"))
+    values = {"timestamp": 2.25, "actual_q": [0.5, -1.0, 2.0, 0.25, -0.75, 3.0], "robot_mode": 7,
+              "safety_status_bits": 6}
+    assert recipe.pack_values(2.25, 0.5, -1.0, 2.0, 0.25, -0.75, 3.0, 7, 6) == recipe.pack(values)
+    flat = recipe.unpack_flat(recipe.pack(values)[3:])
+    at = recipe.offsets()
+    assert flat[0] == 4 and at == {"timestamp": 1, "actual_q": 2, "robot_mode": 8, "safety_status_bits": 9}
+    assert flat[at["actual_q"]:at["actual_q"] + 6] == tuple(values["actual_q"]) and flat[at["robot_mode"]] == 7
+    with pytest.raises(rtde.ProtocolError, match="for recipe 4, expected 5"):
+        rtde.Recipe(5, recipe.names, recipe.types).unpack_flat(recipe.pack(values)[3:])
+
+
 def test_a_data_package_of_the_wrong_size_or_recipe_is_refused() -> None:
     recipe = rtde.Recipe(2, ("input_int_register_0",), ("INT32",))
     with pytest.raises(rtde.ProtocolError, match="bytes"):
@@ -77,6 +92,11 @@ def test_the_packet_reader_splits_and_joins_at_any_boundary() -> None:
         assert rtde.parse_text_message(packets[2][1]) == ("hello", "tester", 2)
     with pytest.raises(rtde.ProtocolError):
         rtde.PacketReader().feed(b"\x00\x01U")
+    # one whole packet a read (the stream's usual case) takes a short way: the same packets
+    reader = rtde.PacketReader()
+    one = rtde.controller_version(5, 11, 0, 3)
+    assert reader.feed(one) == [(ord("v"), one[3:])]
+    assert reader.feed(one[:5]) == [] and reader.feed(one[5:] + one) == [(ord("v"), one[3:])] * 2
 
 
 def test_every_known_field_has_a_packable_type() -> None:
