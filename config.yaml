@@ -69,16 +69,18 @@ telemetry:
 
 control:
   arm_process: separate       # each arm's loop in a control process of its own
-  # The simulated controllers below share this host's cores with the arm loops and are not
-  # real-time themselves: SCHED_FIFO arm loops on a small host would starve them (and the
-  # tracker, the drives) of CPU. On the lab's host (config.hardware.yaml) it is on.
-  realtime: {enabled: false}
+  # Each arm's loop at SCHED_FIFO (where the OS allows it: CAP_SYS_NICE; refused, it runs at
+  # niceness -10 and says so), as on the lab's host: a loop takes ≈ 0.1 of a core at 500 Hz, so
+  # it starves nothing, and the simulated controllers below tick above it, as real ones do. Its
+  # memory is not locked here: two locked arm processes ending together held both cores for
+  # tens of milliseconds (the tracker fell silent at every other shutdown of a test daemon).
+  realtime: {enabled: true, lock_memory: false}
 
 simulation:
   process: separate           # the simulators in a child process of the daemon (in_daemon: on its event loop)
   ur_arms: [ur10, ur5]        # serve simulated UR controllers at these arms' driver hosts
-  ur_process: false           # true: each simulated controller in a process of its own, at its full 500 Hz
-                              # (then each arm loop steps 500 times a second: ≈ 0.4 core per arm; 4+ cores)
+  ur_process: true            # each simulated controller in a process of its own, at its full 500 Hz, as a
+  ur_realtime_priority: 85    # real one is a box of its own; at SCHED_FIFO 85, above the arm loops (refused: normal)
   tracker: {model: cameras}   # a NatNet tracker at tracking.driver.server: the 8-camera rig, reconstructed as Motive would
   amplifier: {resistance_ohm: 3.4, inductance_h: 0.15}   # a CiA 402 coil drive on coil.driver's CAN bus
   cid: true                   # an MX-64(2.0) on a pty, linked at cid.driver.port

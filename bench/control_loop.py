@@ -9,9 +9,15 @@ same session, one run per variant and control rate, so they compare as ratios:
 - shape ``single`` (``control.arm_process: in_process``: both loops on the daemon's event loop)
   or ``per-arm`` (each arm's loop in a control process of its own, the default);
 - ``rt`` or ``nort``: real-time scheduling of the arm processes (SCHED_FIFO, mlockall) or not;
-- simulators ``in`` the daemon's process (embedded, the default run) or ``apart``: every device
-  simulated by one ``armm-sim all`` process (the coil drive on python-can's ``udp_multicast``
-  bus), so the daemon runs only its drivers, as against the lab's hardware.
+- simulators ``child``: config.yaml's own room, as ``scripts/run`` starts it (the simulated devices
+  in a child process of the daemon, each UR controller in a process of its own); ``in`` the
+  daemon's process (embedded); or ``apart``: every device simulated by one ``armm-sim all``
+  process (the coil drive on python-can's ``udp_multicast`` bus), so the daemon runs only its
+  drivers, as against the lab's hardware.
+
+With ``--obstacles N`` (default 6) that many static boxes are registered beside the arms' paths
+before the load starts, so the steps have pairs to compute and rows to solve; ``--idle`` keeps the
+arms still (telemetry clients and REST polling only).
 
 Per run: deadline misses (a robot state with no fresh command before the next), the period's p99,
 frame → command p50/p99, estop → stop command (20 estops at the end, from the request's arrival
@@ -21,8 +27,8 @@ meanwhile (this VM's neighbours: no priority here gets it back). Beside them, th
 a bare loop of the same shape (a process of its own, 2 ms period, ≈ 200 µs of numpy work, at the
 variant's priority) under the same load, and the fraction of its periods it overran.
 
-    python -m bench.control_loop [--seconds 30] [--clients 20] [--rates 500 125]
-                                 [--variants per-arm:rt:apart single:nort:in ...]
+    python -m bench.control_loop [--seconds 30] [--clients 20] [--rates 500 125] [--obstacles 6] [--idle]
+                                 [--variants per-arm:nort:child per-arm:rt:apart single:nort:in ...]
 """
 
 from __future__ import annotations
@@ -63,14 +69,19 @@ def free_port() -> int:
 
 DAEMON_PRIORITY = 20
 SIMULATED_CONTROLLER_PRIORITY = 85  # the arm loops' SCHED_FIFO priority is control.realtime.priority (80)
-VARIANTS = ["single:nort:in", "single:nort:apart", "per-arm:nort:in", "per-arm:rt:in", "per-arm:nort:apart",
-            "per-arm:rt:apart"]
+DEFAULT = "default"  # config.yaml as scripts/run starts it
+VARIANTS = [DEFAULT, "per-arm:nort:child", "single:nort:in", "single:nort:apart", "per-arm:nort:in", "per-arm:rt:in",
+            "per-arm:nort:apart", "per-arm:rt:apart"]
+# boxes beside the arms' paths (corner marker, mm): near the UR5's between its two targets, near
+# the UR10's at its start and on its way to a coil pose
+OBSTACLES_MM = [(470.0, -120.0, 420.0), (470.0, 140.0, 460.0), (180.0, 20.0, 560.0), (-430.0, 300.0, 430.0),
+                (-430.0, -300.0, 460.0), (-150.0, 420.0, 560.0), (600.0, 420.0, 300.0), (-650.0, 500.0, 300.0)]
 
 
 def config_for(rate: int, variant: str) -> tuple[Path, list[list[str]]]:
-    """The daemon's config for a variant ``shape:rt:sims``, and the simulator processes it needs
-    started first."""
-    shape, rt, sims = variant.split(":")
+    """The daemon's config for a variant ``shape:rt:sims`` (or ``default``: config.yaml's room),
+    and the simulator processes it needs started first."""
+    shape, rt, sims = ("per-arm", "config", "default") if variant == DEFAULT else variant.split(":")
     data = yaml.safe_load((ROOT / "config.yaml").read_text())
     data["tracking"]["registration"]["store"] = None
     for arm in data["arms"].values():
@@ -78,13 +89,22 @@ def config_for(rate: int, variant: str) -> tuple[Path, list[list[str]]]:
     # rt: the arm processes at SCHED_FIFO 80 and, with the simulators apart, the daemon's loop at 20
     # (below them), as config.hardware.yaml asks; nort: every process of the daemon at normal priority
     daemon_priority = DAEMON_PRIORITY if rt == "rt" and sims == "apart" else 0
-    data["control"] = {"arm_process": "in_process" if shape == "single" else "separate",
-                       "realtime": {"enabled": rt == "rt", "daemon_priority": daemon_priority}}
+    if variant != DEFAULT:  # (the default room: config.yaml's own control section)
+        data["control"] = {"arm_process": "in_process" if shape == "single" else "separate",
+                           "realtime": {"enabled": rt == "rt", "daemon_priority": daemon_priority}}
+    if sims == "child":  # each simulated controller at normal priority or at SCHED_FIFO, as the variant's arms
+        data["simulation"]["ur_process"] = True
+        data["simulation"]["ur_realtime_priority"] = SIMULATED_CONTROLLER_PRIORITY if rt == "rt" else 0
     apart: list[list[str]] = []
     path = Path(tempfile.mkdtemp()) / f"config-{rate}-{variant.replace(':', '-')}.yaml"
     # its own tokens (the first start's operator token is read from there) and audit log; as many
     # telemetry sockets on that one token as the run opens
     data["access"] = {"state_dir": str(path.parent / "state"), "websocket_clients_per_token": 1000}
+    from armm_server.access.roles import Role
+    from armm_server.access.tokens import TokenStore
+
+    engineer = TokenStore(path.parent / "state" / "tokens.json").create("bench-engineer", Role.parse("engineer"))
+    (path.parent / "engineer-token").write_text(engineer)
     if sims == "in":  # every simulator on the daemon's own event loop, the coil on the in-process bus
         data["simulation"]["process"] = "in_daemon"
         data["coil"]["driver"].update(interface="virtual", channel="armm-coil")
@@ -170,14 +190,55 @@ def machine_ticks() -> tuple[int, int]:
     return sum(fields[:8]), fields[7]
 
 
+def descendants(pid: int) -> list[int]:
+    """Every process below ``pid`` (its children's children too), from /proc."""
+    out, frontier = [], [pid]
+    while frontier:
+        parent = frontier.pop()
+        for task in Path(f"/proc/{parent}/task").glob("*"):
+            try:
+                kids = [int(k) for k in (task / "children").read_text().split()]
+            except OSError:
+                continue
+            out += kids
+            frontier += kids
+    return out
+
+
+def command_of(pid: int) -> str:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+    except OSError:
+        return ""
+
+
 def cpu_seconds(pid: int) -> float:
     fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool = False) -> dict:
+async def add_obstacles(client: httpx.AsyncClient, count: int) -> int:
+    """``count`` simulated boxes beside the arms' paths, each registered as a static obstacle."""
+    made = 0
+    for k, position in enumerate(OBSTACLES_MM[:count]):
+        name = f"OBS{k}"
+        (await client.post("/api/v1/sim/bodies", json={"name": name, "position_mm": list(position)})).raise_for_status()
+        for _ in range(100):  # until the tracker has it
+            answer = await client.post("/api/v1/objects", json={"label": name, "body": name, "kind": "static",
+                                                                 "dims_mm": [80, 60, 200]})
+            if answer.status_code not in (404, 409):
+                break
+            await asyncio.sleep(0.1)
+        answer.raise_for_status()
+        made += 1
+    return made
+
+
+async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool = False, obstacles: int = 6,
+              idle: bool = False) -> dict:
     """One variant under load; with ``floor``, the bare loop (bench/floor_loop.py) runs beside it
-    at the variant's priority and the arms stay still (the deflector and mover are off)."""
+    at the variant's priority and the arms stay still (the deflector and mover are off); ``idle``:
+    the arms still, without the floor's loop."""
     port = free_port()
     config, apart = config_for(rate, variant)
     simulators = [subprocess.Popen(command, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
@@ -199,9 +260,10 @@ async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool
                 await asyncio.sleep(0.05)
             else:
                 raise RuntimeError(f"{variant}: the daemon was not ready in 60 s")
-            token = (config.parent / "state" / "token").read_text().strip()
+            token = (config.parent / "engineer-token").read_text().strip()
             client.headers["Authorization"] = f"Bearer {token}"
             (await client.post("/api/v1/control")).raise_for_status()  # motion needs the control lease
+            registered = await add_obstacles(client, obstacles) if obstacles and ":apart" not in variant else 0
             arm_pids = {a["name"]: a["process"].get("pid") for a in (await client.get("/api/v1/arms")).json()
                         if a["process"]["mode"] == "process"}
             stop = asyncio.Event()
@@ -213,6 +275,12 @@ async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool
             await client.post("/api/v1/diagnostics/loops/reset")
             pids = {"daemon": process.pid, **{f"arm:{n}": p for n, p in arm_pids.items()},
                     **{f"simulators:{i}": sim.pid for i, sim in enumerate(simulators)}}
+            for child in descendants(process.pid):  # the daemon's own simulation and its UR controllers
+                command = command_of(child)
+                if "simulators.remote" in command:
+                    pids["simulation"] = child
+                elif "simulators.ur_process" in command:
+                    pids[f"simulated:{json.loads(command[command.index('{'):])['spec']['name']}"] = child
             cpu0, wall0 = {k: cpu_seconds(p) for k, p in pids.items()}, time.monotonic()
             ticks0 = machine_ticks()
             tasks = [asyncio.create_task(poller(client, stop))]
@@ -222,7 +290,7 @@ async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool
                 floor_process = await asyncio.create_subprocess_exec(
                     sys.executable, "-m", "bench.floor_loop", "--seconds", str(seconds), "--fifo", priority,
                     cwd=ROOT, stdout=asyncio.subprocess.PIPE)
-            else:
+            elif not idle:
                 tasks += [asyncio.create_task(mover(client, stop)), asyncio.create_task(deflector(client, stop))]
             await asyncio.sleep(seconds)
             diagnostics = (await client.get("/api/v1/diagnostics/loops")).json()
@@ -269,7 +337,8 @@ async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool
                       "realtime": (d["process"]["realtime"] or {}).get("policy"),
                       "states_per_s": d["link"]["received_per_s"], "commands_per_s": d["link"]["sent_per_s"]}
     frames = sorted(counts)
-    out = {"rate_hz": rate, "variant": variant, "seconds": seconds, "telemetry_clients": clients, "arms": arms,
+    out = {"rate_hz": rate, "variant": variant + (":idle" if idle else ""), "seconds": seconds,
+           "telemetry_clients": clients, "obstacles": registered, "arms": arms,
            "event_loop_lag_ms": diagnostics["event_loop_lag_ms"],
            "simulator_overruns": {k: v["overruns"] for k, v in diagnostics["simulators"].items()},
            "cpu_share_of_one_core": cpu, "machine_cpu_stolen_share": round(stolen, 4),
@@ -278,7 +347,7 @@ async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool
                "p50": round(float(np.percentile(trips, 50)), 3), "p99": round(float(np.percentile(trips, 99)), 3)}}
     if floor:
         out["floor"] = floor_result
-    else:
+    elif not idle:
         out["targets_sent"], out["deflections"] = results[1], results[2]
     return out
 
@@ -316,12 +385,17 @@ def main() -> None:
     parser.add_argument("--rates", type=int, nargs="+", default=[500, 125])
     parser.add_argument("--variants", nargs="+", default=VARIANTS)
     parser.add_argument("--no-floor", action="store_true", help="skip the bare-loop floor runs")
+    parser.add_argument("--obstacles", type=int, default=6, help="static boxes beside the arms' paths (simulated "
+                                                                 "rooms: not with the simulators apart)")
+    parser.add_argument("--idle", action="store_true", help="also a run of each variant with the arms still")
     args = parser.parse_args()
     runs = []
     for rate in args.rates:
         for variant in args.variants:
-            runs.append(asyncio.run(run(rate, variant, args.seconds, args.clients)))
-            print(table(runs[-1:]).splitlines()[-1], flush=True)
+            for idle in (False, True) if args.idle else (False,):
+                runs.append(asyncio.run(run(rate, variant, args.seconds, args.clients, obstacles=args.obstacles,
+                                            idle=idle)))
+                print(table(runs[-1:]).splitlines()[-1], flush=True)
     if not args.no_floor:
         for variant in ("per-arm:nort:apart", "per-arm:rt:apart"):
             runs.append(asyncio.run(run(500, variant, args.seconds, args.clients, floor=True)))

@@ -25,8 +25,6 @@ import socket
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import numpy as np
-
 from drivers.ur import rtde
 from simulators.clock import PeriodCounter, paced
 from simulators.ur_controller import URControllerModel
@@ -39,6 +37,10 @@ KNOWN_PROGRAMS = ("armm_control", "rtde_control")
 
 MODES = {3: "POWER_OFF", 4: "POWER_ON", 5: "IDLE", 7: "RUNNING"}
 SAFETY = {1: "NORMAL", 3: "PROTECTIVE_STOP"}
+
+
+_DOUBLE_REGISTERS = tuple(f"input_double_register_{i}" for i in range(8))
+_INT_REGISTERS = tuple(f"input_int_register_{i}" for i in range(48))
 
 
 @dataclass(frozen=True)
@@ -180,11 +182,12 @@ class URSimulator:
                         logging.WARNING)
             self._stop_program("watchdog")
             return
-        command = int(self.inputs["input_int_register_0"])  # type: ignore[call-overload]
-        doubles = [float(self.inputs[f"input_double_register_{i}"]) for i in range(8)]  # type: ignore[arg-type]
+        inputs = self.inputs
+        command = int(inputs["input_int_register_0"])  # type: ignore[call-overload]
+        doubles = [float(inputs[name]) for name in _DOUBLE_REGISTERS]  # type: ignore[arg-type]
         if command == 9:
             if self.robot_mode == rtde.ROBOT_MODE_RUNNING:
-                self.controller.speedj(np.array(doubles[:6]), doubles[6] if doubles[6] > 0 else 1.4)
+                self.controller.speedj(doubles[:6], doubles[6] if doubles[6] > 0 else 1.4)
             self.outputs["output_int_register_0"] = 1
         elif command == 15:
             self.controller.stopj(doubles[0] if doubles[0] > 0 else None)
@@ -232,8 +235,8 @@ class URSimulator:
             "joint_mode": [253] * 6, "actual_execution_time": 0.1, "actual_main_voltage": 48.0,
             "actual_robot_voltage": 48.0, "actual_joint_voltage": [48.0] * 6,
         })
-        if self.tcp_pose is not None:
-            out["actual_TCP_pose"] = list(self.tcp_pose(c.q))
+        if self.tcp_pose is not None and ("actual_TCP_pose" in wanted or "target_TCP_pose" in wanted):
+            out["actual_TCP_pose"] = list(self.tcp_pose(c.q))  # (its kinematics only when a recipe asks)
             out["target_TCP_pose"] = out["actual_TCP_pose"]
         return out
 
@@ -319,7 +322,7 @@ class URSimulator:
             values = recipe.unpack(payload)
             self.inputs.update(values)
             watched = self.program.watchdog_register if self.program is not None else 0
-            if f"input_int_register_{watched}" in values:
+            if watched is not None and _INT_REGISTERS[watched] in values:
                 self.watchdog_writes_s = self.controller.time_s
             return None
         if kind == rtde.TEXT_MESSAGE:

@@ -19,6 +19,7 @@ the safety system's TCP/elbow limits, brakes and power states (a later simulator
 
 from __future__ import annotations
 
+import math
 import threading
 from dataclasses import dataclass
 
@@ -107,22 +108,24 @@ class URControllerModel:
     def qd_target_list(self) -> list[float]:
         return list(self._qd_target)
 
-    def speedj(self, qd: np.ndarray, acceleration: float) -> None:
-        """Ramp to ``qd`` at ``acceleration``: the URScript speedj, re-issued every cycle."""
-        qd = np.array(qd, dtype=float)
+    def speedj(self, qd: np.ndarray | list[float], acceleration: float) -> None:
+        """Ramp to ``qd`` at ``acceleration``: the URScript speedj, re-issued every cycle (in
+        floats: every controller period takes one)."""
+        target = [float(v) for v in (qd.tolist() if isinstance(qd, np.ndarray) else qd)]
         with self._lock:
             if self.protective_stop:
                 return
-            if qd.shape != (6,) or not np.all(np.isfinite(qd)) or not np.isfinite(acceleration) or acceleration <= 0:
+            if len(target) != 6 or not all(map(math.isfinite, target)) or not math.isfinite(acceleration) \
+                    or acceleration <= 0:
                 self._protective_stop("invalid speedj arguments")
                 return
-            self.qd_target = qd
+            self._qd_target = target
             self.acceleration = float(acceleration)
             self._last_command_s = self.time_s
 
     def stopj(self, acceleration: float | None = None) -> None:
         with self._lock:
-            self.qd_target = np.zeros(6)
+            self._qd_target = [0.0] * 6
             self.acceleration = self.stop_acceleration if acceleration is None else float(acceleration)
             self._last_command_s = self.time_s
 

@@ -29,6 +29,7 @@ import gc
 import json
 import logging
 import os
+import selectors
 import signal
 import struct
 import subprocess
@@ -308,7 +309,13 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="one simulated UR controller (a child of the simulation)")
     parser.add_argument("plan", help="JSON: spec, host, ports, block")
     args = parser.parse_args(argv)
-    return asyncio.run(_serve(json.loads(args.plan)))
+    # The controller's clock is the loop's timer, so the loop waits with select(): epoll's (and
+    # libuv's) timeouts are whole milliseconds, which at 2 ms a period make a tick late by up to
+    # one, then the catch-up tick follows at once: two states within microseconds, the first of
+    # them superseded before the daemon's loop reads it (a miss of the simulator's making).
+    # select() waits to the microsecond, and a controller watches three sockets.
+    with asyncio.Runner(loop_factory=lambda: asyncio.SelectorEventLoop(selectors.SelectSelector())) as runner:
+        return runner.run(_serve(json.loads(args.plan)))
 
 
 if __name__ == "__main__":

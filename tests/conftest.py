@@ -100,12 +100,16 @@ def telemetry_url(address: str, config: ArmmConfig) -> str:
 
 def _test_base(data: dict) -> dict:
     """config.yaml as the suites run it: the tracker simulated by its noise model, not the camera
-    rig. The rig's reconstruction takes ≈ 5 ms of a core per 120 Hz frame on a 2-core CI machine,
-    beside two arm processes, the daemon and pytest; the suites that are about the rig or need
+    rig, and the simulated UR controllers in the simulation's process. The rig's reconstruction
+    takes ≈ 5 ms of a core per 120 Hz frame on a 2-core CI machine, beside two arm processes, the
+    daemon and pytest; the suites that are about the rig or need
     its labelling through the daemon (the simulated bodies seen by it) ask for it with
     :func:`camera_rig_config`."""
     data = _private_store(data)
     data["simulation"]["tracker"] = {"model": "noise"}
+    # the simulated controllers on the simulation's loop, where a test reads their models (two
+    # processes fewer per daemon; tests/integration/test_sim_process.py runs them apart)
+    data["simulation"]["ur_process"] = False
     return data
 
 

@@ -83,7 +83,7 @@ async def test_each_arm_runs_in_a_control_process_of_its_own() -> None:
 
 
 async def test_without_fifo_the_arm_processes_go_before_ordinary_work_and_publish_their_parts() -> None:
-    async with lifespan_client(config_with()) as (client, system):  # config.yaml: SCHED_FIFO off
+    async with lifespan_client(config_with(control={"realtime": {"enabled": False}})) as (client, system):
         await arms_connected(system)
         ready = (await client.get("/ready")).json()
         for name, arm in system.arms.items():
