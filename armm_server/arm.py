@@ -405,10 +405,6 @@ class Arm:
             self._kin.update(q)
         return self._kin
 
-    @property
-    def pairs_count(self) -> int:
-        return self.out.pair_count
-
     # ---- state machine ------------------------------------------------------------------------
 
     def _transition(self, state: ArmState, reason: str, level: int = logging.INFO) -> None:

@@ -69,6 +69,18 @@ def test_the_recorded_planner_gives_the_recorded_commands_back(recording: Path, 
     assert "same: every compared command agrees" in capsys.readouterr().out
 
 
+def test_the_python_reference_gives_the_compiled_step_s_commands_back(recording: Path, tmp_path: Path) -> None:
+    """The daemon ran the compiled step; the Python reference, over the same recorded inputs,
+    answers every cycle the same, to 1e-9 rad/s."""
+    out = tmp_path / "python.json"
+    assert main([str(recording), "--set", "planner.backend=python", "--tolerance", "1e-9", "--json", str(out)]) == 0
+    report = json.loads(out.read_text())
+    assert report["differing"] == 0
+    for arm in report["arms"].values():
+        assert arm["compared"] > 1000 and arm["differing"] == arm["qp_mismatches"] == arm["warm_up_differing"] == 0
+        assert arm["max_difference_rad_s"] <= 1e-9, arm
+
+
 def test_the_rerun_saw_what_the_loop_saw(recording: Path) -> None:
     """The recording went near the obstacle and the other arm: the QP's damper rows were active
     in the cycles compared (a re-run that agreed only in free space would prove little)."""
