@@ -555,11 +555,15 @@ def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, Shape | Par
     end-effector parts closer than ``end_effector_cutoff`` the nearest one per obstacle (per
     group of obstacles, ``groups`` naming each obstacle's group).
 
-    ``bounds`` = (centres N×3, radii N) of spheres holding each obstacle. Their gaps to the parts'
-    bounding spheres are lower bounds of the distances: pairs whose gap is already beyond the
-    cutoff are skipped without running GJK, and beyond ``cutoff`` an end-effector pair is only
-    computed while its gap is below the nearest distance found so far for that obstacle (pairs are
-    visited by increasing gap), which is all the potential field's repulsion needs of it.
+    ``bounds`` = (centres N×3, radii N) of spheres holding each obstacle. Two lower bounds of each
+    pair's distance come from them: the gap between the part's bounding sphere and the
+    obstacle's, which orders the pairs, and the tighter one of :meth:`ArmCollisionModel.lower_bounds`
+    (a capsule's axis, not its bounding sphere), which skips them: pairs whose bound is already
+    beyond the cutoff are not computed, and beyond ``cutoff`` an end-effector pair is only computed
+    while its bound is below the nearest distance found so far for that obstacle (pairs are visited
+    by increasing gap), which is all the potential field's repulsion needs of it. (A skipped pair
+    is one that would not have been kept: the same pairs as without the tighter bound, bar exact
+    ties, in fewer queries.)
     """
     parts = model.parts
     backend = model.distance
@@ -569,8 +573,9 @@ def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, Shape | Par
     centers, radii = bounds
     n = len(obstacles)
     gaps = cdist(model.centers, centers) - model.bound_radii[:, None] - radii
+    tight = model.lower_bounds(centers, radii)
     far = cutoff if end_effector_cutoff is None else max(cutoff, end_effector_cutoff)
-    candidates = np.flatnonzero(gaps < model.cutoffs(cutoff, far))
+    candidates = np.flatnonzero(tight < model.cutoffs(cutoff, far))
     if not len(candidates):
         return []
     candidate_gaps = gaps.ravel()[candidates]
@@ -580,10 +585,11 @@ def proximities(model: ArmCollisionModel, obstacles: list[tuple[str, Shape | Par
     group = list(range(len(obstacles))) if groups is None else groups
     best: dict = {}
     out = []
-    for flat, gap in zip(candidates[order].tolist(), candidate_gaps[order].tolist(), strict=True):
+    ordered = candidates[order]
+    for flat, bound in zip(ordered.tolist(), tight.ravel()[ordered].tolist(), strict=True):
         i, j = divmod(flat, n)
         g = group[j]
-        if gap >= cutoff and gap >= best.get(g, math.inf):
+        if bound >= cutoff and bound >= best.get(g, math.inf):
             continue  # an end-effector pair that cannot be this obstacle's (group's) nearest
         name, shape = obstacles[j]
         part = parts[i]

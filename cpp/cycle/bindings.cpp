@@ -69,6 +69,62 @@ Mat4 mat4(nb::handle value, const char* name) {
 
 Vec6 vec6(nb::handle value, const char* name) { return vec<6>(doubles(value, name, 6)); }
 
+// One of the step's input arrays, read through the buffer protocol (a numpy array's own memory,
+// C-contiguous, of the expected type): per step this costs a fraction of a general ndarray
+// conversion. Anything else is converted by numpy.ascontiguousarray first, and kept alive here.
+class Buffer {
+ public:
+  Buffer(nb::handle value, const char* name, char format, size_t items, size_t width = 0) {
+    if (!take(value.ptr(), format)) {
+      converted_ = nb::module_::import_("numpy").attr("ascontiguousarray")(
+          value, "dtype"_a = format == 'd' ? "float64" : "int8");
+      if (!take(converted_.ptr(), format)) throw nb::value_error((std::string(name) + ": not an array").c_str());
+    }
+    const size_t count = static_cast<size_t>(view_.len / view_.itemsize);
+    if (width == 1) {  // any number of values
+      rows_ = count;
+    } else if (width > 1) {  // rows of `width` values, or none
+      if (count % width != 0 || (count > 0 && (view_.ndim != 2 || view_.shape[1] != static_cast<Py_ssize_t>(width)))) {
+        throw nb::value_error((std::string(name) + ": rows of " + std::to_string(width) + " values expected").c_str());
+      }
+      rows_ = count / width;
+    } else if (count != items) {
+      throw nb::value_error((std::string(name) + ": " + std::to_string(items) + " values expected, got " +
+                             std::to_string(count)).c_str());
+    }
+  }
+  ~Buffer() {
+    if (held_) PyBuffer_Release(&view_);
+  }
+  Buffer(const Buffer&) = delete;
+  Buffer& operator=(const Buffer&) = delete;
+
+  template <typename T>
+  const T* data() const { return static_cast<const T*>(view_.buf); }
+  size_t rows() const { return rows_; }
+  size_t size() const { return static_cast<size_t>(view_.len / view_.itemsize); }
+
+ private:
+  bool take(PyObject* object, char format) {
+    if (PyObject_GetBuffer(object, &view_, PyBUF_C_CONTIGUOUS | PyBUF_FORMAT) != 0) {
+      PyErr_Clear();
+      return false;
+    }
+    held_ = true;
+    const char* f = view_.format ? view_.format : "B";
+    if (*f == '<' || *f == '=' || *f == '@') ++f;  // (native byte order)
+    if (f[0] == format && f[1] == '\0') return true;
+    PyBuffer_Release(&view_);
+    held_ = false;
+    return false;
+  }
+
+  Py_buffer view_{};
+  bool held_ = false;
+  size_t rows_ = 0;
+  nb::object converted_;
+};
+
 // The attribute names of CycleInput, made once.
 struct Names {
   nb::object phase, q, qd, dt, hold, slowing, qd_prev, latency_s, p_g, R_g, max_speed, obstacles, others, turns,
@@ -89,43 +145,39 @@ class CompiledCycle {
     static const Names* names = new Names();  // never freed: the module lives as long as the process
     Input in;
     in.phase = nb::cast<int>(inp.attr(names->phase));
-    const Array<double> q = doubles(inp.attr(names->q), "q", 6);
-    const Array<double> qd = doubles(inp.attr(names->qd), "qd", 6);
-    const Array<double> qd_prev = doubles(inp.attr(names->qd_prev), "qd_prev", 6);
-    in.q = vec<6>(q);
-    in.qd = vec<6>(qd);
-    in.qd_prev = vec<6>(qd_prev);
+    const Buffer q(inp.attr(names->q), "q", 'd', 6), qd(inp.attr(names->qd), "qd", 'd', 6),
+        qd_prev(inp.attr(names->qd_prev), "qd_prev", 'd', 6);
+    for (int i = 0; i < 6; ++i) {
+      in.q[i] = q.data<double>()[i];
+      in.qd[i] = qd.data<double>()[i];
+      in.qd_prev[i] = qd_prev.data<double>()[i];
+    }
     in.dt = nb::cast<double>(inp.attr(names->dt));
     in.hold = nb::cast<double>(inp.attr(names->hold));
     in.slowing = nb::cast<double>(inp.attr(names->slowing));
     in.latency_s = nb::cast<double>(inp.attr(names->latency_s));
     if (in.phase == TRACK) {
-      in.p_g = vec<3>(doubles(inp.attr(names->p_g), "p_g", 3));
-      const Array<double> R = doubles(inp.attr(names->R_g), "R_g", 9);
+      const Buffer p_g(inp.attr(names->p_g), "p_g", 'd', 3), R(inp.attr(names->R_g), "R_g", 'd', 9);
+      for (int i = 0; i < 3; ++i) in.p_g[i] = p_g.data<double>()[i];
       for (int r = 0; r < 3; ++r)
-        for (int c = 0; c < 3; ++c) in.R_g(r, c) = R.data()[3 * r + c];
+        for (int c = 0; c < 3; ++c) in.R_g(r, c) = R.data<double>()[3 * r + c];
       in.max_speed = nb::cast<double>(inp.attr(names->max_speed));
     }
-    const Array<double> obstacles = rows_of(inp.attr(names->obstacles), "obstacles");
-    const Array<double> others = rows_of(inp.attr(names->others), "others");
-    in.obstacles = obstacles.data();
-    in.n_obstacles = obstacles.size() ? static_cast<int>(obstacles.shape(0)) : 0;
-    in.others = others.data();
-    in.n_others = others.size() ? static_cast<int>(others.shape(0)) : 0;
-    Array<int8_t> turns;
-    nb::object turns_value = inp.attr(names->turns);
-    if (!nb::try_cast(turns_value, turns)) {
-      turns_value = nb::module_::import_("numpy").attr("ascontiguousarray")(turns_value, "dtype"_a = "int8");
-      turns = nb::cast<Array<int8_t>>(turns_value);
-    }
-    in.turns = turns.data();
+    const Buffer obstacles(inp.attr(names->obstacles), "obstacles", 'd', 0, row::WIDTH);
+    const Buffer others(inp.attr(names->others), "others", 'd', 0, row::WIDTH);
+    in.obstacles = obstacles.data<double>();
+    in.n_obstacles = static_cast<int>(obstacles.rows());
+    in.others = others.data<double>();
+    in.n_others = static_cast<int>(others.rows());
+    const Buffer turns(inp.attr(names->turns), "turns", 'b', 0, 1);
+    in.turns = turns.data<int8_t>();
     in.n_turns = static_cast<int>(turns.size());
     in.stamp_ns = nb::cast<int64_t>(inp.attr(names->stamp_ns));
     in.parts_before_ns = nb::cast<int64_t>(inp.attr(names->parts_before_ns));
-    const Array<double> before = rows_of_width(inp.attr(names->parts_before), "parts_before", 12);
-    if (before.size() != 0) {
-      if (before.shape(0) != cycle_.description().parts.size()) throw nb::value_error("parts_before: one row a part");
-      in.parts_before = before.data();
+    const Buffer before(inp.attr(names->parts_before), "parts_before", 'd', 0, 12);
+    if (before.rows() != 0) {
+      if (before.rows() != cycle_.description().parts.size()) throw nb::value_error("parts_before: one row a part");
+      in.parts_before = before.data<double>();
     }
     if (in.phase < PLACE || in.phase > RETREAT) throw nb::value_error("phase: one of 0 (place) … 3 (retreat)");
     // (The GIL is kept: the step takes tens of µs, and a loop that let it go could wait up to the

@@ -60,7 +60,7 @@ struct Geometry::Impl {
   coal::DistanceRequest request;
   coal::DistanceResult result;
   // scratch of pairs()
-  std::vector<double> gaps;
+  std::vector<double> gaps, bounds;
   std::vector<int> candidates;
   std::unordered_map<int, double> best;
 
@@ -70,6 +70,22 @@ struct Geometry::Impl {
       parts[i].size = specs[i].size;
       parts[i].shape = make_shape(specs[i].kind, specs[i].size);
     }
+  }
+
+  // planner.distance.ArmCollisionModel.lower_bounds for one pair: the part's axis segment (a
+  // capsule's) or centre (a tool's) to the obstacle's bounding sphere, less the radii.
+  double lower_bound(int i, const double* r) const {
+    const PartSpec& s = specs[i];
+    const Vec3 axis = R[i].col(2) * s.half_length;
+    const Vec3 a = c[i] - axis;
+    const Vec3 ab = (c[i] + axis) - a;
+    const double reach = s.radius > 0.0 ? s.radius : s.bound_radius;
+    const double length2 = std::max(ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2], 1e-18);
+    const Vec3 centre(r[row::CENTER], r[row::CENTER + 1], r[row::CENTER + 2]);
+    const Vec3 ac = centre - a;
+    const double t = std::min(std::max((ac[0] * ab[0] + ac[1] * ab[1] + ac[2] * ab[2]) / length2, 0.0), 1.0);
+    const Vec3 e = centre - (a + t * ab);
+    return std::sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) - reach - r[row::BOUND];
   }
 
   // The signed distance of (part i, obstacle row j); `result` keeps its points until the next query.
@@ -136,8 +152,10 @@ void Geometry::pairs(const Input& in, double cutoff, double end_effector_cutoff,
   const int parts = static_cast<int>(g.specs.size());
   if (n == 0) return;
   const double far = std::max(cutoff, end_effector_cutoff);
-  // the broadphase: the gap between bounding spheres is a lower bound of each pair's distance
+  // the broadphase: two lower bounds of each pair's distance, the gap between bounding spheres
+  // (which orders the pairs) and the tighter one of lower_bound (which skips them): the reference's
   g.gaps.resize(static_cast<size_t>(parts) * n);
+  g.bounds.resize(static_cast<size_t>(parts) * n);
   g.candidates.clear();
   for (int i = 0; i < parts; ++i) {
     const double limit = g.specs[i].end_effector ? far : cutoff;
@@ -146,8 +164,10 @@ void Geometry::pairs(const Input& in, double cutoff, double end_effector_cutoff,
       const double dx = g.c[i][0] - r[row::CENTER], dy = g.c[i][1] - r[row::CENTER + 1],
                    dz = g.c[i][2] - r[row::CENTER + 2];
       const double gap = std::sqrt(dx * dx + dy * dy + dz * dz) - g.specs[i].bound_radius - r[row::BOUND];
+      const double bound = g.lower_bound(i, r);
       g.gaps[static_cast<size_t>(i) * n + j] = gap;
-      if (gap < limit) g.candidates.push_back(i * n + j);
+      g.bounds[static_cast<size_t>(i) * n + j] = bound;
+      if (bound < limit) g.candidates.push_back(i * n + j);
     }
   }
   // visited by increasing gap (a stable sort, as the reference's)
@@ -156,11 +176,11 @@ void Geometry::pairs(const Input& in, double cutoff, double end_effector_cutoff,
   g.best.clear();
   for (const int flat : g.candidates) {
     const int i = flat / n, j = flat % n;
-    const double gap = g.gaps[flat];
+    const double bound = g.bounds[flat];
     const int key = static_cast<int>(in.row(j)[row::KEY]);
     auto found = g.best.find(key);
     double nearest = found == g.best.end() ? std::numeric_limits<double>::infinity() : found->second;
-    if (gap >= cutoff && gap >= nearest) continue;  // an end-effector pair that cannot be this key's nearest
+    if (bound >= cutoff && bound >= nearest) continue;  // an end-effector pair that cannot be this key's nearest
     const double d = g.distance(i, j);
     if (d >= (g.specs[i].end_effector ? far : cutoff)) continue;
     if (d < nearest) g.best[key] = nearest = d;
@@ -187,21 +207,8 @@ double Geometry::min_distance(int row) {
 double Geometry::lower_bound(const Input& in, int j) const {
   const Impl& g = *impl_;
   const double* r = in.row(j);
-  const Vec3 c(r[row::CENTER], r[row::CENTER + 1], r[row::CENTER + 2]);
   double out = std::numeric_limits<double>::infinity();
-  for (size_t i = 0; i < g.specs.size(); ++i) {
-    const PartSpec& s = g.specs[i];
-    const Vec3 axis = g.R[i].col(2) * s.half_length;
-    const Vec3 a = g.c[i] - axis;
-    const Vec3 ab = (g.c[i] + axis) - a;
-    const double reach = s.radius > 0.0 ? s.radius : s.bound_radius;
-    const double length2 = std::max(ab[0] * ab[0] + ab[1] * ab[1] + ab[2] * ab[2], 1e-18);
-    const Vec3 ac = c - a;
-    const double t = std::min(std::max((ac[0] * ab[0] + ac[1] * ab[1] + ac[2] * ab[2]) / length2, 0.0), 1.0);
-    const Vec3 closest = a + t * ab;
-    const Vec3 e = c - closest;
-    out = std::min(out, std::sqrt(e[0] * e[0] + e[1] * e[1] + e[2] * e[2]) - reach - r[row::BOUND]);
-  }
+  for (size_t i = 0; i < g.specs.size(); ++i) out = std::min(out, g.lower_bound(static_cast<int>(i), r));
   return out;
 }
 
