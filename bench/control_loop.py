@@ -1,4 +1,4 @@
-"""Control loops under load, per shape of the daemon (issue: one real-time process per arm; SPEC §12).
+"""Control loops under load, per shape of the daemon.
 
 Starts ``armm-server`` in a child process (so the load generator does not share its event loop)
 and loads it as a lab would: 20 telemetry WebSocket clients that read every frame, REST polling of

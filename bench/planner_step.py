@@ -1,4 +1,4 @@
-"""The arm's step, compiled against the Python reference, in one run (SPEC §12's planner step).
+"""The arm's step, compiled against the Python reference, in one run.
 
 A seeded scene of the daemon's own System with both arms moving near 6 boxes (damper rows
 active), the other arm's parts among each arm's obstacles, stepped at 500 Hz with the world at the

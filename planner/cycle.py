@@ -55,7 +55,7 @@ from planner.step import FreeSpaceGains, Target
 PLACE = 0  # estop or fault: the parts are placed (the other arm still avoids them), nothing more
 HOLD = 1  # standing still: the pairs, the hand and lost obstacles are watched, no command computed
 TRACK = 2  # towards the target
-RETREAT = 3  # emergency standby: away from the hand (SPEC's normal repulsion only)
+RETREAT = 3  # emergency standby: away from the hand (the normal repulsion only, no detour)
 PHASES = ("place", "hold", "track", "retreat")
 
 # ---- the obstacle row ------------------------------------------------------------------------
