@@ -70,7 +70,7 @@ telemetry:
 control:
   arm_process: separate       # each arm's loop in a control process of its own
   # Each arm's loop at SCHED_FIFO (where the OS allows it: CAP_SYS_NICE; refused, it runs at
-  # niceness -10 and says so), as on the lab's host: a loop takes ≈ 0.1 of a core at 500 Hz, so
+  # niceness -10 and says so), as on the lab's host: a loop takes 0.12–0.14 of a core at 500 Hz, so
   # it starves nothing, and the simulated controllers below tick above it, as real ones do. Its
   # memory is not locked here: two locked arm processes ending together held both cores for
   # tens of milliseconds (the tracker fell silent at every other shutdown of a test daemon).
