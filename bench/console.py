@@ -10,7 +10,10 @@ and measures:
 3. **memory** over ``--minutes`` (10 by default) with the 50 objects: the page's live JS heap
    (after a full collection, ``--js-flags=--expose-gc``) and the
    browser's processes' resident memory every 10 s, with the growth of the heap from the second
-   minute (the plots' 60 s have filled) to the last.
+   minute (the plots' 60 s have filled) to the last;
+4. **the arms meanwhile**: every time an arm left its loop (a transition to ``fault`` or
+   ``standby``: its robot's watchdog, a lost tracker, a stall), read from ``/api/v1/events``
+   through the whole run, and each arm's deadline misses over the states it received.
 
 On a host without a GPU (this VM, CI) WebGL is drawn in software (SwiftShader) and the console
 caps itself at 15 frames a second there; the bench measures it uncapped (``?fps=max``), which is
@@ -102,6 +105,27 @@ async def add_objects(client: httpx.AsyncClient, count: int) -> None:
         made.raise_for_status()
 
 
+async def watch_arms(client: httpx.AsyncClient, stop: asyncio.Event, stops: list[dict]) -> None:
+    """Every arm transition to fault or standby while the console draws (the bench moves the arms
+    between targets and never stops them itself)."""
+    since = 0
+    while not stop.is_set():
+        with contextlib.suppress(httpx.HTTPError):
+            page = (await client.get("/api/v1/events", params={"since": since})).json()
+            since = page["last_seq"]
+            stops += [{"message": e["message"], "wall_time_s": e["wall_time_s"]} for e in page["events"]
+                      if e["kind"] == "transition" and ("→ fault" in e["message"] or "→ standby" in e["message"])]
+            if page["missed"]:
+                stops.append({"message": f"{page['missed']} events evicted before they were read", "wall_time_s": None})
+        with contextlib.suppress(asyncio.TimeoutError):
+            await asyncio.wait_for(stop.wait(), 2.0)
+
+
+async def loop_misses(client: httpx.AsyncClient) -> dict:
+    arms = (await client.get("/api/v1/diagnostics/loops")).json()["arms"]
+    return {name: {"deadline_misses": d["deadline_misses"], "cycles": d["cycles"]} for name, d in arms.items()}
+
+
 async def run(args: argparse.Namespace) -> dict:
     from playwright.async_api import async_playwright
 
@@ -114,6 +138,9 @@ async def run(args: argparse.Namespace) -> dict:
             (await client.post("/api/v1/control")).raise_for_status()
             stop = asyncio.Event()
             moving = asyncio.create_task(mover(client, stop))
+            arm_stops: list[dict] = []
+            watching = asyncio.create_task(watch_arms(client, stop, arm_stops))
+            (await client.post("/api/v1/diagnostics/loops/reset")).raise_for_status()
             browser = await p.chromium.launch(executable_path=CHROMIUM, args=[*ARGS, "--enable-precise-memory-info",
                                                                              "--js-flags=--expose-gc"],
                                               headless=True)
@@ -141,8 +168,10 @@ async def run(args: argparse.Namespace) -> dict:
                                "browser_rss_mb": rss_mb(browser_pids)})
                 await asyncio.sleep(10.0)
             await browser.close()
+            misses = await loop_misses(client)
             stop.set()
             await moving
+            await watching
     finally:
         daemon.terminate()
         daemon.wait(30)
@@ -152,7 +181,8 @@ async def run(args: argparse.Namespace) -> dict:
     last = [m["heap_mb"] for m in memory if m["heap_mb"] is not None and m["t_s"] >= memory[-1]["t_s"] - 60]
     growth = round(sum(last) / len(last) - sum(second) / len(second), 2) if second and last else None
     return {"default_scene": default, "with_50_objects": many, "minutes": args.minutes,
-            "heap_growth_mb": growth, "memory": memory, "targets": list(TARGETS), "orientation": DOWN}
+            "heap_growth_mb": growth, "arm_stops": len(arm_stops), "arm_stop_events": arm_stops,
+            "loop_misses": misses, "memory": memory, "targets": list(TARGETS), "orientation": DOWN}
 
 
 def main() -> None:

@@ -58,6 +58,18 @@ Vec3 tangent(const Vec3& n, int8_t turn, bool above_top) {
 
 Vec6 lu_solve(const Mat6& J, const Vec6& x) { return J.partialPivLu().solve(x); }
 
+// (x, y, z) scaled down to `limit` where its norm exceeds it (no limit where limit <= 0); the
+// reference's operations in its order, so the two agree to the last bit.
+void clip_norm(double& x, double& y, double& z, double limit) {
+  const double norm = std::sqrt(x * x + y * y + z * z);
+  if (norm > limit && limit > 0.0) {
+    const double clip = limit / norm;
+    x *= clip;
+    y *= clip;
+    z *= clip;
+  }
+}
+
 struct Dls {
   Vec6 qd;
   bool undamped;
@@ -103,13 +115,7 @@ struct Cycle::Impl {
       vx = ex * scale;
       vy = ey * scale;
       vz = ez * scale;
-      const double speed = std::sqrt(vx * vx + vy * vy + vz * vz);
-      if (speed > v_max && v_max > 0.0) {
-        const double clip = v_max / speed;
-        vx *= clip;
-        vy *= clip;
-        vz *= clip;
-      }
+      clip_norm(vx, vy, vz, v_max);
     }
     const Mat3 error = in.R_g * kin.tcp_rotation().transpose();
     const Vec3 w = log3(error);
@@ -118,13 +124,7 @@ struct Cycle::Impl {
     wx *= d.K_omega;
     wy *= d.K_omega;
     wz *= d.K_omega;
-    const double rate = std::sqrt(wx * wx + wy * wy + wz * wz);
-    if (rate > d.omega_max && d.omega_max > 0.0) {
-      const double clip = d.omega_max / rate;
-      wx *= clip;
-      wy *= clip;
-      wz *= clip;
-    }
+    clip_norm(wx, wy, wz, d.omega_max);
     out.v_a = Vec3(vx, vy, vz);
     out.omega = Vec3(wx, wy, wz);
     out.position_error = position_error;
@@ -214,13 +214,7 @@ struct Cycle::Impl {
     }
     out.v_r = Vec3(rx, ry, rz);
     double ex = out.v_a[0] + rx, ey = out.v_a[1] + ry, ez = out.v_a[2] + rz;
-    const double speed = std::sqrt(ex * ex + ey * ey + ez * ez);
-    if (speed > v_max && v_max > 0.0) {
-      const double clip = v_max / speed;
-      ex *= clip;
-      ey *= clip;
-      ez *= clip;
-    }
+    clip_norm(ex, ey, ez, v_max);
     out.v_e = Vec3(ex, ey, ez);
     std::vector<int> all(pairs.size());
     for (size_t k = 0; k < pairs.size(); ++k) all[k] = static_cast<int>(k);

@@ -211,12 +211,7 @@ class Recipe:
 
     def unpack(self, payload: bytes) -> dict[str, object]:
         """The fields of a DATA_PACKAGE payload (recipe id first); vectors as tuples."""
-        if len(payload) != self.size:
-            raise ProtocolError(f"data package of {len(payload)} bytes for recipe {self.recipe_id} "
-                                f"of {self.size}")
-        flat = self._struct.unpack(payload)  # type: ignore[attr-defined]
-        if flat[0] != self.recipe_id:
-            raise ProtocolError(f"data package for recipe {flat[0]}, expected {self.recipe_id}")
+        flat = self.unpack_flat(payload)
         out: dict[str, object] = {}
         i = 1
         for name, kind in zip(self.names, self.types, strict=True):
