@@ -13,7 +13,7 @@ more than 0.5 m (ISO 13855), never less than 0.5 m then.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, fields
 
 from .config import HandConfig
 
@@ -33,7 +33,11 @@ class SeparationDistance:
     robot_speed_m_s: float
 
     def as_dict(self) -> dict:
-        return {k: round(v, 5) for k, v in asdict(self).items()}
+        # (read at the status rate of every arm process: dataclasses.asdict deep-copies each field)
+        return {k: round(getattr(self, k), 5) for k in _SEPARATION_FIELDS}
+
+
+_SEPARATION_FIELDS = tuple(f.name for f in fields(SeparationDistance))
 
 
 def protective_separation(hand: HandConfig, reaction_time_s: float, robot_speed_m_s: float) -> SeparationDistance:

@@ -21,7 +21,7 @@ import gc
 import os
 import sys
 import threading
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 
 from drivers.threads import NORMAL_PRIORITY, renice_threads
 
@@ -46,9 +46,11 @@ class RealtimeStatus:
         return self.requested and not self.refused
 
     def as_dict(self) -> dict:
-        out = asdict(self)
-        out["granted"] = self.granted
-        return out
+        # (read at the status rate: dataclasses.asdict deep-copies each field)
+        return {"requested": self.requested, "policy": self.policy, "priority": self.priority,
+                "cpus": None if self.cpus is None else list(self.cpus), "nice": self.nice,
+                "memory_locked": self.memory_locked, "gc_frozen": self.gc_frozen,
+                "refused": list(self.refused), "granted": self.granted}
 
 
 def apply(enabled: bool, priority: int, cpus: list[int] | None, lock_memory: bool, nice: int = 0) -> RealtimeStatus:

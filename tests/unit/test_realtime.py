@@ -47,3 +47,19 @@ def test_a_real_time_sweep_skips_the_threads_that_keep_normal_priority() -> None
             t.join(5)
     assert os.sched_getscheduler(0) == policy_before
     assert ids["polling"] not in NORMAL_PRIORITY  # off the list once it ended
+
+
+def test_the_status_views_carry_every_field_as_dataclasses_would() -> None:
+    """The arm process's status views are written out by hand (asdict deep-copies, at the status
+    rate): each field of the dataclass, no more, with the same values."""
+    import dataclasses
+
+    from armm_server.arms.realtime import RealtimeStatus
+    from armm_server.safety import SeparationDistance
+
+    status = RealtimeStatus(requested=True, policy="SCHED_FIFO", priority=80, cpus=[1], nice=-10,
+                            memory_locked=True, gc_frozen=True, refused=["no CAP_SYS_NICE"])
+    assert status.as_dict() == {**dataclasses.asdict(status), "granted": False}
+    assert status.as_dict()["cpus"] is not status.cpus
+    separation = SeparationDistance(*(0.1234567 * (k + 1) for k in range(len(dataclasses.fields(SeparationDistance)))))
+    assert separation.as_dict() == {k: round(v, 5) for k, v in dataclasses.asdict(separation).items()}
