@@ -292,6 +292,7 @@ class ArmGeometryReader:
         self._ints = np.ndarray((_ARM_HEADER,), dtype=np.int64, buffer=self.block.buf, offset=0)
         self._values = np.ndarray((parts, _PART), dtype=np.float64, buffer=self.block.buf, offset=8 * _ARM_HEADER)
         self.values = np.zeros((parts, _PART))
+        self._scratch = np.zeros((parts, _PART))  # a copy in progress: ``values`` stays whole until it checks out
         self._generation = -1
         self.placed = False
         self.honours_rows = False
@@ -313,10 +314,11 @@ class ArmGeometryReader:
                 self.torn_retries += 1
                 continue
             placed, honours, stamp_ns, _parts = self._ints.tolist()
-            np.copyto(self.values, self._values)
+            np.copyto(self._scratch, self._values)
             if self.block.generation == g1:
                 break
             self.torn_retries += 1
+        self.values, self._scratch = self._scratch, self.values
         self._generation = g1
         self.placed, self.honours_rows, self.stamp_ns = bool(placed), bool(honours), stamp_ns
         return self.placed
