@@ -37,7 +37,7 @@ planner:
   reached_tolerance_mm: 1.0
   reached_tolerance_deg: 0.5
   stall_time_s: 3.0
-  qp_solver: daqp               # collision QP: daqp (exact active set) or osqp (SPEC §7 names it)
+  qp_solver: daqp               # collision QP: daqp (exact active set) or osqp (ADMM, the paper's)
 
 workspace:
   center_mm: [0.0, 0.0, 0.0]

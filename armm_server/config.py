@@ -55,8 +55,8 @@ CIDDriverConfig = Annotated[MockDriverConfig | SimCIDDriverConfig | DynamixelCID
                             Field(discriminator="kind")]
 UltrasoundDriverConfig = Annotated[MockDriverConfig | OpenIGTLinkImageDriverConfig, Field(discriminator="kind")]
 
-# SPEC §7: ±1.05 rad/s on joints 1–3, ±1.57 rad/s on joints 4–6.
-SPEC_JOINT_VELOCITY_LIMITS = (1.05, 1.05, 1.05, 1.57, 1.57, 1.57)
+# The UR joint-velocity bounds (docs/theory.md: joint velocities): ±1.05 rad/s on joints 1–3, ±1.57 rad/s on joints 4–6.
+UR_JOINT_VELOCITY_LIMITS = (1.05, 1.05, 1.05, 1.57, 1.57, 1.57)
 
 
 class ConfigError(Exception):
@@ -88,7 +88,7 @@ class ArmConfig(_Section):
     model: Literal["ur5", "ur10"]
     base: PoseConfig = PoseConfig()
     control_rate_hz: Literal[125, 500] = Field(500, description="125 for CB3, 500 for e-Series")
-    joint_velocity_limits_rad_s: PositiveVec6 = SPEC_JOINT_VELOCITY_LIMITS
+    joint_velocity_limits_rad_s: PositiveVec6 = UR_JOINT_VELOCITY_LIMITS
     joint_acceleration_limits_rad_s2: PositiveVec6 = (3.0,) * 6
     stop_acceleration_rad_s2: Positive = Field(4.0, description="deceleration of standby and estop")
     joint_lower_limits_rad: Vec6 = (-2 * np.pi,) * 6
@@ -113,7 +113,7 @@ class ArmConfig(_Section):
 
 
 class PlannerConfig(_Section):
-    """Free-space control (SPEC §6–§7). Symbols of eq. 5 in parentheses."""
+    """Free-space control (docs/theory.md: the potential field; joint velocities). Symbols of eq. 5 in parentheses."""
 
     attraction_speed_mm_s: Positive = Field(250.0, description="K_a of eq. 5b")
     goal_radius_mm: Positive = Field(50.0, description="r_g of eq. 5b")
@@ -130,13 +130,13 @@ class PlannerConfig(_Section):
     critical_radius_mm: Positive = Field(300.0, description="r_c: obstacles nearer repel the TCP (eq. 5c)")
     repulsion_normal_mm_s: Positive = Field(100.0, description="K_n of eq. 5c")
     repulsion_tangent_mm_s: Positive = Field(200.0, description="K_t of eq. 5c / Algorithm 2b")
-    inner_margin_mm: Positive = Field(30.0, description="r1: no approach inside it (SPEC §7)")
+    inner_margin_mm: Positive = Field(30.0, description="r1: no approach inside it")
     outer_margin_mm: Positive = Field(50.0, description="r2: full approach speed beyond it")
     damper_range_mm: Positive = Field(100.0, description="pairs nearer than this get a QP row")
     max_approach_speed_mm_s: Positive = Field(100.0, description="approach speed allowed at s(d) = 1")
     recovery_speed_mm_s: Positive = Field(20.0, description="separation speed demanded inside r1")
     qp_solver: Literal["daqp", "osqp"] = Field(
-        "daqp", description="collision QP solver: daqp (exact active set, the default) or osqp (ADMM, SPEC §7)")
+        "daqp", description="collision QP solver: daqp (exact active set, the default) or osqp (ADMM)")
     distance_backend: Literal["coal", "fcl"] = Field(
         "coal", description="signed distances: coal (GJK/EPA, the default) or fcl (python-fcl; depths of contacts "
                             "computed, see planner/distance.py)")
@@ -155,7 +155,8 @@ class PlannerConfig(_Section):
 
 
 class HandConfig(_Section):
-    """The clinician's hand and the speed-and-separation figure behind emergency standby (SPEC §8)."""
+    """The clinician's hand and the speed-and-separation figure behind emergency standby (docs/theory.md: standby and
+    the clinician's hand)."""
 
     label: str = Field("HAND", description="object label whose sphere triggers emergency standby")
     radius_mm: Positive = Field(100.0, description="sphere about the hand's centre marker")
@@ -170,7 +171,8 @@ class HandConfig(_Section):
     resume: Literal["auto", "explicit"] = "auto"
 
 class WorkspaceConfig(_Section):
-    """The arms' shared workspace: a hemisphere of radius 1300 mm on the floor of {G} (SPEC §4)."""
+    """The arms' shared workspace: a hemisphere of radius 1300 mm on the floor of {G} (docs/theory.md: frames, units
+    and conventions)."""
 
     center_mm: Vec3 = (0.0, 0.0, 0.0)
     radius_mm: Positive = 1300.0
@@ -185,7 +187,8 @@ def _reference_points() -> list[tuple[float, float, float]]:
 
 
 class RegistrationConfig(_Section):
-    """Workspace registration ``T_O^G`` (SPEC §3): acceptance limits, persistence, the automatic run."""
+    """Workspace registration ``T_O^G`` (docs/theory.md: registration and objects): acceptance limits, persistence, the
+    automatic run."""
 
     store: str | None = Field(None, description="file the accepted T_O^G is kept in across restarts (none: not kept)")
     max_rms_mm: Positive = Field(1.0, description="refuse a fit whose RMS residual (FRE) exceeds this")
@@ -244,7 +247,7 @@ def _check_rigid(value: list[list[float]]) -> list[list[float]]:
 
 class CoilConfig(_Section):
     driver: AmplifierDriverConfig
-    current_limit_a: Positive = Field(6.0, description="software limit (SPEC §9)")
+    current_limit_a: Positive = Field(6.0, description="software limit (docs/theory.md: magnetic actuation)")
     hard_limit_a: Positive = Field(15.0, le=15.0, description="never above 15 A")
 
     @model_validator(mode="after")
@@ -274,7 +277,8 @@ def resolve_data_file(path: str) -> Path:
 
 
 class FieldMapConfig(_Section):
-    """The coil's current-to-field map at 1 A on its xz plane (SPEC §9) and how it is fitted."""
+    """The coil's current-to-field map at 1 A on its xz plane (docs/theory.md: magnetic actuation) and how it is
+    fitted."""
 
     file: str = Field("data/coil_field_map_1A.csv", description="CSV: x_mm, z_mm, bx_mT, by_mT, bz_mT (z ≥ face)")
     representation: Literal["multipole", "poly_u", "poly"] = Field(
@@ -293,7 +297,7 @@ class FieldMapConfig(_Section):
 
 
 class CatheterConfig(_Section):
-    """The magnetic catheter and where its distal segment starts (SPEC §9–§10, reference notes a4, a6)."""
+    """The magnetic catheter and where its distal segment starts (docs/theory.md: magnetic actuation)."""
 
     field_map: FieldMapConfig = FieldMapConfig()
     bending_stiffness_nm2: Positive = Field(
@@ -310,7 +314,7 @@ class CatheterConfig(_Section):
         False, description="the base advances along base_direction by the inserted length (anchor: at 0 mm)")
     standoff_mm: Positive = Field(30.0, description="default distance from the tip to the coil face")
     min_standoff_mm: Positive = Field(20.0, description="never closer (the map starts at 10 mm)")
-    max_standoff_mm: Positive = Field(200.0, le=200.0, description="never further (SPEC §9: x_μ ≤ 200 mm)")
+    max_standoff_mm: Positive = Field(200.0, le=200.0, description="never further (x_μ ≤ 200 mm)")
     max_angle_deg: Positive = Field(90.0, le=120.0)
     field_leads_deg: list[Finite] = Field(
         default_factory=lambda: [0.0, 10.0, 20.0, 30.0, 45.0],

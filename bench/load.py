@@ -1,4 +1,4 @@
-"""The daemon under authenticated load (issue: access control and the audit log).
+"""The daemon under authenticated load.
 
 Starts ``armm-server`` in a child process on config.yaml's simulated hardware, with its own
 state directory, and makes engineer, operator and viewer tokens there. Then, in one session:

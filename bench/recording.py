@@ -1,4 +1,4 @@
-"""Recording to MCAP: what it costs the daemon and what it makes (issue: record, replay, stream).
+"""Recording to MCAP: what it costs the daemon and what it makes.
 
 Starts ``armm-server`` on config.yaml's simulated hardware (as bench/load.py does), both arms
 moving between targets, and in one run:

@@ -1,4 +1,4 @@
-"""Free-space control step time per arm: median and p99 (issue: foundation; SPEC §12).
+"""Free-space control step time per arm: median and p99 (the Python reference step; bench.planner_step compares both).
 
 Three layers are timed on the same closed-loop trajectories, in the same run, so their ratios are
 comparable: the kinematics update alone (FK + all joint Jacobians), the planner's free-space step

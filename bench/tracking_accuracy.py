@@ -1,5 +1,4 @@
-"""Tracking accuracy as the paper's Table 2, from the camera-rig model (SPEC §4, §13; issue:
-optical tracking and registration).
+"""Tracking accuracy as the paper's Table 2, from the camera-rig model (docs/theory.md: optical tracking).
 
 The arterial mockup (a 4-marker rigid body) is tracked by the 8-camera rig while the UR10 sweeps
 its coil over it (occluding cameras now and then) and the UR5 holds it:
@@ -10,9 +9,9 @@ its coil over it (occluding cameras now and then) and the UR5 holds it:
 - ``trajectory 3``: displaced 100 mm vertically, breathing.
 
 Three trials each (different noise seeds and calibrations), for two error models: ``default``,
-the daemon's simulated tracker as configured (reference notes b1–b2: 0.1 px, a good wanding,
-one frame of latency, 0.3 mm marker placement), and ``paper stack``, the terms the reference
-notes (b5) name as behind the paper's figures: a ~33 ms tracker-to-robot asynchrony, a 0.4 mm
+the daemon's simulated tracker as configured (0.1 px, a good wanding, one frame of latency,
+0.3 mm marker placement), and ``paper stack``, the terms most likely behind the paper's figures
+on a rig of that kind: a ~33 ms tracker-to-robot asynchrony, a 0.4 mm
 calibration bias and 1.5 mm marker / shape error, whose effect on the body's origin changes as
 the sweeping coil hides one marker or another. The 3-D reconstruction error is the
 distance between the reported body position and ground truth: ``delivered`` against where the

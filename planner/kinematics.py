@@ -1,4 +1,5 @@
-"""Forward kinematics and Jacobians of the UR5 and UR10 (SPEC §7, eqs. 7–9), built in pinocchio.
+"""Forward kinematics and Jacobians of the UR5 and UR10 (docs/theory.md: joint velocities, eqs. 7–9), built in
+pinocchio.
 
 The chain is built from Universal Robots' published standard DH parameters, with the arm's base
 pose in ``{G}`` as the placement of joint 1 and the tool (TCP) offset as a frame after the flange,

@@ -1,4 +1,4 @@
-"""The electromagnet and what its field does to the catheter tip (SPEC §9; reference notes a1–a6).
+"""The electromagnet and what its field does to the catheter tip (docs/theory.md: magnetic actuation).
 
 - :class:`CoilModel`, a physical model of a cored coil sized for a UR10: the winding as rings of
   current (off-axis loop fields from complete elliptic integrals), the iron core as a uniformly
@@ -7,12 +7,13 @@
   core and ``N_m`` the cylinder's magnetometric demagnetising factor computed the same way. It only
   generates the "measured" field map and checks the fit; the control loop never evaluates it.
 - :class:`FieldFit`, the current-to-field map at 1 A fitted in a representation that holds from 10
-  to 200 mm (a raw polynomial in distance does not: reference notes a2). Default ``multipole``: the
-  axisymmetric exterior expansion ``ψ = Σₙ aₙ Pₙ(cos θ) / rⁿ⁺¹`` about a point on the axis behind the
-  face — a polynomial in ``1/r`` whose off-axis continuation is exact for a source-free field, so
-  its divergence and curl vanish by construction. Also ``poly_u`` (a 5th-order polynomial in (ρ, 1/(z
-  + z₀)) per component, SPEC §9's form in the variable that works) and ``poly`` (the paper's raw
-  5th-order polynomial in (ρ, z)), for comparison. The fit refuses points outside its data.
+  to 200 mm (a raw polynomial in distance does not: ``bench.magnetics`` shows where it fails).
+  Default ``multipole``: the axisymmetric exterior expansion ``ψ = Σₙ aₙ Pₙ(cos θ) / rⁿ⁺¹`` about
+  a point on the axis behind the face — a polynomial in ``1/r`` whose off-axis continuation is exact
+  for a source-free field, so its divergence and curl vanish by construction. Also ``poly_u`` (a
+  5th-order polynomial in (ρ, 1/(z + z₀)) per component: the paper's form in the variable that
+  works) and ``poly`` (the paper's raw 5th-order polynomial in (ρ, z)), for comparison. The fit
+  refuses points outside its data.
 - :func:`wrench` (eq. 2), :func:`rotation_between` (Rodrigues), :func:`coil_pose` (eq. 4).
 - :class:`DeflectionModel`: the distal segment as a pseudo-rigid-body cantilever (Howell) loaded at
   its tip by the magnet's torque ``μ × B`` and the gradient force ``∇(μᵀB)``.
@@ -60,7 +61,7 @@ def loop_field(radius: np.ndarray, z_loop: np.ndarray, current: np.ndarray, rho:
 
 @dataclass(frozen=True)
 class CoilModel:
-    """A cored electromagnet (reference notes a1: 1500 turns, Ø40–120 mm winding 120 mm long,
+    """A cored electromagnet sized for a UR10 (1500 turns, Ø40–120 mm winding 120 mm long,
     soft-iron core Ø36 × 120 mm; ≈ 3.4 Ω). ``gain`` scales the whole field: the calibration knob."""
 
     turns: int = 1500
@@ -137,7 +138,7 @@ def _azimuth(p: np.ndarray, rho: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 def thick_solenoid_on_axis(z: np.ndarray, turns: int, inner_radius: float, outer_radius: float,
                            length: float) -> np.ndarray:
     """B_z (T at 1 A) on the axis of an air-core multilayer solenoid filling z ∈ [−L, 0]
-    (reference notes a1, formula 2) — an independent check of the winding's rings."""
+    (the closed-form thick-solenoid formula) — an independent check of the winding's rings."""
     z = np.asarray(z, dtype=float)
     b = 0.5 * length
     zc = z + b  # from the coil centre
@@ -440,7 +441,7 @@ class DeflectionModel:
     modelled: gravity on the magnet (9 mN, a few degrees of sag for stiff shafts), contact with
     the vessel wall."""
 
-    bending_stiffness: float = 1.5e-4  # N·m², EI (4 Fr nylon-12; reference notes a6)
+    bending_stiffness: float = 1.5e-4  # N·m², EI (4 Fr nylon-12)
     free_length: float = 0.05  # m
     magnet_moment: float = 0.135  # A·m², N45 Ø4 × 10 mm
     magnet_length: float = 0.010  # m

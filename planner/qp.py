@@ -1,4 +1,4 @@
-"""The collision-constrained joint-velocity QP of SPEC §7 (eqs. 6–10).
+"""The collision-constrained joint-velocity QP (eqs. 6–10; docs/theory.md: joint velocities).
 
     min_q̇  ½‖J q̇ − (v_e, ω)‖²_W + ½ ε‖q̇‖²    s.t.  A q̇ ≤ b,   l_b ≤ q̇ ≤ u_b
 
@@ -8,7 +8,7 @@ q̇ = 0); ``A`` holds one damper row per close (arm point, obstacle) pair (see :
 Two solvers behind one interface (``solve(J, twist, rows, bounds, lower, upper) → QPResult``),
 chosen by configuration:
 
-- :class:`CollisionQP` — OSQP (ADMM), as SPEC §7 names it.
+- :class:`CollisionQP` — OSQP (ADMM), as the paper names it.
 - :class:`ActiveSetQP` — DAQP, a dual active-set solver for small dense QPs. A 6-variable QP with
   a handful of rows is its home ground: it returns the exact optimum of the active set it finds
   (no tolerance to tune, nothing to polish) in ≈ 4 µs, where OSQP needs ≈ 70 ADMM iterations and
@@ -20,7 +20,7 @@ than 1e-6, is not finite, or is not optimal, is a failure and the caller command
 
 OSQP's matrices are set up once with a fixed sparsity pattern — P dense upper triangle, A with
 ``max_rows`` dense rows above the 6×6 identity of the bounds — and only their values change each
-cycle (no scipy.sparse construction on the hot path: ~185 µs per step in the reference notes).
+cycle (no scipy.sparse construction on the hot path: it costs ≈ 185 µs per step).
 Unused rows are inert (bounds ±∞). Warm-started; tolerances 1e-9 with polishing, so constraint
 violation stays below 1e-6 (checked on every solve: a solution that violates a row by more, or is
 not finite, or is not "solved", is reported as a failure and the caller commands zero velocity).
@@ -58,7 +58,7 @@ class QPResult:
 
 def damper_row(J_c: np.ndarray, n_hat: np.ndarray, d: float, v_obs: np.ndarray, s_d: float,
                v_approach_max: float, v_recover: float, r1: float) -> tuple[np.ndarray, float]:
-    """One row of A q̇ ≤ b (SPEC §7): ``−n̂ᵀ (J_c,v q̇ − v_obs) ≤ s(d) · v_approach_max``.
+    """One row of A q̇ ≤ b (docs/theory.md: joint velocities): ``−n̂ᵀ (J_c,v q̇ − v_obs) ≤ s(d) · v_approach_max``.
 
     Inside r1 the row demands separation: the relative speed along n̂ must be at least
     ``v_recover``. Returns (row, bound) with the obstacle's own velocity moved to the bound.

@@ -1,4 +1,5 @@
-"""One control step of one arm in free space (SPEC §6–§7): twist from the potential field, joint
+"""One control step of one arm in free space (docs/theory.md: the potential field; joint velocities): twist from the
+potential field, joint
 velocities by damped least squares, then the joint velocity/acceleration/position box.
 
 The obstacle-aware QP of eqs. 6–10 replaces the damped-least-squares solve when an obstacle is

@@ -1,4 +1,4 @@
-"""Pinhole cameras and multi-view triangulation (SPEC §4; Hartley & Zisserman §12.2).
+"""Pinhole cameras and multi-view triangulation (docs/theory.md: optical tracking; Hartley & Zisserman §12.2).
 
 Every marker seen by ≥ 2 cameras is triangulated by the normalised linear DLT (image points
 through K⁻¹, world centred and scaled on the rig) and then refined by a few Gauss–Newton steps
@@ -137,7 +137,7 @@ def triangulate(rig: CameraSet, uv: np.ndarray, seen: np.ndarray, iterations: in
 def dlt(rig: CameraSet, uv: np.ndarray, seen: np.ndarray) -> np.ndarray:
     """The linear estimate alone (M×3): image points through K⁻¹, the world conditioned on the rig.
     An ad-hoc per-row normalisation of the design matrix instead degrades it to millimetres
-    (reference notes b2)."""
+    (Hartley & Zisserman's normalisation is what keeps it at the noise floor)."""
     h = np.concatenate([uv, np.ones((*uv.shape[:2], 1))], axis=2)  # M×C×3
     xn = np.einsum("cij,mcj->mci", rig.K_inv, h)
     xn = xn[..., :2] / xn[..., 2:3]

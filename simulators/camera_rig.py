@@ -1,6 +1,5 @@
 """The optical tracker as a model of its cameras: eight Flex 13 on a truss, markers, occlusion,
-noise, ghosts, dropouts, calibration bias and latency, reconstructed as Motive would (SPEC §4;
-reference notes b1–b5).
+noise, ghosts, dropouts, calibration bias and latency, reconstructed as Motive would (docs/theory.md: optical tracking).
 
 Every frame:
 
@@ -45,7 +44,7 @@ from simulators.world import SimWorld
 
 @dataclass(frozen=True)
 class ErrorModel:
-    """What separates the rig's output from ground truth (reference notes b1, b5)."""
+    """What separates the rig's output from ground truth."""
 
     centroid_noise_px: float = 0.1
     dropout_rate: float = 0.005  # per marker and camera

@@ -2,7 +2,7 @@
 
 Positions in {G}, SI units. A body's pose at time t is its registered pose plus its motion:
 ``static``; ``sine`` (displacement ``amplitude · sin(2πt/period) · axis``, e.g. the 5 mm
-breathing of SPEC §13); ``path`` (back and forth along waypoints at a constant speed). A body
+breathing of the paper's experiments); ``path`` (back and forth along waypoints at a constant speed). A body
 carried by an arm (a mockup on the UR5's flange) rides on that arm's TCP.
 Not modelled: body rotation over time, contacts, anything the arms do to the bodies.
 """

@@ -1,4 +1,4 @@
-"""/api/v1/registration/workspace: the tracker-to-global transform T_O^G (SPEC §3)."""
+"""/api/v1/registration/workspace: the tracker-to-global transform T_O^G (docs/theory.md: registration and objects)."""
 
 from __future__ import annotations
 

@@ -1,5 +1,5 @@
-"""Catheter steering: coil pose, coil current and insertion, coordinated (SPEC §9–§10; API:
-/api/v1/catheter).
+"""Catheter steering: coil pose, coil current and insertion, coordinated (docs/theory.md: magnetic actuation; the
+insertion device; API: /api/v1/catheter).
 
 ``deflect`` plans (pure: planner.magnetics) the current and the coil pose that bend the tip to the
 asked angle — the coil on the line through the predicted tip along the field direction, at the

@@ -39,7 +39,7 @@ def check_safety(results: list[SceneResult]) -> dict[str, list[SceneResult]]:
 
 def test_a_hundred_and_twenty_random_scenes() -> None:
     by_kind = check_safety(run_batch(120, first_seed=1000))
-    # Reach rate is a measured figure (SPEC §6: a potential field has local minima). With the detour
+    # Reach rate is a measured figure (a potential field has local minima). With the detour
     # weighted by the straight way's clearance the 1000-scene bench (bench/scenes.py, where the
     # rate is judged) reaches 0.985–1.0 of every kind (0.90–0.935 before); here, 24 scenes a kind
     # (the suite's time: 200 took 67 s), three misses in a kind (below 0.9) are a regression, not

@@ -135,7 +135,7 @@ def test_the_inactive_rows_fast_path_is_the_qp_optimum() -> None:
 
 
 def test_feed_forward_and_latency_compensation_hold_the_margin() -> None:
-    """SPEC §7: without the obstacle-velocity feed-forward a 0.25 m/s box breaks through; with it and
+    """Without the obstacle-velocity feed-forward a 0.25 m/s box breaks through; with it and
     the rows judging the box where it will be after 50 ms of latency, r1 holds."""
     from bench.latency import run
 

@@ -172,7 +172,7 @@ def test_the_coil_pose_puts_the_tip_on_the_axis_at_the_standoff() -> None:
 
 def test_the_pseudo_rigid_body_matches_constant_curvature_for_a_pure_moment() -> None:
     """A uniform perpendicular field and no gradient: the PRBM end-moment constants reproduce the
-    exact Euler solution EI θ / L = m B sin(β − θ) (reference notes a6: 40.4° at 20 mT for nylon)."""
+    exact Euler solution EI θ / L = m B sin(β − θ) (40.4° at 20 mT for nylon)."""
     model = DeflectionModel(bending_stiffness=1.5e-4, free_length=0.05, magnet_length=1e-9)
     B1 = np.array([0.0, 0.0, -0.020])  # 20 mT at 1 A, pointing along +β in the plane (see loads())
     G1 = np.zeros((3, 3))

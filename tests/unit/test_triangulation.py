@@ -96,8 +96,8 @@ def test_two_views_match_opencv_triangulate_points_under_noise() -> None:
 
 @pytest.mark.parametrize(("cameras", "floor_mm"), [([0, 4], 0.9), (list(range(8)), 0.25)])
 def test_noise_floor_shrinks_with_the_number_of_cameras(cameras: list[int], floor_mm: float) -> None:
-    """0.1 px centroid noise at ~2 m: 3-D RMS ≈ g σ (Z/f) / √n (reference notes b2: 0.34 mm for
-    2 cameras, 0.13 mm for 8 on a slightly closer rig)."""
+    """0.1 px centroid noise at ~2 m: 3-D RMS ≈ g σ (Z/f) / √n (about 0.34 mm for
+    2 cameras and 0.13 mm for 8 on a slightly closer rig)."""
     X = workspace_points(400, seed=4)
     uv, seen = observe(CAMERAS, X)
     rng = np.random.default_rng(5)
