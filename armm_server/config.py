@@ -55,7 +55,7 @@ CIDDriverConfig = Annotated[MockDriverConfig | SimCIDDriverConfig | DynamixelCID
                             Field(discriminator="kind")]
 UltrasoundDriverConfig = Annotated[MockDriverConfig | OpenIGTLinkImageDriverConfig, Field(discriminator="kind")]
 
-# The UR joint-velocity bounds (docs/theory.md: joint velocities): ±1.05 rad/s on joints 1–3, ±1.57 rad/s on joints 4–6.
+# The UR joint-velocity bounds (docs/algorithms.md: joint velocities): ±1.05 rad/s on joints 1–3, ±1.57 on 4–6.
 UR_JOINT_VELOCITY_LIMITS = (1.05, 1.05, 1.05, 1.57, 1.57, 1.57)
 
 
@@ -113,7 +113,8 @@ class ArmConfig(_Section):
 
 
 class PlannerConfig(_Section):
-    """Free-space control (docs/theory.md: the potential field; joint velocities). Symbols of eq. 5 in parentheses."""
+    """Free-space control (docs/algorithms.md: the potential field; joint velocities). Symbols of eq. 5 in
+    parentheses."""
 
     attraction_speed_mm_s: Positive = Field(250.0, description="K_a of eq. 5b")
     goal_radius_mm: Positive = Field(50.0, description="r_g of eq. 5b")
@@ -155,8 +156,8 @@ class PlannerConfig(_Section):
 
 
 class HandConfig(_Section):
-    """The clinician's hand and the speed-and-separation figure behind emergency standby (docs/theory.md: standby and
-    the clinician's hand)."""
+    """The clinician's hand and the speed-and-separation figure behind emergency standby (docs/algorithms.md: standby
+    and the clinician's hand)."""
 
     label: str = Field("HAND", description="object label whose sphere triggers emergency standby")
     radius_mm: Positive = Field(100.0, description="sphere about the hand's centre marker")
@@ -171,7 +172,7 @@ class HandConfig(_Section):
     resume: Literal["auto", "explicit"] = "auto"
 
 class WorkspaceConfig(_Section):
-    """The arms' shared workspace: a hemisphere of radius 1300 mm on the floor of {G} (docs/theory.md: frames, units
+    """The arms' shared workspace: a hemisphere of radius 1300 mm on the floor of {G} (docs/algorithms.md: frames, units
     and conventions)."""
 
     center_mm: Vec3 = (0.0, 0.0, 0.0)
@@ -187,8 +188,8 @@ def _reference_points() -> list[tuple[float, float, float]]:
 
 
 class RegistrationConfig(_Section):
-    """Workspace registration ``T_O^G`` (docs/theory.md: registration and objects): acceptance limits, persistence, the
-    automatic run."""
+    """Workspace registration ``T_O^G`` (docs/algorithms.md: registration and objects): acceptance limits, persistence,
+    the automatic run."""
 
     store: str | None = Field(None, description="file the accepted T_O^G is kept in across restarts (none: not kept)")
     max_rms_mm: Positive = Field(1.0, description="refuse a fit whose RMS residual (FRE) exceeds this")
@@ -247,7 +248,7 @@ def _check_rigid(value: list[list[float]]) -> list[list[float]]:
 
 class CoilConfig(_Section):
     driver: AmplifierDriverConfig
-    current_limit_a: Positive = Field(6.0, description="software limit (docs/theory.md: magnetic actuation)")
+    current_limit_a: Positive = Field(6.0, description="software limit (docs/algorithms.md: magnetic actuation)")
     hard_limit_a: Positive = Field(15.0, le=15.0, description="never above 15 A")
 
     @model_validator(mode="after")
@@ -277,7 +278,7 @@ def resolve_data_file(path: str) -> Path:
 
 
 class FieldMapConfig(_Section):
-    """The coil's current-to-field map at 1 A on its xz plane (docs/theory.md: magnetic actuation) and how it is
+    """The coil's current-to-field map at 1 A on its xz plane (docs/algorithms.md: magnetic actuation) and how it is
     fitted."""
 
     file: str = Field("data/coil_field_map_1A.csv", description="CSV: x_mm, z_mm, bx_mT, by_mT, bz_mT (z ≥ face)")
@@ -297,7 +298,7 @@ class FieldMapConfig(_Section):
 
 
 class CatheterConfig(_Section):
-    """The magnetic catheter and where its distal segment starts (docs/theory.md: magnetic actuation)."""
+    """The magnetic catheter and where its distal segment starts (docs/algorithms.md: magnetic actuation)."""
 
     field_map: FieldMapConfig = FieldMapConfig()
     bending_stiffness_nm2: Positive = Field(

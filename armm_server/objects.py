@@ -1,4 +1,4 @@
-"""The registered obstacles (API: /api/v1/objects; docs/theory.md: registration and objects, Algorithm 1).
+"""The registered obstacles (API: /api/v1/objects; docs/algorithms.md: registration and objects, Algorithm 1).
 
 An object is a tracked rigid body turned into an OBB (built from its corner marker towards the
 origin of {G}) and a safety sphere. Static objects are fixed where their body was at registration;

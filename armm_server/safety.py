@@ -1,5 +1,5 @@
-"""Speed-and-separation monitoring for the clinician's hand (docs/theory.md: standby and the clinician's hand; ISO/TS
-15066, ISO 13855).
+"""Speed-and-separation monitoring for the clinician's hand (docs/algorithms.md: standby and the clinician's hand;
+ISO/TS 15066, ISO 13855).
 
 The trigger distance between the hand's sphere and any link is the protective separation
 distance ``S_p = S_h + S_r + S_s + C + Z_d + Z_r`` with

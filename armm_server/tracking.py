@@ -1,4 +1,4 @@
-"""The 120 Hz tracking task: tracker frames in {O} → the WorldModel in {G} (docs/theory.md: optical tracking).
+"""The 120 Hz tracking task: tracker frames in {O} → the WorldModel in {G} (docs/algorithms.md: optical tracking).
 
 For every body: pose in {G} through ``T_O^G``, validity, the time it was last seen, ``lost`` once
 unseen for ``lost_after_s`` (default 50 ms, 6 frames), and a velocity from a constant-velocity

@@ -1,5 +1,5 @@
 """Moving obstacles: the margin against obstacle speed, the velocity feed-forward and the latency
-from tracker frame to command (docs/theory.md: joint velocities: both count).
+from tracker frame to command (docs/algorithms.md: joint velocities: both count).
 
 A box is driven straight at the UR10's coil while the arm holds its pose; the planner sees the
 box ``latency`` late (its position and velocity as the tracker last reported them), without the

@@ -1,4 +1,4 @@
-"""Magnetic actuation figures (docs/theory.md: magnetic actuation).
+"""Magnetic actuation figures (docs/algorithms.md: magnetic actuation).
 
 1. Fit quality of the shipped 1 A field map per representation and order, on the same data
    (RMSE, mean relative error, max error; paper: 1.35 mT, 2.34 %), and each fit against the

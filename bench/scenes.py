@@ -1,4 +1,4 @@
-"""The randomised closed-loop batch at scale (docs/theory.md: the paper's experiments, random scenes).
+"""The randomised closed-loop batch at scale (docs/algorithms.md: the paper's experiments, random scenes).
 
 1000 seeded scenes of tests/scenes.py (static boxes between TCP and target, boxes crossing at up
 to 0.3 m/s, 5 mm breathing, both arms swapping sides, the hand intruding), at the CB3 rate of

@@ -1,4 +1,4 @@
-"""Tracking accuracy as the paper's Table 2, from the camera-rig model (docs/theory.md: optical tracking).
+"""Tracking accuracy as the paper's Table 2, from the camera-rig model (docs/algorithms.md: optical tracking).
 
 The arterial mockup (a 4-marker rigid body) is tracked by the 8-camera rig while the UR10 sweeps
 its coil over it (occluding cameras now and then) and the UR5 holds it:

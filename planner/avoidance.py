@@ -1,5 +1,5 @@
-"""The obstacle-aware step of one arm (docs/theory.md: distances; the potential field; joint velocities, Algorithms 2a
-and 2b).
+"""The obstacle-aware step of one arm (docs/algorithms.md: distances; the potential field; joint velocities, Algorithms
+2a and 2b).
 
 Each cycle: place the arm's collision parts, take the nearest pair of every (part, obstacle),
 build the TCP twist from the potential field — attraction (eq. 5b) plus, for each obstacle within
@@ -273,8 +273,8 @@ class AvoidancePlanner:
 
     def retreat(self, away_from: set[str], obstacles: Sequence[ObstacleInput], qd_prev: np.ndarray, dt: float,
                 pairs: list[Proximity], cycle: Cycle | None = None) -> AvoidanceResult:
-        """Emergency standby (docs/theory.md: standby and the clinician's hand): no target, only the normal repulsion
-        ``K_n n̂ exp(−d/r_c)``
+        """Emergency standby (docs/algorithms.md: standby and the clinician's hand): no target, only the normal
+        repulsion ``K_n n̂ exp(−d/r_c)``
         from the obstacles in ``away_from`` (the hand), still honouring every damper row."""
         a = self.avoid
         v_r = np.zeros(3)
@@ -347,7 +347,7 @@ class AvoidancePlanner:
 
     def _damper_rows(self, close: list[Proximity], obstacles: Sequence[ObstacleInput]
                      ) -> tuple[np.ndarray, np.ndarray]:
-        """One row of A q̇ ≤ b per close pair (docs/theory.md: joint velocities), with the moving-obstacle
+        """One row of A q̇ ≤ b per close pair (docs/algorithms.md: joint velocities), with the moving-obstacle
         feed-forward."""
         a = self.avoid
         r1, r2, v_approach_max, v_recover = a.r1, a.r2, a.v_approach_max, a.v_recover

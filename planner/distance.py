@@ -1,4 +1,4 @@
-"""Signed distances and nearest points between the arms' parts and the obstacles (docs/theory.md: distances).
+"""Signed distances and nearest points between the arms' parts and the obstacles (docs/algorithms.md: distances).
 
 GJK/EPA on convex primitives — capsules for links, cylinder/box for tools, boxes for OBBs, spheres
 for the hand and safety spheres, capsules and tools of the other arm — through one of two

@@ -1,4 +1,4 @@
-"""Forward kinematics and Jacobians of the UR5 and UR10 (docs/theory.md: joint velocities, eqs. 7–9), built in
+"""Forward kinematics and Jacobians of the UR5 and UR10 (docs/algorithms.md: joint velocities, eqs. 7–9), built in
 pinocchio.
 
 The chain is built from Universal Robots' published standard DH parameters, with the arm's base

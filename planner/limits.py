@@ -1,5 +1,5 @@
-"""Joint-velocity bounds for one control cycle (docs/theory.md: joint velocities): velocity, acceleration and position
-limits.
+"""Joint-velocity bounds for one control cycle (docs/algorithms.md: joint velocities): velocity, acceleration and
+position limits.
 
 The bounds are a box ``l_b ≤ q̇ ≤ u_b`` that the free-space step and the QP both honour:
 - velocity: ``|q̇_i| ≤ v_max,i`` (±1.05 rad/s joints 1–3, ±1.57 rad/s joints 4–6 by default);

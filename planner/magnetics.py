@@ -1,4 +1,4 @@
-"""The electromagnet and what its field does to the catheter tip (docs/theory.md: magnetic actuation).
+"""The electromagnet and what its field does to the catheter tip (docs/algorithms.md: magnetic actuation).
 
 - :class:`CoilModel`, a physical model of a cored coil sized for a UR10: the winding as rings of
   current (off-axis loop fields from complete elliptic integrals), the iron core as a uniformly

@@ -1,5 +1,5 @@
-"""Obstacles from tracked bodies (docs/theory.md: registration and objects, Algorithm 1): oriented bounding boxes and
-safety spheres.
+"""Obstacles from tracked bodies (docs/algorithms.md: registration and objects, Algorithm 1): oriented bounding boxes
+and safety spheres.
 
 The marker of an object sits at the corner of its top surface farthest from the origin of {G}
 (for a hand: its centre). The box is built from that corner *towards* the origin of {G}: along

@@ -1,5 +1,5 @@
-"""The velocity potential field of eq. 5 (docs/theory.md: the potential field): what the TCP should do next, as a twist
-in {G}.
+"""The velocity potential field of eq. 5 (docs/algorithms.md: the potential field): what the TCP should do next, as a
+twist in {G}.
 
 This module holds the attraction (eq. 5b) and the orientation term; repulsion and the tangent of
 Algorithm 2b join it with the obstacle-aware planner. Symbols follow the paper: ``p_e`` the TCP
@@ -28,8 +28,8 @@ def attraction(p_e: np.ndarray, p_g: np.ndarray, K_a: float, r_g: float) -> np.n
 
 
 def orientation_rate(R_e: np.ndarray, R_g: np.ndarray, K_omega: float, omega_max: float) -> np.ndarray:
-    """The orientation term (docs/theory.md: the potential field): ``ω = K_ω · log(R_g R_eᵀ)`` in {G}, clipped in norm
-    to ``omega_max`` (rad/s)."""
+    """The orientation term (docs/algorithms.md: the potential field): ``ω = K_ω · log(R_g R_eᵀ)`` in {G}, clipped in
+    norm to ``omega_max`` (rad/s)."""
     omega = K_omega * np.asarray(pin.log3(R_g @ R_e.T))
     return clip_norm(omega, omega_max)
 
@@ -43,7 +43,7 @@ def clip_norm(v: np.ndarray, limit: float) -> np.ndarray:
 
 
 def turn_side(p_e: np.ndarray, p_g: np.ndarray, c: np.ndarray) -> str:
-    """Which way the TCP goes around an obstacle with centroid ``c``, seen from above (docs/theory.md: distances).
+    """Which way the TCP goes around an obstacle with centroid ``c``, seen from above (docs/algorithms.md: distances).
 
     With ``g`` the horizontal direction to the goal, the sign of ``((c − p_e) × g)_z`` tells on
     which side of the straight path the obstacle lies. The TCP keeps the side it is already on, so
@@ -74,7 +74,7 @@ def tangent(n_hat: np.ndarray, turn: str, above_top: bool) -> np.ndarray:
 
 
 def repulsion(n_hat: np.ndarray, d: float, u_t: np.ndarray, K_n: float, K_t: float, r_c: float) -> np.ndarray:
-    """Eq. 5c with the repulsion pushing away (docs/theory.md: the potential field):
+    """Eq. 5c with the repulsion pushing away (docs/algorithms.md: the potential field):
     ``v_r = (K_n n̂ + K_t u_t) exp(−d/r_c)`` for d ≤ r_c, else 0.
 
     ``n̂`` points from the obstacle towards the arm, so the normal term pushes the arm away (the
@@ -110,7 +110,7 @@ def detour_weight(d: float, n_hat: np.ndarray, to_goal: np.ndarray, r1: float, r
 
 
 def smoothing(d: float, r1: float, r2: float) -> float:
-    """s(d) of the damper rows (docs/theory.md: joint velocities): 0 for d ≤ r1, sin²(π/2 · (d − r1)/(r2 − r1))
+    """s(d) of the damper rows (docs/algorithms.md: joint velocities): 0 for d ≤ r1, sin²(π/2 · (d − r1)/(r2 − r1))
     between, 1 beyond r2."""
     if d <= r1:
         return 0.0

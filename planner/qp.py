@@ -1,4 +1,4 @@
-"""The collision-constrained joint-velocity QP (eqs. 6–10; docs/theory.md: joint velocities).
+"""The collision-constrained joint-velocity QP (eqs. 6–10; docs/algorithms.md: joint velocities).
 
     min_q̇  ½‖J q̇ − (v_e, ω)‖²_W + ½ ε‖q̇‖²    s.t.  A q̇ ≤ b,   l_b ≤ q̇ ≤ u_b
 
@@ -58,7 +58,7 @@ class QPResult:
 
 def damper_row(J_c: np.ndarray, n_hat: np.ndarray, d: float, v_obs: np.ndarray, s_d: float,
                v_approach_max: float, v_recover: float, r1: float) -> tuple[np.ndarray, float]:
-    """One row of A q̇ ≤ b (docs/theory.md: joint velocities): ``−n̂ᵀ (J_c,v q̇ − v_obs) ≤ s(d) · v_approach_max``.
+    """One row of A q̇ ≤ b (docs/algorithms.md: joint velocities): ``−n̂ᵀ (J_c,v q̇ − v_obs) ≤ s(d) · v_approach_max``.
 
     Inside r1 the row demands separation: the relative speed along n̂ must be at least
     ``v_recover``. Returns (row, bound) with the obstacle's own velocity moved to the bound.

@@ -1,6 +1,6 @@
 """Point-set registration: the Kabsch / Arun least-squares rigid fit (no scale), the rigid-body
 pose from its markers, and the workspace registration ``T_O^G`` with its error figures
-(docs/theory.md: registration and objects).
+(docs/algorithms.md: registration and objects).
 
 Error figures (Fitzpatrick, West & Maurer, IEEE TMI 17(5), 1998): FRE, the fit's own residual,
 does not predict the error at a target, so the fit also reports a leave-one-out TRE (each point

@@ -1,4 +1,4 @@
-"""Rotations and rigid transforms in the conventions of docs/theory.md: frames, units and conventions.
+"""Rotations and rigid transforms in the conventions of docs/algorithms.md: frames, units and conventions.
 
 Orientations cross the API as rotation vectors (axis·angle, rad) or unit quaternions (w, x, y, z);
 inside, they are 3×3 rotation matrices and 4×4 homogeneous transforms (eq. 1 of the paper).

@@ -1,4 +1,4 @@
-"""One control step of one arm in free space (docs/theory.md: the potential field; joint velocities): twist from the
+"""One control step of one arm in free space (docs/algorithms.md: the potential field; joint velocities): twist from the
 potential field, joint
 velocities by damped least squares, then the joint velocity/acceleration/position box.
 

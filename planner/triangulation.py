@@ -1,4 +1,4 @@
-"""Pinhole cameras and multi-view triangulation (docs/theory.md: optical tracking; Hartley & Zisserman §12.2).
+"""Pinhole cameras and multi-view triangulation (docs/algorithms.md: optical tracking; Hartley & Zisserman §12.2).
 
 Every marker seen by ≥ 2 cameras is triangulated by the normalised linear DLT (image points
 through K⁻¹, world centred and scaled on the rig) and then refined by a few Gauss–Newton steps

@@ -1,5 +1,6 @@
 """The optical tracker as a model of its cameras: eight Flex 13 on a truss, markers, occlusion,
-noise, ghosts, dropouts, calibration bias and latency, reconstructed as Motive would (docs/theory.md: optical tracking).
+noise, ghosts, dropouts, calibration bias and latency, reconstructed as Motive would (docs/algorithms.md: optical
+tracking).
 
 Every frame:
 

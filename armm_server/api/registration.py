@@ -1,4 +1,5 @@
-"""/api/v1/registration/workspace: the tracker-to-global transform T_O^G (docs/theory.md: registration and objects)."""
+"""/api/v1/registration/workspace: the tracker-to-global transform T_O^G (docs/algorithms.md: registration and
+objects)."""
 
 from __future__ import annotations
 

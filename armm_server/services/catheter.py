@@ -1,4 +1,4 @@
-"""Catheter steering: coil pose, coil current and insertion, coordinated (docs/theory.md: magnetic actuation; the
+"""Catheter steering: coil pose, coil current and insertion, coordinated (docs/algorithms.md: magnetic actuation; the
 insertion device; API: /api/v1/catheter).
 
 ``deflect`` plans (pure: planner.magnetics) the current and the coil pose that bend the tip to the

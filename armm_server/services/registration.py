@@ -1,5 +1,5 @@
-"""Workspace registration: ``T_O^G`` from point pairs, or automatically with the UR10 (docs/theory.md: registration and
-objects; API: /api/v1/registration/workspace).
+"""Workspace registration: ``T_O^G`` from point pairs, or automatically with the UR10 (docs/algorithms.md: registration
+and objects; API: /api/v1/registration/workspace).
 
 From pairs: the caller gives N ≥ 3 (tracker {O}, global {G}) positions; the fit (planner.registration)
 is accepted only when the points are not degenerate and the RMS residual (FRE) is within

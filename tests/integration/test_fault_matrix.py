@@ -83,7 +83,7 @@ async def test_each_fault_ends_safe_with_an_event_and_an_audit_row(inject, kind,
             await until(lambda: system.amplifier.status().target_current_a == 0.0, 2.0)
         if inject in (rtde_link_cut, protective_stop, crashed_task):
             await until(lambda: np.abs(ur5.qd).max() < 1e-9, 3.0, why=lambda: ur5.qd)  # still
-        # (a silent tracker stops an arm only where a lost dynamic obstacle is near it: docs/theory.md: optical
+        # (a silent tracker stops an arm only where a lost dynamic obstacle is near it: docs/algorithms.md: optical
         # tracking,
         # tested with the avoidance; here there is none, and the arm goes on to its target)
 

@@ -1,5 +1,5 @@
 # The ARMM room's optical tracker: eight OptiTrack Flex 13 on a truss around the two arms, as in
-# the paper's Figure 2 (docs/theory.md: optical tracking). Positions and aim points in {G} (m; z up, the arms' bases at
+# the paper's Figure 2 (docs/algorithms.md: optical tracking). Positions and aim points in {G} (m; z up, the arms' bases at
 # x = ±0.65 m on the floor, the patient table between them). Cameras 1 and 5 sit low at the
 # patient, 3 and 7 face the manipulators, 2, 4, 6 and 8 look down over everything from the truss
 # corners. Read by drivers/natnet/rig.py, for the simulated tracker (`simulation.tracker.rig_file`
