@@ -62,7 +62,7 @@ hand:
 
 control:
   arm_process: separate       # each arm's loop in a control process of its own
-  realtime: {enabled: true, priority: 80, lock_memory: true,   # SCHED_FIFO where granted (README: granting it)
+  realtime: {enabled: true, priority: 80, lock_memory: true,   # SCHED_FIFO where granted (docs/architecture.md)
              daemon_priority: 20}                          # the daemon's loop too, below the arm loops
 
 simulation:

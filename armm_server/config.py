@@ -577,7 +577,7 @@ class SimulationConfig(_Section):
 
 
 class RealtimeConfig(_Section):
-    """Real-time scheduling of each arm's control process (see README: granting it)."""
+    """Real-time scheduling of each arm's control process (docs/architecture.md: real-time scheduling)."""
 
     enabled: bool = Field(True, description="ask for SCHED_FIFO; refused → normal priority, reported in /ready")
     priority: int = Field(80, ge=1, le=99, description="SCHED_FIFO priority of the arm processes")
@@ -591,7 +591,7 @@ class RealtimeConfig(_Section):
     daemon_priority: int = Field(
         0, ge=0, le=98, description="with enabled: SCHED_FIFO priority of the daemon itself (its event loop and "
                                     "device threads), below the arm processes'; 0: normal priority. The world "
-                                    "reaches the arms and an estop leaves through that loop (README)")
+                                    "reaches the arms and an estop leaves through that loop (docs/architecture.md)")
 
     @model_validator(mode="after")
     def _daemon_below_the_arms(self) -> RealtimeConfig:

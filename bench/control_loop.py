@@ -353,7 +353,7 @@ async def run(rate: int, variant: str, seconds: float, clients: int, floor: bool
 
 
 def table(runs: list[dict]) -> str:
-    """The README's table: one row per run."""
+    """The benchmarks page's table (docs/benchmarks.md): one row per run."""
     lines = ["| rate | variant | arm | misses | states sent by the robot | period p99 ms | frame→cmd p50/p99 ms | "
              "estop→stop p99 ms | CPU daemon / arm / sim | loop lag p99 ms | CPU stolen |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]

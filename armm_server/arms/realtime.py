@@ -9,7 +9,8 @@ process freezes what it built at start and collects young objects only between c
 Each of those needs a privilege a container or an unprivileged user may lack (CAP_SYS_NICE or an
 ``rtprio`` limit for SCHED_FIFO, CAP_IPC_LOCK or ``memlock`` for mlockall). A refusal is not an
 error: the loop carries on at normal priority, and what was and was not granted is reported
-once — in the log, in the arm's events and in ``/ready`` — with how to grant it (README).
+once — in the log, in the arm's events and in ``/ready`` — with how to grant it
+(docs/architecture.md, "Real-time scheduling").
 """
 
 from __future__ import annotations

@@ -1,6 +1,6 @@
 """Pinhole projection and multi-view triangulation against independent truths: exact recovery
-without noise, OpenCV's two-view triangulation and projection, and the noise floor the reference
-notes give for 2 and 8 cameras."""
+without noise, OpenCV's two-view triangulation and projection, and the noise floor that
+first-order error propagation gives for 2 and 8 cameras."""
 
 from __future__ import annotations
 
