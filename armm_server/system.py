@@ -549,6 +549,12 @@ class System:
             await asyncio.sleep(0.01)
         log.warning("arms still moving %.1f s after the shutdown stop", timeout_s)
 
+    def close(self) -> None:
+        """Unlink what the System owns outside the interpreter (its shared-memory blocks and cycle
+        rings): done at the end of :meth:`running`, and needed of a System built and never run (a
+        scene driving the arms itself). Idempotent."""
+        self._close_blocks()
+
     def _close_blocks(self) -> None:
         for reader, _ in self._replicas.values():
             reader.close()

@@ -114,9 +114,9 @@ def time_steps(scene: Scene, cycles: int, clock: StepClock | None = None
 
 
 def backend_run(count: int, backend: str, cycles: int, warm: int, **scene: str) -> dict:
-    s = scene_with_boxes(count, backend=backend, **scene)
-    clock = StepClock(s)
-    times, steps, info = time_steps(s, cycles, clock)
+    with scene_with_boxes(count, backend=backend, **scene) as s:
+        clock = StepClock(s)
+        times, steps, info = time_steps(s, cycles, clock)
     both = np.sum([steps[name] for name in steps], axis=0)
     return {"control_cycle_two_arms": percentiles_us(times[warm:]), "step_two_arms": percentiles_us(both[warm:]),
             **{f"step_{name}": percentiles_us(v[warm:]) for name, v in steps.items()}, **info}
@@ -129,18 +129,18 @@ def ratios(python: dict, compiled: dict) -> dict:
 
 def record_qp_problems(cycles: int) -> list[tuple]:
     """The QP problems the reference's arms solved on the scene (those past the inactive-rows fast path)."""
-    scene = scene_with_boxes(6, backend="python")
     problems: list[tuple] = []
-    for arm in scene.system.local_arms.values():
-        qp = arm.stepper.planner.qp  # type: ignore[attr-defined]
-        solve = qp.solve
+    with scene_with_boxes(6, backend="python") as scene:
+        for arm in scene.system.local_arms.values():
+            qp = arm.stepper.planner.qp  # type: ignore[attr-defined]
+            solve = qp.solve
 
-        def recording(J, twist, rows, bounds, lower, upper, solve=solve):
-            problems.append(tuple(np.array(x, copy=True) for x in (J, twist, rows, bounds, lower, upper)))
-            return solve(J, twist, rows, bounds, lower, upper)
+            def recording(J, twist, rows, bounds, lower, upper, solve=solve):
+                problems.append(tuple(np.array(x, copy=True) for x in (J, twist, rows, bounds, lower, upper)))
+                return solve(J, twist, rows, bounds, lower, upper)
 
-        qp.solve = recording
-    time_steps(scene, cycles)
+            qp.solve = recording
+        time_steps(scene, cycles)
     return problems
 
 

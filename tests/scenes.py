@@ -155,7 +155,24 @@ class Scene:
 
     # ---- running -----------------------------------------------------------------------------
 
+    def close(self) -> None:
+        """The System's shared memory unlinked (its owner never ran, so nothing else does)."""
+        self.system.close()
+
+    def __enter__(self) -> Scene:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
     def run(self, duration_s: float = 5.0) -> SceneResult:
+        """Build the scene, run it for ``duration_s`` of simulated time, release it."""
+        try:
+            return self._run(duration_s)
+        finally:
+            self.close()
+
+    def _run(self, duration_s: float) -> SceneResult:
         self.build()
         arms = self.system.local_arms
         min_distance = np.inf

@@ -63,3 +63,17 @@ def test_scenes_with_the_python_reference_step() -> None:
     by_kind = check_safety(run_batch(25, first_seed=1000, backend="python"))
     for kind in ("static", "moving", "breathing", "crossing"):
         assert all(r.reached for r in by_kind[kind]), [(r.seed, r.final_error_m) for r in by_kind[kind]]
+
+
+def test_a_scene_unlinks_the_shared_memory_its_system_made() -> None:
+    """A scene's System is built and never run (the scene drives its arms): the scene releases
+    its cycle rings itself, so a batch of 200 leaves nothing for the resource tracker at exit."""
+    from pathlib import Path
+
+    from tests.scenes import Scene
+
+    scene = Scene(0, KINDS[0])
+    names = [ring.shm.name for ring in scene.system.cycle_rings.values()]
+    assert names and all((Path("/dev/shm") / name).exists() for name in names)
+    scene.run(duration_s=0.2)
+    assert not [name for name in names if (Path("/dev/shm") / name).exists()]
