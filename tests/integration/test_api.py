@@ -209,8 +209,12 @@ async def test_health_ready_docs_schema_events_catheter_dashboard(api) -> None:
     assert (await client.get("/docs")).status_code == 200
     assert "/api/v1/arms/{name}/target" in (await client.get("/openapi.json")).json()["paths"]
     assert "properties" in (await client.get("/api/v1/config/schema")).json()
-    events = (await client.get("/api/v1/events")).json()
-    assert events["events"][0]["message"] == "daemon started"
+    events = (await client.get("/api/v1/events")).json()["events"]
+    # the daemon's lifecycle opens with its start (a device may report before it: on a loaded host the
+    # simulated tracker can fall silent while the daemon starts, and that is an event too)
+    lifecycle = [e["message"] for e in events if (e["source"], e["kind"]) == ("system", "lifecycle")]
+    assert lifecycle[:1] == ["daemon started"]
+    assert [e["seq"] for e in events] == sorted(e["seq"] for e in events)
     assert (await client.get("/api/v1/events", params={"since": -1})).status_code == 422
     catheter = (await client.get("/api/v1/catheter")).json()
     assert set(catheter) >= {"coil_current_a", "field_mt", "predicted_angle_deg", "insertion_length_mm",
