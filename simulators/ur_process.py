@@ -36,77 +36,66 @@ import subprocess
 import sys
 import threading
 import time
-from multiprocessing import resource_tracker, shared_memory
 
 import numpy as np
 
 from drivers.base import ArmSpec
+from drivers.seqlock import SeqlockBlock
 from drivers.threads import normal_priority
 
-# seq (u64), then time_s, q[6], qd[6], protective_stop, ticks, packets_out, packets_in, overruns (f64).
-# The sequence counter is read and written as one aligned 8-byte word (a numpy view): struct's
-# little-endian codes move it a byte at a time, and a reader caught between two bytes of an
-# increment can read an even number that was never written.
-_SEQ_BYTES = 8
+# After the block's generation: time_s, q[6], qd[6], protective_stop, ticks, packets_out, packets_in,
+# overruns (f64).
 _DATA = struct.Struct("<18d")
-_SIZE = _SEQ_BYTES + _DATA.size
 READY_TIMEOUT_S = 30.0
+# A reader here (the simulation's world, at normal priority) may share a core with the writer (this
+# controller, at SCHED_FIFO 85): it gives the CPU away after a few tries so the writer can finish.
+_YIELD_AFTER = 10
+_READ_BUDGET_NS = 2_000_000
 
 
 class StateBlock:
-    """One arm's latest controller state in shared memory, written by one process, read by others."""
+    """One arm's latest controller state in shared memory (a seqlock block, drivers/seqlock.py),
+    written by the controller's process, read by the simulation's. The simulation creates and owns
+    it; the controller, a subprocess with a resource tracker of its own, attaches."""
 
     def __init__(self, name: str | None = None, create: bool = True) -> None:
-        self.shm = shared_memory.SharedMemory(name=name, create=create, size=_SIZE)
-        if not create:  # Python 3.11 tracks an attached block too, and would unlink it at this process's exit
-            with contextlib.suppress(Exception):
-                resource_tracker.unregister(self.shm._name, "shared_memory")  # type: ignore[attr-defined]
-        self._seq_view = np.ndarray((1,), dtype=np.uint64, buffer=self.shm.buf, offset=0)
-        self._owner = create
-        self._seq = 0
+        self.block = SeqlockBlock(name, _DATA.size, create=create, shares_tracker=False)
         self._last: tuple[float, ...] = (0.0,) * 18
-        self.torn_reads = 0  # reads that gave up on a record being written and took the last whole one
         if create:
-            self._seq_view[0] = 0
-            _DATA.pack_into(self.shm.buf, _SEQ_BYTES, *([0.0] * 18))
+            g = self.block.begin_write()
+            _DATA.pack_into(self.block.buf, 0, *self._last)
+            self.block.end_write(g)
 
     @property
     def name(self) -> str:
-        return self.shm.name
+        return self.block.name
+
+    @property
+    def torn_reads(self) -> int:
+        """Reads that gave up on a record being written and took the last whole one."""
+        return self.block.stale_reads
 
     def write(self, time_s: float, q: list[float], qd: list[float], protective_stop: bool, stats: dict) -> None:
-        self._seq += 1  # odd: being written
-        self._seq_view[0] = self._seq
-        _DATA.pack_into(self.shm.buf, _SEQ_BYTES, time_s, *q, *qd, 1.0 if protective_stop else 0.0,
+        g = self.block.begin_write()
+        _DATA.pack_into(self.block.buf, 0, time_s, *q, *qd, 1.0 if protective_stop else 0.0,
                         float(stats["ticks"]), float(stats["packets_out"]), float(stats["packets_in"]),
                         float(stats["overruns"]))
-        self._seq += 1
-        self._seq_view[0] = self._seq
+        self.block.end_write(g)
 
     def read(self) -> tuple[float, ...]:
         """(time_s, q…, qd…, protective_stop, ticks, packets_out, packets_in, overruns): the
         newest whole record. A writer descheduled mid-write (another process, another core) keeps
         the record torn for as long as it is off the CPU: the reader yields and retries, and after
         a while takes the last whole record it read (one tick old, or the one before)."""
-        buf, seq = self.shm.buf, self._seq_view
-        for attempt in range(200):
-            before = int(seq[0])
-            record = _DATA.unpack_from(buf, _SEQ_BYTES)
-            if before % 2 == 0 and int(seq[0]) == before:
-                self._last = record
-                return record
-            if attempt > 10:
-                os.sched_yield()
-        self.torn_reads += 1
+        buf = self.block.buf
+        read = self.block.read(lambda: _DATA.unpack_from(buf, 0), _READ_BUDGET_NS, _YIELD_AFTER)
+        if read is not None:
+            self._last = read[1]
         return self._last
 
     def close(self) -> None:
-        self._seq_view = None  # type: ignore[assignment]  # (a view pins the mapping open)
         with contextlib.suppress(Exception):
-            self.shm.close()
-        if self._owner:
-            with contextlib.suppress(FileNotFoundError):
-                self.shm.unlink()
+            self.block.close()
 
 
 class RemoteController:

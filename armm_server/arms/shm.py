@@ -7,74 +7,21 @@ arm and wake the daemon's event loop for each; instead the writer of each piece 
 world, each arm process for its own parts) keeps it in a fixed block of shared memory, and the
 reader copies it out when its generation has moved.
 
-The block is a *seqlock*: the writer makes the generation odd, writes, makes it even again; a
-reader copies the payload between two reads of the generation and keeps the copy only if both
-were the same even number. A reader never blocks the writer (a real-time loop must never wait on
-the daemon), and never keeps a torn snapshot (tests/unit/test_shm.py checks it under concurrent
-writes from another process). One writer per block.
-
-Ordering: numpy's stores land in program order on x86-64 (TSO), the machine the daemon runs on;
-on a weakly ordered CPU (aarch64) the generation would need fences, which Python does not expose;
-the reader there still rejects most torn copies but not all — do not deploy on aarch64 without them.
+Each block is a seqlock (drivers/seqlock.py): a reader never blocks the writer and never keeps a
+torn snapshot (tests/unit/test_shm.py checks it under concurrent writes from another process). One
+writer per block.
 """
 
 from __future__ import annotations
 
 import json
-import time
 from collections.abc import Iterable
 from dataclasses import dataclass
-from multiprocessing import shared_memory
 
 import numpy as np
 
+from drivers.seqlock import SeqlockBlock
 from planner.cycle import KEY, NO_ROWS, ROW, box_row, sphere_row
-
-_GENERATION = 8  # bytes: one uint64 at the start of every block
-
-
-# How long a reader keeps trying for a consistent copy before it makes do with the one it had: a
-# write takes ≈ 10 µs, so only a writer preempted mid-write keeps a reader out this long.
-READ_BUDGET_NS = 200_000
-
-
-class SeqlockBlock:
-    """``size`` bytes of shared memory behind a generation counter. The creator owns (unlinks) it."""
-
-    def __init__(self, name: str | None, size: int, create: bool) -> None:
-        self.size = size
-        self.created = create
-        # The creator (the daemon) unlinks the block. An attaching arm process is the daemon's child
-        # and shares its resource tracker, where the name is already registered once: it leaves the
-        # registration alone (unregistering would drop the daemon's), so a block is never unlinked
-        # under a live daemon and is unlinked by the tracker if the daemon is killed.
-        self.shm = shared_memory.SharedMemory(name=name, create=create, size=_GENERATION + size)
-        self.generation_view = np.ndarray((1,), dtype=np.uint64, buffer=self.shm.buf, offset=0)
-        self.buf = self.shm.buf[_GENERATION:_GENERATION + size]
-
-    @property
-    def name(self) -> str:
-        return self.shm.name
-
-    @property
-    def generation(self) -> int:
-        return self.generation_view.item()
-
-    def begin_write(self) -> int:
-        g = int(self.generation_view[0]) | 1  # odd: a write in progress
-        self.generation_view[0] = g
-        return g
-
-    def end_write(self, g: int) -> int:
-        self.generation_view[0] = g + 1
-        return g + 1
-
-    def close(self) -> None:
-        self.generation_view = None  # type: ignore[assignment]
-        self.buf.release()
-        self.shm.close()
-        if self.created:
-            self.shm.unlink()
 
 
 @dataclass(frozen=True)
@@ -187,8 +134,14 @@ class WorldReader:
         self.rows = NO_ROWS
         self.names: tuple[str, ...] = ()
         self.stamp_ns = 0
-        self.torn_retries = 0  # copies thrown away because the writer was busy: how often they collide
-        self.stale_reads = 0  # cycles that kept the previous snapshot: the writer stayed busy too long
+
+    @property
+    def torn_retries(self) -> int:
+        return self.block.torn_retries
+
+    @property
+    def stale_reads(self) -> int:
+        return self.block.stale_reads
 
     def read(self) -> tuple[np.ndarray, tuple[str, ...], int]:
         """(rows, names, stamp of the tracker frame): the same arrays until the world changes."""
@@ -197,27 +150,22 @@ class WorldReader:
             self._refresh()
         return self.rows, self.names, self.stamp_ns
 
+    def _copy_out(self) -> tuple[int, int, int, bytes | None]:
+        """One attempt: the counts and stamp, the rows into the scratch copy, the names if new."""
+        count, names_version, stamp_ns, names_length = self._ints.tolist()
+        count = min(max(count, 0), self.layout.capacity)
+        np.copyto(self._copy[:count], self._records[:count])
+        names_raw = None
+        if names_version != self._names_version:
+            names_raw = bytes(self.block.buf[self._names_at:self._names_at + max(0, min(
+                names_length, self.layout.names_bytes))])
+        return count, names_version, stamp_ns, names_raw
+
     def _refresh(self) -> None:
-        give_up = time.perf_counter_ns() + READ_BUDGET_NS
-        while True:
-            if time.perf_counter_ns() > give_up:
-                self.stale_reads += 1  # keep the last consistent snapshot; the next cycle tries again
-                return
-            g1 = self.block.generation
-            if g1 & 1:
-                self.torn_retries += 1
-                continue
-            count, names_version, stamp_ns, names_length = self._ints.tolist()
-            count = min(max(count, 0), self.layout.capacity)
-            np.copyto(self._copy[:count], self._records[:count])
-            names_raw = None
-            if names_version != self._names_version:
-                names_raw = bytes(self.block.buf[self._names_at:self._names_at + max(0, min(
-                    names_length, self.layout.names_bytes))])
-            if self.block.generation != g1:
-                self.torn_retries += 1
-                continue
-            break
+        read = self.block.read(self._copy_out)
+        if read is None:  # the writer stayed busy: keep the last consistent snapshot, try next cycle
+            return
+        g1, (count, names_version, stamp_ns, names_raw) = read
         if names_raw is not None:
             decoded = json.loads(names_raw) if names_raw else {"names": [], "carried_by": {}}
             carried = {n for n, c in decoded["carried_by"].items() if c == self.arm}
@@ -297,29 +245,28 @@ class ArmGeometryReader:
         self.placed = False
         self.honours_rows = False
         self.stamp_ns = 0
-        self.torn_retries = 0
-        self.stale_reads = 0
+
+    @property
+    def torn_retries(self) -> int:
+        return self.block.torn_retries
+
+    @property
+    def stale_reads(self) -> int:
+        return self.block.stale_reads
+
+    def _copy_out(self) -> list[int]:
+        np.copyto(self._scratch, self._values)
+        return self._ints.tolist()
 
     def read(self) -> bool:
         """Refresh ``values`` if the other arm published since; True when it has ever placed its parts."""
         if self.block.generation == self._generation:
             return self.placed
-        give_up = time.perf_counter_ns() + READ_BUDGET_NS
-        while True:
-            if time.perf_counter_ns() > give_up:
-                self.stale_reads += 1
-                return self.placed
-            g1 = self.block.generation
-            if g1 & 1:
-                self.torn_retries += 1
-                continue
-            placed, honours, stamp_ns, _parts = self._ints.tolist()
-            np.copyto(self._scratch, self._values)
-            if self.block.generation == g1:
-                break
-            self.torn_retries += 1
+        read = self.block.read(self._copy_out)
+        if read is None:
+            return self.placed
+        self._generation, (placed, honours, stamp_ns, _parts) = read
         self.values, self._scratch = self._scratch, self.values
-        self._generation = g1
         self.placed, self.honours_rows, self.stamp_ns = bool(placed), bool(honours), stamp_ns
         return self.placed
 

@@ -238,3 +238,28 @@ def test_an_object_an_arm_carries_is_left_out_of_that_arm_s_world_only() -> None
     assert world_rows(payload, "ur5")[2] == ("BOX",)
     assert world_rows(payload, "ur10")[2] == ("MOCKUP", "BOX")
     np.testing.assert_array_equal(world_rows(payload, "ur5")[1], ur5)
+
+
+def test_a_reader_gives_up_on_a_write_that_never_ends_and_keeps_nothing_of_it() -> None:
+    """The seqlock block's reader (drivers/seqlock.py): while a write is open it never copies and,
+    past its budget, returns None (counted stale) instead of spinning; once the write ends it gets
+    the written value with its generation."""
+    from drivers.seqlock import SeqlockBlock
+
+    block = SeqlockBlock(None, 8, create=True)
+    try:
+        view = np.ndarray((1,), dtype=np.float64, buffer=block.buf)
+        copies: list[float] = []
+
+        def copy() -> float:
+            copies.append(float(view[0]))
+            return float(view[0])
+
+        g = block.begin_write()
+        view[0] = 1.5
+        assert block.read(copy, budget_ns=2_000_000, yield_after=1) is None
+        assert copies == [] and block.stale_reads == 1 and block.torn_retries > 0
+        generation = block.end_write(g)
+        assert block.read(copy) == (generation, 1.5) and generation % 2 == 0
+    finally:
+        block.close()
