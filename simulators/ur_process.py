@@ -256,11 +256,13 @@ async def _serve(plan: dict) -> int:
         block.write(controller.time_s, controller.q_list(), controller.qd_list(), controller.protective_stop,
                     server.stats)
 
-    refusal = _realtime(int(plan.get("realtime_priority") or 0))
     await server.start()
     share()
+    # the full collection before the real-time policy, not under it: two controllers collecting at
+    # SCHED_FIFO 85 while the room starts would hold both cores of a 2-core host from everything else
     gc.collect()
     gc.freeze()
+    refusal = _realtime(int(plan.get("realtime_priority") or 0))
     print("ready", flush=True)
     root = logging.getLogger()
     root.addHandler(_JSONLines())

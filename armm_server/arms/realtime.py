@@ -66,10 +66,17 @@ def apply(enabled: bool, priority: int, cpus: list[int] | None, lock_memory: boo
             status.cpus = sorted(os.sched_getaffinity(0))
         except (OSError, ValueError) as exc:
             status.refused.append(f"CPU affinity {cpus}: {exc}")
+    # The collector is kept out of the cycle: everything built so far lives as long as the process.
+    # The full collection runs first, at the priority the process was started with: it takes
+    # ≈ 0.1–0.15 s on a busy 2-core host, and two arm processes doing it at SCHED_FIFO as the daemon
+    # starts held both cores long enough for the simulated tracker to fall silent for 50 ms.
+    gc.collect()
+    gc.freeze()
+    status.gc_frozen = True
     if enabled:
-        _fifo(priority, status)
-        if lock_memory:
+        if lock_memory:  # (faulting every page in is work too: before the policy, for the same reason)
             status.memory_locked = _mlockall(status)
+        _fifo(priority, status)
     if status.policy != "SCHED_FIFO" and nice:
         try:
             renice_threads(nice)  # every thread: one left behind holding the GIL would hold the loop
@@ -77,10 +84,6 @@ def apply(enabled: bool, priority: int, cpus: list[int] | None, lock_memory: boo
             status.refused.append(f"niceness {nice}: {exc} (grant CAP_SYS_NICE, or a nice limit in "
                                   "/etc/security/limits.conf)")
         status.nice = os.getpriority(os.PRIO_PROCESS, 0)
-    # The collector is kept out of the cycle: everything built so far lives as long as the process.
-    gc.collect()
-    gc.freeze()
-    status.gc_frozen = True
     # A thread of the process (the outbox) must not hold the GIL for the default 5 ms.
     sys.setswitchinterval(0.0005)
     return status
