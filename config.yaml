@@ -74,7 +74,7 @@ control:
   # it starves nothing, and the simulated controllers below tick above it, as real ones do. Its
   # memory is not locked here: two locked arm processes ending together held both cores for
   # tens of milliseconds (the tracker fell silent at every other shutdown of a test daemon).
-  realtime: {enabled: true, lock_memory: false}
+  realtime: {enabled: true, lock_memory: false, daemon_priority: 20}   # the daemon's loop at SCHED_FIFO 20, below the arm loops
 
 simulation:
   process: separate           # the simulators in a child process of the daemon (in_daemon: on its event loop)
