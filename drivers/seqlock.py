@@ -92,7 +92,7 @@ class SeqlockBlock:
         is thrown away, and must not have overwritten what the caller kept. ``yield_after``: give
         the CPU away after that many tries (a reader at a lower priority than the writer, on the
         same core, would otherwise spin out its budget while the writer cannot finish)."""
-        give_up = time.perf_counter_ns() + budget_ns
+        give_up = 0  # the clock is read only once a try has failed (the common read succeeds at once)
         attempt = 0
         while True:
             g1 = self.generation
@@ -102,7 +102,10 @@ class SeqlockBlock:
                     return g1, value
             self.torn_retries += 1
             attempt += 1
-            if time.perf_counter_ns() > give_up:
+            now = time.perf_counter_ns()
+            if not give_up:
+                give_up = now + budget_ns
+            elif now > give_up:
                 self.stale_reads += 1
                 return None
             if yield_after is not None and attempt > yield_after:

@@ -112,7 +112,21 @@ class WorldWriter:
         self.block.close()
 
 
-class WorldReader:
+class _BlockReader:
+    """A reader's counters are its block's (drivers/seqlock.py counts them)."""
+
+    block: SeqlockBlock
+
+    @property
+    def torn_retries(self) -> int:
+        return self.block.torn_retries
+
+    @property
+    def stale_reads(self) -> int:
+        return self.block.stale_reads
+
+
+class WorldReader(_BlockReader):
     """An arm process's end of the world block: the step's rows of the latest frame (and their
     names), copied out only when the generation moved. What ``arm`` carries (an object registered
     ``carried_by`` it) is left out of its rows."""
@@ -134,14 +148,6 @@ class WorldReader:
         self.rows = NO_ROWS
         self.names: tuple[str, ...] = ()
         self.stamp_ns = 0
-
-    @property
-    def torn_retries(self) -> int:
-        return self.block.torn_retries
-
-    @property
-    def stale_reads(self) -> int:
-        return self.block.stale_reads
 
     def read(self) -> tuple[np.ndarray, tuple[str, ...], int]:
         """(rows, names, stamp of the tracker frame): the same arrays until the world changes."""
@@ -231,7 +237,7 @@ class ArmGeometryWriter:
         self.block.close()
 
 
-class ArmGeometryReader:
+class ArmGeometryReader(_BlockReader):
     """The other arm's parts as seen by this arm's process: the values it last published
     (``values``: parts × 15, rotation, centre, velocity), copied out when it published again."""
 
@@ -245,14 +251,6 @@ class ArmGeometryReader:
         self.placed = False
         self.honours_rows = False
         self.stamp_ns = 0
-
-    @property
-    def torn_retries(self) -> int:
-        return self.block.torn_retries
-
-    @property
-    def stale_reads(self) -> int:
-        return self.block.stale_reads
 
     def _copy_out(self) -> list[int]:
         np.copyto(self._scratch, self._values)
