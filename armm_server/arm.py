@@ -1,6 +1,7 @@
-"""One arm: its state machine, its target, and its control task paced by the robot's state stream.
+"""One arm: its state machine, its target, and its cycle, one per robot state.
 
-One received state → one step → one command (DESIGN.md): no sleeping loop races the robot. The
+One received state → one step → one command: no sleeping loop races the robot. The loop that
+feeds it states, wherever it runs, is :mod:`armm_server.arms.runtime`'s. The
 step itself is a pure function of the cycle's inputs (planner/cycle.py: the compiled step, or the
 Python reference); this module builds its input from the robot's state, the obstacles the room
 hands it and the state machine's phase, and acts on its output: the command, the transitions it
@@ -9,12 +10,11 @@ reached, no progress), the statistics. The API's commands are methods called on 
 thread, validated before they change anything; they take effect at once (a stop is sent to the
 driver immediately, not at the next cycle) and every transition is an event with a reason.
 
-States (API.md): idle, moving, reached, standby, emergency_standby, stalled, estop, fault.
+States (docs/api.md): idle, moving, reached, standby, emergency_standby, stalled, estop, fault.
 """
 
 from __future__ import annotations
 
-import asyncio
 import logging
 import math
 import time
@@ -41,15 +41,13 @@ from planner.cycle import (
     make_cycle,
 )
 from planner.distance import ArmCollisionModel
-from planner.ik import seeds_for, solve_from_seed
 from planner.kinematics import ArmKinematics
 from planner.limits import JointLimits
 from planner.se3 import matrix_to_rotvec, transform_from_rotvec
 from planner.step import FreeSpaceGains, ProgressMonitor, Target
 
 from .config import ArmConfig, ArmmConfig, HandConfig, PlannerConfig
-from .events import EventLog
-from .health import Health
+from .events import EventSink
 from .histogram import LATENCY_BOUNDS_S, PERIOD_BOUNDS_S, STEP_BOUNDS_S, Histogram
 from .safety import SeparationDistance, protective_separation
 
@@ -57,7 +55,6 @@ from .safety import SeparationDistance, protective_separation
 JOINT_LIMIT_MARGIN_RAD = 0.01
 # the target of a step that has none (every field of an input is given: the defaults' factories cost)
 _NO_GOAL, _NO_TURN = np.zeros(3), np.eye(3)
-_STILL = np.zeros(6)
 
 
 @dataclass(slots=True)
@@ -207,55 +204,6 @@ def build_kinematics(config: ArmConfig) -> ArmKinematics:
                          np.array(config.joint_upper_limits_rad))
 
 
-def rounded(values: np.ndarray | list[float], digits: int, scale: float = 1.0) -> list[float]:
-    """``values`` × ``scale`` rounded, as a list (the views' numbers: float arithmetic on a few
-    values costs a fraction of a numpy call)."""
-    seq = values.tolist() if isinstance(values, np.ndarray) else values
-    return [round(v * scale, digits) for v in seq]
-
-
-class PartsView:
-    """The arm's parts as the console draws them, from a step's placements (parts × 12, each
-    rotation row-major then centre), in mm: each capsule's axis ends and radius, the tool's kind,
-    size and pose. What never changes is worked out once; a view rounds all parts' numbers in a
-    few array operations (it is built at the telemetry rate)."""
-
-    def __init__(self, collision: ArmCollisionModel) -> None:
-        self.static: list[dict] = []
-        self.capsules: list[int] = []
-        self.tools: list[int] = []
-        half = []
-        for i, part in enumerate(collision.parts):
-            if part.radius > 0.0:
-                self.capsules.append(i)
-                half.append(part.half_length)
-                self.static.append({"name": part.name, "kind": "capsule", "radius_mm": round(part.radius * 1e3, 1)})
-                continue
-            self.tools.append(i)
-            geometry = part.geometry
-            if hasattr(geometry, "halfSide"):
-                kind, size = "box", 2e3 * np.asarray(geometry.halfSide)
-            else:
-                kind, size = "cylinder", np.array([geometry.radius * 1e3, geometry.halfLength * 2e3])
-            self.static.append({"name": part.name, "kind": kind, "size_mm": size.round(1).tolist()})
-        self._half = np.array(half)[:, None]
-
-    def __call__(self, placements: np.ndarray) -> list[dict]:
-        out = [dict(s) for s in self.static]
-        capsules = placements[self.capsules]
-        centre = capsules[:, 9:12]
-        axis = capsules[:, [2, 5, 8]] * self._half  # each capsule's local z (its rotation's third column)
-        ends_mm = (np.concatenate([centre - axis, centre + axis], axis=1) * 1e3).round(1).tolist()
-        for i, ends in zip(self.capsules, ends_mm, strict=True):
-            out[i]["a_mm"], out[i]["b_mm"] = ends[:3], ends[3:]
-        tools = placements[self.tools]
-        centres_mm = (tools[:, 9:12] * 1e3).round(1).tolist()
-        rotations = tools[:, :9].round(5).reshape(-1, 3, 3).tolist()
-        for i, centre_mm, rotation in zip(self.tools, centres_mm, rotations, strict=True):
-            out[i]["center_mm"], out[i]["rotation"] = centre_mm, rotation
-        return out
-
-
 def tool_shape(config: ArmConfig) -> ToolShape | None:
     """The arm's tool as the planner's parts take it: the coil's cylinder, the probe's box, or none."""
     if config.tool.kind == "coil":
@@ -332,13 +280,12 @@ def arm_cycle(config: ArmConfig, planner: PlannerConfig) -> Step:
 
 class Arm:
     def __init__(self, name: str, config: ArmConfig, planner: PlannerConfig, driver: ArmDriver,
-                 events: EventLog, health: Health, hand: HandConfig | None = None,
+                 events: EventSink, hand: HandConfig | None = None,
                  tracker_rate_hz: float = 120.0) -> None:
         self.name = name
         self.config = config
         self.driver = driver
         self.events = events
-        self.health = health
         self.component = f"arm:{name}"
         self.dt = 1.0 / config.control_rate_hz
         self.step_dt = self.dt  # the period this step's acceleration bound covers (see _held_for)
@@ -346,13 +293,12 @@ class Arm:
         self._kin = build_kinematics(config)  # for IK and the views; the step has its own
         self.limits, self.gains, self.avoid = planner_terms(config, planner)
         self.collision = build_collision_model(config, self._kin)  # the parts' shapes (their placements: self.out)
-        self.parts_view = PartsView(self.collision)
         self.stepper = arm_cycle(config, planner)
         self.obstacle_source: ObstacleSource = lambda arm: NOTHING_AROUND
         self.surroundings = NOTHING_AROUND
         # this cycle's command came from the planner and keeps its damper rows (see ObstacleInput.reciprocal)
         self.honours_rows = False
-        self._silenced = False  # this task found the state stream silent and has not seen it back
+        self.stream_silent = False  # this task found the state stream silent and has not seen it back
         self.qp_failures = 0
         self._qp_failing = False
         self.hand = hand or HandConfig()
@@ -395,7 +341,6 @@ class Arm:
         self.out: CycleOutput = self.stepper.step(self.input)
         self.last_result: CycleOutput | None = None  # the last cycle that planned a command (TRACK, RETREAT)
         self.part_velocities = self.out.part_velocities  # of the part centres, m/s
-        health.register(self.component, max_silence_s=max(0.5, 50 * self.dt))
 
     @property
     def kin(self) -> ArmKinematics:
@@ -460,17 +405,6 @@ class Arm:
         self._refuse_unless_holder("target", requester)
         self._refuse_in("target", ArmState.ESTOP, ArmState.FAULT, ArmState.EMERGENCY_STANDBY)
 
-    async def solve_reachability(self, p_g: np.ndarray, R_g: np.ndarray) -> np.ndarray | None:
-        """IK from the current configuration, then the standard seeds; yields between seeds so the
-        control loops keep their deadlines while a hard target is being checked."""
-        current = self.sample.q if self.sample is not None else self.kin.q
-        for seed in seeds_for(current):
-            q = solve_from_seed(self.kin, p_g, R_g, seed)
-            if q is not None:
-                return q
-            await asyncio.sleep(0)
-        return None
-
     def set_target(self, p_g: np.ndarray, R_g: np.ndarray, max_speed: float | None,
                    requester: str = OPERATOR) -> int:
         """Accept a validated, reachable target and start moving towards it; returns its number."""
@@ -533,25 +467,11 @@ class Arm:
 
     # ---- control ------------------------------------------------------------------------------
 
-    async def run(self) -> None:
-        """The control task: one robot state → one step → one command, until cancelled."""
-        while True:
-            try:
-                async with asyncio.timeout(self.silence_s):
-                    sample = await self.driver.next_sample()
-            except TimeoutError:
-                self.health.beat(self.component)
-                if not self.driver.sample_waiting():  # not a loop that was late for a state that came
-                    self._on_silence()
-                continue
-            self.health.beat(self.component)
-            self.on_sample(sample)
-
-    def _on_silence(self) -> None:
-        """This task found the stream silent: it says so itself (an event, ``stream_silent``);
+    def on_silence(self) -> None:
+        """The loop found the stream silent: the arm says so itself (an event, ``stream_silent``);
         the link state is the driver's alone to write."""
-        if not self._silenced:
-            self._silenced = True
+        if not self.stream_silent:
+            self.stream_silent = True
             self.events.emit(self.component, "link", f"{self.name}: robot state stream silent for "
                              f"{self.silence_s * 1e3:.0f} ms", logging.WARNING)
         if self.state in TRACKING_STATES:
@@ -564,8 +484,8 @@ class Arm:
         started = time.perf_counter_ns()
         period = sample.arrival_ns - self.sample.arrival_ns if self.sample is not None else 0
         self._held_for(sample)
-        if self._silenced:  # the stream this task found silent is back
-            self._silenced = False
+        if self.stream_silent:  # the stream this task found silent is back
+            self.stream_silent = False
             self.events.emit(self.component, "link", f"{self.name}: robot state stream back")
         self.sample = sample
         if sample.protective_stop and self.state not in (ArmState.FAULT, ArmState.ESTOP):
@@ -798,82 +718,6 @@ class Arm:
         parts = self.collision.parts
         return [(parts[p].name, around.name_of(o), d) for p, o, d in
                 zip(out.pair_part.tolist(), out.pair_obstacle.tolist(), out.pair_values[:, 0].tolist(), strict=True)]
-
-    def as_dict(self) -> dict:
-        out = self.out
-        pose = out.tcp
-        q = self.sample.q if self.sample is not None else self.input.q
-        qd = self.sample.qd if self.sample is not None else _STILL
-        return {
-            "name": self.name,
-            "model": self.config.model,
-            "tool": self.config.tool.kind,
-            "state": str(self.state),
-            "reason": self.reason,
-            "q_rad": rounded(q, 6),
-            "qd_rad_s": rounded(qd, 6),
-            "sample_ns": None if self.sample is None else int(self.sample.arrival_ns),
-            "tcp": {"position_mm": rounded(pose[:3, 3], 3, 1e3),
-                    "rotvec_rad": rounded(matrix_to_rotvec(pose[:3, :3]), 6)},
-            "target": None if self.target_request is None else self.target_request.as_dict(),
-            "target_seq": self.target_seq,
-            "owner": None if self.owner is None else {"holder": self.owner, "purpose": self.owner_purpose},
-            "min_distance_mm": None if not out.pair_count else round(out.min_distance * 1e3, 2),
-            "control_rate_hz": self.config.control_rate_hz,
-            "link": self.driver.link.as_dict(),
-            "stream_silent": self._silenced,
-            # the controller executes commands (a UR: its control program runs), as the last state said
-            "program_running": self.sample is not None and bool(self.sample.controllable),
-        }
-
-    def telemetry(self) -> dict:
-        out = self.as_dict()
-        last = self.out
-        step = self.last_result
-        out["links_mm"] = [rounded(point, 2, 1e3) for point in last.joints]
-        out["parts"] = self.parts_view(last.parts)
-        out["base_mm"] = list(self.config.base.position_mm)
-        clearances: dict[str, float] = {}  # per obstacle within the pairs' range: its nearest part
-        for _, other, d in self.pair_names(last):
-            if d < clearances.get(other, math.inf):
-                clearances[other] = d
-        out["clearances_mm"] = {k: round(v * 1e3, 2) for k, v in clearances.items()}
-        closest = None
-        if last.closest >= 0:
-            values = last.pair_values[last.closest].tolist()
-            closest = {"part": self.collision.parts[int(last.pair_part[last.closest])].name,
-                       "other": self.surroundings.name_of(int(last.pair_obstacle[last.closest])),
-                       "distance_mm": round(values[0] * 1e3, 2),
-                       "p_r_mm": rounded(values[1:4], 2, 1e3), "p_n_mm": rounded(values[4:7], 2, 1e3)}
-        out["closest_pair"] = closest
-        hand_mm = None if not math.isfinite(self.hand_distance) else round(self.hand_distance * 1e3, 1)
-        clearance = self.min_clearance_m
-        out["min_clearance_mm"] = None if not math.isfinite(clearance) else round(clearance * 1e3, 2)
-        out["hand"] = {"distance_mm": hand_mm, "trigger_mm": round(self.separation.total_m * 1e3, 1)}
-        out["planner"] = None if step is None else {
-            "v_a_mm_s": rounded(step.v_a, 3, 1e3),
-            "v_r_mm_s": rounded(step.v_r, 3, 1e3),
-            "v_e_mm_s": rounded(step.v_e, 3, 1e3),
-            "omega_rad_s": rounded(step.omega, 5),
-            "qd_cmd_rad_s": rounded(step.qd, 5),
-            "position_error_mm": round(step.position_error * 1e3, 3),
-            "angle_error_deg": round(math.degrees(step.angle_error), 4),
-            "turn": self.turn_sides(),
-            "rows": step.rows,
-            "active_rows": step.active_rows,
-            "qp_status": step.qp_status,
-            "qp_ok": step.qp_ok,
-            "qp_iterations": step.qp_iterations,
-            "step_us": round(self.stats.last_step_ns / 1e3, 1),
-            "backend": self.stepper.backend,
-            "qp_failures": self.qp_failures,
-        }
-        out["loop"] = {"cycles": self.stats.cycles, "skipped_samples": self.driver.link.skipped,
-                       "late_periods": self.stats.late,
-                       "last_step_us": round(self.stats.last_step_ns / 1e3, 1),
-                       "max_step_us": round(self.stats.max_step_ns / 1e3, 1),
-                       "last_period_ms": round(self.stats.last_period_ns / 1e6, 3)}
-        return out
 
     def turn_sides(self) -> dict[str, str]:
         """The side the TCP passes each obstacle it is going around, by name."""

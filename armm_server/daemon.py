@@ -72,7 +72,8 @@ class Daemon:
                                                            for t in group_topics(group, list(system.arms))],
                                          system.events)
             system.add_task("foxglove", None, self.foxglove.run)
-        self.recorder = Recorder(config.recording, rings=system.cycle_rings, arms=system.arms, tracking=system.tracking,
+        self.recorder = Recorder(config.recording, rings=system.blocks.cycles, arms=system.arms,
+                                 tracking=system.tracking,
                                  telemetry=self.telemetry, catheter=self.catheter, events=system.events,
                                  file_contents=file_contents(config.model_dump_json(), self.registration.as_dict,
                                                              system.camera_rig), live=self.foxglove)

@@ -12,7 +12,7 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import Any, Protocol
 
 log = logging.getLogger("armm.events")
 
@@ -30,6 +30,12 @@ class Event:
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
+
+
+class EventSink(Protocol):
+    """Where a component's events go: the daemon's EventLog, or an arm process's forwarder to it."""
+
+    def emit(self, source: str, kind: str, message: str, level: int = logging.INFO, **data: Any) -> object: ...
 
 
 class EventLog:

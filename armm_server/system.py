@@ -30,8 +30,6 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 import numpy as np
 
 from drivers.base import (
-    ArmDriver,
-    ArmSample,
     ArmSpec,
     CoilAmplifierDriver,
     DriverContext,
@@ -42,13 +40,12 @@ from drivers.base import (
 from drivers.natnet.rig import read_rig
 from drivers.registry import SIMULATION, SIMULATION_PROCESS, driver_class, load
 
-from .arm import Arm, Surroundings, arm_spec, build_collision_model
-from .arms.cycles import CycleRing
+from .arm import Arm, arm_spec
+from .arms.blocks import RoomBlocks
 from .arms.handle import ArmHandle, LocalArmHandle, ProcessArmHandle, process_context
-from .arms.others import OtherArmParts
 from .arms.process import ArmProcessSpec
 from .arms.realtime import RealtimeStatus, apply_to_daemon, restore
-from .arms.shm import ArmGeometryReader, ArmGeometryWriter, ObstacleRecord, WorldWriter
+from .arms.shm import ObstacleRecord
 from .config import ArmmConfig, SimulatedMockupConfig, SimulatedUltrasoundConfig
 from .events import EventLog
 from .health import Health
@@ -106,48 +103,13 @@ class System:
             mockup = config.simulation.mockup
             if amplifier is not None and config.simulation.cid and mockup.enabled:
                 self._simulate_mockup(mockup)
-        self.arms: dict[str, ArmHandle] = {}
-        self.local_arms: dict[str, Arm] = {}  # the arms whose loop runs on this event loop
-        apart = [name for name, c in config.arms.items()
-                 if config.control.arm_process == "separate" and c.driver.kind == "ur"]
-        self.world_block: WorldWriter | None = None
-        self.geometry_blocks: dict[str, ArmGeometryWriter] = {}
-        self._replicas: dict[str, tuple[ArmGeometryReader, OtherArmParts]] = {}  # process arms, seen from here
-        if apart:  # the blocks belong to the daemon: they outlive a restarted arm process
-            self.world_block = WorldWriter()
-            for name, arm_config in config.arms.items():
-                parts = len(build_collision_model(arm_config).parts)
-                self.geometry_blocks[name] = ArmGeometryWriter(parts)
-        # every arm's cycles for a recording (arms/cycles.py): the daemon's, like the blocks above
-        self.cycle_rings: dict[str, CycleRing] = {name: CycleRing() for name in config.arms}
-        rt = config.control.realtime
-        level = logging.getLogger("armm").level
-        for name, arm_config in config.arms.items():
-            if name in apart:
-                assert self.world_block is not None
-                spec = ArmProcessSpec(
-                    name, config.model_dump_json(), self.world_block.name, self.geometry_blocks[name].name,
-                    {other: block.name for other, block in self.geometry_blocks.items() if other != name},
-                    status_rate_hz=max(30.0, config.telemetry.rate_hz),
-                    realtime={"enabled": rt.enabled, "priority": rt.priority, "cpus": rt.cpus.get(name),
-                              "lock_memory": rt.lock_memory, "nice": rt.nice},
-                    log_level=logging.getLevelName(level) if level else "WARNING",
-                    cycle_ring=self.cycle_rings[name].name)
-                self.arms[name] = ProcessArmHandle(name, config, self.events, self.health, spec,
-                                                   config.control.startup_timeout_s)
-                continue
-            driver: ArmDriver = driver_class("arm", arm_config.driver.kind)(
-                arm_spec(config, name), arm_config.driver, self.context)
-            arm = Arm(name, arm_config, config.planner, driver, self.events, self.health, config.hand,
-                      getattr(config.tracking.driver, "rate_hz", 120.0))
-            self.local_arms[name] = arm
-            self.arms[name] = LocalArmHandle(arm)
-        self._local_parts = {name: OtherArmParts(name, arm.collision) for name, arm in self.local_arms.items()}
-        for name in apart:
-            parts = OtherArmParts(name, build_collision_model(config.arms[name]))
-            self._replicas[name] = (ArmGeometryReader(self.geometry_blocks[name].name, len(parts.names)), parts)
-        for name, arm in self.local_arms.items():
-            arm.on_stepped = self._after_step(arm, self.geometry_blocks.get(name), self.cycle_rings[name])
+        self.blocks = RoomBlocks(config)  # the arms' shared memory: unlinked by close()
+        # heavy planning (deflection plans, IK, registration fits) in a process of its own, off this loop
+        process_context()  # the forkserver's preload is set before anyone starts it
+        self.worker = Worker(self.events, start_method="forkserver")
+        for arm_config in config.arms.values():
+            self.worker.preload(kinematics_spec(arm_config))
+        self.arms: dict[str, ArmHandle] = {name: self._arm_handle(name) for name in config.arms}
         self.tracker: TrackerDriver = driver_class("tracker", config.tracking.driver.kind)(
             config.tracking.driver, self.context)
         self.tracking = TrackingTask(self.tracker, np.array(config.tracking.tracker_to_global),
@@ -157,16 +119,7 @@ class System:
             config.coil.driver, self.context)
         self.cid: InsertionDeviceDriver = driver_class("cid", config.cid.driver.kind)(
             config.cid.driver, self.context)
-        # heavy planning (deflection plans, IK, registration fits) in a process of its own, off this loop
-        process_context()  # the forkserver's preload is set before anyone starts it
-        self.worker = Worker(self.events, start_method="forkserver")
-        for arm_config in config.arms.values():
-            self.worker.preload(kinematics_spec(arm_config))
-        for handle in self.arms.values():
-            handle.worker = self.worker
         self.objects = ObjectRegistry(config.hand.label, hand_radius_m=config.hand.radius_mm * 1e-3)
-        for arm in self.local_arms.values():
-            arm.obstacle_source = self._obstacles_for
         self.tracking.add_users(self._bodies_followed)
         self.started_ns = time.monotonic_ns()
         self.lag = LagProbe()
@@ -178,24 +131,35 @@ class System:
         self._world_listeners: list[Callable[[list[ObstacleRecord], int], None]] = []
         self._shutdown_hooks: list[Callable[[], Awaitable[None]]] = []
 
-    @staticmethod
-    def _after_step(arm: Arm, block: ArmGeometryWriter | None, ring: CycleRing) -> Callable[[ArmSample], None]:
-        """What a local arm does after each command: its parts for the arm processes that avoid
-        it (when there are any), its cycle for a recording (when one asks)."""
-        def after(sample: ArmSample) -> None:
-            if block is not None:
-                block.write(arm.out.parts, arm.part_velocities, arm.honours_rows, sample.arrival_ns)
-            ring.append_cycle(arm, sample)
-        return after
+    def _arm_handle(self, name: str) -> ArmHandle:
+        """The arm's runtime in a process of its own (an arm reached over a wire protocol, by
+        default), or on this event loop (mock and in-process simulated drivers)."""
+        config = self.config
+        blocks = self.blocks.for_arm(name)
+        status_rate_hz = max(30.0, config.telemetry.rate_hz)
+        if not (config.control.arm_process == "separate" and config.arms[name].driver.kind == "ur"):
+            return LocalArmHandle(name, config, self.events, self.health, self.worker, self.context, blocks,
+                                  status_rate_hz)
+        rt = config.control.realtime
+        level = logging.getLogger("armm").level
+        spec = ArmProcessSpec(
+            name, config.model_dump_json(), blocks, status_rate_hz=status_rate_hz,
+            realtime={"enabled": rt.enabled, "priority": rt.priority, "cpus": rt.cpus.get(name),
+                      "lock_memory": rt.lock_memory, "nice": rt.nice},
+            log_level=logging.getLevelName(level) if level else "WARNING")
+        return ProcessArmHandle(name, config, self.events, self.health, self.worker, spec,
+                                config.control.startup_timeout_s)
+
+    @property
+    def local_arms(self) -> dict[str, Arm]:
+        """The state machines of the arms whose runtime runs on this event loop."""
+        return {name: h.arm for name, h in self.arms.items() if isinstance(h, LocalArmHandle)}
 
     def add_world_listener(self, listener: Callable[[list[ObstacleRecord], int], None]) -> None:
         """``listener(records, stamp_ns)``: the objects as every arm's step sees them, each time that
-        changes (each write of the arm processes' world; with the arms on this loop, each tracker
-        frame), on the event loop. A recording keeps them for an offline re-run of the planner."""
+        changes (each write of the arms' world), on the event loop. A recording keeps them for an
+        offline re-run of the planner."""
         self._world_listeners.append(listener)
-        if self.world_block is None and len(self._world_listeners) == 1:
-            self.tracking.add_frame_listener(
-                lambda frame, world: self._tell_world(self.objects.records(world), world.stamp_ns))
 
     def _tell_world(self, records: list[ObstacleRecord], stamp_ns: int) -> None:
         for listener in self._world_listeners:
@@ -248,54 +212,38 @@ class System:
     # ---- devices ------------------------------------------------------------------------------
 
     def devices(self) -> dict[str, object]:
-        """The drivers this process owns (an arm process owns its arm's)."""
-        out: dict[str, object] = {f"arm:{n}": a.driver for n, a in self.local_arms.items()}
-        out["tracker"] = self.tracker
-        out["amplifier"] = self.amplifier
-        out["cid"] = self.cid
-        return out
+        """The drivers of the room's other devices (each arm's handle owns its arm's)."""
+        return {"tracker": self.tracker, "amplifier": self.amplifier, "cid": self.cid}
 
     def readiness(self) -> tuple[bool, dict[str, dict]]:
         links = {f"arm:{name}": arm.link() for name, arm in self.arms.items()}
-        links.update({name: d.link.as_dict() for name, d in self.devices().items()  # type: ignore[attr-defined]
-                      if not name.startswith("arm:")})
+        links.update({name: d.link.as_dict() for name, d in self.devices().items()})  # type: ignore[attr-defined]
         ready = all(link["state"] == LinkState.CONNECTED for link in links.values())
         # a stream its reader found silent is not ready either, whatever the driver's link says
         links["tracker"] = {**links["tracker"], "stream_silent": self.tracking.silent}
         ready = ready and not self.tracking.silent
         for name, arm in self.arms.items():
-            view = arm.as_dict()
-            entry = links[f"arm:{name}"] = {**links[f"arm:{name}"], "stream_silent": bool(view.get("stream_silent"))}
+            entry = links[f"arm:{name}"] = {**links[f"arm:{name}"], "stream_silent": arm.stream_silent}
             ready = ready and not entry["stream_silent"]
-            realtime = view.get("process", {}).get("realtime")
-            if realtime is not None:
-                entry["realtime"] = realtime
+            if arm.realtime is not None:
+                entry["realtime"] = arm.realtime
         return ready, links
 
     # ---- what each arm must avoid ------------------------------------------------------------
 
-    def _obstacles_for(self, arm: Arm) -> Surroundings:
-        """The registered objects at the latest tracker frame, plus the other arm's parts as
-        moving obstacles (their latest placement, and their velocity from the last two
-        placements): those of an arm on this loop directly, those of an arm process from its block."""
+    def write_world(self) -> None:
+        """The objects at the latest tracker frame, into the block every arm's step reads (and to
+        the world's listeners)."""
         world = self.tracking.world.value
         assert world is not None
-        rows, names = self.objects.rows(world, arm.name)
-        around = Surroundings(rows, names, world_stamp_ns=world.stamp_ns)
-        for name, other in self.local_arms.items():
-            if other is not arm and other.sample is not None:
-                self._local_parts[name].seen_by(around, other.out.parts, other.part_velocities, other.honours_rows,
-                                                other.sample.arrival_ns)
-        for reader, parts in self._replicas.values():
-            parts.read_by(around, reader)
-        return around
+        records = self.objects.records(world)
+        self.blocks.world.write(records, world.stamp_ns)
+        self._tell_world(records, world.stamp_ns)
 
     async def _publish_world(self) -> None:
-        """The arm processes' world: written once per tracker frame, and when the objects change."""
-        block = self.world_block
-        assert block is not None
+        """The arms' world: written once per tracker frame, and when the objects change."""
         latest = self.tracking.world
-        version, objects_version, written = 0, -1, None
+        version, objects_version, written = 0, -1, latest.value
         while True:
             with contextlib.suppress(TimeoutError):
                 async with asyncio.timeout(0.02):
@@ -304,10 +252,9 @@ class System:
             self.health.beat("world")
             if world is None or (world is written and self.objects.version == objects_version):
                 continue
-            records = self.objects.records(world)
-            block.write(records, world.stamp_ns)
-            written, objects_version = world, self.objects.version
-            self._tell_world(records, world.stamp_ns)
+            objects_version = self.objects.version
+            self.write_world()
+            written = world
 
     # ---- safety -------------------------------------------------------------------------------
 
@@ -438,16 +385,11 @@ class System:
                 for device in self.devices().values():
                     await device.connect()  # type: ignore[attr-defined]
                 self._spawn(group, "tracking", "tracking", self.tracking.run)
-                if self.world_block is not None:  # before any arm process reads it
-                    world = self.tracking.world.value
-                    assert world is not None
-                    records = self.objects.records(world)
-                    self.world_block.write(records, world.stamp_ns)
-                    self._tell_world(records, world.stamp_ns)
-                    self.health.register("world", max_silence_s=0.5)
-                    self._spawn(group, "world", "world", self._publish_world)
-                # each arm process connects its own driver; their world is live meanwhile
-                await asyncio.gather(*(arm.start() for arm in self.arms.values() if arm.mode == "process"))
+                self.write_world()  # before any arm reads it
+                self.health.register("world", max_silence_s=0.5)
+                self._spawn(group, "world", "world", self._publish_world)
+                # each arm connects its driver (an arm process, its own); their world is live meanwhile
+                await asyncio.gather(*(arm.start() for arm in self.arms.values()))
                 await worker_started
                 gc.collect()  # ≈ 2 ms: what connecting built
                 gc.freeze()
@@ -455,8 +397,10 @@ class System:
                 # at normal priority (a thread inherits its creator's policy)
                 scheduling_before = self._apply_realtime()
                 self.events.emit("system", "lifecycle", "daemon started")
-                for name, arm in self.local_arms.items():
-                    self._spawn(group, f"arm:{name}:control", arm.component, arm.run)
+                for name, arm in self.arms.items():
+                    loop = arm.control_loop()
+                    if loop is not None:  # an arm on this event loop: its loop runs here, supervised
+                        self._spawn(group, f"arm:{name}:control", arm.component, loop)
                 for name, component, run in self._service_tasks:
                     self._spawn(group, name, component, run)
                 self._spawn(group, "lag", None, self.lag.run)
@@ -472,9 +416,8 @@ class System:
                 # The loops that watch the devices end before the devices close, so a shutdown does
                 # not report the links it is closing as lost; the simulation ends last.
                 await cancel_and_wait(t for t in self._tasks if t.get_name() != "sim")
-                for arm in self.arms.values():
-                    if arm.mode == "process":  # it closes its own driver, while the simulation still answers
-                        await arm.close()
+                for arm in self.arms.values():  # each closes its driver, while the simulation still answers
+                    await arm.close()
                 for name, device in self.devices().items():
                     try:
                         await device.close()  # type: ignore[attr-defined]
@@ -542,12 +485,6 @@ class System:
         self.amplifier.ramp_to_zero()
         self.cid.stop()
         await asyncio.gather(*(arm.stop("daemon shutting down", timeout_s) for arm in self.arms.values()))
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            if all(arm.is_still for arm in self.arms.values() if arm.mode == "in_process"):
-                return
-            await asyncio.sleep(0.01)
-        log.warning("arms still moving %.1f s after the shutdown stop", timeout_s)
 
     def close(self) -> None:
         """Unlink what the System owns outside the interpreter (its shared-memory blocks and cycle
@@ -556,18 +493,9 @@ class System:
         self._close_blocks()
 
     def _close_blocks(self) -> None:
-        for reader, _ in self._replicas.values():
-            reader.close()
-        for block in self.geometry_blocks.values():
-            block.close()
-        if self.world_block is not None:
-            self.world_block.close()
-        for ring in self.cycle_rings.values():
-            ring.close()
-        self.cycle_rings.clear()
-        self._replicas.clear()
-        self.geometry_blocks.clear()
-        self.world_block = None
+        for arm in self.arms.values():
+            arm.release_memory()
+        self.blocks.close()
 
     # ---- views --------------------------------------------------------------------------------
 

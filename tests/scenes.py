@@ -91,11 +91,13 @@ class Scene:
             v = motion.velocity(self.t, origin)
             bodies[name] = BodyState(name, p, np.eye(3), True, False, v, time.monotonic_ns(), 0.0)
         self.system.tracking.world.publish(WorldModel(time.monotonic_ns(), int(self.t / self.dt), self.t, bodies))
+        self.system.write_world()  # what the arms' steps read (the daemon's world task does it when it runs)
 
     def add_box(self, label: str, corner: np.ndarray, dims: np.ndarray, motion: Motion, static: bool) -> None:
         self.bodies[label] = (corner, motion)
         self.publish_world()
         self.system.objects.register(label, label, dims, not static, self.system.tracking.world.value)
+        self.system.write_world()
         if static:
             self.static_labels.add(label)
 
@@ -152,6 +154,7 @@ class Scene:
             self.bodies["HAND"] = (start, Motion("path", waypoints=(tuple(reach),), speed=speed))
             self.publish_world()
             self.system.objects.register("HAND", "HAND", np.full(3, 0.1), True, self.system.tracking.world.value)
+            self.system.write_world()
 
     # ---- running -----------------------------------------------------------------------------
 

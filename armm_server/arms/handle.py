@@ -1,7 +1,9 @@
 """What the daemon holds of an arm: commands in, status out, who holds it — one interface whether
-the arm's loop runs in the daemon's interpreter (:class:`LocalArmHandle`, the unit tests' and the
-in-process simulators' shape) or in a process of its own (:class:`ProcessArmHandle`, the default
-for a robot reached over a wire protocol).
+the arm's runtime (arms/runtime.py) runs in the daemon's interpreter (:class:`LocalArmHandle`, the
+mock and in-process simulators' shape) or in a process of its own (:class:`ProcessArmHandle`, the
+default for a robot reached over a wire protocol). Both speak the typed messages of
+arms/messages.py to the same runtime; the daemon reads the arm's :class:`ArmStatus`, never its
+telemetry view.
 
 Commands that the state machine may refuse (target, standby, resume, hold, …) are awaited: the
 answer comes from the state machine itself, so a refusal is a 409 that names the state or the
@@ -20,27 +22,49 @@ import multiprocessing
 import os
 import time
 from abc import ABC, abstractmethod
-from collections.abc import Callable
+from collections.abc import Awaitable, Callable
 from typing import Any
 
 import numpy as np
 
-from drivers.base import ArmSample
-from planner.ik import seeds_for, solve_from_seed
+from drivers.base import ArmSample, DriverContext
 from planner.kinematics import ArmKinematics
 
 from ..arm import OPERATOR, Arm, ArmState, CommandRefused, build_kinematics
-from ..config import ArmConfig, ArmmConfig
+from ..config import ArmmConfig
 from ..events import EventLog
 from ..health import Health
 from ..worker import Worker, kinematics_spec
-from .latency import latency_summary_ms
+from .blocks import ArmBlocks
+from .messages import (
+    Acquire,
+    ArmStatus,
+    CheckTarget,
+    Command,
+    Diagnose,
+    Estop,
+    Event,
+    Failed,
+    Fault,
+    Order,
+    Ready,
+    Release,
+    Reply,
+    Request,
+    ResetDiagnostics,
+    ResetEstop,
+    Resume,
+    SetTarget,
+    Standby,
+    StatusUpdate,
+    Stop,
+    Stopped,
+)
 from .process import ArmProcessSpec
+from .runtime import ArmRuntime, build_arm
+from .view import TELEMETRY_ONLY
 
 log = logging.getLogger("armm.arms")
-
-# Keys of Arm.telemetry() that Arm.as_dict() does not have.
-_TELEMETRY_ONLY = ("links_mm", "parts", "base_mm", "closest_pair", "clearances_mm", "hand", "planner", "loop")
 
 
 class ArmLeft(Exception):
@@ -48,54 +72,94 @@ class ArmLeft(Exception):
 
 
 class ArmHandle(ABC):
-    name: str
-    config: ArmConfig
-    component: str
+    """The daemon's side of an arm: the arm's last status (the typed :class:`ArmStatus`) and the
+    commands, as one interface whichever runtime hosts the arm."""
+
     mode: str  # "in_process" | "process"
 
-    def __init__(self) -> None:
+    def __init__(self, name: str, config: ArmmConfig, events: EventLog, health: Health, worker: Worker) -> None:
+        self.name = name
+        self.config = config.arms[name]
+        self.component = f"arm:{name}"
+        self.events = events
+        self.health = health
+        self.worker = worker  # the daemon's planning worker: IK off the event loop
+        self._kin = build_kinematics(self.config)
+        self._kin.update(np.array(self.config.initial_q_rad))
+        self._status: ArmStatus | None = None
+        self._state = ArmState.IDLE
+        self._reason = "not started"
         self._changes = 0
         self._changed = asyncio.Event()
+        health.register(self.component, max_silence_s=1.0)
 
-    # ---- what the daemon reads ---------------------------------------------------------------
+    # ---- the arm's status -----------------------------------------------------------------------
 
-    @property
-    @abstractmethod
-    def state(self) -> ArmState: ...
-
-    @property
-    @abstractmethod
-    def reason(self) -> str: ...
-
-    @property
-    @abstractmethod
-    def target_seq(self) -> int: ...
+    def _take_status(self, status: ArmStatus) -> None:
+        self._status = status
+        self._state, self._reason = ArmState(status.state), status.reason
+        self.health.beat(self.component)
+        self._notify()
 
     @property
     @abstractmethod
-    def owner(self) -> str | None: ...
+    def alive(self) -> bool:
+        """The arm's runtime is running (an arm process that exited is not)."""
 
     @property
-    @abstractmethod
-    def sample(self) -> ArmSample | None: ...
-
-    @abstractmethod
-    def as_dict(self) -> dict: ...
-
-    @abstractmethod
-    def telemetry(self) -> dict: ...
-
-    @abstractmethod
-    def link(self) -> dict: ...
+    def state(self) -> ArmState:
+        return self._state
 
     @property
-    @abstractmethod
+    def reason(self) -> str:
+        return self._reason
+
+    @property
+    def target_seq(self) -> int:
+        return 0 if self._status is None else self._status.target_seq
+
+    @property
+    def owner(self) -> str | None:
+        return None if self._status is None else self._status.owner
+
+    @property
+    def target(self) -> dict | None:
+        """The target as the client gave it (mm, rad), or None."""
+        return None if self._status is None else self._status.target
+
+    @property
+    def sample(self) -> ArmSample | None:
+        status = self._status
+        if status is None or status.q is None or status.qd is None:
+            return None
+        return ArmSample(np.array(status.q), np.array(status.qd), 0.0, status.sample_ns)
+
+    @property
+    def q(self) -> np.ndarray:
+        sample = self.sample
+        return np.array(self.config.initial_q_rad) if sample is None else sample.q
+
+    @property
     def kin(self) -> ArmKinematics:
         """The arm's kinematics at its latest measured joints (for IK and poses)."""
+        self._kin.update(self.q)
+        return self._kin
 
-    @abstractmethod
+    @property
+    def hand_distance(self) -> float:
+        return float("inf") if self._status is None else self._status.hand_distance_m
+
+    @property
+    def stream_silent(self) -> bool:
+        return self._status is not None and self._status.stream_silent
+
+    @property
+    def realtime(self) -> dict | None:
+        return None if self._status is None else self._status.realtime
+
     def separation_dict(self) -> dict:
         """The hand's protective separation distance S_p, term by term (ISO/TS 15066)."""
+        return {} if self._status is None else self._status.separation
 
     @property
     def stop_acceleration(self) -> float:
@@ -106,62 +170,93 @@ class ArmHandle(ABC):
         sample = self.sample
         return sample is None or float(np.max(np.abs(sample.qd))) <= 1e-4
 
-    # ---- commands ------------------------------------------------------------------------------
+    def link(self) -> dict:
+        if self._status is not None and self.alive:
+            return self._status.link
+        last = {} if self._status is None else dict(self._status.link)
+        last.update({"state": "lost" if self._status is not None else "disconnected",
+                     "last_error": f"control process not running ({self._reason})"})
+        return last
+
+    def telemetry(self) -> dict:
+        """The arm's telemetry view (mm, rounded), with the daemon's knowledge of its state."""
+        if self._status is None:
+            return {"name": self.name, "model": self.config.model, "tool": self.config.tool.kind,
+                    "state": str(self._state), "reason": self._reason, "link": self.link()}
+        out = dict(self._status.view)
+        out["state"], out["reason"] = str(self._state), self._reason
+        if not self.alive:
+            out["link"] = self.link()
+        return out
+
+    def as_dict(self) -> dict:
+        out = {k: v for k, v in self.telemetry().items() if k not in TELEMETRY_ONLY}
+        out["process"] = self.process_view()
+        return out
 
     @abstractmethod
+    def process_view(self) -> dict:
+        """Where the arm's loop runs: its mode, process, scheduling."""
+
+    # ---- commands -------------------------------------------------------------------------------
+
+    @abstractmethod
+    async def _request(self, command: Command) -> Any:
+        """The command carried out by the arm's runtime, and its answer (CommandRefused: why not)."""
+
+    @abstractmethod
+    def _order(self, order: Estop | Fault) -> bool:
+        """The order handed to the arm's runtime now; False when there is no runtime to take it."""
+
     async def set_target(self, p_g: np.ndarray, R_g: np.ndarray, max_speed: float | None,
-                         requester: str = OPERATOR) -> int: ...
+                         requester: str = OPERATOR) -> int:
+        return await self._request(SetTarget(np.asarray(p_g, dtype=float), np.asarray(R_g, dtype=float),
+                                             max_speed, requester))
 
-    @abstractmethod
-    async def check_target_allowed(self, requester: str = OPERATOR) -> None: ...
+    async def check_target_allowed(self, requester: str = OPERATOR) -> None:
+        await self._request(CheckTarget(requester))
 
-    @abstractmethod
-    async def standby(self, reason: str = "standby requested") -> None: ...
+    async def standby(self, reason: str = "standby requested") -> None:
+        await self._request(Standby(reason))
 
-    @abstractmethod
-    async def resume(self, requester: str = OPERATOR) -> None: ...
+    async def resume(self, requester: str = OPERATOR) -> None:
+        await self._request(Resume(requester))
 
-    @abstractmethod
-    async def reset_estop(self) -> None: ...
+    async def reset_estop(self) -> None:
+        if self.alive:
+            await self._request(ResetEstop())
 
-    @abstractmethod
-    async def acquire(self, owner: str, purpose: str) -> None: ...
+    async def acquire(self, owner: str, purpose: str) -> None:
+        await self._request(Acquire(owner, purpose))
 
-    @abstractmethod
-    async def release(self, owner: str) -> None: ...
+    async def release(self, owner: str) -> None:
+        if self.alive:
+            await self._request(Release(owner))
 
-    @abstractmethod
     def estop(self, reason: str, requested_ns: int | None = None) -> None:
         """Stop now, whoever holds the arm; ``requested_ns``: when the estop was asked (monotonic)."""
+        self._order(Estop(reason, time.monotonic_ns() if requested_ns is None else requested_ns))
 
-    @abstractmethod
-    def fault(self, reason: str) -> None: ...
+    def fault(self, reason: str) -> None:
+        self._order(Fault(reason))
 
-    @abstractmethod
-    async def diagnostics(self) -> dict: ...
+    async def diagnostics(self) -> dict:
+        if not self.alive:
+            return {"stats": None, "frame_to_command_ms": None, "skipped_samples": 0, "qp_failures": 0,
+                    "link": self.link(), "estop_to_stop_ms": None, "realtime": None, "pid": None}
+        return await self._request(Diagnose())
 
-    @abstractmethod
-    async def reset_diagnostics(self) -> None: ...
+    async def reset_diagnostics(self) -> None:
+        if self.alive:
+            await self._request(ResetDiagnostics())
 
     async def restart(self) -> None:
         raise CommandRefused(f"arm {self.name} runs in the daemon's process: restart the daemon", state=str(self.state))
 
-    worker: Worker | None = None  # the daemon's planning worker: IK off the event loop
-
     async def solve_reachability(self, p_g: np.ndarray, R_g: np.ndarray) -> np.ndarray | None:
-        """IK from the current configuration, then the standard seeds — in the planning worker's
-        process when there is one (a hard target costs ≈ 20 ms of IK), else here, yielding between
-        seeds so the event loop keeps serving."""
-        if self.worker is not None:
-            return await self.worker.reachability_of(kinematics_spec(self.config), self.kin.q.copy(), p_g, R_g)
-        kin = self.kin
-        current = kin.q.copy()
-        for seed in seeds_for(current):
-            q = solve_from_seed(kin, p_g, R_g, seed)
-            if q is not None:
-                return q
-            await asyncio.sleep(0)
-        return None
+        """IK from the current configuration, then the standard seeds, in the planning worker's
+        process (a hard target costs ≈ 20 ms of IK: never on the event loop)."""
+        return await self.worker.reachability_of(kinematics_spec(self.config), self.kin.q.copy(), p_g, R_g)
 
     # ---- waiting ------------------------------------------------------------------------------
 
@@ -193,129 +288,89 @@ class ArmHandle(ABC):
 
     # ---- lifetime -----------------------------------------------------------------------------
 
-    async def start(self) -> None:  # noqa: B027 - nothing to do for an arm on the daemon's loop
-        """Bring the loop up (an arm process: spawn it and wait until its driver is connected)."""
+    @abstractmethod
+    async def start(self) -> None:
+        """Bring the arm up: its driver connected (an arm process: spawned, and its driver connected)."""
+
+    def control_loop(self) -> Callable[[], Awaitable[None]] | None:
+        """The loop the daemon runs and supervises on its event loop (None: it runs elsewhere)."""
+        return None
 
     @abstractmethod
     async def stop(self, reason: str, timeout_s: float = 2.0) -> None:
-        """Shutdown: decelerate the arm (an arm process then closes its driver and exits)."""
+        """Shutdown: decelerate the arm and wait (bounded) until it stands still."""
 
-    async def close(self) -> None:  # noqa: B027
-        """After the stop: release what the handle holds."""
+    @abstractmethod
+    async def close(self) -> None:
+        """After the stop: close the driver (an arm process exits), release what the handle holds."""
+
+    def release_memory(self) -> None:  # noqa: B027 - an arm process maps the blocks in its own address space
+        """Unmap the shared blocks this handle's runtime maps here (before the daemon unlinks them)."""
 
 
 class LocalArmHandle(ArmHandle):
-    """The arm's loop in the daemon's interpreter (mock and in-process simulated drivers, unit
-    tests, scenes): a thin wrapper; anything else (``planner``, ``collision``, ``driver``) is
-    reached on the Arm itself."""
+    """The arm's runtime on the daemon's event loop (mock and in-process simulated drivers, unit
+    tests, scenes): the same runtime as an arm process's, handed its messages in memory."""
 
     mode = "in_process"
 
-    def __init__(self, arm: Arm) -> None:
-        super().__init__()
-        self._estop_latencies: list[int] = []
-        self.arm = arm
-        self.name = arm.name
-        self.config = arm.config
-        self.component = arm.component
-        arm.on_transition = self._notify
-
-    def __getattr__(self, name: str) -> Any:
-        return getattr(self.__dict__["arm"], name)
+    def __init__(self, name: str, config: ArmmConfig, events: EventLog, health: Health, worker: Worker,
+                 context: DriverContext, blocks: ArmBlocks, status_rate_hz: float = 30.0) -> None:
+        super().__init__(name, config, events, health, worker)
+        self.runtime = ArmRuntime(build_arm(config, name, events, context), config, blocks, status_rate_hz)
+        self.runtime.on_status = self._take_status
+        self._closed = False
+        self._take_status(self.runtime.status())
 
     @property
-    def state(self) -> ArmState:
-        return self.arm.state
+    def arm(self) -> Arm:
+        """The state machine itself (the scenes and the benches step it directly)."""
+        return self.runtime.arm
 
     @property
-    def reason(self) -> str:
-        return self.arm.reason
+    def alive(self) -> bool:
+        return not self._closed
 
-    @property
-    def target_seq(self) -> int:
-        return self.arm.target_seq
+    def process_view(self) -> dict:
+        return {"mode": self.mode, "pid": os.getpid(), "alive": self.alive, "starts": 1, "exit_code": None,
+                "realtime": None}
 
-    @property
-    def owner(self) -> str | None:
-        return self.arm.owner
+    async def _request(self, command: Command) -> Any:
+        result = self.runtime.execute(command)
+        self._take_status(self.runtime.status())
+        return result
 
-    @property
-    def sample(self) -> ArmSample | None:
-        return self.arm.sample
+    def _order(self, order: Estop | Fault) -> bool:
+        if isinstance(order, Estop):
+            self.runtime.estop(order)
+        else:
+            self.runtime.fault(order)
+        return True
 
-    @property
-    def kin(self) -> ArmKinematics:
-        return self.arm.kin
+    async def start(self) -> None:
+        await self.arm.driver.connect()
+        self._take_status(self.runtime.status())
 
-    def as_dict(self) -> dict:
-        out = self.arm.as_dict()
-        out["process"] = {"mode": self.mode}
-        return out
-
-    def telemetry(self) -> dict:
-        return self.arm.telemetry()
-
-    def separation_dict(self) -> dict:
-        return self.arm.separation.as_dict()
-
-    def link(self) -> dict:
-        return self.arm.driver.link.as_dict()
-
-    async def set_target(self, p_g: np.ndarray, R_g: np.ndarray, max_speed: float | None,
-                         requester: str = OPERATOR) -> int:
-        return self.arm.set_target(p_g, R_g, max_speed, requester)
-
-    async def check_target_allowed(self, requester: str = OPERATOR) -> None:
-        self.arm.check_target_allowed(requester)
-
-    async def standby(self, reason: str = "standby requested") -> None:
-        self.arm.standby(reason)
-
-    async def resume(self, requester: str = OPERATOR) -> None:
-        self.arm.resume(requester)
-
-    async def reset_estop(self) -> None:
-        self.arm.reset_estop()
-
-    async def acquire(self, owner: str, purpose: str) -> None:
-        self.arm.acquire(owner, purpose)
-
-    async def release(self, owner: str) -> None:
-        self.arm.release(owner)
-
-    def estop(self, reason: str, requested_ns: int | None = None) -> None:
-        self.arm.estop(reason)
-        if requested_ns is not None:
-            self._estop_latencies.append(time.monotonic_ns() - requested_ns)
-
-    def fault(self, reason: str) -> None:
-        self.arm.fault(reason)
-
-    async def solve_reachability(self, p_g: np.ndarray, R_g: np.ndarray) -> np.ndarray | None:
-        if self.worker is not None:
-            return await super().solve_reachability(p_g, R_g)
-        return await self.arm.solve_reachability(p_g, R_g)
-
-    async def diagnostics(self) -> dict:
-        arm = self.arm
-        return {"stats": arm.stats.summary(), "frame_to_command_ms": arm.latency_summary(),
-                "skipped_samples": arm.driver.link.skipped, "qp_failures": arm.qp_failures,
-                "link": arm.driver.link.as_dict(),
-                "estop_to_stop_ms": latency_summary_ms(np.array(self._estop_latencies[-1024:])),
-                "realtime": None, "pid": os.getpid()}
-
-    async def reset_diagnostics(self) -> None:
-        self.arm.stats.reset()
-        self.arm.driver.link.skipped = 0
-        self.arm.min_clearance_m = float("inf")
-        self._estop_latencies.clear()
+    def control_loop(self) -> Callable[[], Awaitable[None]]:
+        return self.runtime.run
 
     async def stop(self, reason: str, timeout_s: float = 2.0) -> None:
-        arm = self.arm
-        if arm.state in (ArmState.MOVING, ArmState.REACHED):
-            arm.standby(reason)
-        else:
-            arm.driver.stop(arm.stop_acceleration)
+        self.runtime.stop(Stop(reason))
+        await self.runtime.until_still(timeout_s)
+
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            await self.arm.driver.close()
+        except Exception:
+            log.exception("closing the %s driver failed", self.name)
+        self.runtime.close()
+        self.health.stopped(self.component)
+
+    def release_memory(self) -> None:
+        self.runtime.close()
 
 
 _context: Any = None
@@ -337,26 +392,16 @@ def process_context() -> Any:
 
 
 class ProcessArmHandle(ArmHandle):
-    """The arm's loop in a process of its own (armm_server/arms/process.py), supervised here."""
+    """The arm's runtime in a process of its own (armm_server/arms/process.py), supervised here."""
 
     mode = "process"
 
-    def __init__(self, name: str, config: ArmmConfig, events: EventLog, health: Health, spec: ArmProcessSpec,
-                 startup_timeout_s: float = 30.0, call_timeout_s: float = 5.0) -> None:
-        super().__init__()
-        self.name = name
-        self.config = config.arms[name]
-        self.component = f"arm:{name}"
-        self.events = events
-        self.health = health
+    def __init__(self, name: str, config: ArmmConfig, events: EventLog, health: Health, worker: Worker,
+                 spec: ArmProcessSpec, startup_timeout_s: float = 30.0, call_timeout_s: float = 5.0) -> None:
+        super().__init__(name, config, events, health, worker)
         self.spec = spec
         self.startup_timeout_s = startup_timeout_s
         self.call_timeout_s = call_timeout_s
-        self._kin = build_kinematics(self.config)
-        self._kin.update(np.array(self.config.initial_q_rad))
-        self._status: dict | None = None
-        self._state = ArmState.IDLE
-        self._reason = "not started"
         self._process: Any = None
         self._conn: Any = None
         self._ids = itertools.count(1)
@@ -367,7 +412,6 @@ class ProcessArmHandle(ArmHandle):
         self._exit: asyncio.Future | None = None
         self.exit_code: int | None = None
         self.starts = 0
-        health.register(self.component, max_silence_s=1.0)
 
     # ---- the process --------------------------------------------------------------------------
 
@@ -378,6 +422,10 @@ class ProcessArmHandle(ArmHandle):
     @property
     def pid(self) -> int | None:
         return None if self._process is None else self._process.pid
+
+    def process_view(self) -> dict:
+        return {"mode": self.mode, "pid": self.pid, "alive": self.alive, "starts": self.starts,
+                "exit_code": self.exit_code, "realtime": self.realtime}
 
     async def start(self) -> None:
         loop = asyncio.get_running_loop()
@@ -418,54 +466,56 @@ class ProcessArmHandle(ArmHandle):
             with contextlib.suppress(Exception):
                 asyncio.get_running_loop().remove_reader(conn.fileno())
 
-    def _dispatch(self, message: tuple) -> None:
-        kind = message[0]
-        if kind == "status":
-            self._take_status(message[1])
-        elif kind == "event":
-            _, source, event_kind, text, level, data = message
-            self.events.emit(source, event_kind, text, level, **data)
-        elif kind == "reply":
-            _, request_id, ok, result, error, status = message
-            self._take_status(status)
-            future = self._pending.pop(request_id, None)
-            if future is not None and not future.done():
-                if ok:
-                    future.set_result(result)
-                elif error[0] == "refused":
-                    future.set_exception(CommandRefused(error[1], state=error[2], holder=error[3]))
+    def _dispatch(self, message: object) -> None:
+        match message:
+            case StatusUpdate(status):
+                self._take_status(status)
+            case Event(source, kind, text, level, data):
+                self.events.emit(source, kind, text, level, **data)
+            case Reply(request_id, result, refusal, status):
+                self._take_status(status)
+                future = self._pending.pop(request_id, None)
+                if future is not None and not future.done():
+                    if refusal is None:
+                        future.set_result(result)
+                    elif refusal.kind == "refused":
+                        future.set_exception(CommandRefused(refusal.message, state=refusal.state,
+                                                            holder=refusal.holder))
+                    else:
+                        future.set_exception(RuntimeError(f"arm {self.name}: {refusal.message}"))
+            case Ready(status):
+                self._take_status(status)
+                self._say_realtime(status.realtime or {})
+                if self._ready is not None and not self._ready.done():
+                    self._ready.set_result(None)
+            case Failed(error_text):
+                error = RuntimeError(f"arm {self.name}: control process failed: {error_text}")
+                if self._ready is not None and not self._ready.done():
+                    self._ready.set_exception(error)
                 else:
-                    future.set_exception(RuntimeError(f"arm {self.name}: {error[1]}"))
-        elif kind == "ready":
-            self._take_status(message[1])
-            realtime = message[1].get("realtime") or {}
-            if realtime.get("refused"):  # SCHED_FIFO asked for, or the niceness without it
-                self.events.emit(self.component, "realtime", f"{self.name}: scheduling not granted: "
-                                 + "; ".join(realtime["refused"]), logging.WARNING, **realtime)
-            elif realtime.get("granted"):  # what was asked and given: the log's, and /ready's
-                log.info("%s: control process at %s priority %s", self.name, realtime["policy"], realtime["priority"])
-            if self._ready is not None and not self._ready.done():
-                self._ready.set_result(None)
-        elif kind == "failed":
-            error = RuntimeError(f"arm {self.name}: control process failed: {message[1]}")
-            if self._ready is not None and not self._ready.done():
-                self._ready.set_exception(error)
-            else:
-                log.error("%s", error)
-        elif kind == "stopped":
-            self._take_status(message[2])
+                    log.error("%s", error)
+            case Stopped(_, status):
+                self._take_status(status)
+            case _:
+                log.error("arm %s: not a message from an arm process: %r", self.name, message)
 
-    def _take_status(self, status: dict) -> None:
-        self._status = status
-        telemetry = status["telemetry"]
-        state, reason = ArmState(telemetry["state"]), telemetry["reason"]
-        self.health.beat(self.component)
+    def _say_realtime(self, realtime: dict) -> None:
+        if realtime.get("refused"):  # SCHED_FIFO asked for, or the niceness without it
+            self.events.emit(self.component, "realtime", f"{self.name}: scheduling not granted: "
+                             + "; ".join(realtime["refused"]), logging.WARNING, **realtime)
+        elif realtime.get("granted"):  # what was asked and given: the log's, and /ready's
+            log.info("%s: control process at %s priority %s", self.name, realtime["policy"], realtime["priority"])
+
+    def _take_status(self, status: ArmStatus) -> None:
+        state = ArmState(status.state)
         if self._estop_sent and state not in (ArmState.ESTOP, ArmState.FAULT):
-            state, reason = self._state, self._reason  # a status sent before the loop had the estop
-        else:
-            self._estop_sent = False
-        self._state, self._reason = state, reason
-        self._notify()
+            # a status sent before the loop had the estop: the estop stands
+            state_before, reason_before = self._state, self._reason
+            super()._take_status(status)
+            self._state, self._reason = state_before, reason_before
+            return
+        self._estop_sent = False
+        super()._take_status(status)
 
     def _on_exit(self) -> None:
         loop = asyncio.get_running_loop()
@@ -500,21 +550,23 @@ class ProcessArmHandle(ArmHandle):
                              logging.ERROR, arm=self.name, previous=str(previous), state="fault", reason=reason)
             self._notify()
 
-    async def _call(self, method: str, *args: Any) -> Any:
+    async def _request(self, command: Command) -> Any:
         if not self.alive:
             raise CommandRefused(f"arm {self.name} is in state {self._state} ({self._reason}): "
                                  f"POST /api/v1/arms/{self.name}/restart first", state=str(self._state))
+        if isinstance(command, ResetEstop):
+            self._estop_sent = False
         request_id = next(self._ids)
         future = asyncio.get_running_loop().create_future()
         self._pending[request_id] = future
         try:
-            self._conn.send(("call", request_id, method, args))
+            self._conn.send(Request(request_id, command))
             async with asyncio.timeout(self.call_timeout_s):
                 return await future
         finally:
             self._pending.pop(request_id, None)
 
-    def _send(self, message: tuple) -> bool:
+    def _send(self, message: Order) -> bool:
         if not self.alive:
             return False
         try:
@@ -523,12 +575,24 @@ class ProcessArmHandle(ArmHandle):
         except (OSError, ValueError):
             return False
 
+    def _order(self, order: Estop | Fault) -> bool:
+        if not self._send(order):
+            return False
+        if isinstance(order, Estop):
+            if self._state != ArmState.FAULT:
+                self._state, self._reason = ArmState.ESTOP, order.reason  # the loop has it; its status follows
+                self._estop_sent = True
+        else:
+            self._state, self._reason = ArmState.FAULT, order.reason
+        self._notify()
+        return True
+
     async def stop(self, reason: str, timeout_s: float = 5.0) -> None:
         """Shutdown: the arm stands by, waits until still, closes its driver and exits."""
         if not self.alive:
             return
         self._stopping = True
-        self._send(("stop", None, reason))
+        self._send(Stop(reason))
         try:
             async with asyncio.timeout(timeout_s):
                 await asyncio.shield(self._exit)  # type: ignore[arg-type]
@@ -554,129 +618,6 @@ class ProcessArmHandle(ArmHandle):
             await self.stop("restart requested")
         self.events.emit(self.component, "lifecycle", f"{self.name}: restarting its control process", arm=self.name)
         await self.start()
-
-    # ---- views --------------------------------------------------------------------------------
-
-    @property
-    def state(self) -> ArmState:
-        return self._state
-
-    @property
-    def reason(self) -> str:
-        return self._reason
-
-    @property
-    def target_seq(self) -> int:
-        return 0 if self._status is None else int(self._status["telemetry"]["target_seq"])
-
-    @property
-    def owner(self) -> str | None:
-        owner = None if self._status is None else self._status["telemetry"].get("owner")
-        return None if owner is None else owner["holder"]
-
-    @property
-    def target(self) -> dict | None:
-        return None if self._status is None else self._status["telemetry"]["target"]
-
-    @property
-    def sample(self) -> ArmSample | None:
-        if self._status is None or self._status["sample"] is None:
-            return None
-        q, qd, arrival_ns = self._status["sample"]
-        return ArmSample(np.array(q), np.array(qd), 0.0, arrival_ns)
-
-    @property
-    def q(self) -> np.ndarray:
-        sample = self.sample
-        return np.array(self.config.initial_q_rad) if sample is None else sample.q
-
-    @property
-    def kin(self) -> ArmKinematics:
-        self._kin.update(self.q)
-        return self._kin
-
-    @property
-    def hand_distance(self) -> float:
-        return float("inf") if self._status is None else float(self._status["hand_distance_m"])
-
-    def separation_dict(self) -> dict:
-        return {} if self._status is None else self._status["separation"]
-
-    def telemetry(self) -> dict:
-        if self._status is None:
-            return {"name": self.name, "model": self.config.model, "tool": self.config.tool.kind,
-                    "state": str(self._state), "reason": self._reason, "link": self.link()}
-        out = dict(self._status["telemetry"])
-        out["state"], out["reason"] = str(self._state), self._reason
-        if not self.alive:
-            out["link"] = self.link()
-        return out
-
-    def as_dict(self) -> dict:
-        out = {k: v for k, v in self.telemetry().items() if k not in _TELEMETRY_ONLY}
-        out["process"] = {"mode": self.mode, "pid": self.pid, "alive": self.alive, "starts": self.starts,
-                          "exit_code": self.exit_code,
-                          "realtime": None if self._status is None else self._status.get("realtime")}
-        return out
-
-    def link(self) -> dict:
-        if self._status is not None and self.alive:
-            return self._status["telemetry"]["link"]
-        last = {} if self._status is None else dict(self._status["telemetry"]["link"])
-        last.update({"state": "lost" if self._status is not None else "disconnected",
-                     "last_error": f"control process not running ({self._reason})"})
-        return last
-
-    # ---- commands ------------------------------------------------------------------------------
-
-    async def set_target(self, p_g: np.ndarray, R_g: np.ndarray, max_speed: float | None,
-                         requester: str = OPERATOR) -> int:
-        return await self._call("set_target", np.asarray(p_g, dtype=float).tolist(),
-                                np.asarray(R_g, dtype=float).tolist(), max_speed, requester)
-
-    async def check_target_allowed(self, requester: str = OPERATOR) -> None:
-        await self._call("check_target_allowed", requester)
-
-    async def standby(self, reason: str = "standby requested") -> None:
-        await self._call("standby", reason)
-
-    async def resume(self, requester: str = OPERATOR) -> None:
-        await self._call("resume", requester)
-
-    async def reset_estop(self) -> None:
-        if self.alive:
-            self._estop_sent = False
-            await self._call("reset_estop")
-
-    async def acquire(self, owner: str, purpose: str) -> None:
-        await self._call("acquire", owner, purpose)
-
-    async def release(self, owner: str) -> None:
-        if self.alive:
-            await self._call("release", owner)
-
-    def estop(self, reason: str, requested_ns: int | None = None) -> None:
-        requested_ns = time.monotonic_ns() if requested_ns is None else requested_ns
-        if self._send(("estop", reason, requested_ns)) and self._state != ArmState.FAULT:
-            self._state, self._reason = ArmState.ESTOP, reason  # the loop has it; its status follows
-            self._estop_sent = True
-            self._notify()
-
-    def fault(self, reason: str) -> None:
-        if self._send(("fault", reason)):
-            self._state, self._reason = ArmState.FAULT, reason
-            self._notify()
-
-    async def diagnostics(self) -> dict:
-        if not self.alive:
-            return {"stats": None, "frame_to_command_ms": None, "skipped_samples": 0, "qp_failures": 0,
-                    "link": self.link(),
-                    "estop_to_stop_ms": None, "realtime": None, "pid": None}
-        return await self._call("diagnostics")
-
-    async def reset_diagnostics(self) -> None:
-        if self.alive:
-            await self._call("reset_diagnostics")
 
 
 def _process_main(spec: ArmProcessSpec, conn: Any) -> None:

@@ -8,8 +8,10 @@ REST and a 40 ms deflection plan share one GIL, and 23 % of the 500 Hz states go
 (arms/shm.py): the world the daemon publishes per tracker frame, the other arm's parts its process
 publishes per cycle. Nothing is pickled per cycle.
 
-What crosses the pipe to the daemon, both ways, is rare: commands (target, standby, resume,
-estop, hold, …) and their replies, events, and a status at the telemetry rate. The sends go
+What crosses the pipe to the daemon, both ways, is rare, and typed (arms/messages.py): commands
+(target, standby, resume, hold, …) and their replies, orders (estop, fault, stop), events, and a
+status at the telemetry rate. The loop itself is the runtime's (arms/runtime.py), the same as an
+arm's on the daemon's loop. The sends go
 through a thread of normal priority (:class:`Outbox`), so a daemon that stops reading can never
 block the loop. The loop ends:
 
@@ -27,53 +29,53 @@ import collections
 import contextlib
 import gc
 import logging
-import os
 import signal
 import sys
 import threading
-import time
 import traceback
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection
 from typing import Any
 
-import numpy as np
-
 from drivers.base import DriverContext
-from drivers.registry import driver_class
 from drivers.threads import normal_priority
-from planner.cycle import NO_ROWS
 
-from ..arm import Arm, CommandRefused, Surroundings, arm_spec, build_collision_model
+from ..arm import CommandRefused
 from ..config import ArmmConfig
-from .cycles import CycleRing
-from .latency import latency_summary_ms
-from .others import OtherArmParts
+from .blocks import ArmBlocks
+from .messages import (
+    Command,
+    Diagnose,
+    Estop,
+    Event,
+    Failed,
+    Fault,
+    Order,
+    Ready,
+    Refusal,
+    Reply,
+    Request,
+    StatusUpdate,
+    Stop,
+    Stopped,
+)
 from .realtime import RealtimeStatus, apply
-from .shm import ArmGeometryReader, ArmGeometryWriter, WorldReader
+from .runtime import ArmRuntime, build_arm
 
 log = logging.getLogger("armm.arm_process")
 
 PARENT_GONE_EXIT = 3
 CRASHED_EXIT = 4
-# Calls the daemon may make on the arm (the state machine's commands and the views it reads).
-CALLS = frozenset({"set_target", "standby", "resume", "reset_estop", "acquire", "release", "check_target_allowed",
-                   "diagnostics", "reset_diagnostics"})
-
-
 @dataclass(frozen=True)
 class ArmProcessSpec:
     """What the daemon hands a new arm process (picklable; sent once, at spawn)."""
 
     name: str
     config_json: str  # the daemon's whole ArmmConfig, validated there
-    world_block: str
-    own_block: str
-    others: dict[str, str]  # other arm → the name of its geometry block
+    blocks: ArmBlocks
     status_rate_hz: float = 30.0
     realtime: dict[str, Any] = field(default_factory=dict)  # enabled, priority, cpus, lock_memory
     log_level: str = "INFO"
-    cycle_ring: str | None = None  # the daemon's ring for this arm's cycles (arms/cycles.py)
 
 
 class Outbox:
@@ -87,14 +89,14 @@ class Outbox:
         self.conn = conn
         self._lock = threading.Condition()
         self._queue: collections.deque = collections.deque()
-        self._status: tuple | None = None
+        self._status: StatusUpdate | None = None
         self._closed = False
         self.overflowed = 0
         self.broken = False
         self._thread = threading.Thread(target=self._run, name="arm:outbox", daemon=True)
         self._thread.start()
 
-    def send(self, message: tuple, carries_status: bool = False) -> None:
+    def send(self, message: object, carries_status: bool = False) -> None:
         """Queue ``message``; one that ``carries_status`` (a reply with the status after the
         command) supersedes a status still waiting in the slot: that one is older, and sent after
         the reply it would undo it at the daemon (a target accepted, then shown as none)."""
@@ -107,7 +109,7 @@ class Outbox:
                 self._status = None
             self._lock.notify()
 
-    def status(self, message: tuple) -> None:
+    def status(self, message: StatusUpdate) -> None:
         with self._lock:
             self._status = message
             self._lock.notify()
@@ -145,94 +147,25 @@ class ForwardedEvents:
         self.outbox = outbox
 
     def emit(self, source: str, kind: str, message: str, level: int = logging.INFO, **data: Any) -> None:
-        self.outbox.send(("event", source, kind, message, level, data))
-
-
-class LocalHealth:
-    """The arm's liveness is judged by the daemon from the status stream; nothing to keep here."""
-
-    def register(self, *args: Any, **kwargs: Any) -> None: ...
-
-    def beat(self, name: str) -> None: ...
+        self.outbox.send(Event(source, kind, message, level, data))
 
 
 class ArmProcess:
+    """The arm's runtime (arms/runtime.py) behind the pipe: messages in, replies, events and the
+    status out through the outbox."""
+
     def __init__(self, spec: ArmProcessSpec, conn: Connection) -> None:
         self.spec = spec
         self.conn = conn
         self.outbox = Outbox(conn)
         config = ArmmConfig.model_validate_json(spec.config_json)
-        self.config = config
-        arm_config = config.arms[spec.name]
-        driver = driver_class("arm", arm_config.driver.kind)(arm_spec(config, spec.name), arm_config.driver,
-                                                               DriverContext())
-        tracker_rate = getattr(config.tracking.driver, "rate_hz", 120.0)
-        self.arm = Arm(spec.name, arm_config, config.planner, driver, ForwardedEvents(self.outbox),  # type: ignore[arg-type]
-                       LocalHealth(), config.hand, tracker_rate)  # type: ignore[arg-type]
-        self.world = WorldReader(spec.world_block, arm=spec.name)
-        self.geometry = ArmGeometryWriter(len(self.arm.collision.parts), spec.own_block, create=False)
-        self.cycles = None if spec.cycle_ring is None else CycleRing(spec.cycle_ring, create=False)
-        self.others: list[tuple[ArmGeometryReader, OtherArmParts]] = []
-        for other, block in spec.others.items():
-            parts = OtherArmParts(other, build_collision_model(config.arms[other]))
-            self.others.append((ArmGeometryReader(block, len(parts.names)), parts))
-        self._around = Surroundings()
-        self.arm.obstacle_source = self._obstacles
-        self.arm.on_stepped = self._after_step
-        self.arm.on_transition = self._send_status
-        self._status_period_ns = int(1e9 / spec.status_rate_hz)
-        self._last_status_ns = 0
+        arm = build_arm(config, spec.name, ForwardedEvents(self.outbox), DriverContext())
+        self.runtime = ArmRuntime(arm, config, spec.blocks, spec.status_rate_hz, collect_young=True)
+        self.runtime.on_status = lambda status: self.outbox.status(StatusUpdate(status))
+        self.runtime.realtime = RealtimeStatus(requested=bool(spec.realtime.get("enabled")))
         self._stop: asyncio.Future | None = None
-        self._estop_latencies = np.zeros(1024, dtype=np.int64)
-        self._estops = 0
-        self.realtime = RealtimeStatus(requested=bool(spec.realtime.get("enabled")))
-        self.crashed: str | None = None
-        self._cycles = 0
-        self._started_ns = time.monotonic_ns()
 
-    # ---- the step's inputs and outputs ---------------------------------------------------------
-
-    def _obstacles(self, arm: Arm) -> Surroundings:
-        """The arm's surroundings this cycle: one object, refreshed from the shared blocks."""
-        around = self._around
-        around.obstacles, around.names, around.world_stamp_ns = self.world.read()
-        for reader, parts in self.others:  # (one other arm)
-            if not parts.read_by(around, reader):
-                around.others, around.other_names, around.other = NO_ROWS, (), None
-                around.other_stamp_ns, around.other_honours_rows = 0, False
-        return around
-
-    def _after_step(self, sample: Any) -> None:
-        arm = self.arm
-        self.geometry.write(arm.out.parts, arm.part_velocities, arm.honours_rows, sample.arrival_ns)
-        if self.cycles is not None:
-            self.cycles.append_cycle(self.arm, sample)
-        now = time.monotonic_ns()
-        if now - self._last_status_ns >= self._status_period_ns:
-            self._send_status()
-        self._cycles += 1
-        if self._cycles % 64 == 0:  # the young generation only, right after a command went out
-            gc.collect(0)
-
-    def status(self) -> dict:
-        arm = self.arm
-        sample = arm.sample
-        return {
-            "telemetry": arm.telemetry(),
-            "sample": None if sample is None else (sample.q.tolist(), sample.qd.tolist(), sample.arrival_ns),
-            "hand_distance_m": arm.hand_distance,
-            "separation_m": arm.separation.total_m,
-            "separation": arm.separation.as_dict(),
-            "stop_acceleration": arm.stop_acceleration,
-            "realtime": self.realtime.as_dict(),
-            "pid": os.getpid(),
-        }
-
-    def _send_status(self) -> None:
-        self._last_status_ns = time.monotonic_ns()
-        self.outbox.status(("status", self.status()))
-
-    # ---- commands ------------------------------------------------------------------------------
+    # ---- messages -------------------------------------------------------------------------------
 
     def _on_readable(self) -> None:
         try:
@@ -241,79 +174,40 @@ class ArmProcess:
         except (EOFError, OSError):
             self._parent_gone()
 
-    def _handle(self, message: tuple) -> None:
-        kind = message[0]
-        arm = self.arm
-        if kind == "estop":
-            _, reason, requested_ns = message
-            arm.estop(reason)
-            self._estop_latencies[self._estops % self._estop_latencies.size] = time.monotonic_ns() - requested_ns
-            self._estops += 1
-            self._send_status()
-        elif kind == "fault":
-            arm.fault(message[1])
-            self._send_status()
-        elif kind == "stop":
-            _, request_id, reason = message
-            self._stop_requested(request_id, reason)
-        elif kind == "call":
-            _, request_id, method, args = message
-            self._call(request_id, method, args)
+    def _handle(self, message: Request | Order) -> None:
+        runtime = self.runtime
+        match message:
+            case Request(request_id, command):
+                self._reply(request_id, command)
+            case Estop():
+                runtime.estop(message)
+            case Fault():
+                runtime.fault(message)
+            case Stop():
+                runtime.stop(message)
+                if self._stop is not None and not self._stop.done():
+                    self._stop.set_result("stopped")
+            case _:
+                log.error("arm %s: not a message for an arm: %r", runtime.arm.name, message)
 
-    def _call(self, request_id: int, method: str, args: tuple) -> None:
-        arm = self.arm
+    def _reply(self, request_id: int, command: Command) -> None:
+        runtime = self.runtime
+        refusal = None
+        result: Any = None
         try:
-            if method not in CALLS:
-                raise ValueError(f"unknown call {method!r}")
-            if method == "set_target":
-                p_g, R_g, max_speed, requester = args
-                result: Any = arm.set_target(np.asarray(p_g), np.asarray(R_g), max_speed, requester)
-            elif method == "diagnostics":
-                result = self.diagnostics()
-            elif method == "reset_diagnostics":
-                arm.stats.reset()
-                arm.driver.link.skipped = 0
-                arm.min_clearance_m = float("inf")
-                self._estops = 0
-                result = True
-            else:
-                result = getattr(arm, method)(*args)
+            result = runtime.execute(command)
+            if isinstance(command, Diagnose):
+                result["shared_memory"]["outbox_overflowed"] = self.outbox.overflowed
         except CommandRefused as refused:
-            self.outbox.send(("reply", request_id, False, None, ("refused", str(refused), refused.state,
-                                                                 refused.holder), self.status()),
-                             carries_status=True)
-            return
-        except Exception as exc:  # a bad call must not end the loop
-            log.exception("call %s failed", method)
-            self.outbox.send(("reply", request_id, False, None, ("error", f"{type(exc).__name__}: {exc}", None, None),
-                              self.status()), carries_status=True)
-            return
-        self.outbox.send(("reply", request_id, True, result, None, self.status()), carries_status=True)
-
-    def diagnostics(self) -> dict:
-        arm = self.arm
-        n = min(self._estops, self._estop_latencies.size)
-        return {"stats": arm.stats.summary(), "frame_to_command_ms": arm.latency_summary(),
-                "skipped_samples": arm.driver.link.skipped, "qp_failures": arm.qp_failures,
-                "link": arm.driver.link.as_dict(),
-                "estop_to_stop_ms": latency_summary_ms(self._estop_latencies[:n]),
-                "realtime": self.realtime.as_dict(), "pid": os.getpid(),
-                "shared_memory": {"world_torn_retries": self.world.torn_retries,
-                                  "world_stale_reads": self.world.stale_reads,
-                                  "outbox_overflowed": self.outbox.overflowed}}
-
-    def _stop_requested(self, request_id: int | None, reason: str) -> None:
-        arm = self.arm
-        if arm.state in ("moving", "reached"):
-            arm.standby(reason)
-        else:
-            arm.driver.stop(arm.stop_acceleration)
-        if self._stop is not None and not self._stop.done():
-            self._stop.set_result(request_id)
+            refusal = Refusal("refused", str(refused), refused.state, refused.holder)
+        except Exception as exc:  # a bad command must not end the loop
+            log.exception("command %r failed", command)
+            refusal = Refusal("error", f"{type(exc).__name__}: {exc}")
+        self.outbox.send(Reply(request_id, result, refusal, runtime.status()), carries_status=True)
 
     def _parent_gone(self) -> None:
         """The daemon died: stop the robot now, then end."""
-        arm = self.arm
+        arm = self.runtime.arm
         with contextlib.suppress(Exception):
             arm.driver.stop(arm.stop_acceleration)
         log.warning("arm %s: the daemon is gone; robot stopped, control process exiting", arm.name)
@@ -322,33 +216,34 @@ class ArmProcess:
         if self._stop is not None and not self._stop.done():
             self._stop.set_result("parent-gone")
 
-    # ---- the loop ------------------------------------------------------------------------------
+    # ---- the process's life ---------------------------------------------------------------------
 
     async def run(self) -> int:
         loop = asyncio.get_running_loop()
         self._stop = loop.create_future()
-        arm = self.arm
+        runtime = self.runtime
+        arm = runtime.arm
         # Scheduling, locked memory and the frozen heap before the robot's program starts: its
         # watchdog runs from then on, and a full collection (≈ 0.15 s on a busy 2-core host) after
         # it would leave the program without a command for longer than the watchdog allows.
         rt = self.spec.realtime
-        self.realtime = apply(bool(rt.get("enabled")), int(rt.get("priority", 80)), rt.get("cpus"),
-                              bool(rt.get("lock_memory", True)), int(rt.get("nice", 0)))
+        runtime.realtime = apply(bool(rt.get("enabled")), int(rt.get("priority", 80)), rt.get("cpus"),
+                                 bool(rt.get("lock_memory", True)), int(rt.get("nice", 0)))
         gc.disable()  # frozen here; the young generation is collected between cycles
         try:
             await arm.driver.connect()
         except Exception as exc:
-            self.outbox.send(("failed", f"{type(exc).__name__}: {exc}"))
+            self.outbox.send(Failed(f"{type(exc).__name__}: {exc}"))
             self.outbox.close()
             return 2
         loop.add_reader(self.conn.fileno(), self._on_readable)
-        loop.add_signal_handler(signal.SIGTERM, self._stop_requested, None, "arm process terminated")
-        self.outbox.send(("ready", self.status()))
+        loop.add_signal_handler(signal.SIGTERM, self._handle, Stop("arm process terminated"))
+        self.outbox.send(Ready(runtime.status()))
         control = loop.create_task(self._control(), name=f"arm:{arm.name}:control")
         try:
             outcome = await self._stop
             if outcome not in ("parent-gone", "crashed"):
-                await self._until_still(2.0)
+                await runtime.until_still(2.0)
         finally:
             control.cancel()
             with contextlib.suppress(asyncio.CancelledError):
@@ -359,90 +254,23 @@ class ArmProcess:
                 await arm.driver.close()
             except Exception:
                 log.exception("closing the %s driver failed", arm.name)
-            self.geometry.close()
-            self.world.close()
-            if self.cycles is not None:
-                self.cycles.close()
-            for reader, _ in self.others:
-                reader.close()
+            runtime.close()
         if outcome == "parent-gone":
             return PARENT_GONE_EXIT
-        self.outbox.send(("stopped", outcome, self.status()))
+        self.outbox.send(Stopped(outcome, runtime.status()))
         self.outbox.close()
         return CRASHED_EXIT if outcome == "crashed" else 0
 
-    async def _until_still(self, timeout_s: float) -> None:
-        deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline:
-            sample = self.arm.sample
-            if sample is None or float(np.max(np.abs(sample.qd))) <= 1e-4:
-                return
-            await asyncio.sleep(0.01)
-        log.warning("%s still moving %.1f s after the shutdown stop", self.arm.name, timeout_s)
-
     async def _control(self) -> None:
-        """Arm.run without the daemon's heartbeat (the status stream is the heartbeat). A loop that
-        raises is not trusted again: the arm faults (its stop goes out), the daemon is told why,
-        and the process ends (exit 4) — a restart is the daemon's to ask for."""
+        """The runtime's loop; one that raised has faulted the arm (its stop went out) and told the
+        daemon why, and the process ends (exit 4): a restart is the daemon's to ask for."""
         try:
-            await self._cycles_forever()
+            await self.runtime.run()
         except asyncio.CancelledError:
             raise
-        except Exception as exc:
-            reason = f"control loop crashed: {type(exc).__name__}: {exc}"
-            log.exception("arm %s: %s", self.arm.name, reason)
-            with contextlib.suppress(Exception):
-                self.arm.fault(reason)
-            self._send_status()
-            self.crashed = reason
+        except Exception:
             if self._stop is not None and not self._stop.done():
                 self._stop.set_result("crashed")
-
-    async def _cycles_forever(self) -> None:
-        arm = self.arm
-        driver = arm.driver
-        if hasattr(driver, "set_sample_handler"):
-            return await self._cycles_pushed(driver)
-        while True:
-            try:
-                async with asyncio.timeout(arm.silence_s):
-                    sample = await driver.next_sample()
-            except TimeoutError:
-                if not driver.sample_waiting():
-                    arm._on_silence()
-                    self._send_status()
-                continue
-            arm.on_sample(sample)
-
-
-    async def _cycles_pushed(self, driver: Any) -> None:
-        """The loop of a driver that hands each state over from its socket's callback: the step
-        runs there, and this task only watches for silence (a stream silent for ``silence_s``)
-        and for a step that raised (re-raised here, so the loop fails as the awaiting one does)."""
-        arm = self.arm
-        failed: asyncio.Future[None] = asyncio.get_running_loop().create_future()
-
-        def step(sample: Any) -> None:
-            if failed.done():
-                return
-            try:
-                arm.on_sample(sample)
-            except Exception as exc:  # the driver's callback must not raise: the loop fails below
-                failed.set_exception(exc)
-
-        driver.set_sample_handler(step)
-        try:
-            check_s = arm.silence_s / 4
-            while True:
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(asyncio.shield(failed), check_s)
-                last = driver.last_sample
-                since_ns = time.monotonic_ns() - (last.arrival_ns if last is not None else self._started_ns)
-                if since_ns > arm.silence_s * 1e9:
-                    arm._on_silence()
-                    self._send_status()
-        finally:
-            driver.set_sample_handler(None)
 
 
 def main(spec: ArmProcessSpec, conn: Connection) -> None:
@@ -462,7 +290,7 @@ def main(spec: ArmProcessSpec, conn: Connection) -> None:
     except BaseException:
         traceback.print_exc()
         with contextlib.suppress(Exception):
-            conn.send(("failed", traceback.format_exc(limit=5)))
+            conn.send(Failed(traceback.format_exc(limit=5)))
     sys.exit(code)
 
 

@@ -20,6 +20,7 @@ import pytest
 import yaml
 
 from armm_server.arm import ArmState
+from armm_server.arms.shm import ArmGeometryReader
 from tests.conftest import CONFIG, ROOT, config_with, free_port, lifespan_client, lifespan_daemon, until
 from tests.integration.test_api import DOWN
 
@@ -75,10 +76,14 @@ async def test_each_arm_runs_in_a_control_process_of_its_own() -> None:
         tcp = (await client.get("/api/v1/arms/ur10")).json()["tcp"]["position_mm"]
         np.testing.assert_allclose(tcp, TARGET_UR10["position_mm"], atol=1.5)
         # the UR10's process publishes its parts each cycle in shared memory (what the UR5's reads)
-        reader, _ = system._replicas["ur10"]
-        assert reader.read() and time.monotonic_ns() - reader.stamp_ns < 1e9
-        np.testing.assert_allclose(reader.values[-1, 9:12] * 1e3, TARGET_UR10["position_mm"],
-                                   atol=200.0)  # its tool's centre, at the target
+        block = system.blocks.geometry["ur10"]
+        reader = ArmGeometryReader(block.name, block.parts)
+        try:
+            assert reader.read() and time.monotonic_ns() - reader.stamp_ns < 1e9
+            np.testing.assert_allclose(reader.values[-1, 9:12] * 1e3, TARGET_UR10["position_mm"],
+                                       atol=200.0)  # its tool's centre, at the target
+        finally:
+            reader.close()
     assert os.sched_getscheduler(0) == policy_before  # the daemon stopped: its scheduling is undone
 
 

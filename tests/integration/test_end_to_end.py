@@ -105,7 +105,7 @@ async def test_a_crashed_task_fails_health_and_leaves_the_arms_safe() -> None:
         assert (await client.get("/health")).status_code == 200
         await client.post("/api/v1/arms/ur10/target", json={"position_mm": TARGETS["ur10"], "rotvec_rad": DOWN})
         arm = system.local_arms["ur10"]  # the Arm itself, on this loop (system.arms holds its handle)
-        await until(lambda: arm.state in (ArmState.MOVING, ArmState.REACHED), 5.0, why=arm.as_dict)
+        await until(lambda: arm.state in (ArmState.MOVING, ArmState.REACHED), 5.0, why=lambda: (arm.state, arm.reason))
 
         def broken(*args: object) -> None:
             raise RuntimeError("injected planner failure")
@@ -116,7 +116,7 @@ async def test_a_crashed_task_fails_health_and_leaves_the_arms_safe() -> None:
             response = await client.get("/health")
             return response if response.status_code == 503 else None
 
-        health = await until(unhealthy, 5.0, why=arm.as_dict)
+        health = await until(unhealthy, 5.0, why=lambda: (arm.state, arm.reason))
         component = health.json()["components"]["arm:ur10"]
         assert component["status"] == "fault" and "injected planner failure" in component["error"]
         assert (await client.get("/ready")).status_code == 503

@@ -90,7 +90,7 @@ async def test_a_client_speaking_the_protocol_sees_every_topic_live_and_costs_no
         assert live is not None
         await until(lambda: live.port != 0, 15.0)
         await until(lambda: all(a.link()["state"] == "connected" for a in system.arms.values()), 15.0)
-        rings = system.cycle_rings
+        rings = system.blocks.cycles
         assert not any(r.enabled for r in rings.values())  # nobody watching: the loops append nothing
         async with websockets.connect(f"ws://127.0.0.1:{live.port}", subprotocols=[SUBPROTOCOL],
                                       max_size=None) as ws:

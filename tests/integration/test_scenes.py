@@ -73,7 +73,9 @@ def test_a_scene_unlinks_the_shared_memory_its_system_made() -> None:
     from tests.scenes import Scene
 
     scene = Scene(0, KINDS[0])
-    names = [ring.shm.name for ring in scene.system.cycle_rings.values()]
+    blocks = scene.system.blocks
+    names = [ring.shm.name for ring in blocks.cycles.values()] + [blocks.world.name]
+    names += [block.name for block in blocks.geometry.values()]
     assert names and all((Path("/dev/shm") / name).exists() for name in names)
     scene.run(duration_s=0.2)
     assert not [name for name in names if (Path("/dev/shm") / name).exists()]

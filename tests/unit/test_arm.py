@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import time
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
 
 from armm_server.arm import Arm, ArmState, CommandRefused, Surroundings
+from armm_server.arms.blocks import RoomBlocks
+from armm_server.arms.runtime import ArmRuntime
 from armm_server.config import ArmmConfig, PlannerConfig
 from armm_server.events import EventLog
-from armm_server.health import Health
 from drivers.base import ArmSample, ArmSpec, LinkState
 from drivers.mock import MockArm
 from tests.conftest import config_with
@@ -23,8 +26,20 @@ def make_arm(config: ArmmConfig, name: str = "ur10", planner: PlannerConfig | No
                    tuple(map(tuple, np.eye(4))), tuple(map(tuple, np.eye(4))),
                    tuple(arm_config.joint_acceleration_limits_rad_s2))
     driver = MockArm(spec)
-    arm = Arm(name, arm_config, planner or config.planner, driver, EventLog(), Health())
+    arm = Arm(name, arm_config, planner or config.planner, driver, EventLog())
     return arm, driver
+
+
+@contextlib.contextmanager
+def runtime_of(arm: Arm, config: ArmmConfig) -> Iterator[ArmRuntime]:
+    """The arm under the runtime that runs every arm's loop, over blocks of its own."""
+    blocks = RoomBlocks(config)
+    runtime = ArmRuntime(arm, config, blocks.for_arm(arm.name))
+    try:
+        yield runtime
+    finally:
+        runtime.close()
+        blocks.close()
 
 
 def reachable_target(arm: Arm, dx: float = 0.1) -> tuple[np.ndarray, np.ndarray]:
@@ -135,20 +150,24 @@ async def test_silent_state_stream_puts_a_moving_arm_in_standby(config: ArmmConf
     arm, driver = make_arm(config)
     await driver.connect()
     arm.set_target(*reachable_target(arm), None)
-    task = asyncio.create_task(arm.run(), name="arm:test")
-    try:
-        await asyncio.sleep(arm.silence_s * 2.5)
-        assert arm.state == ArmState.STANDBY and arm.reason == "link lost"
-        assert arm.as_dict()["stream_silent"] and driver.link.state == LinkState.CONNECTED  # the driver's to say
-        assert any("stream silent" in e.message for e in arm.events.recent())
-        assert driver.commands and driver.commands[-1].stop
-        driver.push_sample(np.array(arm.config.initial_q_rad))
-        await asyncio.sleep(0.01)
-        assert not arm.as_dict()["stream_silent"]
-        assert arm.state == ArmState.STANDBY  # never resumes by itself
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
+    with runtime_of(arm, config) as runtime:
+        statuses = []
+        runtime.on_status = statuses.append
+        task = asyncio.create_task(runtime.run(), name="arm:test")
+        try:
+            await asyncio.sleep(arm.silence_s * 2.5)
+            assert arm.state == ArmState.STANDBY and arm.reason == "link lost"
+            assert arm.stream_silent and driver.link.state == LinkState.CONNECTED  # the driver's to say
+            assert statuses[-1].stream_silent and statuses[-1].state == "standby"  # the daemon was told
+            assert any("stream silent" in e.message for e in arm.events.recent())
+            assert driver.commands and driver.commands[-1].stop
+            driver.push_sample(np.array(arm.config.initial_q_rad))
+            await asyncio.sleep(0.01)
+            assert not arm.stream_silent
+            assert arm.state == ArmState.STANDBY  # never resumes by itself
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
 
 
 async def test_a_stalled_event_loop_is_not_a_silent_state_stream(config: ArmmConfig) -> None:
@@ -160,21 +179,22 @@ async def test_a_stalled_event_loop_is_not_a_silent_state_stream(config: ArmmCon
     q = np.array(arm.config.initial_q_rad)
     driver.push_sample(q)
     arm.set_target(*reachable_target(arm), None)
-    task = asyncio.create_task(arm.run(), name="arm:test")
-    try:
-        await asyncio.sleep(0.01)
-        for _ in range(3):
-            await asyncio.sleep(0)
-            loop.call_later(0.5 * arm.silence_s, driver.push_sample, q)
-            loop.call_soon(time.sleep, 2 * arm.silence_s)
-            await asyncio.sleep(2.2 * arm.silence_s)
-            driver.push_sample(q)
+    with runtime_of(arm, config) as runtime:
+        task = asyncio.create_task(runtime.run(), name="arm:test")
+        try:
             await asyncio.sleep(0.01)
-        assert arm.state == ArmState.MOVING, arm.reason
-        assert driver.link.state == LinkState.CONNECTED
-    finally:
-        task.cancel()
-        await asyncio.gather(task, return_exceptions=True)
+            for _ in range(3):
+                await asyncio.sleep(0)
+                loop.call_later(0.5 * arm.silence_s, driver.push_sample, q)
+                loop.call_soon(time.sleep, 2 * arm.silence_s)
+                await asyncio.sleep(2.2 * arm.silence_s)
+                driver.push_sample(q)
+                await asyncio.sleep(0.01)
+            assert arm.state == ArmState.MOVING, arm.reason
+            assert driver.link.state == LinkState.CONNECTED
+        finally:
+            task.cancel()
+            await asyncio.gather(task, return_exceptions=True)
 
 
 def test_one_owner_moves_the_arm_until_it_releases_it_and_an_estop_releases_every_hold(config: ArmmConfig) -> None:
@@ -184,7 +204,7 @@ def test_one_owner_moves_the_arm_until_it_releases_it_and_an_estop_releases_ever
     p_g, R_g = reachable_target(arm)
     first = arm.set_target(p_g, R_g, None)  # nobody holds it: the operator moves it
     arm.acquire("catheter", "holds the coil for a deflection")
-    assert arm.as_dict()["owner"] == {"holder": "catheter", "purpose": "holds the coil for a deflection"}
+    assert (arm.owner, arm.owner_purpose) == ("catheter", "holds the coil for a deflection")
     with pytest.raises(CommandRefused) as refused:
         arm.set_target(p_g, R_g, None)
     assert refused.value.holder == "catheter" and "held by catheter" in str(refused.value)

@@ -15,21 +15,21 @@ import sys
 
 import numpy as np
 
-from armm_server.arm import ArmState, build_collision_model, build_kinematics
+from armm_server.arm import ArmState
+from armm_server.arms.blocks import RoomBlocks
+from armm_server.arms.messages import Ready, StatusUpdate, Stopped
 from armm_server.arms.process import CRASHED_EXIT, ArmProcess, ArmProcessSpec
-from armm_server.arms.shm import ArmGeometryWriter, WorldWriter
 from tests.conftest import mock_config
 
 
 async def test_a_control_loop_that_raises_faults_the_arm_stops_the_robot_and_exits_with_its_code() -> None:
     config = mock_config()
     arm_config = config.arms["ur5"]
-    world = WorldWriter()
-    own = ArmGeometryWriter(len(build_collision_model(arm_config, build_kinematics(arm_config)).parts))
+    blocks = RoomBlocks(config)
     daemon_end, process_end = multiprocessing.Pipe()
-    spec = ArmProcessSpec("ur5", config.model_dump_json(), world.name, own.name, {})
+    spec = ArmProcessSpec("ur5", config.model_dump_json(), blocks.for_arm("ur5"))
     process = ArmProcess(spec, process_end)
-    arm = process.arm
+    arm = process.runtime.arm
     steps = 0
     real_step = arm.on_sample
 
@@ -59,18 +59,16 @@ async def test_a_control_loop_that_raises_faults_the_arm_stops_the_robot_and_exi
         messages = []
         while daemon_end.poll(1.0):
             messages.append(daemon_end.recv())
-            if messages[-1][0] == "stopped":
+            if isinstance(messages[-1], Stopped):
                 break
-        kinds = [m[0] for m in messages]
-        assert kinds[0] == "ready" and kinds[-1] == "stopped" and messages[-1][1] == "crashed"
-        faulted = [m for m in messages if m[0] in ("status", "stopped")
-                   and m[-1]["telemetry"]["state"] == "fault"]
-        assert faulted and "ZeroDivisionError: a bug in the step" in faulted[-1][-1]["telemetry"]["reason"]
+        assert isinstance(messages[0], Ready) and isinstance(messages[-1], Stopped)
+        assert messages[-1].outcome == "crashed"
+        faulted = [m.status for m in messages if isinstance(m, StatusUpdate | Stopped) and m.status.state == "fault"]
+        assert faulted and "ZeroDivisionError: a bug in the step" in faulted[-1].reason
     finally:  # what the process does to its own interpreter, undone for the rest of the session
         gc.enable()
         gc.unfreeze()
         sys.setswitchinterval(switch_interval)
         asyncio.get_running_loop().remove_signal_handler(signal.SIGTERM)
         daemon_end.close()
-        world.close()
-        own.close()
+        blocks.close()
