@@ -93,7 +93,8 @@ class System:
                 self.context.sim.serve_amplifier(  # type: ignore[attr-defined]
                     d.interface, d.channel, d.node_id, amplifier.resistance_ohm,  # type: ignore[union-attr]
                     amplifier.inductance_h, amplifier.rated_current_a, amplifier.trip_current_a,
-                    amplifier.continuous_current_a, amplifier.i2t_limit_a2s, amplifier.life_guard_s)
+                    amplifier.continuous_current_a, amplifier.i2t_limit_a2s, amplifier.life_guard_s,
+                    d.port)  # type: ignore[union-attr]
             if config.simulation.cid:
                 d = config.cid.driver
                 self.context.sim.serve_cid(d.port, d.servo_id)  # type: ignore[attr-defined, union-attr]

@@ -1,18 +1,17 @@
-"""Event-loop lag while the daemon's heavy planning runs: where it runs today (on the loop, or in a
-thread of it) against the planning worker's process (armm_server/worker.py), in the same run.
+"""Event-loop lag while the daemon's heavy planning runs: on the loop (as it did before the planning
+worker; the same pure functions called inline) against the planning worker's process
+(armm_server/worker.py), where the daemon runs it, in the same run.
 
 A probe task sleeps 1 ms in a loop and records how late it wakes: what an arm's control task, paced
 by a robot state every 2 ms, would see of the loop. Meanwhile, back to back:
 
 1. deflection: the catheter's whole planning of a deflection (CatheterService: plan_current for the
    field directions, then the IK of the twelve coil rolls) for the branch angles of experiment 1.
-   Today: the current search in ``asyncio.to_thread``, the roll search on the loop through the
-   arm's ``solve_reachability`` (one IK per roll, yielding between seeds). Worker: both in it.
+   On the loop: the current search in ``asyncio.to_thread``, then the roll search. Worker: both in it.
 2. registration: the workspace fit with its leave-one-out refits, 20 pairs (the automatic run's
-   default) and 200 (the most the configuration accepts). Today: on the loop.
+   default) and 200 (the most the configuration accepts).
 3. reachability: the IK of a target — the 20 reference points of the automatic run, and 4 poses
-   beyond the UR10's reach (every seed fails: the worst case). Today: on the loop, yielding
-   between seeds, as ``Arm.solve_reachability``.
+   beyond the UR10's reach (every seed fails: the worst case). On the loop: yielding between seeds.
 
 Lag is the wake-up delay beyond the 1 ms asked (an idle phase first gives the floor). The machine
 may be shared: the load average is recorded with the figures.
@@ -33,8 +32,8 @@ import numpy as np
 
 from armm_server.config import ArmmConfig, load_config
 from armm_server.events import EventLog
-from armm_server.services.catheter import CatheterService
-from armm_server.worker import Worker, kinematics_spec
+from armm_server.services.catheter import ROLLS_RAD, CatheterService
+from armm_server.worker import Worker, kinematics_spec, roll_search
 from bench.common import save
 from drivers.latest import Latest
 from drivers.mock import MockAmplifier, MockInsertionDevice
@@ -51,8 +50,7 @@ PROBE_S = 0.001
 
 
 class InlineArm:
-    """The UR10 as the catheter and the registration see it, its IK as ``Arm.solve_reachability``
-    runs it today: on the loop, yielding between seeds."""
+    """The UR10 as the catheter and the registration see it, its IK on the loop, yielding between seeds."""
 
     name = "ur10"
     sample = None
@@ -133,17 +131,18 @@ def _no_jobs(*args: object) -> asyncio.Task:
     raise AssertionError("the bench started a catheter job")
 
 
-def workloads(config: ArmmConfig, worker: Worker | None) -> dict[str, list[Callable[[], Awaitable[object]]]]:
+def workloads(config: ArmmConfig, service: CatheterService, worker: Worker | None
+              ) -> dict[str, list[Callable[[], Awaitable[object]]]]:
+    """The planning calls, in the worker, or on the loop (``worker`` None)."""
     arm = InlineArm(config)
-    # the service for its plans alone: no arm of its own (the InlineArm is passed to it), inert devices
-    service = CatheterService(config.catheter, config.coil, config.cid, arms={}, amplifier=MockAmplifier(),
-                              cid=MockInsertionDevice(), world=Latest(), events=EventLog(), start_job=_no_jobs,
-                              estop_latched=lambda: False, worker=worker)
 
     def deflect(angle: float, standoff: float | None) -> Callable[[], Awaitable[object]]:
         async def run() -> object:
-            plan = await service.plan_deflection_off_loop(angle, None, standoff)
-            return await service._choose_roll(arm, plan)
+            if worker is not None:
+                plan = await service.plan_deflection_off_loop(angle, None, standoff)
+                return await service._choose_roll(arm, plan)
+            plan = await asyncio.to_thread(service.plan_deflection, angle, None, standoff)
+            return roll_search(arm.kin, arm.kin.q, plan.coil, ROLLS_RAD)
         return run
 
     rng = np.random.default_rng(11)
@@ -192,11 +191,15 @@ async def run(rounds: int) -> dict:
     print(f"planning worker warm in {start_s:.2f} s (pid {worker.pids})")
     try:
         rows = [await phase("idle", "-", [lambda: asyncio.sleep(0.25)], 8)]
-        today, off = workloads(config, None), workloads(config, worker)
-        for name in today:
+        # the service for its plans alone: no arm of its own (the InlineArm is passed to it), inert devices
+        service = CatheterService(config.catheter, config.coil, config.cid, arms={}, amplifier=MockAmplifier(),
+                                  cid=MockInsertionDevice(), world=Latest(), events=EventLog(), start_job=_no_jobs,
+                                  estop_latched=lambda: False, worker=worker)
+        inline, off = workloads(config, service, None), workloads(config, service, worker)
+        for name in inline:
             for call in off[name]:  # the worker builds its models at the first call: not measured
                 await call()
-            rows.append(await phase(name, "today", today[name], rounds))
+            rows.append(await phase(name, "on the loop", inline[name], rounds))
             rows.append(await phase(name, "worker", off[name], rounds))
     finally:
         await worker.close()

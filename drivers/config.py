@@ -103,6 +103,8 @@ class Cia402AmplifierDriverConfig(_Strict):
     interface: str = Field("virtual", description="python-can interface: virtual, socketcan, udp_multicast, …")
     channel: str = Field("armm-coil", description="python-can channel (socketcan: can0)")
     bitrate: int | None = Field(None, description="CAN bitrate where the interface needs one")
+    port: int | None = Field(None, ge=1, le=65535, description="udp_multicast: the bus's UDP port (None: python-can's "
+                             "43113); two simulated rooms on one host need a port each")
     node_id: int = Field(1, ge=1, le=127)
     ifname: str = Field("eth0", description="EtherCAT: the network interface of the master")
     slave_position: int = Field(0, ge=0)

@@ -31,6 +31,7 @@ from drivers.cia402.transport import (
     RATED_CURRENT,
     STATUSWORD,
     TARGET_TORQUE,
+    bus_options,
     object_dictionary,
 )
 
@@ -44,8 +45,8 @@ class CoilDriveSimulator:
                  resistance_ohm: float = 3.4, inductance_h: float = 0.15, rated_current_a: float = 15.0,
                  dc_link_v: float = 48.0, trip_current_a: float = 16.0, continuous_current_a: float = 8.0,
                  i2t_limit_a2s: float = 200.0, comm_timeout_s: float = 0.3, rate_hz: float = 2000.0,
-                 clock=time.monotonic) -> None:
-        self.interface, self.channel, self.node_id = interface, channel, node_id
+                 clock=time.monotonic, port: int | None = None) -> None:
+        self.interface, self.channel, self.node_id, self.port = interface, channel, node_id, port
         self.R, self.L = resistance_ohm, inductance_h
         self.rated_current_a = rated_current_a
         self.dc_link_v = dc_link_v
@@ -78,7 +79,7 @@ class CoilDriveSimulator:
 
         self._network = canopen.Network()
         self._network.NOTIFIER_CYCLE = 0.05  # its notifier thread sees a disconnect this soon, not after 1 s
-        self._network.connect(interface=self.interface, channel=self.channel, receive_own_messages=False)
+        self._network.connect(**bus_options(self.interface, self.channel, port=self.port), receive_own_messages=False)
         node = canopen.LocalNode(self.node_id, object_dictionary())
         node.add_read_callback(self._read)
         node.add_write_callback(self._write)

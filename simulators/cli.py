@@ -120,7 +120,7 @@ def _serve_all(args: argparse.Namespace) -> int:
                                       "not served here (use interface udp_multicast)"}), flush=True)
         else:
             sim.serve_amplifier(coil["interface"], coil.get("channel", "armm-coil"), coil.get("node_id", 1),
-                                3.4, 0.15, 15.0, 16.0, 8.0, 200.0)
+                                3.4, 0.15, 15.0, 16.0, 8.0, 200.0, port=coil.get("port"))
             served["amplifier"] = f"{coil['interface']}:{coil.get('channel')}"
     cid = config["cid"]["driver"]
     if cid.get("kind") == "dynamixel":

@@ -201,11 +201,11 @@ class EmbeddedSimulation:
     def serve_amplifier(self, interface: str, channel: str, node_id: int, resistance_ohm: float,
                         inductance_h: float, rated_current_a: float, trip_current_a: float,
                         continuous_current_a: float, i2t_limit_a2s: float,
-                        life_guard_s: float = 1.0) -> CoilDriveSimulator:
+                        life_guard_s: float = 1.0, port: int | None = None) -> CoilDriveSimulator:
         """A CiA 402 coil drive on a python-can bus (its physics in a thread of its own)."""
         self.amplifier = CoilDriveSimulator(interface, channel, node_id, resistance_ohm, inductance_h, rated_current_a,
                                             trip_current_a=trip_current_a, continuous_current_a=continuous_current_a,
-                                            i2t_limit_a2s=i2t_limit_a2s, comm_timeout_s=life_guard_s)
+                                            i2t_limit_a2s=i2t_limit_a2s, comm_timeout_s=life_guard_s, port=port)
         return self.amplifier
 
     def serve_cid(self, link: str, servo_id: int = 1) -> MX64Simulator:

@@ -151,13 +151,14 @@ class RemoteSimulation:
 
     def serve_amplifier(self, interface: str, channel: str, node_id: int, resistance_ohm: float,
                         inductance_h: float, rated_current_a: float, trip_current_a: float,
-                        continuous_current_a: float, i2t_limit_a2s: float, life_guard_s: float = 1.0) -> None:
+                        continuous_current_a: float, i2t_limit_a2s: float, life_guard_s: float = 1.0,
+                        port: int | None = None) -> None:
         """A CiA 402 coil drive on a python-can bus that reaches other processes (not ``virtual``)."""
         if interface == "virtual":
             raise ValueError("python-can's virtual bus reaches no other process: the coil drive simulated apart "
                              "needs coil.driver.interface udp_multicast (or simulation.process: in_daemon)")
         self._record("serve_amplifier", interface, channel, node_id, resistance_ohm, inductance_h, rated_current_a,
-                     trip_current_a, continuous_current_a, i2t_limit_a2s, life_guard_s)
+                     trip_current_a, continuous_current_a, i2t_limit_a2s, life_guard_s, port)
 
     def serve_cid(self, link: str, servo_id: int = 1) -> None:
         """The CID's servo on a pty linked at ``link``."""

@@ -6,6 +6,8 @@ import asyncio
 import atexit
 import contextlib
 import inspect
+import itertools
+import os
 import shutil
 import socket
 import tempfile
@@ -60,10 +62,40 @@ _TOKENS: dict[tuple[str, str], str] = {}
 TEST_ACTOR = "test-engineer"
 
 
+_ROOMS = itertools.count()
+
+
+def own_room(data: dict) -> dict:
+    """Addresses no other room on this host uses: each UR controller, the tracker and the scanner on
+    an address of their own in 127.0.0.0/8, the coil's CAN bus on a multicast group and UDP port of
+    its own, the CID's pty link in a directory of its own. Chosen anew for every daemon a test
+    starts (by this pytest process, and by its xdist worker number), so that two rooms can run at
+    once and a user's daemon (on config.yaml's 127.0.0.x) is never in the way."""
+    worker = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0").removeprefix("gw"))
+    room = next(_ROOMS) % 250
+    prefix = f"127.{10 + worker}.{1 + room}"
+    for i, arm in enumerate(data["arms"].values()):
+        if arm["driver"].get("kind") == "ur":
+            arm["driver"]["host"] = f"{prefix}.{2 + i}"
+    if data["tracking"]["driver"].get("kind") == "natnet":
+        data["tracking"]["driver"]["server"] = f"{prefix}.4"
+    if data.get("ultrasound", {}).get("driver", {}).get("kind") == "openigtlink":
+        data["ultrasound"]["driver"]["host"] = f"{prefix}.8"
+    coil = data["coil"]["driver"]
+    if coil.get("kind") == "cia402" and coil.get("interface") == "udp_multicast":
+        coil["channel"] = f"239.74.{10 + worker}.{1 + room}"
+        coil["port"] = 44000 + 250 * worker + room
+    cid = data["cid"]["driver"]
+    if cid.get("kind") == "dynamixel":
+        cid["port"] = str(Path(tempfile.mkdtemp(dir=_STATE_ROOT)) / "cid")
+    return data
+
+
 def _private_store(data: dict) -> dict:
     """Never the user's files nor ports: each test's daemon keeps T_O^G nowhere (or where it says),
-    its tokens and audit log in a state directory of its own, its recordings in another, and serves
-    OpenIGTLink on a free port."""
+    its tokens and audit log in a state directory of its own, its recordings in another, serves
+    OpenIGTLink on a free port and its devices on addresses of their own (:func:`own_room`)."""
+    own_room(data)
     data["tracking"]["registration"]["store"] = None
     data.setdefault("access", {})["state_dir"] = tempfile.mkdtemp(dir=_STATE_ROOT)
     data.setdefault("openigtlink", {})["port"] = 0  # any free port: a daemon a user runs may hold 18944

@@ -14,8 +14,7 @@ an estop, an amplifier or CID fault ends a deflection with the current ramped to
 Planning is tens of milliseconds of Python (the current search, then an IK per coil roll): it runs
 in the daemon's planning worker process (armm_server/worker.py), so the event loop — the arms'
 control tasks — is not held meanwhile; the checks, the frame and the plan's assembly stay here. A
-worker that crashes or times out refuses the deflection with 503 (nothing moved); without a
-worker (``worker=None``) the search runs in a thread and the roll search here, as before.
+worker that crashes or times out refuses the deflection with 503 (nothing moved).
 
 The UR10 is the catheter's while a deflection moves it or keeps the coil live: it holds the arm
 (one owner per arm, armm_server/arm.py). An automatic registration holds it the same way, and the
@@ -36,13 +35,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from planner.magnetics import CurrentPlan, DeflectionModel, OutsideFieldMap, coil_pose, plan_current
-from planner.se3 import matrix_to_rotvec, rotvec_to_matrix
+from planner.se3 import matrix_to_rotvec
 
 from ..arm import ArmState
 from ..arms.handle import ArmHandle, ArmLeft
 from ..config import CatheterConfig, CIDConfig, CoilConfig
 from ..tasks import JobStarter, cancel_and_wait
-from ..worker import WorkerError, choose_roll, field_map_spec, kinematics_spec
+from ..worker import WorkerError, field_map_spec, kinematics_spec
 
 if TYPE_CHECKING:
     from drivers.base import CoilAmplifierDriver, InsertionDeviceDriver
@@ -168,13 +167,12 @@ def tip_frame(anchor: np.ndarray, e1: np.ndarray, e2: np.ndarray, theta: float, 
 class CatheterService:
     """The coil and the CID, coordinated. Given what it uses: the arms (it steers the one that
     carries the coil), the amplifier and CID drivers, the tracked world (for a tracked catheter
-    base), the event log, the System's job starter and estop query, and the planning worker
-    (None: plan here)."""
+    base), the event log, the System's job starter and estop query, and the planning worker."""
 
     def __init__(self, config: CatheterConfig, coil: CoilConfig, cid_config: CIDConfig, *,
                  arms: Mapping[str, ArmHandle], amplifier: CoilAmplifierDriver, cid: InsertionDeviceDriver,
                  world: Latest[WorldModel], events: EventLog, start_job: JobStarter,
-                 estop_latched: Callable[[], bool], worker: Worker | None = None) -> None:
+                 estop_latched: Callable[[], bool], worker: Worker) -> None:
         self.config = config
         self.coil_config = coil
         self.cid_config = cid_config
@@ -201,10 +199,9 @@ class CatheterService:
         self._insertion_started = self._insertion_until = 0.0
         log.info("field map %s fitted (%s, order %d): RMSE %.3f mT, mean relative error %.2f %%", fm.file,
                  fm.representation, fm.order, self.fit.stats["rmse_mT"], self.fit.stats["mean_relative_error_pct"])
-        if worker is not None:  # built when the worker starts, not at the first deflection
-            worker.preload(self.field_spec)
-            with contextlib.suppress(CatheterRefused):
-                worker.preload(kinematics_spec(self._arm().config))
+        worker.preload(self.field_spec)  # built when the worker starts, not at the first deflection
+        with contextlib.suppress(CatheterRefused):
+            worker.preload(kinematics_spec(self._arm().config))
 
     # ---- geometry ------------------------------------------------------------------------------
 
@@ -285,19 +282,13 @@ class CatheterService:
     async def plan_deflection_off_loop(self, angle_deg: float, direction: np.ndarray | None = None,
                                        standoff_mm: float | None = None) -> DeflectionPlan:
         """The same plan, its search (plan_current) in the planning worker's process; the checks and
-        the frame (the tracked anchor) here, on the loop. Without a worker,
-        in a thread as before — which still holds the GIL against the loop."""
+        the frame (the tracked anchor) here, on the loop."""
         ask = self._request(angle_deg, direction, standoff_mm)
-        worker = self.worker
-        if worker is None:
-            best, within_limit = await asyncio.to_thread(plan_current, self.model, self.fit, ask.angle, ask.betas,
-                                                         ask.standoff, ask.limit)
-        else:
-            try:
-                best, within_limit = await worker.plan_deflection(self.field_spec, self.model, ask.angle, ask.betas,
-                                                                  ask.standoff, ask.limit)
-            except WorkerError as exc:
-                raise CatheterRefused(503, "state", f"the deflection could not be planned now: {exc}") from None
+        try:
+            best, within_limit = await self.worker.plan_deflection(self.field_spec, self.model, ask.angle, ask.betas,
+                                                                   ask.standoff, ask.limit)
+        except WorkerError as exc:
+            raise CatheterRefused(503, "state", f"the deflection could not be planned now: {exc}") from None
         return self._plan_from(ask, best, within_limit)
 
     def _request(self, angle_deg: float, direction: np.ndarray | None, standoff_mm: float | None) -> _Ask:
@@ -414,17 +405,13 @@ class CatheterService:
     async def _choose_roll(self, arm, plan: DeflectionPlan) -> DeflectionPlan:
         """The roll about the coil axis (worker.choose_roll: of those that keep the joints safely off
         their limits, the one the coil turns least to reach): the whole search in one call of the
-        planning worker, or here (one IK per roll, yielding between seeds) without one."""
-        worker = self.worker
-        if worker is None:
-            best = await self._roll_search_here(arm, plan)
-        else:
-            q_current = arm.sample.q if arm.sample is not None else arm.kin.q
-            try:
-                found = await worker.roll_search(kinematics_spec(arm.config), q_current, plan.coil, ROLLS_RAD)
-            except WorkerError as exc:
-                raise CatheterRefused(503, "state", f"the coil pose could not be checked now: {exc}") from None
-            best = None if found is None else found[:2]
+        planning worker."""
+        q_current = arm.sample.q if arm.sample is not None else arm.kin.q
+        try:
+            found = await self.worker.roll_search(kinematics_spec(arm.config), q_current, plan.coil, ROLLS_RAD)
+        except WorkerError as exc:
+            raise CatheterRefused(503, "state", f"the coil pose could not be checked now: {exc}") from None
+        best = None if found is None else found[:2]
         if best is None:
             p = plan.coil[:3, 3] * 1e3
             raise CatheterRefused(422, "angle_deg", f"the coil pose at ({p[0]:.0f}, {p[1]:.0f}, {p[2]:.0f}) mm is not "
@@ -433,18 +420,6 @@ class CatheterService:
         coil = plan.coil.copy()
         coil[:3, :3] = R
         return replace(plan, coil=coil, roll=roll)
-
-    @staticmethod
-    async def _roll_search_here(arm, plan: DeflectionPlan) -> tuple[float, np.ndarray] | None:
-        q_current = arm.sample.q if arm.sample is not None else arm.kin.q
-        candidates = []
-        for roll in ROLLS_RAD:
-            R = rotvec_to_matrix(roll * plan.coil[:3, 2]) @ plan.coil[:3, :3]
-            q = await arm.solve_reachability(plan.coil[:3, 3], R)
-            if q is not None:
-                candidates.append((roll, R, q))
-        best = choose_roll(candidates, arm.kin.forward(q_current)[:3, :3], arm.kin.q_lower, arm.kin.q_upper)
-        return None if best is None else best[:2]
 
     async def _carry_out(self, arm, plan: DeflectionPlan) -> None:
         amplifier = self.amplifier

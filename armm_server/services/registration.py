@@ -99,13 +99,13 @@ class AutoRun:
 class WorkspaceRegistration:
     """T_O^G: fitted, kept, applied. Given what it uses: the arms (the calibration arm is one), the
     tracking task (its frames, and the transform it applies), the registered objects (static ones
-    are placed again in a new {G}), the event log, the System's job starter, the planning worker
-    (None: compute here), and ``coil_live(arm)``: whether a deflection keeps that arm's coil live
+    are placed again in a new {G}), the event log, the System's job starter, the planning worker,
+    and ``coil_live(arm)``: whether a deflection keeps that arm's coil live
     (the arm's own hold says so too, but a process arm's status reaches the daemon a period late)."""
 
     def __init__(self, config: RegistrationConfig, initial: np.ndarray, *, arms: Mapping[str, ArmHandle],
                  tracking: TrackingTask, objects: ObjectRegistry, events: EventLog, start_job: JobStarter,
-                 coil_live: Callable[[str], bool], worker: Worker | None = None) -> None:
+                 coil_live: Callable[[str], bool], worker: Worker) -> None:
         self.config = config
         self.arms = arms
         self.tracking = tracking
@@ -127,7 +127,7 @@ class WorkspaceRegistration:
         self._task: asyncio.Task | None = None  # the automatic run
         self._objects_task: asyncio.Task | None = None  # static objects placed again after a new fit
         self._load()
-        if worker is not None and config.arm in arms:  # the calibration arm's model, built when the worker starts
+        if config.arm in arms:  # the calibration arm's model, built when the worker starts
             worker.preload(kinematics_spec(arms[config.arm].config))
 
     # ---- persistence ---------------------------------------------------------------------------
@@ -199,16 +199,11 @@ class WorkspaceRegistration:
         return self._accept(fit, source)
 
     async def fit_off_loop(self, tracker_m: np.ndarray, global_m: np.ndarray, source: str) -> dict:
-        """:meth:`fit`, the fit (its leave-one-out refits) in the planning worker's process; here
-        without a worker. A worker that crashes or times out raises
-        :class:`armm_server.worker.WorkerError` (nothing changes)."""
+        """:meth:`fit`, the fit (its leave-one-out refits) in the planning worker's process. A worker
+        that crashes or times out raises :class:`armm_server.worker.WorkerError` (nothing changes)."""
         self._check_pairs(tracker_m, source)
-        worker = self.worker
         try:
-            if worker is None:
-                fit = fit_registration(tracker_m, global_m, min_spread=self.config.min_spread_mm * 1e-3)
-            else:
-                fit = await worker.fit_registration(tracker_m, global_m, self.config.min_spread_mm * 1e-3)
+            fit = await self.worker.fit_registration(tracker_m, global_m, self.config.min_spread_mm * 1e-3)
         except DegenerateError as exc:
             self._refused("pairs", f"degenerate point pairs: {exc}", {})
         self._check_pairs(tracker_m, source)  # again: an automatic run may have started meanwhile
@@ -370,12 +365,9 @@ class WorkspaceRegistration:
             await self._stop(arm, f"automatic registration failed: {exc}")
 
     async def _reachable(self, arm, p_g: np.ndarray, R_g: np.ndarray) -> np.ndarray | None:
-        """The arm's IK for a reference point: in the planning worker, or the arm's own without one."""
-        worker = self.worker
-        if worker is None:
-            return await arm.solve_reachability(p_g, R_g)
+        """The arm's IK for a reference point, in the planning worker."""
         q_current = arm.sample.q if arm.sample is not None else arm.kin.q
-        return await worker.reachability_of(kinematics_spec(arm.config), q_current, p_g, R_g)
+        return await self.worker.reachability_of(kinematics_spec(arm.config), q_current, p_g, R_g)
 
     async def _stop(self, arm, message: str) -> None:
         """The run ends early: the arm stands by and is free again (its state says why)."""

@@ -45,7 +45,8 @@ class Cia402AmplifierDriver(CoilAmplifierDriver):
         self.link = LinkHealth()
         if transport is None:
             if config.transport == "canopen":
-                transport = CANopenTransport(config.interface, config.channel, config.node_id, config.bitrate)
+                transport = CANopenTransport(config.interface, config.channel, config.node_id, config.bitrate,
+                                             port=config.port)
             else:
                 transport = EtherCATTransport(config.ifname, config.slave_position)
         self.transport = transport

@@ -82,12 +82,25 @@ def object_dictionary():
 LATE_REPLY = ("Unexpected response", "Node returned a value for")
 
 
+def bus_options(interface: str, channel: str, bitrate: int | None = None, port: int | None = None) -> dict:
+    """python-can's arguments for a bus: the drive's and its simulator's, from the same settings.
+    ``port``: udp_multicast's UDP port (two rooms on one host need two: a socket bound to the port
+    hears every group joined on the host)."""
+    options: dict = {"interface": interface, "channel": channel}
+    if bitrate:
+        options["bitrate"] = bitrate
+    if port is not None:
+        options["port"] = port
+    return options
+
+
 class CANopenTransport(Cia402Transport):
     """SDO exchanges with a CiA 402 node on any python-can bus (virtual, socketcan, udp_multicast…)."""
 
     def __init__(self, interface: str, channel: str, node_id: int, bitrate: int | None = None,
-                 timeout_s: float = 0.1) -> None:
+                 timeout_s: float = 0.1, port: int | None = None) -> None:
         self.interface, self.channel, self.node_id, self.bitrate = interface, channel, node_id, bitrate
+        self.port = port
         self.timeout_s = timeout_s
         self.rated_current_a = 0.0
         self.stale_replies = 0  # replies to an earlier transfer, read as this one's and tried again
@@ -105,10 +118,7 @@ class CANopenTransport(Cia402Transport):
         # every shutdown for a second after the drive was already off.
         network.NOTIFIER_CYCLE = 0.05
         try:
-            kwargs = {"interface": self.interface, "channel": self.channel}
-            if self.bitrate:
-                kwargs["bitrate"] = self.bitrate
-            network.connect(**kwargs)
+            network.connect(**bus_options(self.interface, self.channel, self.bitrate, self.port))
             node = canopen.RemoteNode(self.node_id, object_dictionary())
             network.add_node(node)
             node.sdo.RESPONSE_TIMEOUT = self.timeout_s

@@ -21,7 +21,7 @@ import yaml
 
 from armm_server.arm import ArmState
 from armm_server.arms.shm import ArmGeometryReader
-from tests.conftest import CONFIG, ROOT, config_with, free_port, lifespan_client, lifespan_daemon, until
+from tests.conftest import CONFIG, ROOT, config_with, free_port, lifespan_client, lifespan_daemon, own_room, until
 from tests.integration.test_api import DOWN
 
 TARGET_UR10 = {"position_mm": [-300, 280, 420], "rotvec_rad": DOWN}
@@ -187,18 +187,14 @@ async def test_the_arm_processes_stop_their_robots_when_the_daemon_is_killed(tmp
     from simulators.ur import URSimulator
     from simulators.ur_controller import URControllerModel
 
-    data = yaml.safe_load(CONFIG.read_text())
-    hosts = {"ur10": "127.0.2.2", "ur5": "127.0.2.3"}
+    data = own_room(yaml.safe_load(CONFIG.read_text()))
     sims = {}
     for name, arm in data["arms"].items():
-        arm["driver"]["host"] = hosts[name]
         model = URControllerModel(arm["model"], np.array(arm["initial_q_rad"]), 500.0)
-        sims[name] = URSimulator(model, hosts[name])
+        sims[name] = URSimulator(model, arm["driver"]["host"])
     data["simulation"]["ur_arms"] = []
-    data["tracking"]["driver"]["server"] = "127.0.2.4"
     data["tracking"]["registration"]["store"] = None
     data["access"] = {"state_dir": str(tmp_path / "state")}  # its first-start operator token is written there
-    data["coil"]["driver"]["channel"] = "239.74.163.9"  # config.yaml's udp_multicast bus names a group
     data["cid"]["driver"]["port"] = str(tmp_path / "cid")
     path = tmp_path / "config.yaml"
     path.write_text(yaml.safe_dump(data))

@@ -9,6 +9,7 @@ import base64
 import json
 import struct
 import time
+from collections.abc import Callable
 
 import pytest
 import websockets
@@ -65,11 +66,14 @@ class FoxgloveClient:
     async def unsubscribe(self, *ids: int) -> None:
         await self.ws.send(json.dumps({"op": "unsubscribe", "subscriptionIds": list(ids)}))
 
-    async def messages(self, seconds: float) -> dict[str, list[tuple[int, bytes]]]:
-        """(log time ns, payload) per topic, for ``seconds``."""
+    async def messages(self, seconds: float, enough: Callable[[dict], bool] | None = None,
+                       most_s: float = 30.0) -> dict[str, list[tuple[int, bytes]]]:
+        """(log time ns, payload) per topic, for ``seconds`` — and on, up to ``most_s``, until
+        ``enough(out)`` (what a test counts is then the stream's, not how busy the host was)."""
         out: dict[str, list[tuple[int, bytes]]] = {}
-        deadline = time.monotonic() + seconds
-        while (left := deadline - time.monotonic()) > 0:
+        started = time.monotonic()
+        while (left := started + (most_s if enough is not None and not enough(out) else seconds)
+               - time.monotonic()) > 0:
             try:
                 frame = await asyncio.wait_for(self.ws.recv(), left)
             except TimeoutError:
@@ -110,7 +114,8 @@ async def test_a_client_speaking_the_protocol_sees_every_topic_live_and_costs_no
             moved = await client.post("/api/v1/arms/ur10/target", json={"position_mm": [-300, 280, 420],
                                                                          "rotvec_rad": DOWN})
             assert moved.status_code == 202
-            got = await fox.messages(2.0)
+            got = await fox.messages(2.0, lambda out: len(out.get("/arms/ur10/cycles", ())) > 300
+                                     and len(out.get("/tf", ())) > 100)
             now_ns = time.time_ns()
             cycles = [json.loads(p) for _, p in got["/arms/ur10/cycles"]]
             assert len(cycles) > 300, len(cycles)

@@ -15,17 +15,15 @@ from drivers.base import ArmSpec
 from drivers.config import NatNetTrackerDriverConfig, URArmDriverConfig
 from drivers.natnet.driver import NatNetTrackerDriver
 from drivers.ur.driver import URArmDriver
-from tests.conftest import CONFIG
+from tests.conftest import CONFIG, own_room
 
 EYE = tuple(tuple(row) for row in np.eye(4))
 
 
 async def test_every_device_served_apart_answers_its_driver(tmp_path) -> None:
-    data = yaml.safe_load(CONFIG.read_text())
-    data["arms"]["ur10"]["driver"]["host"] = "127.0.0.61"
-    data["arms"]["ur5"]["driver"]["host"] = "127.0.0.62"
-    data["tracking"]["driver"]["server"] = "127.0.0.63"
+    data = own_room(yaml.safe_load(CONFIG.read_text()))
     data["cid"]["driver"]["port"] = str(tmp_path / "cid")
+    ur5, tracker_at = data["arms"]["ur5"]["driver"]["host"], data["tracking"]["driver"]["server"]
     path = tmp_path / "config.yaml"
     path.write_text(yaml.safe_dump(data))
     process = subprocess.Popen([sys.executable, "-m", "simulators.cli", "all", "--config", str(path)],
@@ -36,13 +34,14 @@ async def test_every_device_served_apart_answers_its_driver(tmp_path) -> None:
         while line and '"serving"' not in line:  # notes first, if any
             line = process.stdout.readline()
         served = json.loads(line)["serving"]
-        assert served["arm:ur10"] == "127.0.0.61" and served["tracker"] == "127.0.0.63"
+        assert served["arm:ur10"] == data["arms"]["ur10"]["driver"]["host"] and served["tracker"] == tracker_at
         assert served["cid"] == str(tmp_path / "cid")
-        assert served["amplifier"] == "udp_multicast:239.74.163.1"  # a bus that reaches other processes
+        coil = data["coil"]["driver"]
+        assert served["amplifier"] == f"udp_multicast:{coil['channel']}"  # a bus that reaches other processes
         arm = URArmDriver(ArmSpec("ur5", "ur5", 500.0, tuple(data["arms"]["ur5"]["initial_q_rad"]), EYE, EYE,
-                                  (3.0,) * 6), URArmDriverConfig(kind="ur", host="127.0.0.62"))
+                                  (3.0,) * 6), URArmDriverConfig(kind="ur", host=ur5))
         await arm.connect()
-        tracker = NatNetTrackerDriver(NatNetTrackerDriverConfig(kind="natnet", server="127.0.0.63"))
+        tracker = NatNetTrackerDriver(NatNetTrackerDriverConfig(kind="natnet", server=tracker_at))
         await tracker.connect()
         try:
             sample = await arm.next_sample()
@@ -69,14 +68,14 @@ async def test_single_device_simulators_serve_their_driver(tmp_path) -> None:
     link = tmp_path / "cid"
     cid = subprocess.Popen([sys.executable, "-m", "simulators.cli", "cid", "--link", str(link)],
                            stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
-    tracker = subprocess.Popen([sys.executable, "-m", "simulators.cli", "tracker", "--host", "127.0.0.64"],
+    tracker = subprocess.Popen([sys.executable, "-m", "simulators.cli", "tracker", "--host", "127.0.0.94"],
                                stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
     try:
         for process in (cid, tracker):
             assert process.stdout is not None and '"serving"' in process.stdout.readline()
         servo = DynamixelCIDDriver(DynamixelCIDDriverConfig(kind="dynamixel", port=str(link)))
         await servo.connect()
-        natnet = NatNetTrackerDriver(NatNetTrackerDriverConfig(kind="natnet", server="127.0.0.64"))
+        natnet = NatNetTrackerDriver(NatNetTrackerDriverConfig(kind="natnet", server="127.0.0.94"))
         await natnet.connect()
         try:
             assert servo.status().length_m == 0.0

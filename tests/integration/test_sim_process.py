@@ -31,7 +31,7 @@ async def test_the_default_run_serves_every_device_from_a_process_of_its_own(cap
         sim = system.sim
         assert type(sim).__name__ == "RemoteSimulation" and sim.pid not in (None, os.getpid())
         assert set(sim.served) == {"arm:ur10", "arm:ur5", "tracker", "amplifier", "cid"}
-        assert sim.served["amplifier"] == "udp_multicast:239.74.163.1"
+        assert sim.served["amplifier"] == f"udp_multicast:{system.config.coil.driver.channel}"
         # served first on a busy host (simulation.nice), or the refusal said in the log
         refused = any("niceness -5 refused" in r.getMessage() for r in caplog.records)
         threads = [int(t) for t in os.listdir(f"/proc/{sim.pid}/task")]  # each: a niceness is a thread's

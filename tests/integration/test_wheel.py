@@ -23,7 +23,7 @@ from pathlib import Path
 import httpx
 import yaml
 
-from tests.conftest import CONFIG, ROOT, free_port
+from tests.conftest import CONFIG, ROOT, free_port, own_room
 
 
 def dependency_path_lines() -> list[str]:
@@ -66,16 +66,10 @@ def test_the_wheel_installed_outside_the_tree_serves_and_moves_an_arm(tmp_path) 
                            cwd=tmp_path).stdout
     assert all(path.startswith(str(env_dir)) for path in json.loads(where)), where
 
-    data = yaml.safe_load(CONFIG.read_text())
+    data = own_room(yaml.safe_load(CONFIG.read_text()))
     data["tracking"]["registration"]["store"] = None
     data["access"] = {"state_dir": str(tmp_path / "state")}
     data["simulation"]["tracker"] = {"model": "noise"}  # the camera rig's cost is not what this tests
-    data["cid"]["driver"]["port"] = str(tmp_path / "cid")
-    data["coil"]["driver"]["channel"] = "239.74.163.7"
-    hosts = {"ur10": "127.0.3.2", "ur5": "127.0.3.3"}
-    for name, arm in data["arms"].items():
-        arm["driver"]["host"] = hosts[name]
-    data["tracking"]["driver"]["server"] = "127.0.3.4"
     config = tmp_path / "config.yaml"
     config.write_text(yaml.safe_dump(data))
     port = free_port()

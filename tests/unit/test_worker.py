@@ -28,6 +28,7 @@ from armm_server.worker import (
     WorkerError,
     WorkerTimeout,
     WorkerUnavailable,
+    choose_roll,
     field_map_spec,
     kinematics_spec,
 )
@@ -65,7 +66,7 @@ def assert_same(a: object, b: object) -> None:
         assert a == b
 
 
-def planning_catheter(config: ArmmConfig, worker: object = None) -> CatheterService:
+def planning_catheter(config: ArmmConfig, worker: Worker) -> CatheterService:
     """The catheter service for its plans alone: no arm, inert devices, no job ever started."""
 
     def no_jobs(*args: object) -> asyncio.Task:
@@ -73,7 +74,7 @@ def planning_catheter(config: ArmmConfig, worker: object = None) -> CatheterServ
 
     return CatheterService(config.catheter, config.coil, config.cid, arms={}, amplifier=MockAmplifier(),
                            cid=MockInsertionDevice(), world=Latest(), events=EventLog(), start_job=no_jobs,
-                           estop_latched=lambda: False, worker=worker)  # type: ignore[arg-type]
+                           estop_latched=lambda: False, worker=worker)
 
 
 def the_model(config: ArmmConfig) -> DeflectionModel:
@@ -107,15 +108,12 @@ async def test_a_deflection_plan_in_the_worker_is_the_inline_plan(worker: Worker
     assert inline[0] is None  # the refusal case was one
 
 
-async def test_the_catheter_plans_the_same_with_and_without_the_worker(worker: Worker, config: ArmmConfig) -> None:
+async def test_the_catheter_plans_the_same_in_the_worker_as_on_the_loop(worker: Worker, config: ArmmConfig) -> None:
     with_worker = planning_catheter(config, worker)
-    without = planning_catheter(config)
-    assert without.worker is None and with_worker.worker is worker
     for angle_deg, direction, standoff_mm in [(30.0, None, None), (-20.0, None, 25.0),
                                               (40.0, np.array([0.0, 0.3, 1.0]), None)]:
-        here = without.plan_deflection(angle_deg, direction, standoff_mm)
+        here = with_worker.plan_deflection(angle_deg, direction, standoff_mm)  # the search inline
         assert_same(await with_worker.plan_deflection_off_loop(angle_deg, direction, standoff_mm), here)
-        assert_same(await without.plan_deflection_off_loop(angle_deg, direction, standoff_mm), here)
     with pytest.raises(Exception, match="current limit") as refused:
         await with_worker.plan_deflection_off_loop(80.0, None, 190.0)
     assert refused.value.status == 422  # type: ignore[attr-defined]
@@ -163,20 +161,23 @@ async def test_the_coil_roll_search_in_the_worker_is_the_catheters(worker: Worke
     kin = spec.build()
     q_current = np.array(arm_config.initial_q_rad)
 
-    class Here:  # the arm as the catheter's own roll search sees it: the arm's IK from q_current
-        name, config, sample = "ur10", arm_config, None
+    kin.update(q_current)  # where the arm is: what the coil's turn is measured from
 
-        def __init__(self) -> None:
-            self.kin = kin
-            kin.update(q_current)  # where the arm is: what the coil's turn is measured from
+    def search_here(coil: np.ndarray) -> tuple[float, np.ndarray] | None:
+        """The search written out: each roll about the coil's axis, the arm's IK from q_current, the choice."""
+        candidates = []
+        for roll in ROLLS_RAD:
+            R = rotvec_to_matrix(roll * coil[:3, 2]) @ coil[:3, :3]
+            q = inverse_kinematics(kin, coil[:3, 3], R, q_current)
+            if q is not None:
+                candidates.append((roll, R, q))
+        best = choose_roll(candidates, kin.forward(q_current)[:3, :3], kin.q_lower, kin.q_upper)
+        return None if best is None else best[:2]
 
-        async def solve_reachability(self, p_g: np.ndarray, R_g: np.ndarray) -> np.ndarray | None:
-            return inverse_kinematics(kin, p_g, R_g, q_current)
-
-    service = planning_catheter(config)
+    service = planning_catheter(config, worker)
     for angle_deg, standoff_mm in ((20.0, None), (45.0, None), (65.0, 20.0)):
         plan = service.plan_deflection(angle_deg, None, standoff_mm)
-        here = await service._roll_search_here(Here(), plan)
+        here = search_here(plan.coil)
         remote = await worker.roll_search(spec, q_current, plan.coil, ROLLS_RAD)
         assert here is not None and remote is not None
         assert_same(remote[:2], here)
