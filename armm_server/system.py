@@ -30,15 +30,23 @@ from collections.abc import AsyncIterator, Awaitable, Callable
 import numpy as np
 
 from drivers.base import (
-    ArmSpec,
     CoilAmplifierDriver,
+    Device,
     DriverContext,
     InsertionDeviceDriver,
     LinkState,
     TrackerDriver,
 )
+from drivers.config import (
+    Cia402AmplifierDriverConfig,
+    DynamixelCIDDriverConfig,
+    NatNetTrackerDriverConfig,
+    OpenIGTLinkImageDriverConfig,
+    URArmDriverConfig,
+)
 from drivers.natnet.rig import read_rig
 from drivers.registry import SIMULATION, SIMULATION_PROCESS, driver_class, load
+from drivers.simulation import Simulation
 
 from .arm import Arm, arm_spec
 from .arms.blocks import RoomBlocks
@@ -68,42 +76,7 @@ class System:
         self.realtime: RealtimeStatus | None = None  # the daemon's own, when control.realtime asks for it
         self.context = DriverContext()
         if self._uses_simulation():
-            truth = config.simulation.tracker_to_global or config.tracking.tracker_to_global
-            # apart, unless a kind: sim driver calls its model directly (it needs the model on this loop)
-            kinds = {a.driver.kind for a in config.arms.values()}
-            kinds |= {config.tracking.driver.kind, config.coil.driver.kind, config.cid.driver.kind}
-            apart = config.simulation.process == "separate" and "sim" not in kinds
-            self.context.sim = load(SIMULATION_PROCESS if apart else SIMULATION)(
-                tracker_to_global=np.array(truth), ur_processes=config.simulation.ur_process,
-                ur_realtime_priority=config.simulation.ur_realtime_priority,
-                **({"nice": config.simulation.nice} if apart else {}))
-            for name in config.simulation.ur_arms:
-                d = config.arms[name].driver
-                self.context.sim.serve_ur(self._arm_spec(name), d.host,  # type: ignore[attr-defined, union-attr]
-                                          (d.rtde_port, d.secondary_port, d.dashboard_port))  # type: ignore[union-attr]
-            tracker = config.simulation.tracker
-            if tracker is not None:
-                d = config.tracking.driver
-                self.context.sim.serve_natnet(  # type: ignore[attr-defined]
-                    d.server, d.command_port, d.data_port, d.rate_hz, tracker.model_dump(),  # type: ignore[union-attr]
-                    d.multicast_group if d.multicast else None)  # type: ignore[union-attr]
-            amplifier = config.simulation.amplifier
-            if amplifier is not None:
-                d = config.coil.driver
-                self.context.sim.serve_amplifier(  # type: ignore[attr-defined]
-                    d.interface, d.channel, d.node_id, amplifier.resistance_ohm,  # type: ignore[union-attr]
-                    amplifier.inductance_h, amplifier.rated_current_a, amplifier.trip_current_a,
-                    amplifier.continuous_current_a, amplifier.i2t_limit_a2s, amplifier.life_guard_s,
-                    d.port)  # type: ignore[union-attr]
-            if config.simulation.cid:
-                d = config.cid.driver
-                self.context.sim.serve_cid(d.port, d.servo_id)  # type: ignore[attr-defined, union-attr]
-            scanner = config.simulation.ultrasound
-            if scanner is not None:
-                self._serve_ultrasound(scanner)
-            mockup = config.simulation.mockup
-            if amplifier is not None and config.simulation.cid and mockup.enabled:
-                self._simulate_mockup(mockup)
+            self.context.sim = self._build_simulation()
         self.blocks = RoomBlocks(config)  # the arms' shared memory: unlinked by close()
         # heavy planning (deflection plans, IK, registration fits) in a process of its own, off this loop
         process_context()  # the forkserver's preload is set before anyone starts it
@@ -169,32 +142,77 @@ class System:
             except Exception:
                 log.exception("a world listener failed")
 
-    def _simulate_mockup(self, mockup: SimulatedMockupConfig) -> None:
+    # ---- the simulated room -------------------------------------------------------------------
+
+    def _build_simulation(self) -> Simulation:
+        """The simulation the configuration asks for, with its plan: what to serve, where each
+        device's driver will look for it."""
+        config = self.config
+        simulation = config.simulation
+        truth = simulation.tracker_to_global or config.tracking.tracker_to_global
+        # apart, unless a kind: sim driver calls its model directly (it needs the model on this loop)
+        kinds = {a.driver.kind for a in config.arms.values()}
+        kinds |= {config.tracking.driver.kind, config.coil.driver.kind, config.cid.driver.kind}
+        apart = simulation.process == "separate" and "sim" not in kinds
+        sim: Simulation = load(SIMULATION_PROCESS if apart else SIMULATION)(
+            tracker_to_global=np.array(truth), ur_processes=simulation.ur_process,
+            ur_realtime_priority=simulation.ur_realtime_priority, **({"nice": simulation.nice} if apart else {}))
+        for name in simulation.ur_arms:
+            ur = config.arms[name].driver
+            assert isinstance(ur, URArmDriverConfig)  # (the configuration's validation says so)
+            sim.serve_ur(arm_spec(config, name), ur.host, (ur.rtde_port, ur.secondary_port, ur.dashboard_port))
+        tracker = simulation.tracker
+        if tracker is not None:
+            natnet = config.tracking.driver
+            assert isinstance(natnet, NatNetTrackerDriverConfig)
+            sim.serve_natnet(natnet.server, natnet.command_port, natnet.data_port, natnet.rate_hz, tracker.model_dump(),
+                             natnet.multicast_group if natnet.multicast else None)
+        amplifier = simulation.amplifier
+        if amplifier is not None:
+            coil = config.coil.driver
+            assert isinstance(coil, Cia402AmplifierDriverConfig)
+            sim.serve_amplifier(coil.interface, coil.channel, coil.node_id, amplifier.resistance_ohm,
+                                amplifier.inductance_h, amplifier.rated_current_a, amplifier.trip_current_a,
+                                amplifier.continuous_current_a, amplifier.i2t_limit_a2s, amplifier.life_guard_s,
+                                coil.port)
+        if simulation.cid:
+            cid = config.cid.driver
+            assert isinstance(cid, DynamixelCIDDriverConfig)
+            sim.serve_cid(cid.port, cid.servo_id)
+        if simulation.ultrasound is not None:
+            self._serve_ultrasound(sim, simulation.ultrasound)
+        if amplifier is not None and simulation.cid and simulation.mockup.enabled:
+            self._simulate_mockup(sim, simulation.mockup)
+        return sim
+
+    def _simulate_mockup(self, sim: Simulation, mockup: SimulatedMockupConfig) -> None:
         from .config import resolve_data_file
 
         c = self.config.catheter
+        cid = self.config.cid.driver
         geometry = {"body": mockup.body, "entry_mm": tuple(mockup.entry_mm), "direction": tuple(mockup.direction),
                     "normal": tuple(mockup.normal), "entry_length_mm": mockup.entry_length_mm,
-                    "gear_radius_mm": getattr(self.config.cid.driver, "gear_radius_mm", 10.0)}
+                    "gear_radius_mm": cid.gear_radius_mm if isinstance(cid, DynamixelCIDDriverConfig) else 10.0}
         catheter = {"bending_stiffness": c.bending_stiffness_nm2, "free_length": c.free_length_mm * 1e-3,
                     "magnet_moment": c.magnet_moment_am2, "magnet_length": c.magnet_length_mm * 1e-3}
-        self.context.sim.simulate_mockup(geometry, catheter, mockup.coil_arm,  # type: ignore[attr-defined]
-                                         str(resolve_data_file(c.field_map.file)))
+        sim.simulate_mockup(geometry, catheter, mockup.coil_arm, str(resolve_data_file(c.field_map.file)))
 
-    def _serve_ultrasound(self, scanner: SimulatedUltrasoundConfig) -> None:
+    def _serve_ultrasound(self, sim: Simulation, scanner: SimulatedUltrasoundConfig) -> None:
         config = self.config
         us = config.ultrasound
         d = us.driver
+        assert isinstance(d, OpenIGTLinkImageDriverConfig)
         cid = config.cid.driver
-        self.context.sim.serve_ultrasound(  # type: ignore[attr-defined]
-            d.host, d.port, scanner.rate_hz, us.arm,  # type: ignore[union-attr]
+        sim.serve_ultrasound(
+            d.host, d.port, scanner.rate_hz, us.arm,
             {"frequency_mhz": scanner.frequency_mhz, "axial_fwhm_mm": us.detection.axial_fwhm_mm,
              "lateral_fwhm_mm": us.detection.lateral_fwhm_mm},
             {"size_mm": tuple(scanner.phantom_size_mm), "tube_center_mm": tuple(scanner.tube_center_mm),
              "tube_inner_radius_mm": scanner.tube_inner_radius_mm},
             {"phantom_body": scanner.phantom_body, "entry_mm": scanner.entry_mm,
-             "gear_radius_mm": getattr(cid, "gear_radius_mm", 10.0), "tip_radius_mm": us.detection.tip_radius_mm},
-            us.image_to_probe, d.device)  # type: ignore[union-attr]
+             "gear_radius_mm": cid.gear_radius_mm if isinstance(cid, DynamixelCIDDriverConfig) else 10.0,
+             "tip_radius_mm": us.detection.tip_radius_mm},
+            us.image_to_probe, d.device)
 
     def _uses_simulation(self) -> bool:
         kinds = [a.driver.kind for a in self.config.arms.values()]
@@ -203,22 +221,19 @@ class System:
         return ("sim" in kinds or bool(simulation.ur_arms) or simulation.tracker is not None
                 or simulation.amplifier is not None or simulation.cid or simulation.ultrasound is not None)
 
-    def _arm_spec(self, name: str) -> ArmSpec:
-        return arm_spec(self.config, name)
-
     @property
-    def sim(self) -> object | None:
+    def sim(self) -> Simulation | None:
         return self.context.sim
 
     # ---- devices ------------------------------------------------------------------------------
 
-    def devices(self) -> dict[str, object]:
+    def devices(self) -> dict[str, Device]:
         """The drivers of the room's other devices (each arm's handle owns its arm's)."""
         return {"tracker": self.tracker, "amplifier": self.amplifier, "cid": self.cid}
 
     def readiness(self) -> tuple[bool, dict[str, dict]]:
         links = {f"arm:{name}": arm.link() for name, arm in self.arms.items()}
-        links.update({name: d.link.as_dict() for name, d in self.devices().items()})  # type: ignore[attr-defined]
+        links.update({name: d.link.as_dict() for name, d in self.devices().items()})
         ready = all(link["state"] == LinkState.CONNECTED for link in links.values())
         # a stream its reader found silent is not ready either, whatever the driver's link says
         links["tracker"] = {**links["tracker"], "stream_silent": self.tracking.silent}
@@ -280,7 +295,7 @@ class System:
         rt = self.config.control.realtime
         if not (rt.enabled and rt.daemon_priority):
             return []
-        if self.sim is not None and getattr(self.sim, "process", None) == "in_daemon":
+        if self.sim is not None and self.sim.process == "in_daemon":
             # the simulated devices would run real-time too, their threads busy-polling a pty beside
             # the driver's (a CID that never answered, seen): the room is not real-time hardware
             self.realtime = RealtimeStatus(requested=True, refused=[
@@ -381,10 +396,10 @@ class System:
                 if self.sim is not None:
                     self.health.register("sim")
                     self._spawn(group, "sim", "sim", self._run_sim)
-                    await asyncio.wait_for(self.sim.wait_ready(),  # type: ignore[attr-defined]
+                    await asyncio.wait_for(self.sim.wait_ready(),
                                            self.config.simulation.startup_timeout_s)
                 for device in self.devices().values():
-                    await device.connect()  # type: ignore[attr-defined]
+                    await device.connect()
                 self._spawn(group, "tracking", "tracking", self.tracking.run)
                 self.write_world()  # before any arm reads it
                 self.health.register("world", max_silence_s=0.5)
@@ -421,7 +436,7 @@ class System:
                     await arm.close()
                 for name, device in self.devices().items():
                     try:
-                        await device.close()  # type: ignore[attr-defined]
+                        await device.close()
                     except Exception:
                         log.exception("closing %s failed", name)
                 await cancel_and_wait(self._tasks)
@@ -441,13 +456,13 @@ class System:
 
         async def beat() -> None:
             while True:
-                if getattr(sim, "responsive", True):
+                if sim.responsive:
                     self.health.beat("sim")
                 await asyncio.sleep(0.1)
 
         heartbeat = asyncio.create_task(beat(), name="sim:heartbeat")
         try:
-            await sim.run()  # type: ignore[attr-defined]
+            await sim.run()
         finally:
             await cancel_and_wait([heartbeat])
 
@@ -455,13 +470,13 @@ class System:
         """Every change of the coil drive's and the CID's link, and every fault the
         drive or the servo reports, as an event (and so an audit row): their drivers act on it
         themselves (0 A, the servo held), but none may go unrecorded."""
-        watched = {"coil amplifier": self.amplifier, "CID": self.cid}  # the tracker: tracking.py says it
+        watched: dict[str, CoilAmplifierDriver | InsertionDeviceDriver] = {
+            "coil amplifier": self.amplifier, "CID": self.cid}  # the tracker: tracking.py says it
         last: dict[str, tuple[str, str | None]] = {}
         while True:
             for name, device in watched.items():
-                status = getattr(device, "status", None)
-                fault = getattr(status(), "fault", None) if callable(status) else None
-                link = device.link  # type: ignore[attr-defined]
+                fault = device.status().fault
+                link = device.link
                 now = (str(link.state), fault)
                 before = last.get(name)
                 last[name] = now

@@ -10,8 +10,12 @@ import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass, field
 from enum import StrEnum
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
+
+if TYPE_CHECKING:
+    from .simulation import Simulation
 
 
 class LinkState(StrEnum):
@@ -269,12 +273,19 @@ class UltrasoundDriver(ABC):
         """Wait for the next frame (a reader that fell behind gets the newest)."""
 
 
+class Device(Protocol):
+    """What the daemon does with every device's driver: connect it, read its link, close it."""
+
+    link: LinkHealth
+
+    async def connect(self) -> None: ...
+
+    async def close(self) -> None: ...
+
+
 @dataclass
 class DriverContext:
-    """Shared resources handed to every driver factory.
+    """Shared resources handed to every driver factory: ``sim``, the simulated room when the
+    configuration asks for one (the ``kind: sim`` drivers reach its models through it)."""
 
-    ``sim`` is the embedded simulation when the configuration asks for one: opaque here, only the
-    simulated drivers (named by import string) know its type.
-    """
-
-    sim: object | None = None
+    sim: Simulation | None = None

@@ -57,6 +57,7 @@ from drivers.config import (
     SimTrackerDriverConfig,
 )
 from drivers.latest import Latest, LatestReader
+from drivers.simulation import Simulation
 from planner.kinematics import ArmKinematics
 from planner.se3 import rotvec_to_matrix
 from simulators.amplifier import CoilDriveSimulator
@@ -102,9 +103,16 @@ class _TrackerHandle:
     stats: LoopStats = field(default_factory=LoopStats)
 
 
-class EmbeddedSimulation:
+class EmbeddedSimulation(Simulation):
+    """The simulated room on this event loop (drivers/simulation.py's protocol): the daemon's with
+    ``simulation.process: in_daemon``, and the simulation process's own (simulators/remote.py)."""
+
     #: where it runs, for the loop statistics: ``in_daemon``, or ``separate`` (simulators/remote.py's child)
     process = "in_daemon"
+
+    @property
+    def responsive(self) -> bool:
+        return True  # it runs on the loop that asks
 
     def __init__(self, tracker_to_global: np.ndarray | None = None, ur_processes: bool = False,
                  ur_realtime_priority: int = 0) -> None:

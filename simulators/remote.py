@@ -65,6 +65,7 @@ from pathlib import Path
 from typing import Any
 
 from drivers.base import ArmSpec
+from drivers.simulation import Simulation
 from drivers.threads import normal_priority, renice_threads
 
 log = logging.getLogger("armm.sim.process")
@@ -99,8 +100,8 @@ def _exit_reason(code: int | None) -> str:
     return f"exited with code {code}"
 
 
-class RemoteSimulation:
-    """The daemon's handle on the simulation in a child process.
+class RemoteSimulation(Simulation):
+    """The daemon's handle on the simulation in a child process (drivers/simulation.py's protocol).
 
     ``serve_*`` record what to serve (before :meth:`run`); :meth:`run` starts the child, hands it
     the plan and supervises it until cancelled (then stops it, bounded) or until it dies (then

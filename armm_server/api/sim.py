@@ -7,6 +7,8 @@ from typing import Any
 import numpy as np
 from fastapi import APIRouter, Depends
 
+from drivers.simulation import Simulation
+
 from ..system import System
 from .auth import ENGINEER, VIEWER
 from .deps import get_system
@@ -16,14 +18,14 @@ from .models import SimBodyBody
 router = APIRouter(prefix="/api/v1/sim", tags=["simulation"], responses=refusals(401, 403))
 
 
-def _simulation(system: System) -> Any:
+def _simulation(system: System) -> Simulation:
     """The embedded simulation; 404 when the daemon drives real devices (there is no room to edit)."""
     if system.sim is None:
         raise Refusal(404, "the daemon is not running its embedded simulators")
     return system.sim
 
 
-async def _ask(sim: Any, method: str, *args: Any) -> Any:
+async def _ask(sim: Simulation, method: str, *args: Any) -> Any:
     """One request to the simulation, awaited (a simulation process answers without blocking the
     daemon's loop meanwhile); one that is gone or does not answer is a 503 saying so (the room is
     not there to edit), not a 500."""

@@ -120,7 +120,7 @@ async def loop_diagnostics(system: System = Depends(get_system),
         summary["process"] = {"mode": arm.mode, "pid": diagnostics["pid"], "realtime": diagnostics["realtime"]}
         arms[name] = summary
     sim = system.sim
-    simulators = {} if sim is None else await sim.ask_loop_stats()  # type: ignore[attr-defined]
+    simulators = {} if sim is None else await sim.ask_loop_stats()
     clients = {"clients": telemetry.clients, "frames_built": telemetry.frames_built}
     return {"arms": arms, "simulators": simulators, "event_loop_lag_ms": system.lag.summary(), "telemetry": clients}
 

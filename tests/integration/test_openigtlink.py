@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import os
 import sys
 
 import numpy as np
@@ -13,10 +14,19 @@ from armm_server.config import ArmmConfig
 from tests.conftest import client_for, served_daemon, until
 
 
+def _normal_priority() -> None:
+    """In the client's process, before it runs: this test's event loop is the daemon's, at
+    SCHED_FIFO (control.realtime.daemon_priority), and a process started from it would inherit
+    that — its imports, half a second of a core at real-time priority, starved the simulated
+    devices' process (normal priority) until the arms' state streams fell silent and the deflection
+    ended. Slicer runs on another machine, or at least at normal priority."""
+    os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
 async def listen(port: int, seconds: float) -> dict:
     process = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "tests.integration.igtl_client", "127.0.0.1", str(port), str(seconds),
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE, preexec_fn=_normal_priority)
     out, err = await asyncio.wait_for(process.communicate(), seconds + 30)
     assert process.returncode == 0, err.decode()
     return json.loads(out.decode().strip().splitlines()[-1])
