@@ -1,4 +1,4 @@
-"""config.yaml as pydantic models, one discriminated union per device kind (DESIGN.md).
+"""config.yaml as pydantic models, one discriminated union per device kind (docs/architecture.md).
 
 Values come from, in order of precedence: keyword arguments, ``ARMM_*`` environment variables
 (nested keys joined by ``__``, e.g. ``ARMM_TELEMETRY__RATE_HZ=10``), then the YAML file.

@@ -1,4 +1,4 @@
-"""A latest-value holder with a version number: how tasks hand each other data (DESIGN.md).
+"""A latest-value holder with a version number: how tasks hand each other data.
 
 A reader that falls behind gets the newest value and skips what it missed; nothing ever queues
 without bound. Single event loop only (no locks): publish from the loop's thread.

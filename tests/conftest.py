@@ -42,7 +42,7 @@ def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
 
 @pytest.fixture
 async def no_leaked_tasks() -> AsyncIterator[None]:
-    """Fail a test that leaves asyncio tasks running behind it (DESIGN.md)."""
+    """Fail a test that leaves asyncio tasks running behind it: every task a test starts, it ends."""
     yield
     await asyncio.sleep(0)
     current = asyncio.current_task()

@@ -1,7 +1,7 @@
 """Telemetry: sample every task's latest state at the UI rate, fan it out to WebSocket clients.
 
 One frame is built and serialised per tick, whatever the number of clients; each client's sender
-waits for the newest frame and skips the ones it missed (a latest-value slot, DESIGN.md), so a
+waits for the newest frame and skips the ones it missed (a latest-value slot, drivers/latest.py), so a
 stalled client costs the daemon nothing. Events are not skipped: each client is sent every event
 since the last one it received, read from the bounded event history by sequence number.
 

@@ -157,7 +157,8 @@ def test_nothing_in_the_repository_points_outside_it() -> None:
 def test_no_citation_names_a_document_the_repository_does_not_carry() -> None:
     """The code and the docs cite their own pages (docs/algorithms.md …), not the specification or
     the notes the project was built from, which a clone does not have."""
-    cited = re.compile("SPEC" + r"\s*§|" + "reference" + r"\s+notes")  # spelt apart, as above
+    cited = re.compile("SPEC" + r"\s*§|" + "reference" + r"\s+notes|"  # spelt apart, as above
+                       + r"\b(" + "DESIGN" + "|" + "API" + r")\.md")
     hits = [str(p.relative_to(ROOT)) for p in _text_files()
             if cited.search(p.read_text(encoding="utf-8", errors="replace"))]
     assert not hits
