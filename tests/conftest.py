@@ -142,6 +142,11 @@ def _test_base(data: dict) -> dict:
     # the simulated controllers on the simulation's loop, where a test reads their models (two
     # processes fewer per daemon; tests/integration/test_sim_process.py runs them apart)
     data["simulation"]["ur_process"] = False
+    # The daemon at normal priority: here it shares its process with pytest, and the test's own code
+    # and every process it starts would run at the daemon's SCHED_FIFO too, ahead of the simulated
+    # room's process (seen: a coil drive's SDO reply timed out, a Slicer client's imports silenced
+    # the arms' streams). tests/integration/test_arm_process.py tests the daemon's priority itself.
+    data["control"]["realtime"]["daemon_priority"] = 0
     return data
 
 
