@@ -97,9 +97,13 @@ class ArmHandle(ABC):
 
     def _take_status(self, status: ArmStatus) -> None:
         self._status = status
-        self._state, self._reason = ArmState(status.state), status.reason
+        self._state, self._reason = self._state_of(status)
         self.health.beat(self.component)
         self._notify()
+
+    def _state_of(self, status: ArmStatus) -> tuple[ArmState, str]:
+        """The state and reason the daemon takes from a status (the status's own, here)."""
+        return ArmState(status.state), status.reason
 
     @property
     @abstractmethod
@@ -506,16 +510,12 @@ class ProcessArmHandle(ArmHandle):
         elif realtime.get("granted"):  # what was asked and given: the log's, and /ready's
             log.info("%s: control process at %s priority %s", self.name, realtime["policy"], realtime["priority"])
 
-    def _take_status(self, status: ArmStatus) -> None:
+    def _state_of(self, status: ArmStatus) -> tuple[ArmState, str]:
         state = ArmState(status.state)
         if self._estop_sent and state not in (ArmState.ESTOP, ArmState.FAULT):
-            # a status sent before the loop had the estop: the estop stands
-            state_before, reason_before = self._state, self._reason
-            super()._take_status(status)
-            self._state, self._reason = state_before, reason_before
-            return
+            return self._state, self._reason  # a status sent before the loop had the estop: the estop stands
         self._estop_sent = False
-        super()._take_status(status)
+        return state, status.reason
 
     def _on_exit(self) -> None:
         loop = asyncio.get_running_loop()
